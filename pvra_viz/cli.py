@@ -1,0 +1,52 @@
+"""pvra-viz: the command line. Each subcommand lives in pvra_viz/commands/<name>.py.
+
+A command module has a docstring (its first line is the help text), ``add_arguments(parser)``
+and ``run(args) -> int``. Modules are imported only when their command runs, so
+``pvra-viz --help`` stays fast and one broken command cannot take the others down.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand -> module under pvra_viz.commands
+COMMANDS = {
+    "app": "app",
+    "synth": "synth",
+    "check-data": "check_data",
+    "keypoints": "keypoints",
+}
+
+_HELP = {
+    "app": "Run the viewer in the browser (same as python app.py).",
+    "synth": "Generate a synthetic progressive-assembly RGB-D dataset (6DAPose or BOP layout).",
+    "check-data": "Check a dataset's ground truth: reprojection error against the CAD models, counts.",
+    "keypoints": "Pick keypoints on every part of a kit by farthest point sampling and export them.",
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``pvra-viz`` console script."""
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="pvra-viz", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        sub.add_parser(name, help=_HELP[name], add_help=False)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        if argv and argv[0] not in ("-h", "--help"):
+            parser.print_usage(sys.stderr)
+            print(f"pvra-viz: unknown command {argv[0]!r} (choose from {', '.join(COMMANDS)})", file=sys.stderr)
+            return 2
+        parser.print_help()
+        return 0
+    module = importlib.import_module(f"pvra_viz.commands.{COMMANDS[argv[0]]}")
+    cmd_parser = argparse.ArgumentParser(prog=f"pvra-viz {argv[0]}", description=module.__doc__,
+                                         formatter_class=argparse.RawDescriptionHelpFormatter)
+    module.add_arguments(cmd_parser)
+    return int(module.run(cmd_parser.parse_args(argv[1:])) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,51 @@
+"""Run the viewer: the kit assembled step by step, the keypoint editor and the dataset browser.
+
+Binds 127.0.0.1 unless --host says otherwise; refuses a busy port instead of moving to another.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--kit", default="demo",
+                        help="kit to show: 'demo' (built in), an assembly spec .json, or a 6DAPose dataset folder (default: demo)")
+    parser.add_argument("--data", default=None,
+                        help="dataset folder for the Dataset view (6DAPose or BOP layout; default: the built-in demo dataset)")
+    parser.add_argument("--annotations", default="annotations",
+                        help="folder where keypoint files are exported, as <kit>/<part>/ (default: ./annotations)")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 opens the app to the network)")
+    parser.add_argument("--port", type=int, default=8080, help="port to listen on (default 8080; 0 = any free port)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Start the server, print its URL and serve until Ctrl-C."""
+    from pvra_viz.kits.spec import KitError, load_kit
+    from pvra_viz.viewer.app import PortBusyError, ViewerApp
+
+    try:
+        kit = load_kit(args.kit)
+    except KitError as e:
+        print(f"pvra-viz: cannot load kit: {e}", file=sys.stderr)
+        return 2
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"pvra-viz: WARNING: listening on {args.host}: anyone who can reach this machine can open the app "
+              "and read the files it can read.", file=sys.stderr)
+    try:
+        app = ViewerApp(kit, host=args.host, port=args.port, data=args.data, annotations_root=args.annotations)
+    except PortBusyError as e:
+        print(f"pvra-viz: {e}", file=sys.stderr)
+        return 2
+    print(f"pvra-viz: kit '{kit.name}' ({len(kit.parts)} parts, {kit.n_steps} steps)")
+    print(f"pvra-viz: open {app.url} in a browser (Ctrl-C to stop)", flush=True)
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.stop()
+    return 0

@@ -1,0 +1,6 @@
+"""Placeholder (being written)."""
+
+
+class KeypointStore:
+    def __init__(self, root) -> None:
+        self.root = root

@@ -1,0 +1,173 @@
+"""Exact surface queries on a triangle mesh: ray hits and nearest surface points. Metres.
+
+open3d's RaycastingScene (float32, BVH) finds *which* triangle a ray hits or a point is
+closest to; the answer is then recomputed in float64 on that triangle (Moller-Trumbore for
+rays, the exact closest point on the triangle for points), so a hit lies on the mesh to
+float64 precision and carries its face index and barycentric coordinates.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+_MISS = np.iinfo(np.uint32).max
+
+
+@dataclass(frozen=True)
+class SurfacePoint:
+    """A point on the mesh: ``point = bary @ V[faces[face]]``; ``distance`` from the query."""
+
+    point: np.ndarray  # (3,) float64
+    face: int
+    barycentric: np.ndarray  # (3,)
+    distance: float  # ray parameter t (for a unit direction: metres) or the query's distance
+
+
+class MeshSurface:
+    """Ray casting and closest points on one mesh; safe to call from several threads."""
+
+    def __init__(self, mesh: trimesh.Trimesh) -> None:
+        self.vertices = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+        if len(self.faces) == 0:
+            raise ValueError("a surface needs at least one triangle")
+        self._tri = self.vertices[self.faces]  # (F, 3, 3)
+        self._lock = threading.Lock()
+        self._scene = None
+
+    def _raycasting_scene(self):
+        if self._scene is None:
+            import open3d as o3d
+
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
+                                o3d.core.Tensor(self.faces.astype(np.uint32)))
+            self._scene = scene
+        return self._scene
+
+    # -- points from surface locations ---------------------------------------------------------
+
+    def point_at(self, face: int | np.ndarray, barycentric: np.ndarray) -> np.ndarray:
+        """The point(s) at face index and barycentric coordinates (no normalisation)."""
+        face = np.asarray(face, dtype=np.int64)
+        bary = np.asarray(barycentric, dtype=np.float64)
+        if np.any(face < 0) or np.any(face >= len(self.faces)):
+            raise ValueError(f"face index out of range 0..{len(self.faces) - 1}: {face}")
+        return np.einsum("...j,...jk->...k", bary, self._tri[face])
+
+    # -- rays ----------------------------------------------------------------------------------
+
+    def cast_ray(self, origin, direction) -> SurfacePoint | None:
+        """First intersection of the ray ``origin + t * direction`` (t > 0) with the mesh, or None."""
+        origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        direction = np.asarray(direction, dtype=np.float64).reshape(3)
+        norm = np.linalg.norm(direction)
+        if not np.isfinite(norm) or norm == 0 or not np.all(np.isfinite(origin)):
+            return None
+        direction = direction / norm
+        rays = np.concatenate([origin, direction])[None].astype(np.float32)
+        import open3d as o3d
+
+        with self._lock:
+            ans = self._raycasting_scene().cast_rays(o3d.core.Tensor(rays))
+        face = int(ans["primitive_ids"].numpy()[0])
+        if face == _MISS:
+            return None
+        a, b, c = self._tri[face]
+        # Moller-Trumbore in float64 on the triangle open3d found.
+        e1, e2 = b - a, c - a
+        pvec = np.cross(direction, e2)
+        det = float(e1 @ pvec)
+        if abs(det) < 1e-300:  # the ray grazes the triangle's plane: keep open3d's answer
+            uv = ans["primitive_uvs"].numpy()[0].astype(np.float64)
+            bary = np.array([1.0 - uv[0] - uv[1], uv[0], uv[1]])
+        else:
+            tvec = origin - a
+            u = float(tvec @ pvec) / det
+            qvec = np.cross(tvec, e1)
+            v = float(direction @ qvec) / det
+            bary = np.array([1.0 - u - v, u, v])
+        bary = _clamp_bary(bary)
+        point = bary @ self._tri[face]
+        return SurfacePoint(point, face, bary, float(np.dot(point - origin, direction)))
+
+    # -- closest points ------------------------------------------------------------------------
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest surface points of (N, 3) queries: (points, faces, barycentrics, distances)."""
+        q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(q) == 0:
+            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
+        if not np.all(np.isfinite(q)):
+            raise ValueError("cannot find the surface point nearest to a NaN or infinite coordinate")
+        import open3d as o3d
+
+        with self._lock:
+            ans = self._raycasting_scene().compute_closest_points(o3d.core.Tensor(q.astype(np.float32)))
+        faces = ans["primitive_ids"].numpy().astype(np.int64)
+        # float32 may pick a neighbour of the true nearest triangle when two are within ~1e-8 m
+        # of each other; the point returned is exact on the triangle picked, which is as close.
+        pts, bary = closest_on_triangles(q, self._tri[faces])
+        dist = np.linalg.norm(pts - q, axis=1)
+        return pts, faces, bary, dist
+
+    def closest_point(self, point) -> SurfacePoint:
+        pts, faces, bary, dist = self.closest(np.asarray(point, dtype=np.float64).reshape(1, 3))
+        return SurfacePoint(pts[0], int(faces[0]), bary[0], float(dist[0]))
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Unsigned distance of (N, 3) points to the surface (metres)."""
+        return self.closest(points)[3]
+
+
+def _clamp_bary(bary: np.ndarray) -> np.ndarray:
+    """Barycentrics a rounding error outside the triangle, brought back onto it."""
+    b = np.clip(bary, 0.0, None)
+    s = b.sum()
+    return b / s if s > 0 else np.array([1.0, 0.0, 0.0])
+
+
+def closest_on_triangles(p: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact closest points of queries p (N, 3) on triangles tri (N, 3, 3), with barycentrics.
+
+    Projects onto the plane; where the projection falls outside the triangle (or the triangle
+    is degenerate) the closest point lies on an edge, so the best of the three clamped edge
+    projections is taken.
+    """
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    n = np.cross(b - a, c - a)
+    nn = np.einsum("ij,ij->i", n, n)
+    ok = nn > 1e-300
+    safe = np.where(ok, nn, 1.0)
+    # Barycentrics of the projection onto the plane (Cramer's rule on the normal).
+    w = p - a
+    u_b = np.einsum("ij,ij->i", np.cross(w, c - a), n) / safe  # weight of b
+    u_c = np.einsum("ij,ij->i", np.cross(b - a, w), n) / safe  # weight of c
+    bary = np.column_stack([1.0 - u_b - u_c, u_b, u_c])
+    inside = ok & np.all(bary >= 0.0, axis=1)
+    out_pts = np.einsum("nj,njk->nk", bary, tri)
+    if not np.all(inside):
+        idx = np.where(~inside)[0]
+        best_d = np.full(len(idx), np.inf)
+        best_b = np.zeros((len(idx), 3))
+        for i0, i1 in ((0, 1), (1, 2), (2, 0)):
+            s0, s1 = tri[idx, i0], tri[idx, i1]
+            e = s1 - s0
+            ee = np.einsum("ij,ij->i", e, e)
+            t = np.where(ee > 0, np.einsum("ij,ij->i", p[idx] - s0, e) / np.where(ee > 0, ee, 1.0), 0.0)
+            t = np.clip(t, 0.0, 1.0)
+            q = s0 + t[:, None] * e
+            d = np.einsum("ij,ij->i", q - p[idx], q - p[idx])
+            better = d < best_d
+            bb = np.zeros((len(idx), 3))
+            bb[:, i0] = 1.0 - t
+            bb[:, i1] = t
+            best_d = np.where(better, d, best_d)
+            best_b = np.where(better[:, None], bb, best_b)
+        bary[idx] = best_b
+        out_pts[idx] = np.einsum("nj,njk->nk", best_b, tri[idx])
+    return out_pts, bary

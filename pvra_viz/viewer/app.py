@@ -1,0 +1,162 @@
+"""The viser app: one server, shared state (kit, keypoints), one ClientSession per browser tab.
+
+Each browser tab gets its own GUI and its own scene (``client.scene``), so two tabs can look at
+different steps or samples. State that must be one truth for everybody (the keypoint
+annotations) lives on the app and notifies every session.
+
+The viewer imports kits, datasets, keypoints (and later predictions); nothing imports the
+viewer but the command-line entry points.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+from pathlib import Path
+from typing import Callable, Protocol
+
+import viser
+
+from pvra_viz.kits.spec import Kit, KitError, load_kit
+
+
+class PortBusyError(RuntimeError):
+    pass
+
+
+class Panel(Protocol):
+    """One view of the app. Builds its GUI in a folder and its scene under its own root node."""
+
+    title: str
+
+    def __init__(self, session: "ClientSession") -> None: ...
+
+    def set_active(self, active: bool) -> None: ...
+
+    def on_kit_changed(self) -> None: ...
+
+
+def check_port_free(host: str, port: int) -> None:
+    """Raise PortBusyError if something already listens on host:port.
+
+    viser silently moves to the next free port; a user who typed --port 8080 must not end up
+    on a different app or port without being told.
+    """
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            raise PortBusyError(f"port {port} on {host} is busy ({e.strerror}); choose another one with --port") from None
+
+
+class ViewerApp:
+    """The running app. ``kit`` is the current kit; replace it with :meth:`open_kit`."""
+
+    def __init__(self, kit: Kit, *, host: str = "127.0.0.1", port: int = 8080, data: str | Path | None = None,
+                 annotations_root: str | Path = "annotations") -> None:
+        from pvra_viz.keypoints.store import KeypointStore
+
+        self.lock = threading.RLock()
+        self.kit = kit
+        self.data = data
+        self.annotations_root = Path(annotations_root)
+        self.keypoints = KeypointStore(self.annotations_root)
+        self.sessions: dict[int, ClientSession] = {}
+        check_port_free(host, port)
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        if port != 0 and self.server.get_port() != port:
+            real = self.server.get_port()
+            self.server.stop()
+            raise PortBusyError(f"port {port} on {host} is busy (viser would have used {real}); choose another one with --port")
+        self.host = host
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+
+    @property
+    def port(self) -> int:
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        if self.host in ("0.0.0.0", "::"):
+            host = "localhost"
+        return f"http://{host}:{self.port}"
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        session = ClientSession(self, client)
+        with self.lock:
+            self.sessions[client.client_id] = session
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self.lock:
+            session = self.sessions.pop(client.client_id, None)
+        if session is not None:
+            session.close()
+
+    def open_kit(self, path: str | Path | None) -> Kit:
+        """Load a kit and make it current for every tab. Raises KitError; the old kit stays."""
+        kit = load_kit(path)
+        with self.lock:
+            self.kit = kit
+            sessions = list(self.sessions.values())
+        for session in sessions:
+            session.kit_changed()
+        return kit
+
+    def stop(self) -> None:
+        self.server.stop()
+
+
+class ClientSession:
+    """The state of one browser tab: its view selector and one panel per view."""
+
+    def __init__(self, app: ViewerApp, client: viser.ClientHandle) -> None:
+        from pvra_viz.viewer.assembly_panel import AssemblyPanel
+        from pvra_viz.viewer.dataset_panel import DatasetPanel
+        from pvra_viz.viewer.keypoint_panel import KeypointPanel
+
+        self.app = app
+        self.client = client
+        self.on_disconnect: list[Callable[[], None]] = []
+        client.scene.set_up_direction("+z")
+        client.gui.configure_theme(control_width="large")
+        panel_types: list[type] = [AssemblyPanel, KeypointPanel, DatasetPanel]
+        self.view = client.gui.add_dropdown("View", [t.title for t in panel_types], initial_value=panel_types[0].title)
+        self.panels: dict[str, Panel] = {}
+        for panel_type in panel_types:
+            self.panels[panel_type.title] = panel_type(self)
+        self._show(self.view.value)
+
+        @self.view.on_update
+        def _(_event) -> None:
+            self._show(self.view.value)
+
+    def _show(self, title: str) -> None:
+        for name, panel in self.panels.items():
+            panel.set_active(name == title)
+
+    def notify(self, title: str, body: str, error: bool = False) -> None:
+        self.client.add_notification(title, body, color="red" if error else None,
+                                     auto_close_seconds=None if error else 5.0)
+
+    def open_kit(self, path: str) -> None:
+        """Open a kit typed in the GUI; a bad kit is a notification, never a crash."""
+        try:
+            kit = self.app.open_kit(path.strip() or None)
+        except KitError as e:
+            print(f"[pvra-viz] cannot open kit: {e}", flush=True)
+            self.notify("Cannot open kit", str(e), error=True)
+            return
+        self.notify("Kit opened", f"{kit.name}: {len(kit.parts)} parts, {kit.n_steps} steps")
+
+    def kit_changed(self) -> None:
+        for panel in self.panels.values():
+            panel.on_kit_changed()
+
+    def close(self) -> None:
+        for callback in self.on_disconnect:
+            callback()

@@ -1,0 +1,95 @@
+"""Real-browser harness: the app on a free port, opened in headless Chromium (Debian's), and
+helpers to read what the browser draws.
+
+Fixtures:
+- ``browser``: one Chromium per test session (playwright, system executable).
+- ``app_factory(kit=None, data=None, annotations_root=tmp)``: a running ViewerApp on a free
+  port, stopped after the test.
+- ``open_page(app, width=1100, height=760)``: a page on the app, returned once its
+  ClientSession exists, as ``(page, session)``.
+Helpers (import from ``tests.browser.helpers``): ``render``, ``look_at``, ``project``, ``hue_mask``.
+
+In CI (CI set in the environment) a missing Chromium fails the run; locally it skips.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
+
+
+def _chromium_path() -> str | None:
+    return shutil.which("chromium") or (os.path.exists("/usr/bin/chromium") and "/usr/bin/chromium") or None
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if "tests/browser" in str(item.fspath).replace(os.sep, "/"):
+            item.add_marker(pytest.mark.browser)
+
+
+@pytest.fixture(scope="session")
+def browser():
+    path = _chromium_path()
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        sync_playwright = None
+    if path is None or sync_playwright is None:
+        reason = "Chromium (/usr/bin/chromium) or the playwright package is missing; run `make test` to install them"
+        if os.environ.get("CI"):
+            pytest.fail(f"browser tests must run in CI: {reason}")
+        pytest.skip(reason)
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def app_factory(tmp_path):
+    from pvra_viz.kits.spec import load_kit
+    from pvra_viz.viewer.app import ViewerApp
+
+    apps = []
+
+    def make(kit=None, data=None, annotations_root: Path | None = None):
+        kit = load_kit(kit) if kit is None or isinstance(kit, (str, Path)) else kit
+        app = ViewerApp(kit, host="127.0.0.1", port=0, data=data,
+                        annotations_root=annotations_root or (tmp_path / "annotations"))
+        apps.append(app)
+        return app
+
+    yield make
+    for app in apps:
+        app.stop()
+
+
+@pytest.fixture
+def open_page(browser):
+    contexts = []
+
+    def open_(app, width: int = 1100, height: int = 760):
+        context = browser.new_context(viewport={"width": width, "height": height})
+        contexts.append(context)
+        page = context.new_page()
+        before = set(app.sessions)
+        page.goto(f"{app.url}/?fixedDpr=1")
+        deadline = time.time() + 30
+        while time.time() < deadline:
+            new = set(app.sessions) - before
+            if new:
+                return page, app.sessions[new.pop()]
+            time.sleep(0.05)
+        raise TimeoutError(f"no client session appeared for {app.url} within 30 s")
+
+    yield open_
+    for context in contexts:
+        context.close()

@@ -114,3 +114,13 @@ def wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
 
     x, y, z, w = Rotation.from_matrix(np.asarray(R, dtype=float)[:3, :3]).as_quat()
     return np.array([w, x, y, z])
+
+
+def raycasting_scene(vertices: np.ndarray, faces: np.ndarray):
+    """An open3d RaycastingScene of one triangle mesh (exact ray hits, distances, closest points)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))
+    return scene

@@ -196,13 +196,15 @@ def load_mesh(path: Path, scale_to_m: float, where: str) -> trimesh.Trimesh:
     if not path.is_file():
         raise KitError(f"{where}: mesh file not found: {path}")
     try:
-        mesh = trimesh.load(path, force="mesh")
+        # process=False first: trimesh's processing would silently drop NaN vertices.
+        mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as e:  # trimesh raises many kinds for a broken file
         raise KitError(f"{where}: cannot read mesh {path}: {e}") from e
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.vertices) == 0 or len(mesh.faces) == 0:
         raise KitError(f"{where}: mesh {path} is empty (no vertices or faces)")
     if not np.all(np.isfinite(mesh.vertices)):
         raise KitError(f"{where}: mesh {path} has NaN or infinite vertex coordinates")
+    mesh.process()  # merge duplicate vertices (the real meshes are watertight only after that)
     if scale_to_m != 1.0:
         mesh.apply_scale(scale_to_m)
     return mesh
@@ -344,7 +346,7 @@ def build_kit(name: str, parts: dict[str, Part], order: list, base: dict, source
     position = {p: i for i, p in enumerate(order)}
     for target, b in full_base.items():
         if b not in position or position[b] >= position[target]:
-            when = f"step {position[b]}" if b in position else "never"
+            when = f"at step {position[b]}" if b in position else "never"
             raise KitError(
                 f"{where}: field 'base.{target}': base '{b}' must be assembled before its target "
                 f"'{target}' (step {position[target]}), but it is assembled {when}"

@@ -104,8 +104,13 @@ class AssemblyPanel:
             label.visible = mesh.visible and bool(self.show_labels.value)
             part = kit.parts[name]
             label.position = (T_root_part @ np.array([part.bbox_max[0], 0.0, (part.bbox_min[2] + part.bbox_max[2]) / 2, 1.0]))[:3]
-        self.step_info.content = (f"**Step {t} of {kit.n_steps}**: `{step.target}` onto `{step.base}`  \n"
-                                  f"already assembled: {', '.join(step.assembled)}")
+        rows = []
+        for i, name in enumerate(kit.order):
+            state = ("target" if name == step.target else "base" if name == step.base
+                     else "assembled" if i < t else "later")
+            rows.append(f"| {i} | {name} | {state} | {kit.parts[name].diameter_mm:.1f} |")
+        self.step_info.content = (f"**Step {t} of {kit.n_steps}**: `{step.target}` onto `{step.base}`\n\n"
+                                  "| # | part | role | diameter (mm) |\n|---|---|---|---|\n" + "\n".join(rows))
         self.legend.content = draw.legend_html([
             (roles.TARGET_HEX, f"target: {step.target}", "fill"),
             (roles.BASE_HEX, f"base: {step.base}", "fill"),

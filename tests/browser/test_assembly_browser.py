@@ -76,3 +76,26 @@ def test_bad_kit_from_gui_is_a_notification_and_the_app_keeps_running(app_factor
     page2, session2 = open_page(app)
     img = render(session2, 240, 320, look_at((0.22, -0.22, 0.17), (0, 0, 0.05)), FOV)
     assert hue_mask(img, roles.BASE_RGB).mean() > 0.01
+
+
+def test_real_nema17_meshes_stand_assembled(app_factory, open_page, nema17_spec):
+    """python app.py --kit <spec of the real Nema17 meshes>: the parts at their assembled poses."""
+    app = app_factory(kit=nema17_spec)
+    kit = app.kit
+    page, session = open_page(app)
+    session.panels["Assembly"].step.value = 4  # the cover onto the housing
+    camera = look_at(position=(0.25, -0.25, 0.2), target=(0.0, 0.0, 0.05))
+    img = render(session, H, W, camera, FOV)
+    target = hue_mask(img, roles.TARGET_RGB)
+    base = hue_mask(img, roles.BASE_RGB)
+    assert target.mean() > 0.003 and base.mean() > 0.01
+    assert _fraction_inside(target, _projected_box(kit, "cover", camera)) > 0.97
+    assert _fraction_inside(base, _projected_box(kit, "housing", camera)) > 0.97
+    # The housing sits below the cover: its blue lies lower in the image than the orange.
+    assert np.nonzero(base)[0].mean() > np.nonzero(target)[0].mean()
+    # Every part is named: a label in the scene, and a row of the parts table in the panel.
+    labels = session.panels["Assembly"].labels
+    assert all(labels[name].visible and labels[name].text == name for name in kit.order)
+    for name in kit.order:
+        assert page.get_by_role("cell", name=name, exact=True).is_visible(), name
+    assert page.get_by_role("row", name="cover target").is_visible()

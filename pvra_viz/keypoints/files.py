@@ -1,0 +1,293 @@
+"""PVN3D keypoint files and keypoints.json: export, import, zip. Metres, in the part's frame.
+
+One folder per kit and part, ``<root>/<kit>/<part>/``:
+
+- ``farthest.txt`` (when K = 8, upstream PVN3D's name) and ``farthest_<K>.txt`` (the PVRA
+  author's fork): one ``x y z`` line per keypoint, read by PVN3D with ``numpy.loadtxt``;
+- ``corners.txt`` (8 bbox corners, index 4*bx + 2*by + bz), ``center.txt`` (bbox centre),
+  ``radius.txt`` (half the bbox diagonal);
+- ``keypoints.json``: what the text files cannot say (kit, part, mesh sha256 and units, K,
+  method and seed, per keypoint its origin and surface location) and the sha256 of each text
+  file written with it.
+
+Numbers are written with Python's shortest round-trip repr, so export then import is exact.
+Every file is written atomically (temporary file, fsync, rename), the text files first and
+keypoints.json last: a crash at any moment leaves each file either old or new and whole, and
+an import notices a text file that does not match the keypoints.json beside it. Kit and part
+names go through :func:`pvra_viz.io.safe_join`, so no name can write outside the root.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io as _io
+import json
+import re
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pvra_viz.io import atomic_write_bytes, check_name, safe_join
+from pvra_viz.keypoints.annotation import (ORIGIN_FPS, ORIGIN_IMPORTED, ORIGINS, Keypoint, KeypointSet)
+from pvra_viz.keypoints.fps import FPSSettings
+from pvra_viz.keypoints.surface import MeshSurface
+from pvra_viz.kits.spec import Kit, Part
+
+FORMAT = "pvra-viz-keypoints"
+FORMAT_VERSION = 1
+JSON_NAME = "keypoints.json"
+DRAFT_NAME = "keypoints.draft.json"
+_FARTHEST = re.compile(r"^farthest_?(\d+)\.txt$")
+
+
+class KeypointFileError(ValueError):
+    """A keypoint folder or file that cannot be read; the message names the file."""
+
+
+def annotation_dir(root: str | Path, kit_name: str, part_name: str) -> Path:
+    """``<root>/<kit>/<part>``, refusing names that would leave root (UnsafePathError)."""
+    return safe_join(root, check_name(kit_name, "kit name"), check_name(part_name, "part name"))
+
+
+def farthest_names(k: int) -> list[str]:
+    return ["farthest.txt", f"farthest_{k}.txt"] if k == 8 else [f"farthest_{k}.txt"]
+
+
+def format_rows(rows: np.ndarray) -> str:
+    """``x y z`` lines (or one number per line for 1-D input), shortest exact float repr."""
+    a = np.asarray(rows, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[:, None]
+    return "".join(" ".join(repr(float(x)) for x in row) + "\n" for row in a)
+
+
+def bbox_files(part: Part) -> dict[str, str]:
+    lo, hi = part.bbox_min, part.bbox_max
+    return {
+        "corners.txt": format_rows(part.bbox_corners),
+        "center.txt": format_rows(((lo + hi) / 2.0)[None]),
+        "radius.txt": format_rows(np.array([float(np.linalg.norm(hi - lo) / 2.0)])),
+    }
+
+
+def kit_mesh_units(kit: Kit | None) -> str:
+    """Units of the kit's mesh files: the spec's ``units`` field, metres otherwise."""
+    if kit is not None and kit.source is not None and Path(kit.source).is_file():
+        try:
+            units = json.loads(Path(kit.source).read_text()).get("units", "m")
+            return units if isinstance(units, str) else "m"
+        except (OSError, ValueError, AttributeError):
+            return "m"
+    return "m"
+
+
+_NUMBER_LIST = re.compile(r"\[\s+([-+0-9eE.,\s]+?)\s+\]")
+
+
+def dumps_compact(obj) -> str:
+    """Indented JSON with lists of numbers kept on one line (xyz, barycentrics)."""
+    text = json.dumps(obj, indent=1)
+    return _NUMBER_LIST.sub(lambda m: "[" + ", ".join(x.strip() for x in m.group(1).split(",")) + "]", text)
+
+
+def export_files(kit_name: str, part: Part, state: KeypointSet, mesh_units: str = "m",
+                 surface: MeshSurface | None = None) -> dict[str, bytes]:
+    """The file names and bytes of an export, keypoints.json last (the order they are written in)."""
+    if state.k == 0:
+        raise KeypointFileError(f"part '{part.name}' has no keypoints to export")
+    pts = state.points
+    texts = {name: format_rows(pts) for name in farthest_names(state.k)}
+    texts.update(bbox_files(part))
+    surface = surface or MeshSurface(part.mesh)
+    _, faces, bary, dist = surface.closest(pts)
+    kps = []
+    for i, kp in enumerate(state.keypoints):
+        if kp.face >= 0 and kp.barycentric is not None:
+            on = surface.point_at(kp.face, np.asarray(kp.barycentric))
+            loc = {"face": kp.face, "barycentric": list(kp.barycentric),
+                   "distance_m": float(np.linalg.norm(on - kp.xyz))}
+        else:
+            loc = {"face": int(faces[i]), "barycentric": [float(x) for x in bary[i]], "distance_m": float(dist[i])}
+        kps.append({"index": i, "xyz_m": list(kp.position), "origin": kp.origin, "fixed": kp.fixed, "surface": loc})
+    meta = {
+        "format": FORMAT, "version": FORMAT_VERSION,
+        "kit": kit_name, "part": part.name,
+        "mesh": {"file": None if part.mesh_path is None else Path(part.mesh_path).name,
+                 "sha256": part.mesh_sha256, "units": mesh_units},
+        "units": "m", "frame": f"the frame of part '{part.name}' (its mesh's coordinates)",
+        "k": state.k,
+        "method": state.settings.to_dict(),
+        "keypoints": kps,
+        "files": {name: hashlib.sha256(text.encode()).hexdigest() for name, text in texts.items()},
+    }
+    out = {name: text.encode() for name, text in texts.items()}
+    out[JSON_NAME] = (dumps_compact(meta) + "\n").encode()
+    return out
+
+
+def write_export(root: str | Path, kit_name: str, part: Part, state: KeypointSet, mesh_units: str = "m",
+                 surface: MeshSurface | None = None) -> list[Path]:
+    """Write the files into ``<root>/<kit>/<part>/``, each atomically; returns the paths written."""
+    folder = annotation_dir(root, kit_name, part.name)
+    files = export_files(kit_name, part, state, mesh_units, surface)
+    paths = []
+    for name, data in files.items():
+        path = safe_join(folder, name)
+        atomic_write_bytes(path, data)
+        paths.append(path)
+    return paths
+
+
+def zip_bytes(exports: list[tuple[str, str, dict[str, bytes]]]) -> bytes:
+    """A zip of ``(kit, part, files)`` entries as ``<kit>/<part>/<file>`` (names checked)."""
+    buf = _io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for kit_name, part_name, files in exports:
+            check_name(kit_name, "kit name")
+            check_name(part_name, "part name")
+            for name, data in files.items():
+                zf.writestr(f"{kit_name}/{part_name}/{check_name(name, 'file name')}", data)
+    return buf.getvalue()
+
+
+# ---------------------------------------------------------------------------------------------
+# Import
+
+
+@dataclass
+class Imported:
+    """Keypoints read back from a folder, and what the reader noticed."""
+
+    state: KeypointSet
+    meta: dict | None  # keypoints.json, if there was one
+    source: Path  # the farthest file read (or keypoints.json)
+    warnings: list[str] = field(default_factory=list)
+
+
+def read_points(path: Path) -> np.ndarray:
+    try:
+        a = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except (OSError, ValueError) as e:
+        raise KeypointFileError(f"{path}: cannot read keypoints (one 'x y z' line per keypoint): {e}") from e
+    if a.shape[1] != 3 or len(a) == 0:
+        raise KeypointFileError(f"{path}: expected lines of 3 numbers (x y z), got an array of shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise KeypointFileError(f"{path}: contains NaN or infinite coordinates")
+    return a
+
+
+def _farthest_files(folder: Path) -> dict[int, Path]:
+    """K -> file for every farthest*.txt; farthest.txt counts as K = 8 (upstream)."""
+    found: dict[int, Path] = {}
+    for p in sorted(folder.iterdir()):
+        if p.name == "farthest.txt":
+            found.setdefault(8, p)
+        else:
+            m = _FARTHEST.match(p.name)
+            if m and int(m.group(1)) > 0:
+                found[int(m.group(1))] = p
+    return found
+
+
+def read_export(folder: str | Path, part: Part | None = None, k: int | None = None) -> Imported:
+    """Read keypoints from a folder written by :func:`write_export` or a plain PVN3D one.
+
+    With keypoints.json, K, origins and the FPS settings come from it; the farthest file wins
+    where the two disagree (a warning says so). Without it, every keypoint is ``imported``.
+    With ``part``, warns when the mesh's sha256 differs from the one the keypoints were made on
+    or when the points do not lie on its surface (wrong units or frame).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise KeypointFileError(f"{folder}: no such folder")
+    warnings: list[str] = []
+    meta = None
+    json_path = folder / JSON_NAME
+    if json_path.is_file():
+        try:
+            meta = json.loads(json_path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise KeypointFileError(f"{json_path}: not valid JSON: {e}") from e
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise KeypointFileError(f"{json_path}: not a pvra-viz keypoints file (field 'format' must be {FORMAT!r})")
+        if int(meta.get("version", 0)) > FORMAT_VERSION:
+            raise KeypointFileError(f"{json_path}: format version {meta.get('version')} is newer than this reader ({FORMAT_VERSION})")
+
+    files = _farthest_files(folder)
+    if k is None:
+        if meta is not None:
+            k = int(meta["k"])
+        elif files:
+            k = 8 if 8 in files else min(files)
+            if len(files) > 1:
+                others = ", ".join(p.name for kk, p in sorted(files.items()) if kk != k)
+                warnings.append(f"{folder}: several keypoint files; read {files[k].name} (also there: {others})")
+    pts = None
+    source = json_path
+    if k is not None:
+        for name in farthest_names(k) + [f"farthest{k}.txt"]:
+            if (folder / name).is_file():
+                source = folder / name
+                pts = read_points(source)
+                break
+    if pts is None and meta is None:
+        raise KeypointFileError(f"{folder}: no keypoint file (farthest.txt, farthest_<K>.txt or {JSON_NAME})")
+
+    json_kps = None
+    if meta is not None:
+        try:
+            json_kps = meta["keypoints"]
+            json_pts = np.array([kp["xyz_m"] for kp in json_kps], dtype=np.float64).reshape(-1, 3)
+        except (KeyError, TypeError, ValueError) as e:
+            raise KeypointFileError(f"{json_path}: field 'keypoints' is malformed: {e}") from e
+        if pts is None:
+            warnings.append(f"{folder}: {farthest_names(k)[-1]} is missing; keypoints read from {JSON_NAME}")
+            pts = json_pts
+        else:
+            recorded = meta.get("files", {}).get(source.name)
+            actual = hashlib.sha256(source.read_bytes()).hexdigest()
+            if len(json_pts) != len(pts) or not np.array_equal(json_pts, pts) or (recorded and recorded != actual):
+                warnings.append(f"{source}: differs from {JSON_NAME} (edited by hand, or an export was interrupted); "
+                                f"using {source.name}")
+                if len(json_pts) != len(pts):
+                    json_kps = None
+        if part is not None:
+            sha = (meta.get("mesh") or {}).get("sha256")
+            if sha and sha != part.mesh_sha256:
+                warnings.append(f"the mesh of part '{part.name}' has changed since these keypoints were made "
+                                f"(sha256 {sha[:12]}... in {JSON_NAME}, now {part.mesh_sha256[:12]}...): check them")
+            if meta.get("part") not in (None, part.name):
+                warnings.append(f"{json_path}: made for part '{meta.get('part')}', read for '{part.name}'")
+
+    settings = FPSSettings()
+    if meta is not None:
+        try:
+            settings = FPSSettings.from_dict(meta.get("method") or {})
+        except ValueError as e:
+            warnings.append(f"{json_path}: field 'method': {e}; using the defaults")
+    surface = MeshSurface(part.mesh) if part is not None else None
+    kps = []
+    near = surface.closest(pts) if surface is not None else None
+    for i, p in enumerate(pts):
+        origin, fixed, face, bary = ORIGIN_IMPORTED, False, -1, None
+        if json_kps is not None:
+            e = json_kps[i]
+            origin = e.get("origin", ORIGIN_FPS) if e.get("origin") in ORIGINS else ORIGIN_IMPORTED
+            fixed = bool(e.get("fixed", False))
+            loc = e.get("surface") or {}
+            if np.array_equal(np.asarray(e.get("xyz_m"), float), p) and "face" in loc:
+                face, bary = int(loc["face"]), tuple(float(x) for x in loc["barycentric"])
+        if face < 0 and near is not None:
+            face, bary = int(near[1][i]), tuple(float(x) for x in near[2][i])
+        if surface is not None and not (0 <= face < len(surface.faces)):
+            face, bary = int(near[1][i]), tuple(float(x) for x in near[2][i])
+        kps.append(Keypoint(i, tuple(float(x) for x in p), origin, fixed, face, bary))
+    if near is not None and len(pts):
+        med = float(np.median(near[3]))
+        if med > 0.01 * part.diameter_m:
+            hint = " (millimetres instead of metres?)" if np.abs(pts).max() > 20 * max(part.diameter_m, 1e-9) else ""
+            warnings.append(f"{source}: the keypoints are not on the surface of '{part.name}' (median distance "
+                            f"{med * 1000:.2f} mm): wrong units or frame{hint}?")
+    return Imported(KeypointSet(tuple(kps), settings), meta, source, warnings)

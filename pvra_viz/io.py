@@ -58,3 +58,11 @@ def safe_join(root: str | Path, *names: str) -> Path:
     if path != root_resolved and root_resolved not in path.parents:
         raise UnsafePathError(f"{path} is outside {root_resolved}")
     return path
+
+
+def user_cache_dir() -> Path:
+    """Where pvra-viz keeps generated data: $PVRA_VIZ_CACHE, else $XDG_CACHE_HOME/pvra-viz or ~/.cache/pvra-viz."""
+    if os.environ.get("PVRA_VIZ_CACHE"):
+        return Path(os.environ["PVRA_VIZ_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "pvra-viz"

@@ -10,14 +10,20 @@ viewer but the command-line entry points.
 
 from __future__ import annotations
 
+import json
 import socket
 import threading
 from pathlib import Path
 from typing import Callable, Protocol
 
+import numpy as np
 import viser
 
+from pvra_viz.io import atomic_write_text, user_cache_dir
 from pvra_viz.kits.spec import Kit, KitError, load_kit
+
+RECENT_FILE = "recent_datasets.json"
+RECENT_MAX = 8
 
 
 class PortBusyError(RuntimeError):
@@ -65,6 +71,8 @@ class ViewerApp:
         self.annotations_root = Path(annotations_root)
         self.keypoints = KeypointStore(self.annotations_root)
         self.sessions: dict[int, ClientSession] = {}
+        self._datasets: dict[str, object] = {}
+        self._keypoint_cache: dict[tuple[str, str], tuple] = {}
         check_port_free(host, port)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         if port != 0 and self.server.get_port() != port:
@@ -107,6 +115,80 @@ class ViewerApp:
             session.kit_changed()
         return kit
 
+    # -- data shared by every tab -----------------------------------------------------------
+    def dataset(self, path: str, progress: Callable[[str], None] | None = None):
+        """The reader of a dataset folder ('demo' = the built-in demo dataset), opened once and
+        shared by every tab. Raises the reader's DatasetError (it says what layout it expected)."""
+        from pvra_viz.datasets import open_dataset
+
+        with self.lock:
+            key = path if path == "demo" else str(Path(path).expanduser().resolve())
+            if key in self._datasets:
+                return self._datasets[key]
+        if path == "demo":
+            from pvra_viz.datasets.demo_data import demo_dataset_path
+            from pvra_viz.kits.demo import demo_kit
+
+            if progress:
+                progress("Preparing the demo dataset (first use generates it, under a minute)...")
+            dataset = open_dataset(demo_dataset_path(progress=True), kit=demo_kit())
+        else:
+            # A BOP dataset needs a kit (parts matched by obj_id): the app's current one.
+            dataset = open_dataset(Path(key), kit=self.kit)
+            self._remember_dataset(key)
+        with self.lock:
+            return self._datasets.setdefault(key, dataset)
+
+    def recent_datasets(self) -> list[str]:
+        try:
+            paths = json.loads((user_cache_dir() / RECENT_FILE).read_text())
+            return [p for p in paths if isinstance(p, str)][:RECENT_MAX]
+        except (OSError, ValueError):
+            return []
+
+    def _remember_dataset(self, path: str) -> None:
+        paths = [path] + [p for p in self.recent_datasets() if p != path]
+        try:
+            atomic_write_text(user_cache_dir() / RECENT_FILE, json.dumps(paths[:RECENT_MAX]))
+        except OSError:
+            pass  # a read-only cache costs the recent list, nothing else
+
+    def target_keypoints(self, kit: Kit, part: str):
+        """The exported keypoints (K, 3) of a part (annotations/<kit>/<part>/farthest*.txt), or None."""
+        from pvra_viz.keypoints.files import KeypointFileError, annotation_dir, read_export
+
+        try:
+            folder = annotation_dir(self.annotations_root, kit.name, part)
+            stamp = max((f.stat().st_mtime_ns for f in folder.glob("farthest*.txt")), default=None)
+        except (OSError, ValueError):
+            return None
+        if stamp is None:
+            return None
+        key = (kit.name, part)
+        cached = self._keypoint_cache.get(key)
+        if cached is None or cached[0] != stamp:
+            try:
+                cached = (stamp, read_export(folder, kit.parts[part]).state.points)
+            except (KeypointFileError, OSError, ValueError):
+                cached = (stamp, None)
+            self._keypoint_cache[key] = cached
+        return cached[1]
+
+    def reprojection_summary(self, sample) -> dict[str, float]:
+        """Mean ground-truth reprojection error (mm) of the target and base of a sample (check-data's measure)."""
+        from pvra_viz.datasets.check import reprojection_errors_m
+
+        step = sample.kit.step(sample.step)
+        out = {}
+        for name in (step.target, step.base):
+            try:
+                errors = reprojection_errors_m(sample, name)
+            except Exception:  # a sanity figure never takes the panel down
+                continue
+            if len(errors):
+                out[name] = float(np.mean(errors) * 1000)
+        return out
+
     def stop(self) -> None:
         self.server.stop()
 
@@ -136,8 +218,11 @@ class ClientSession:
             self._show(self.view.value)
 
     def _show(self, title: str) -> None:
+        self.client.scene.set_up_direction(getattr(self.panels[title], "up_direction", "+z"))
         for name, panel in self.panels.items():
-            panel.set_active(name == title)
+            if name != title:
+                panel.set_active(False)
+        self.panels[title].set_active(True)
 
     def notify(self, title: str, body: str, error: bool = False) -> None:
         self.client.add_notification(title, body, color="red" if error else None,

@@ -1,16 +1,344 @@
-"""Placeholder: the Dataset view (being written)."""
+"""The Dataset view: walk through a dataset's steps and samples, seeing what PVRA sees (the
+points, coloured by role) and what it must predict (target box, assembly box).
+
+Per browser tab: its own sample, its own scene. The dataset readers are shared through the app
+(``ViewerApp.dataset``). Changing a display toggle never reloads or recomputes a sample.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from pvra_viz import roles
+from pvra_viz.viewer import draw
+from pvra_viz.viewer.sample_layers import POINT_COLOURINGS, SampleLayers, box_corners_cam, depth_colour_image, point_colours
+
+MAX_POINTS_SHOWN = 500_000  # what a software-rendered browser still draws at ~19 fps
+POINT_COUNT_CHOICES = {"all": None, "12288 (network input)": 12288, "4096": 4096}
+LAYER_TOGGLES = {"Points": "points", "Target box": "target_box", "Assembly box": "assembly_box",
+                 "CAD models": "cad", "Target ghost (assembled)": "ghost", "Keypoints": "keypoints", "Camera": "camera"}
+PANEL_IMAGE_WIDTH = 320
+
+
+@dataclass
+class Shown:
+    """What this tab currently shows, cached so toggles recompute nothing."""
+
+    step: int = 1
+    index: int = 0
+    sample: object | None = None
+    cloud: object | None = None          # the displayed PointCloud
+    colours: dict = field(default_factory=dict)  # colouring mode -> (N, 3) uint8
+    error: str | None = None
+    timings_ms: dict = field(default_factory=dict)
 
 
 class DatasetPanel:
     title = "Dataset"
+    root = "/dataset"
+    up_direction = "-y"  # the scene is in the optical camera frame: +y points down
 
     def __init__(self, session) -> None:
-        self.folder = session.client.gui.add_folder("Dataset")
+        self.session = session
+        self.app = session.app
+        self.dataset = None
+        self.shown = Shown()
+        self._lock = threading.RLock()
+        self._syncing = False  # set while code (not the user) moves a GUI control
+        gui = session.client.gui
+        self.root_frame = session.client.scene.add_frame(self.root, show_axes=False)
+        self.layers = SampleLayers(session.client.scene, self.root)
+        self.folder = gui.add_folder("Dataset")
         with self.folder:
-            session.client.gui.add_markdown("The dataset browser is not built yet.")
+            self.path = gui.add_text("Dataset path", initial_value=str(self.app.data or "demo"),
+                                     hint="a 6DAPose or BOP dataset folder, or 'demo'")
+            self.recent = gui.add_dropdown("Recent", ["-"], initial_value="-")
+            self.open_button = gui.add_button("Open dataset")
+            self.dataset_info = gui.add_markdown("No dataset open.")
+            self.step = gui.add_slider("Assembly step", min=1, max=2, step=1, initial_value=1)
+            self.index = gui.add_slider("Sample", min=0, max=1, step=1, initial_value=0)
+            self.prev_button = gui.add_button("Previous")
+            self.next_button = gui.add_button("Next")
+            self.index_box = gui.add_number("Index", initial_value=0, min=0, step=1)
+            self.global_id = gui.add_text("Global id", initial_value="", hint="e.g. stage_2/17; Enter or 'Go to id'")
+            self.go_button = gui.add_button("Go to id")
+            self.sample_info = gui.add_markdown("")
+            self.rgb_image = gui.add_image(np.zeros((12, 16, 3), np.uint8), label="RGB", format="jpeg")
+            self.depth_image = gui.add_image(np.zeros((12, 16, 3), np.uint8), label="Depth", format="jpeg")
+            self.colour_by = gui.add_dropdown("Colour points by", POINT_COLOURINGS, initial_value="role")
+            self.point_count = gui.add_dropdown("Points shown", list(POINT_COUNT_CHOICES), initial_value="all")
+            self.point_size_mm = gui.add_slider("Point size (mm)", min=0.3, max=5.0, step=0.1, initial_value=1.2)
+            self.toggles = {label: gui.add_checkbox(label, initial_value=True) for label in LAYER_TOGGLES}
+            self.view_from_camera = gui.add_button("View from camera")
+            self.legend = gui.add_html(self._legend())
+        self._wire()
+        self._refresh_recent()
+        self.opened_once = False
 
+    # -- wiring ------------------------------------------------------------------------------
+    def _wire(self) -> None:
+        self.open_button.on_click(lambda _e: self.open(self.path.value))
+
+        @self.recent.on_update
+        def _(_e) -> None:
+            if not self._syncing and self.recent.value != "-":
+                self.path.value = self.recent.value
+                self.open(self.recent.value)
+
+        self.step.on_update(lambda _e: self._user_moved(int(self.step.value), 0))
+        self.index.on_update(lambda _e: self._user_moved(self.shown.step, int(self.index.value)))
+        self.index_box.on_update(lambda _e: self._user_moved(self.shown.step, int(self.index_box.value)))
+        self.prev_button.on_click(lambda _e: self.go(self.shown.step, self.shown.index - 1))
+        self.next_button.on_click(lambda _e: self.go(self.shown.step, self.shown.index + 1))
+        self.go_button.on_click(lambda _e: self.go_to_id(self.global_id.value))
+        self.colour_by.on_update(lambda _e: self._recolour())
+        self.point_count.on_update(lambda _e: self._redraw_points())
+        self.point_size_mm.on_update(lambda _e: self.layers.set_point_size(self.point_size_mm.value / 1000))
+        for label, group in LAYER_TOGGLES.items():
+            self.toggles[label].on_update(lambda _e, label=label, group=group:
+                                          self.layers.set_visible(group, bool(self.toggles[label].value)))
+        self.view_from_camera.on_click(lambda _e: self.camera_to_sample())
+
+    def _user_moved(self, step: int, index: int) -> None:
+        if not self._syncing:
+            self.go(step, index)
+
+    # -- panel protocol -------------------------------------------------------------------------
     def set_active(self, active: bool) -> None:
         self.folder.visible = active
+        self.root_frame.visible = active
+        if active and not self.opened_once:
+            self.opened_once = True
+            self.open(self.path.value)
+        elif active:
+            self.camera_to_sample()
 
     def on_kit_changed(self) -> None:
-        pass
+        # A BOP dataset takes its kit from the app; re-open it with the new one.
+        if self.dataset is not None and self.dataset.layout == "bop":
+            self.open(self.path.value)
+
+    # -- opening -------------------------------------------------------------------------------
+    def open(self, path: str) -> bool:
+        """Open a dataset; on failure the panel says why and keeps what it showed."""
+        with self._lock:
+            try:
+                dataset = self.app.dataset(path.strip() or "demo", progress=self._progress)
+            except Exception as e:  # DatasetError, KitError, OSError: all reported the same way
+                self.session.notify("Cannot open dataset", str(e), error=True)
+                self.dataset_info.content = f"**Cannot open** `{path}`: {e}"
+                return False
+            self.dataset = dataset
+            counts = ", ".join(f"step {s}: {dataset.count(s)}" for s in dataset.steps)
+            self.dataset_info.content = (f"**{dataset.layout}** dataset, kit **{dataset.kit.name}**, "
+                                         f"{len(dataset)} samples ({counts})  \n`{dataset.root}`")
+            self.layers.set_kit(dataset.kit)
+            self._syncing = True
+            try:
+                self.step.min, self.step.max = min(dataset.steps), max(max(dataset.steps), min(dataset.steps) + 1)
+            finally:
+                self._syncing = False
+            self._refresh_recent()
+            step = self.shown.step if self.shown.step in dataset.steps else dataset.steps[0]
+            self.go(step, 0, move_camera=True)
+            return True
+
+    def _progress(self, text: str) -> None:
+        self.dataset_info.content = text
+
+    def _refresh_recent(self) -> None:
+        options = ["-", *self.app.recent_datasets()]
+        self._syncing = True
+        try:
+            self.recent.options = options
+            self.recent.value = "-"
+        finally:
+            self._syncing = False
+
+    # -- navigation ----------------------------------------------------------------------------
+    def go_to_id(self, global_id: str) -> None:
+        if self.dataset is None:
+            return
+        try:
+            step, index = self.dataset.locate(global_id.strip())
+        except KeyError as e:
+            self.session.notify("Unknown sample id", str(e.args[0] if e.args else e), error=True)
+            return
+        self.go(step, index)
+
+    def go(self, step: int, index: int, move_camera: bool = False) -> None:
+        """Show sample (step, index), clamped to what exists."""
+        with self._lock:
+            dataset = self.dataset
+            if dataset is None:
+                return
+            if step not in dataset.steps:
+                step = min(dataset.steps, key=lambda s: abs(s - step))
+            count = dataset.count(step)
+            index = int(np.clip(index, 0, max(count - 1, 0)))
+            self._syncing = True
+            try:
+                self.step.value = step
+                self.index.max = max(count - 1, 1)
+                self.index.value = index
+                self.index_box.max = max(count - 1, 0)
+                self.index_box.value = index
+                self.global_id.value = dataset.global_id(step, index) if count else ""
+            finally:
+                self._syncing = False
+            self.show(step, index)
+            if move_camera:
+                self.camera_to_sample()
+
+    def show(self, step: int, index: int) -> dict:
+        """Load, back-project, colour and send one sample. Returns its timings (ms)."""
+        with self._lock:
+            t0 = time.perf_counter()
+            self.shown = Shown(step=step, index=index)
+            try:
+                sample = self.dataset.sample(step, index)
+            except Exception as e:  # SampleError for bad files; anything else is shown too, never raised
+                self._show_error(step, index, e)
+                return {}
+            t1 = time.perf_counter()
+            self.shown.sample = sample
+            self._draw_points()
+            t2 = time.perf_counter()
+            self._draw_ground_truth(sample)
+            t3 = time.perf_counter()
+            self._draw_images(sample)
+            t4 = time.perf_counter()
+            self.shown.timings_ms = {"load": (t1 - t0) * 1e3, "points": (t2 - t1) * 1e3,
+                                     "ground_truth": (t3 - t2) * 1e3, "images": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
+            self._write_info(sample)
+            return self.shown.timings_ms
+
+    def _show_error(self, step: int, index: int, error: Exception) -> None:
+        self.shown.error = str(error)
+        gid = self.dataset.global_id(step, index) if self.dataset.count(step) else f"step {step}"
+        self.sample_info.content = f"**Sample `{gid}` failed to load**\n\n```\n{error}\n```\n\nUse Next to go on."
+        for group in ("points", "target_box", "assembly_box", "cad", "ghost", "keypoints"):
+            self.layers.set_visible(group, False)
+
+    def _displayed_cloud(self, sample):
+        n = POINT_COUNT_CHOICES[self.point_count.value]
+        cloud = sample.point_cloud(n_points=n, seed=0)
+        if n is None and len(cloud) > MAX_POINTS_SHOWN:
+            cloud = sample.point_cloud(n_points=MAX_POINTS_SHOWN, seed=0)
+        return cloud
+
+    def _draw_points(self) -> None:
+        sample = self.shown.sample
+        cloud = self._displayed_cloud(sample)
+        self.shown.cloud = cloud
+        self.shown.colours = {}
+        self.layers.set_cloud(cloud.xyz, self._colours(self.colour_by.value), self.point_size_mm.value / 1000)
+        self.layers.set_visible("points", bool(self.toggles["Points"].value))
+
+    def _colours(self, mode: str) -> np.ndarray:
+        if mode not in self.shown.colours:
+            self.shown.colours[mode] = point_colours(self.shown.cloud, mode)
+        return self.shown.colours[mode]
+
+    def _recolour(self) -> None:
+        with self._lock:
+            if self.shown.cloud is not None:
+                self.layers.set_colours(self._colours(self.colour_by.value))
+                self.legend.content = self._legend()
+
+    def _redraw_points(self) -> None:
+        with self._lock:
+            if self.shown.sample is not None:
+                self._draw_points()
+                self._write_info(self.shown.sample)
+
+    def _draw_ground_truth(self, sample) -> None:
+        kit = sample.kit
+        step = kit.step(sample.step)
+        target, base = kit.parts[step.target], kit.parts[step.base]
+        T_cam_target = sample.T_cam_part.get(step.target)
+        T_cam_base = sample.T_cam_part.get(step.base)
+        T_cam_assembled = T_cam_base @ kit.T_base_target(step.target) if T_cam_base is not None else None
+        self.layers.set_boxes("gt", None if T_cam_target is None else box_corners_cam(target, T_cam_target),
+                              None if T_cam_assembled is None else box_corners_cam(target, T_cam_assembled), dashed=True)
+        shown_parts = {n: sample.T_cam_part[n] for n in (step.target, step.base, *step.assembled) if n in sample.T_cam_part}
+        self.layers.set_cad(shown_parts, {step.target: roles.TARGET_RGB, step.base: roles.BASE_RGB})
+        self.layers.set_ghost(target, T_cam_assembled)
+        keypoints = self.app.target_keypoints(kit, step.target)
+        if keypoints is None:
+            self.layers.set_keypoints(None, None, 0)
+        else:
+            from pvra_viz.geometry import transform_points
+
+            self.layers.set_keypoints(None if T_cam_target is None else transform_points(T_cam_target, keypoints),
+                                      None if T_cam_assembled is None else transform_points(T_cam_assembled, keypoints),
+                                      radius_m=target.diameter_m * 0.025)
+        for label, group in LAYER_TOGGLES.items():
+            self.layers.set_visible(group, bool(self.toggles[label].value))
+
+    def _draw_images(self, sample) -> None:
+        h, w = sample.depth_m.shape
+        size = (PANEL_IMAGE_WIDTH, max(1, round(h * PANEL_IMAGE_WIDTH / w)))
+        rgb_small = cv2.resize(sample.rgb, size, interpolation=cv2.INTER_AREA)
+        self.rgb_image.image = rgb_small
+        self.depth_image.image = cv2.resize(depth_colour_image(sample.depth_m), size, interpolation=cv2.INTER_NEAREST)
+        self.layers.set_camera(sample.K, w, h, rgb_small)
+
+    def _write_info(self, sample) -> None:
+        kit = sample.kit
+        step = kit.step(sample.step)
+        cloud = self.shown.cloud
+        n_target = int((cloud.role == roles.ROLE_TARGET).sum())
+        n_base = int((cloud.role == roles.ROLE_BASE).sum())
+        visible_target_px = int((sample.labels == kit.order.index(step.target) + 1).sum())
+        sanity = self.app.reprojection_summary(sample)
+        lines = [f"**`{sample.id}`**: step {sample.step}, target `{step.target}`, base `{step.base}`",
+                 f"points shown: {len(cloud):,} (target {n_target:,}, base {n_base:,})"
+                 + (f", sampled down from more than {MAX_POINTS_SHOWN:,}" if len(cloud) == MAX_POINTS_SHOWN else ""),
+                 f"visible target pixels: {visible_target_px:,}"]
+        for part_name, label in ((step.target, "target"), (step.base, "base")):
+            err = sanity.get(part_name)
+            lines.append(f"GT reprojection ({label}): " + ("not visible" if err is None else f"{err:.2f} mm mean"))
+        if visible_target_px == 0:
+            lines.insert(1, f"\n> **The target `{step.target}` is fully occluded in this view.** "
+                         "Its boxes and CAD model are still drawn from the ground truth.\n")
+        self.sample_info.content = "  \n".join(lines)
+        self.legend.content = self._legend()
+
+    def _legend(self) -> str:
+        mode = self.colour_by.value if hasattr(self, "colour_by") else "role"
+        entries = []
+        if mode == "role":
+            entries += [(roles.TARGET_HEX, "target points", "fill"), (roles.BASE_HEX, "base points", "fill"),
+                        ("#555555", "background points (own colour, dimmed)", "fill")]
+        else:
+            entries += [("#888888", f"points coloured by {mode}", "fill")]
+        entries += [(roles.TARGET_BOX_HEX, "target box, ground truth (current pose)", "dashed"),
+                    (roles.ASSEMBLY_BOX_HEX, "assembly box, ground truth (assembled pose)", "dashed"),
+                    (roles.TARGET_BOX_HEX, "prediction (later): solid", "solid"),
+                    (roles.TARGET_HEX, "CAD: target (faint: its assembled pose)", "fill"),
+                    (roles.BASE_HEX, "CAD: base", "fill"), (roles.OTHER_HEX, "CAD: other assembled parts", "fill"),
+                    (roles.TARGET_BOX_HEX, "keypoints at the current pose", "fill"),
+                    (roles.ASSEMBLY_BOX_HEX, "keypoints at the assembled pose", "fill")]
+        return draw.legend_html(entries)
+
+    # -- camera --------------------------------------------------------------------------------
+    def camera_to_sample(self) -> None:
+        """Put this tab's camera at the sample's camera (the scene's origin, looking along +z)."""
+        sample = self.shown.sample
+        if sample is None:
+            return
+        h, w = sample.depth_m.shape
+        valid = sample.depth_m[sample.depth_m > 0]
+        distance = float(np.median(valid)) if valid.size else 0.4
+        camera = self.session.client.camera
+        camera.fov = float(2 * np.arctan2(h / 2, sample.K[1, 1]))
+        camera.up_direction = (0.0, -1.0, 0.0)
+        camera.position = (0.0, 0.0, 0.0)
+        camera.look_at = (float((w / 2 - sample.K[0, 2]) / sample.K[0, 0] * distance),
+                          float((h / 2 - sample.K[1, 2]) / sample.K[1, 1] * distance), distance)

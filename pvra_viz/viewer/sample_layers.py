@@ -1,0 +1,173 @@
+"""The 3D layers of one RGB-D sample, drawn in its optical camera frame.
+
+Geometry that does not change between samples (CAD meshes, the camera frustum's shape) is
+sent once per kit; a new sample moves nodes (a pose update is a few bytes) and replaces the
+point cloud. Every layer is a node under its own group so a toggle is one ``visible`` flip.
+Ground truth is dashed; a prediction layer (pvra_viz.predictors.Prediction) will reuse
+:meth:`SampleLayers.set_boxes` with ``dashed=False`` under another group.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from pvra_viz import geometry, roles
+from pvra_viz.viewer import draw
+
+POINT_COLOURINGS = ("role", "part", "rgb", "depth")
+# Distinct colours for parts when colouring by part (tab10 without the role colours' hues).
+PART_PALETTE = np.array([[148, 103, 189], [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207],
+                         [44, 160, 44], [255, 187, 120], [152, 223, 138], [197, 176, 213], [196, 156, 148]], np.uint8)
+BACKGROUND_DIM = 0.45  # background points keep their own RGB, dimmed, so the roles stand out
+
+
+def point_colours(cloud, mode: str) -> np.ndarray:
+    """(N, 3) uint8 colours of a PointCloud for a colouring mode."""
+    if mode == "role":
+        out = (cloud.rgb.astype(np.float32) * BACKGROUND_DIM).astype(np.uint8)
+        for role in (roles.ROLE_TARGET, roles.ROLE_BASE):
+            out[cloud.role == role] = roles.ROLE_RGB[role]
+        return out
+    if mode == "part":
+        out = np.full((len(cloud), 3), 70, np.uint8)
+        on_part = cloud.part >= 0
+        out[on_part] = PART_PALETTE[cloud.part[on_part] % len(PART_PALETTE)]
+        return out
+    if mode == "rgb":
+        return cloud.rgb
+    if mode == "depth":
+        z = cloud.xyz[:, 2]
+        if len(z) == 0:
+            return np.zeros((0, 3), np.uint8)
+        lo, hi = np.percentile(z, [1, 99])
+        scaled = np.clip((z - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+        return cv2.applyColorMap(scaled[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1].copy()
+    raise ValueError(f"unknown colouring {mode!r}; choose from {POINT_COLOURINGS}")
+
+
+def depth_colour_image(depth_m: np.ndarray) -> np.ndarray:
+    """A turbo colour map of a depth image (RGB uint8); missing depth is black."""
+    valid = depth_m > 0
+    out = np.zeros((*depth_m.shape, 3), np.uint8)
+    if valid.any():
+        lo, hi = np.percentile(depth_m[valid], [1, 99])
+        scaled = np.clip((depth_m - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+        out = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)[..., ::-1].copy()
+        out[~valid] = 0
+    return out
+
+
+class SampleLayers:
+    """The scene nodes of the Dataset view for one browser tab."""
+
+    GROUPS = ("points", "target_box", "assembly_box", "cad", "ghost", "keypoints", "camera")
+
+    def __init__(self, scene, root: str) -> None:
+        self.scene = scene
+        self.root = root
+        self.groups = {g: scene.add_frame(f"{root}/{g}", show_axes=False) for g in self.GROUPS}
+        self.cloud_handle = None
+        self.box_handles: dict[str, object] = {}
+        self.meshes: dict[str, object] = {}
+        self.ghost = None
+        self.keypoint_nodes: list = []
+        self.frustum = None
+        self.kit = None
+
+    # -- per kit -----------------------------------------------------------------------------
+    def set_kit(self, kit) -> None:
+        """Send every part's mesh once; samples only move and recolour them."""
+        if kit is self.kit:
+            return
+        for h in [*self.meshes.values(), *([self.ghost] if self.ghost else [])]:
+            h.remove()
+        self.kit = kit
+        self.meshes = {name: draw.add_mesh(self.scene, f"{self.root}/cad/{name}", part.mesh, np.eye(4),
+                                           roles.OTHER_RGB, opacity=0.35, visible=False)
+                       for name, part in kit.parts.items()}
+        self.ghost = None
+
+    # -- per sample ---------------------------------------------------------------------------
+    def set_cloud(self, xyz: np.ndarray, colours: np.ndarray, point_size_m: float) -> None:
+        # float32: float16 would round sensor coordinates to ~0.1 mm steps at 0.5 m.
+        self.cloud_handle = self.scene.add_point_cloud(
+            f"{self.root}/points/cloud", xyz.astype(np.float32), colours, point_size=point_size_m,
+            point_shape="square", precision="float32", point_shading="flat")
+
+    def set_colours(self, colours: np.ndarray) -> None:
+        if self.cloud_handle is not None:
+            self.cloud_handle.colors = colours
+
+    def set_point_size(self, point_size_m: float) -> None:
+        if self.cloud_handle is not None:
+            self.cloud_handle.point_size = point_size_m
+
+    def set_boxes(self, prefix: str, corners_target_cam: np.ndarray | None, corners_assembly_cam: np.ndarray | None,
+                  dashed: bool) -> None:
+        """The target box (green) and assembly box (red); None hides one."""
+        for key, corners, colour, group in (("target", corners_target_cam, roles.TARGET_BOX_RGB, "target_box"),
+                                            ("assembly", corners_assembly_cam, roles.ASSEMBLY_BOX_RGB, "assembly_box")):
+            name = f"{self.root}/{group}/{prefix}"
+            if corners is None:
+                if name in self.box_handles:
+                    self.box_handles.pop(name).remove()
+                continue
+            self.box_handles[name] = draw.add_box(self.scene, name, corners, colour, dashed=dashed)
+
+    def set_cad(self, poses: dict[str, np.ndarray], colours: dict[str, tuple[int, int, int]]) -> None:
+        """Show the named parts at T_cam_part, hide the others."""
+        for name, handle in self.meshes.items():
+            if name in poses:
+                draw.set_pose(handle, poses[name])
+                handle.color = colours.get(name, roles.OTHER_RGB)
+                handle.visible = True
+            else:
+                handle.visible = False
+
+    def set_ghost(self, part, T_cam_assembled: np.ndarray | None) -> None:
+        """The target at its assembled pose, faint, in the target colour."""
+        if self.ghost is not None and getattr(self.ghost, "_part", None) is not part:
+            self.ghost.remove()
+            self.ghost = None
+        if T_cam_assembled is None:
+            if self.ghost is not None:
+                self.ghost.visible = False
+            return
+        if self.ghost is None:
+            self.ghost = draw.add_mesh(self.scene, f"{self.root}/ghost/target", part.mesh, T_cam_assembled,
+                                       roles.TARGET_RGB, opacity=0.25)
+            self.ghost._part = part
+        draw.set_pose(self.ghost, T_cam_assembled)
+        self.ghost.visible = True
+
+    def set_keypoints(self, kp_current_cam: np.ndarray | None, kp_assembled_cam: np.ndarray | None,
+                      radius_m: float) -> None:
+        """Keypoints of the target at its current pose (green) and assembled pose (red), numbered."""
+        for node in self.keypoint_nodes:
+            node.remove()
+        self.keypoint_nodes = []
+        for tag, kps, colour in (("current", kp_current_cam, roles.TARGET_BOX_RGB),
+                                 ("assembled", kp_assembled_cam, roles.ASSEMBLY_BOX_RGB)):
+            if kps is None:
+                continue
+            for i, p in enumerate(kps):
+                self.keypoint_nodes.append(self.scene.add_icosphere(
+                    f"{self.root}/keypoints/{tag}/{i}", radius=radius_m, color=colour, position=p, subdivisions=1))
+                self.keypoint_nodes.append(self.scene.add_label(
+                    f"{self.root}/keypoints/{tag}/{i}_label", str(i), position=p, font_screen_scale=0.7))
+
+    def set_camera(self, K: np.ndarray, width: int, height: int, rgb_small: np.ndarray) -> None:
+        """The sample's camera as a frustum textured with its image, at the origin of the frame."""
+        fov_y = 2 * np.arctan2(height / 2, K[1, 1])
+        self.frustum = self.scene.add_camera_frustum(
+            f"{self.root}/camera/frustum", fov=float(fov_y), aspect=width / height, scale=0.06,
+            image=rgb_small, format="jpeg", jpeg_quality=80, thickness=1.5, thickness_units="screen")
+
+    def set_visible(self, group: str, visible: bool) -> None:
+        self.groups[group].visible = visible
+
+
+def box_corners_cam(part, T_cam_part: np.ndarray) -> np.ndarray:
+    """The part's CAD bounding box (part frame, PVN3D corner order) at T_cam_part."""
+    return geometry.transform_points(T_cam_part, part.bbox_corners)

@@ -35,3 +35,9 @@ def nema17_spec(tmp_path) -> Path:
     path = tmp_path / "nema17_kit.json"
     path.write_text(json.dumps(nema17_spec_dict()))
     return path
+
+
+# Generated data (the demo dataset) goes to a throw-away cache, never the user's.
+import tempfile as _tempfile
+
+os.environ.setdefault("PVRA_VIZ_CACHE", _tempfile.mkdtemp(prefix="pvra-viz-test-cache-"))

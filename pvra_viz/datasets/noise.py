@@ -28,22 +28,37 @@ class NoiseModel:
     rgb_sigma: tuple[float, float] = (1.5, 5.0)  # per-pixel noise std, drawn in this range (0..255 units)
 
 
+def _normal_table() -> np.ndarray:
+    from scipy.special import ndtri
+
+    q = ndtri((np.arange(256) + 0.5) / 256)
+    return (q / q.std()).astype(np.float32).reshape(256, 1)  # unit variance
+
+
+_NORMAL_TABLE = _normal_table()
+
+
+def fast_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Zero-mean unit-variance float32 noise: 8 random bits per value through the inverse normal CDF
+    (256 levels, tails at 2.9 sigma) - several times faster than ``standard_normal`` for images,
+    and as good for sensor noise."""
+    n = int(np.prod(shape))
+    bits = np.frombuffer(rng.bytes(n), dtype=np.uint8).reshape(n, 1)
+    return cv2.LUT(bits, _NORMAL_TABLE).reshape(shape)
+
+
+_K3 = np.ones((3, 3), np.uint8)
+
+
 def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
-    """(H, W) bool: pixels with a 4-neighbour whose depth differs by more than jump + 2 % of z,
-    or whose validity (depth > 0) differs."""
-    z = depth
-    thr = np.float32(jump) + np.float32(0.02) * z
-    edge = np.zeros(z.shape, bool)
-    dx = np.abs(z[:, 1:] - z[:, :-1])
-    vx = (z[:, 1:] > 0) != (z[:, :-1] > 0)
-    ex = (dx > np.minimum(thr[:, 1:], thr[:, :-1])) | vx
-    edge[:, 1:] |= ex
-    edge[:, :-1] |= ex
-    dy = np.abs(z[1:] - z[:-1])
-    vy = (z[1:] > 0) != (z[:-1] > 0)
-    ey = (dy > np.minimum(thr[1:], thr[:-1])) | vy
-    edge[1:] |= ey
-    edge[:-1] |= ey
+    """(H, W) bool: pixels whose 3x3 neighbourhood spans more than ``jump + 2 % of z`` in depth, or
+    mixes pixels with and without depth (a discontinuity and the pixels on both sides of it)."""
+    z = np.ascontiguousarray(depth, dtype=np.float32)
+    hi = cv2.dilate(z, _K3)
+    lo = cv2.erode(z, _K3)
+    edge = (hi - lo) > (np.float32(jump) + np.float32(0.02) * z)
+    valid = (z > 0).view(np.uint8)
+    edge |= cv2.dilate(valid, _K3) != cv2.erode(valid, _K3)
     return edge
 
 
@@ -52,24 +67,28 @@ def noisy_depth(depth: np.ndarray, cos_view: np.ndarray, rng: np.random.Generato
     z = depth.astype(np.float32, copy=True)
     valid = z > 0
     edge = depth_edges(z, model.edge_jump)
-    edge = cv2.dilate(edge.view(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    noise = rng.standard_normal(z.shape, dtype=np.float32)
-    z += noise * np.float32(model.depth_k) * z * z
+    z += fast_normal(rng, z.shape) * (np.float32(model.depth_k) * z * z)
     u = rng.random(z.shape, dtype=np.float32)
-    drop = (edge & (u < model.edge_dropout)) | (u > 1.0 - model.holes)
-    drop |= (cos_view < model.grazing_cos) & (u < model.grazing_dropout)
-    z[drop | ~valid] = 0
+    drop = (edge & (u < np.float32(model.edge_dropout))) | (u > np.float32(1.0 - model.holes))
+    drop |= (cos_view < np.float32(model.grazing_cos)) & (u < np.float32(model.grazing_dropout))
+    drop |= ~valid
+    z *= ~drop
     return z
 
 
-def noisy_rgb(rgb: np.ndarray, rng: np.random.Generator, model: NoiseModel) -> np.ndarray:
-    """(H, W, 3) float 0..1 to uint8 with gain, exposure and per-pixel noise."""
+def noisy_rgb(planes: list[np.ndarray], rng: np.random.Generator, model: NoiseModel) -> np.ndarray:
+    """Three (H, W) float 0..1 colour planes to (H, W, 3) uint8 with gain, exposure and noise."""
     gain = (1 + rng.uniform(-model.gain, model.gain, 3)) * (1 + rng.uniform(-model.exposure, model.exposure))
-    sigma = rng.uniform(*model.rgb_sigma)
-    img = rgb * (gain.astype(np.float32) * np.float32(255.0))
-    img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(sigma)
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    sigma = np.float32(rng.uniform(*model.rgb_sigma))
+    H, W = planes[0].shape
+    # Luma noise per pixel, chroma noise at half resolution (as after demosaicing), 0.5 of luma.
+    luma = fast_normal(rng, (H, W)) * sigma + np.float32(0.5)
+    chroma = fast_normal(rng, ((H + 1) // 2, (W + 1) // 2, 3)) * (sigma * np.float32(0.5))
+    chroma = cv2.split(cv2.resize(chroma, (W, H), interpolation=cv2.INTER_NEAREST))
+    out = [np.clip(p * np.float32(gain[c] * 255.0) + luma + chroma[c], 0, 255).astype(np.uint8) for c, p in enumerate(planes)]
+    return cv2.merge(out)
 
 
-def clean_rgb(rgb: np.ndarray) -> np.ndarray:
-    return np.clip(rgb * np.float32(255.0) + np.float32(0.5), 0, 255).astype(np.uint8)
+def clean_rgb(planes: list[np.ndarray]) -> np.ndarray:
+    """Three (H, W) float 0..1 colour planes to (H, W, 3) uint8."""
+    return cv2.merge([np.clip(p * np.float32(255.0) + np.float32(0.5), 0, 255).astype(np.uint8) for p in planes])

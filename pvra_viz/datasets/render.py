@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import open3d as o3d
 
@@ -54,6 +55,7 @@ class Table:
     colour: tuple[float, float, float] = (0.55, 0.42, 0.30)
     texture: np.ndarray | None = None  # (Ht, Wt) float32 multiplier around 1, tiled over the table
     texel_m: float = 0.002
+    texture_offset: tuple[float, float] = (0.0, 0.0)  # metres
     floor_colour: tuple[float, float, float] = (0.25, 0.25, 0.27)
 
 
@@ -71,6 +73,7 @@ class Camera:
     width: int
     height: int
     T_world_cam: np.ndarray  # optical frame -> world
+    max_depth: float = float("inf")  # the sensor's range: farther surfaces get no depth (still colour)
 
     @property
     def T_cam_world(self) -> np.ndarray:
@@ -81,11 +84,16 @@ class Camera:
 class Frame:
     depth: np.ndarray  # (H, W) float32 metres, exact, 0 = nothing hit
     labels: np.ndarray  # (H, W) uint8
-    rgb: np.ndarray  # (H, W, 3) float32 0..1 (before sensor noise)
+    planes: list[np.ndarray]  # R, G, B: three (H, W) float32 0..1 (before sensor noise)
     cos_view: np.ndarray  # (H, W) float32 |normal . view direction| (1 = facing the camera)
     hit: np.ndarray  # (H, W) int16: object index, or HIT_TABLE / HIT_FLOOR / HIT_MISS
     roi: tuple[int, int, int, int] = (0, 0, 0, 0)  # pixels cast through the scene (count, objects)
     extras: dict = field(default_factory=dict)
+
+    @property
+    def rgb(self) -> np.ndarray:
+        """(H, W, 3) float32 0..1."""
+        return cv2.merge(self.planes)
 
 
 _GRID_CACHE: dict[tuple, np.ndarray] = {}
@@ -104,6 +112,16 @@ def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
             _GRID_CACHE.clear()
         _GRID_CACHE[key] = grid
     return grid
+
+
+def _separable_rays(K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """(x_n per column, y_n per row) of K^-1 [u, v, 1] for a camera without skew."""
+    K = np.asarray(K, float)
+    if K[0, 1] != 0:
+        raise ValueError("the renderer needs a camera matrix without skew")
+    xn = ((np.arange(width) - K[0, 2]) / K[0, 0]).astype(np.float32)
+    yn = ((np.arange(height) - K[1, 2]) / K[1, 1]).astype(np.float32)
+    return xn, yn
 
 
 def _tensor(a: np.ndarray) -> o3d.core.Tensor:
@@ -128,7 +146,8 @@ class Renderer:
             lut[gid] = k
         self._gid_lut = lut
         self._label = np.array([o.label for o in objects] + [0], np.uint8)
-        self._albedo = np.array([o.material.albedo for o in objects] + [(0, 0, 0)], np.float32).reshape(n + 1, 3)
+        albedo = np.array([o.material.albedo for o in objects] + [(0, 0, 0)], np.float32).reshape(n + 1, 3)
+        self._albedo_c = [np.ascontiguousarray(albedo[:, c]) for c in range(3)]
         self._ks = np.array([o.material.specular for o in objects] + [0], np.float32)
         self._shin = np.array([o.material.shininess for o in objects] + [1], np.float32)
         self._bounds = [(np.asarray(o.vertices).min(0), np.asarray(o.vertices).max(0)) for o in objects]
@@ -164,113 +183,136 @@ class Renderer:
 
     # -- rendering -------------------------------------------------------------------------------
 
-    def render(self, cam: Camera, light: Lighting) -> Frame:
+    def render(self, cam: Camera, light: Lighting, need_cos_view: bool = True) -> Frame:
         H, W = cam.height, cam.width
         R = cam.T_world_cam[:3, :3].astype(np.float32)
         o = cam.T_world_cam[:3, 3].astype(np.float32)
-        grid = pixel_rays(cam.K, W, H)
-        d = grid @ R.T  # (H*W, 3) world directions, optical z component 1
         tb = self.table
         l = np.asarray(light.direction, np.float32)
         l = l / np.linalg.norm(l)
+        xn, yn = _separable_rays(cam.K, W, H)
 
-        # Planes: table top, else floor.
-        dz = d[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_tab = np.where(dz < 0, (np.float32(tb.z) - o[2]) / dz, np.inf).astype(np.float32)
-            t_floor = np.where(dz < 0, -o[2] / dz, np.inf).astype(np.float32)
-        hx = o[0] + t_tab * d[:, 0]
-        hy = o[1] + t_tab * d[:, 1]
-        on_table = (np.abs(hx - tb.centre[0]) <= tb.half_size[0]) & (np.abs(hy - tb.centre[1]) <= tb.half_size[1]) & np.isfinite(t_tab)
-        t = np.where(on_table, t_tab, t_floor)
-        hit = np.where(on_table, HIT_TABLE, np.where(np.isfinite(t_floor), HIT_FLOOR, HIT_MISS)).astype(np.int16)
+        # World ray directions (optical z = 1) as broadcast sums: no (H*W, 3) matrix product.
+        def comp(i: int) -> np.ndarray:
+            return (R[i, 0] * xn)[None, :] + (R[i, 1] * yn + R[i, 2])[:, None]
 
+        dx, dy, dz = comp(0), comp(1), comp(2)
+        # Planes: the table top, else the floor (z = 0); rays going up meet nothing. Arithmetic with
+        # float masks instead of np.where keeps this at a few passes over the image.
+        down = dz < 0
+        inv_dz = (np.float32(1.0) / np.minimum(dz, np.float32(-1e-6))) * down
+        t_tab = (np.float32(tb.z) - o[2]) * inv_dz
+        t_floor = -o[2] * inv_dz
+        hx = o[0] + t_tab * dx
+        hy = o[1] + t_tab * dy
+        on_table = (np.abs(hx - np.float32(tb.centre[0])) <= np.float32(tb.half_size[0])) & \
+            (np.abs(hy - np.float32(tb.centre[1])) <= np.float32(tb.half_size[1])) & down
+        on_f = on_table.astype(np.float32)
+        t = t_floor + on_f * (t_tab - t_floor)
+        hit = down.astype(np.int16) + on_table.astype(np.int16) + np.int16(HIT_MISS)
         lit_plane = np.float32(light.ambient + light.diffuse * max(0.0, float(l[2])))
-        rgb = np.empty((H * W, 3), np.float32)
-        tex = self._table_texture(hx, hy, on_table)
         tab_col = np.asarray(tb.colour, np.float32) * lit_plane
         floor_col = np.asarray(tb.floor_colour, np.float32) * lit_plane
-        rgb[:] = floor_col
-        rgb[on_table] = tab_col * tex[:, None]
-        rgb[hit == HIT_MISS] = 0.0
-        dnorm = np.sqrt(np.einsum("ij,ij->i", d, d))
-        cos_view = np.abs(dz) / dnorm
+        tex = self._table_texture(hx, hy) * on_f
+        off_f = np.float32(1) - on_f
+        if not bool(down.all()):
+            off_f *= down
+        # Colour as three planes (numpy broadcasting over a last axis of 3 is slow); merged at the end.
+        planes = [(tex * tab_col[c] + off_f * floor_col[c]).reshape(-1) for c in range(3)]
+        cos_view = None
+        if need_cos_view:
+            cos_view = (np.abs(dz) / np.sqrt(dx * dx + dy * dy + dz * dz)).reshape(-1)
+        t = t.reshape(-1)
+        hit = hit.reshape(-1)
+        dxf, dyf, dzf = dx.reshape(-1), dy.reshape(-1), dz.reshape(-1)
 
         # Objects: cast only the rays that can meet one.
         sel = self._object_pixels(cam)
         obj_sel = np.zeros(0, np.int64)
+        k = np.zeros(0, np.int16)
+        nx = ny = nz = ndl = spec = np.zeros(0, np.float32)
         if sel.size:
             rays = np.empty((sel.size, 6), np.float32)
             rays[:, :3] = o
-            rays[:, 3:] = d[sel]
+            rays[:, 3] = dxf[sel]
+            rays[:, 4] = dyf[sel]
+            rays[:, 5] = dzf[sel]
             ans = self.scene.cast_rays(_tensor(rays))
             th = ans["t_hit"].numpy()
             gid = ans["geometry_ids"].numpy()
-            good = np.isfinite(th) & (gid != _INVALID) & (th < t[sel])
+            good = (gid != _INVALID) & (th < t[sel])
             obj_sel = sel[good]
             k = self._gid_lut[gid[good].astype(np.int64)]
             t[obj_sel] = th[good]
             hit[obj_sel] = k
-            n = ans["primitive_normals"].numpy()[good]
-            dd = d[obj_sel]
+            nrm = ans["primitive_normals"].numpy()[good]
+            nx, ny, nz = nrm[:, 0].copy(), nrm[:, 1].copy(), nrm[:, 2].copy()
+            ddx, ddy, ddz = dxf[obj_sel], dyf[obj_sel], dzf[obj_sel]
             # Face the camera (meshes may be open or inconsistently wound).
-            flip = np.einsum("ij,ij->i", n, dd) > 0
-            n[flip] *= -1
-            vdir = -dd / dnorm[obj_sel, None]
-            ndl = np.maximum(n @ l, 0)
-            h = vdir + l
-            h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-9)
-            ndh = np.maximum(np.einsum("ij,ij->i", n, h), 0)
-            spec = self._ks[k] * np.power(ndh, self._shin[k])
-            cos_view[obj_sel] = np.abs(np.einsum("ij,ij->i", n, vdir))
-            obj_diffuse, obj_spec = ndl, spec
-        else:
-            k = np.zeros(0, np.int16)
-            n = np.zeros((0, 3), np.float32)
-            obj_diffuse = obj_spec = np.zeros(0, np.float32)
+            sign = np.float32(1) - np.float32(2) * ((nx * ddx + ny * ddy + nz * ddz) > 0)
+            nx *= sign
+            ny *= sign
+            nz *= sign
+            inv_len = np.float32(1) / np.sqrt(ddx * ddx + ddy * ddy + ddz * ddz)
+            vx, vy, vz = -ddx * inv_len, -ddy * inv_len, -ddz * inv_len
+            ndl = np.maximum(nx * l[0] + ny * l[1] + nz * l[2], 0)
+            hx_, hy_, hz_ = vx + l[0], vy + l[1], vz + l[2]
+            ndh = (nx * hx_ + ny * hy_ + nz * hz_) / np.maximum(np.sqrt(hx_ * hx_ + hy_ * hy_ + hz_ * hz_), np.float32(1e-9))
+            spec = self._ks[k] * np.power(np.maximum(ndh, 0), self._shin[k])
+            if cos_view is not None:
+                cos_view[obj_sel] = np.abs(nx * vx + ny * vy + nz * vz)
 
         # Shadows: rays towards the light from every object pixel and from the table pixels the
         # objects can shade (their boxes swept along the light onto the table).
-        shadow = np.zeros(H * W, bool)
+        amb = np.float32(light.ambient)
         if light.shadows and self.objects and l[2] > 0.05:
             cand = self._shadow_pixels(cam, l)
-            cand = cand[(hit[cand] == HIT_TABLE) | (hit[cand] >= 0)]
+            cand = cand[hit[cand] >= HIT_TABLE]
             if cand.size:
-                p = o + t[cand, None] * d[cand]
-                normal = np.tile(np.array([0, 0, 1], np.float32), (cand.size, 1))
+                tc = t[cand]
                 is_obj = hit[cand] >= 0
+                off = np.zeros((cand.size, 3), np.float32)
+                off[:, 2] = 2e-4
                 if is_obj.any():
                     pos = np.searchsorted(obj_sel, cand[is_obj])
-                    normal[is_obj] = n[pos]
+                    off[is_obj] = np.stack([nx[pos], ny[pos], nz[pos]], 1) * np.float32(2e-4)
                 rays = np.empty((cand.size, 6), np.float32)
-                rays[:, :3] = p + normal * np.float32(2e-4)
+                rays[:, 0] = o[0] + tc * dxf[cand] + off[:, 0]
+                rays[:, 1] = o[1] + tc * dyf[cand] + off[:, 1]
+                rays[:, 2] = o[2] + tc * dzf[cand] + off[:, 2]
                 rays[:, 3:] = l
                 occ = self.scene.test_occlusions(_tensor(rays), tnear=1e-4).numpy().astype(bool)
-                shadow[cand[occ]] = True
-
-        amb = np.float32(light.ambient)
+                shaded = cand[occ]
+                tab_shaded = shaded[hit[shaded] == HIT_TABLE]
+                dim = amb / max(float(lit_plane), 1e-6)
+                for pl in planes:
+                    pl[tab_shaded] *= dim
+                if obj_sel.size:
+                    lit_mask = np.ones(obj_sel.size, np.float32)
+                    lit_mask[np.searchsorted(obj_sel, shaded[hit[shaded] >= 0])] = 0
+                    ndl = ndl * lit_mask
+                    spec = spec * lit_mask
         if obj_sel.size:
-            lit = amb + np.float32(light.diffuse) * obj_diffuse * ~shadow[obj_sel]
-            rgb[obj_sel] = self._albedo[k] * lit[:, None] + (obj_spec * ~shadow[obj_sel])[:, None]
-        sh_tab = shadow & (hit == HIT_TABLE)
-        if sh_tab.any():
-            rgb[sh_tab] *= amb / max(float(lit_plane), 1e-6)
+            lit = amb + np.float32(light.diffuse) * ndl
+            for c, pl in enumerate(planes):
+                pl[obj_sel] = self._albedo_c[c][k] * lit + spec
 
-        depth = np.where(hit == HIT_MISS, 0, t).astype(np.float32)
+        depth = t * ((hit != HIT_MISS) & (t <= np.float32(cam.max_depth)))
         labels = np.zeros(H * W, np.uint8)
         labels[obj_sel] = self._label[k]
-        return Frame(depth.reshape(H, W), labels.reshape(H, W), rgb.reshape(H, W, 3), cos_view.reshape(H, W).astype(np.float32),
+        cos_view = np.ones((H, W), np.float32) if cos_view is None else cos_view.reshape(H, W)
+        return Frame(depth.reshape(H, W), labels.reshape(H, W), [pl.reshape(H, W) for pl in planes], cos_view,
                      hit.reshape(H, W), roi=(int(sel.size), len(self.objects), 0, 0))
 
-    def _table_texture(self, hx: np.ndarray, hy: np.ndarray, on_table: np.ndarray) -> np.ndarray:
+    def _table_texture(self, hx: np.ndarray, hy: np.ndarray) -> np.ndarray:
+        """The table texture at world points (hx, hy), tiled; any finite value off the table."""
         tex = self.table.texture
         if tex is None:
-            return np.ones(int(on_table.sum()), np.float32)
-        th, tw = tex.shape
+            return np.ones(hx.shape, np.float32)
         inv = np.float32(1.0 / self.table.texel_m)
-        ix = (np.floor(hx[on_table] * inv).astype(np.int64)) % tw
-        iy = (np.floor(hy[on_table] * inv).astype(np.int64)) % th
-        return tex[iy, ix]
+        # Nearest texel, tiled (coordinates are finite: rays that miss the planes have t = 0).
+        ox, oy = (np.float32(v * inv) for v in self.table.texture_offset)
+        return cv2.remap(tex, hx * inv + ox, hy * inv + oy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_WRAP)
 
     def _shadow_pixels(self, cam: Camera, l: np.ndarray) -> np.ndarray:
         mask = np.zeros((cam.height, cam.width), bool)

@@ -236,6 +236,8 @@ class KeypointAnnotation:
     def move_to_surface(self, uid: int, sp: SurfacePoint, label: str | None = None) -> bool:
         """Move a keypoint to a surface point (a click on the mesh): manual and fixed."""
         i = self.state.index_of(uid)
+        if sp is None:
+            raise KeypointEditError("the click did not hit the part")
         return self._replace_kp(uid, _on_surface(uid, sp, ORIGIN_MANUAL, True), label or f"move #{i}")
 
     def snap(self, uid: int, position, label: str | None = None) -> bool:

@@ -1,9 +1,9 @@
 """Exact surface queries on a triangle mesh: ray hits and nearest surface points. Metres.
 
-open3d's RaycastingScene (float32, BVH) finds *which* triangle a ray hits or a point is
-closest to; the answer is then recomputed in float64 on that triangle (Moller-Trumbore for
-rays, the exact closest point on the triangle for points), so a hit lies on the mesh to
-float64 precision and carries its face index and barycentric coordinates.
+Rays are intersected with every triangle in float64 (Moller-Trumbore, vectorised). For closest
+points, open3d's RaycastingScene (float32, BVH) gives a first answer that bounds the distance;
+the triangles within that bound are then tested exactly in float64. Every result lies on the
+mesh to float64 precision and carries its face index and barycentric coordinates.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-_MISS = np.iinfo(np.uint32).max
 
 
 @dataclass(frozen=True)
@@ -36,6 +35,8 @@ class MeshSurface:
         if len(self.faces) == 0:
             raise ValueError("a surface needs at least one triangle")
         self._tri = self.vertices[self.faces]  # (F, 3, 3)
+        self._lo = self._tri.min(axis=1)  # per-face bounding boxes, for exact closest points
+        self._hi = self._tri.max(axis=1)
         self._lock = threading.Lock()
         self._scene = None
 
@@ -62,38 +63,38 @@ class MeshSurface:
     # -- rays ----------------------------------------------------------------------------------
 
     def cast_ray(self, origin, direction) -> SurfacePoint | None:
-        """First intersection of the ray ``origin + t * direction`` (t > 0) with the mesh, or None."""
+        """First intersection of the ray ``origin + t * direction`` (t > 0) with the mesh, or None.
+
+        Moller-Trumbore in float64 against every triangle at once (a few ms for 40k faces, one
+        ray per click): exact, and it cannot pick the wrong one of two sliver triangles.
+        """
         origin = np.asarray(origin, dtype=np.float64).reshape(3)
         direction = np.asarray(direction, dtype=np.float64).reshape(3)
         norm = np.linalg.norm(direction)
         if not np.isfinite(norm) or norm == 0 or not np.all(np.isfinite(origin)):
             return None
         direction = direction / norm
-        rays = np.concatenate([origin, direction])[None].astype(np.float32)
-        import open3d as o3d
-
-        with self._lock:
-            ans = self._raycasting_scene().cast_rays(o3d.core.Tensor(rays))
-        face = int(ans["primitive_ids"].numpy()[0])
-        if face == _MISS:
-            return None
-        a, b, c = self._tri[face]
-        # Moller-Trumbore in float64 on the triangle open3d found.
-        e1, e2 = b - a, c - a
+        a = self._tri[:, 0]
+        e1 = self._tri[:, 1] - a
+        e2 = self._tri[:, 2] - a
         pvec = np.cross(direction, e2)
-        det = float(e1 @ pvec)
-        if abs(det) < 1e-300:  # the ray grazes the triangle's plane: keep open3d's answer
-            uv = ans["primitive_uvs"].numpy()[0].astype(np.float64)
-            bary = np.array([1.0 - uv[0] - uv[1], uv[0], uv[1]])
-        else:
-            tvec = origin - a
-            u = float(tvec @ pvec) / det
-            qvec = np.cross(tvec, e1)
-            v = float(direction @ qvec) / det
-            bary = np.array([1.0 - u - v, u, v])
-        bary = _clamp_bary(bary)
+        det = np.einsum("ij,ij->i", e1, pvec)
+        ok = np.abs(det) > 1e-300
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        tvec = origin - a
+        u = np.einsum("ij,ij->i", tvec, pvec) * inv
+        qvec = np.cross(tvec, e1)
+        v = (qvec @ direction) * inv
+        t = np.einsum("ij,ij->i", e2, qvec) * inv
+        eps = 1e-12
+        hit = ok & (u >= -eps) & (v >= -eps) & (u + v <= 1.0 + eps) & (t > 0)
+        if not np.any(hit):
+            return None
+        idx = np.where(hit)[0]
+        face = int(idx[np.argmin(t[idx])])
+        bary = _clamp_bary(np.array([1.0 - u[face] - v[face], u[face], v[face]]))
         point = bary @ self._tri[face]
-        return SurfacePoint(point, face, bary, float(np.dot(point - origin, direction)))
+        return SurfacePoint(point, face, bary, float(t[face]))
 
     # -- closest points ------------------------------------------------------------------------
 
@@ -109,10 +110,21 @@ class MeshSurface:
         with self._lock:
             ans = self._raycasting_scene().compute_closest_points(o3d.core.Tensor(q.astype(np.float32)))
         faces = ans["primitive_ids"].numpy().astype(np.int64)
-        # float32 may pick a neighbour of the true nearest triangle when two are within ~1e-8 m
-        # of each other; the point returned is exact on the triangle picked, which is as close.
         pts, bary = closest_on_triangles(q, self._tri[faces])
         dist = np.linalg.norm(pts - q, axis=1)
+        # open3d searches in float32 and may return a neighbour of the nearest triangle (by
+        # microns, on sliver triangles). Its answer bounds the distance; every triangle whose
+        # bounding box is within that bound is then tested exactly in float64.
+        for i in range(len(q)):
+            lb = np.linalg.norm(np.maximum(np.maximum(self._lo - q[i], q[i] - self._hi), 0.0), axis=1)
+            cand = np.where(lb <= dist[i] + 1e-15)[0]
+            if len(cand) <= 1:
+                continue
+            cp, cb = closest_on_triangles(np.broadcast_to(q[i], (len(cand), 3)), self._tri[cand])
+            cd = np.linalg.norm(cp - q[i], axis=1)
+            j = int(np.argmin(cd))
+            if cd[j] < dist[i]:
+                pts[i], bary[i], faces[i], dist[i] = cp[j], cb[j], cand[j], cd[j]
         return pts, faces, bary, dist
 
     def closest_point(self, point) -> SurfacePoint:

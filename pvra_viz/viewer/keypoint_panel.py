@@ -257,6 +257,12 @@ class KeypointPanel:
             self.selected_uid = None
             self._framed = False
             self._load_fps_fields = True
+
+        def set_gui() -> None:
+            if self.part.value != name:
+                self.part.value = name
+
+        self._quietly(set_gui)
         self.refresh()
 
     def select(self, uid: int | None) -> None:
@@ -445,8 +451,8 @@ class KeypointPanel:
         if self._drawn_mesh_key != key:
             if self.mesh_handle is not None:
                 self.mesh_handle.remove()
-            for h in [*self.spheres.values(), *self.labels.values()]:
-                h.remove()
+            for h in self.spheres.values():
+                h.remove()  # its label is a child node and goes with it
             self.spheres, self.labels = {}, {}
             if self.gizmo is not None:
                 self.gizmo.remove()
@@ -459,7 +465,7 @@ class KeypointPanel:
                 self.click_ray(event.ray_origin, event.ray_direction)
 
             self._drawn_mesh_key = key
-        radius = float(np.clip(0.018 * part.diameter_m, 0.4e-3, 3e-3))
+        radius = float(np.clip(0.02 * part.diameter_m, 0.4e-3, 3e-3))
         seen = set()
         for i, kp in enumerate(state.keypoints):
             seen.add(kp.uid)
@@ -487,7 +493,7 @@ class KeypointPanel:
             if self.labels[kp.uid].text != text:
                 self.labels[kp.uid].text = text
         for uid in [u for u in self.spheres if u not in seen]:
-            self.labels.pop(uid).remove()
+            self.labels.pop(uid)
             self.spheres.pop(uid).remove()
         self._place_gizmo(part, state)
 

@@ -1,0 +1,77 @@
+"""Viewer benchmarks: server-side work to switch samples in the Dataset view.
+
+Prints one JSON line per figure. Generates a 640x480 dataset with `pvra-viz synth` into a
+temporary folder, opens the app in headless Chromium (a real client, so the messages really
+are serialised and sent), and times DatasetPanel.show (load, back-project, colour, send).
+
+    .venv/bin/python bench/bench_viewer.py [--samples 24]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--samples", type=int, default=24)
+    args = parser.parse_args()
+    from playwright.sync_api import sync_playwright
+
+    from pvra_viz.kits.demo import demo_kit
+    from pvra_viz.viewer.app import ViewerApp
+    from tests.browser.conftest import CHROMIUM_ARGS
+
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "bench640"
+        subprocess.run([sys.executable, "-m", "pvra_viz.cli", "synth", "--kit", "demo", "--out", str(data),
+                        "--views-per-step", str(max(2, args.samples // 4)), "--width", "640", "--height", "480",
+                        "--seed", "1", "--noise"], cwd=ROOT, check=True, capture_output=True)
+        app = ViewerApp(demo_kit(), port=0, data=data, annotations_root=ROOT / "annotations")
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1100, "height": 760})
+            page.goto(app.url)
+            while not app.sessions:
+                time.sleep(0.05)
+            session = next(iter(app.sessions.values()))
+            session.view.value = "Dataset"
+            panel = session.panels["Dataset"]
+            keys = [(s, i) for s in panel.dataset.steps for i in range(panel.dataset.count(s))][: args.samples]
+            timings = [panel.show(*keys[0])]  # warm-up (imports, first mesh scenes)
+            timings = [panel.show(s, i) for s, i in keys]
+            # A display toggle: must not reload anything.
+            t0 = time.perf_counter()
+            panel.toggles["CAD models"].value = False
+            panel.toggles["CAD models"].value = True
+            toggle_ms = (time.perf_counter() - t0) * 1e3 / 2
+            t0 = time.perf_counter()
+            panel.colour_by.value = "rgb"
+            recolour_ms = (time.perf_counter() - t0) * 1e3
+            n_points = len(panel.shown.cloud)
+            browser.close()
+        app.stop()
+    for key in ("total", "load", "points", "ground_truth", "images"):
+        median = statistics.median(t[key] for t in timings)
+        fig = {"name": f"dataset_view_switch_{key}_ms", "value": round(median, 2), "unit": "ms (median)",
+               "samples": len(timings), "resolution": "640x480"}
+        if key == "total":
+            fig.update(goal_ms=30, points_shown=n_points)
+        print(json.dumps(fig))
+    print(json.dumps({"name": "dataset_view_toggle_layer_ms", "value": round(toggle_ms, 3), "unit": "ms"}))
+    print(json.dumps({"name": "dataset_view_recolour_ms", "value": round(recolour_ms, 2), "unit": "ms",
+                      "points": n_points}))
+
+
+if __name__ == "__main__":
+    main()

@@ -92,11 +92,14 @@ def box_edge_segments(corners: np.ndarray) -> np.ndarray:
     return np.asarray(corners)[BOX_EDGES]
 
 
-def dash_segments(segments: np.ndarray, dash_fraction: float = 0.5, n_dashes: int = 6) -> np.ndarray:
-    """Cut (N, 2, 3) segments into (N * n_dashes, 2, 3) dashes covering dash_fraction of each."""
+def dash_segments(segments: np.ndarray, dash_fraction: float = 0.55, n_dashes: int = 6) -> np.ndarray:
+    """Cut (N, 2, 3) segments into (N * n_dashes, 2, 3) dashes; the first dash starts at the
+    segment's start and the last ends at its end, so corners stay drawn."""
     a, b = segments[:, 0], segments[:, 1]
-    starts = np.arange(n_dashes) / n_dashes
-    ends = starts + dash_fraction / n_dashes
+    gap_over_dash = (1 - dash_fraction) / dash_fraction
+    dash = 1.0 / (n_dashes + (n_dashes - 1) * gap_over_dash)
+    starts = np.arange(n_dashes) * dash * (1 + gap_over_dash)
+    ends = starts + dash
     p0 = a[:, None] + (b - a)[:, None] * starts[None, :, None]
     p1 = a[:, None] + (b - a)[:, None] * ends[None, :, None]
     return np.stack([p0, p1], axis=2).reshape(-1, 2, 3)

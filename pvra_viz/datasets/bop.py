@@ -25,7 +25,6 @@ from pvra_viz import geometry
 from pvra_viz.datasets import files
 from pvra_viz.datasets.sample import Dataset, DatasetError, Sample, SampleError
 from pvra_viz.datasets.sixdapose import bop_model_info
-from pvra_viz.io import atomic_write_bytes
 from pvra_viz.kits.spec import Kit, KitError, kit_to_spec, load_spec
 
 SCENE_RE = re.compile(r"^\d{6}$")
@@ -218,7 +217,7 @@ def save_bop_json(path: Path, content: dict) -> None:
     """bop_toolkit's save_json format: one top-level key per line, keys in numeric order."""
     items = sorted(content.items(), key=lambda kv: int(kv[0]))
     body = ",\n".join(f'  "{k}": {json.dumps(v, sort_keys=True)}' for k, v in items)
-    atomic_write_bytes(path, ("{\n" + body + ("\n" if items else "") + "}").encode())
+    files.write_bytes(path, ("{\n" + body + ("\n" if items else "") + "}").encode())
 
 
 def _bbox(mask: np.ndarray) -> list[int]:
@@ -251,7 +250,7 @@ class BopWriter:
             mesh_mm = part.mesh.copy()
             mesh_mm.apply_scale(1000.0)
             fname = f"obj_{oid:06d}.ply"
-            atomic_write_bytes(models / fname, mesh_mm.export(file_type="ply"))
+            files.write_bytes(models / fname, mesh_mm.export(file_type="ply"))
             info[str(oid)] = bop_model_info(part.mesh, part.diameter_m, 1000.0, part)
             mesh_names[name] = f"models/{fname}"
         save_bop_json(models / "models_info.json", info)

@@ -82,7 +82,7 @@ def reprojection_errors_m(sample: Sample, part: str, erode: int = 1) -> np.ndarr
 _ROS_R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
-def _alternatives():
+def _alternatives(sample: Sample | None = None):
     R_bo = geometry.make_T(_ROS_R_BODY_OPTICAL, np.zeros(3))
     R_ob = geometry.invert_T(R_bo)
     flip = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -93,7 +93,16 @@ def _alternatives():
     def scaled(f):
         return lambda T: geometry.make_T(T[:3, :3], T[:3, 3] * f)
 
-    return [
+    exact = []
+    T_world_body = None if sample is None else sample.extras.get("T_world_body")
+    if T_world_body is not None and sample.T_world_cam is not None:
+        T_body_cam = geometry.invert_T(T_world_body) @ sample.T_world_cam
+        T_cam_body = geometry.invert_T(T_body_cam)
+        exact = [("the poses are in the camera body frame (base_link), not the depth optical frame",
+                  lambda T: T_cam_body @ T, 1.0),
+                 ("the optical and body frames are swapped (dptopt_cam_*_w2c and cam_*_w2c exchanged, "
+                  "or optical-frame poses stored where body-frame poses belong)", lambda T: T_body_cam @ T, 1.0)]
+    return exact + [
         ("the rotation is transposed (R stored column-major, or the inverse pose)", transposed, 1.0),
         ("the pose is inverted (T_part_cam given where T_cam_part belongs)", geometry.invert_T, 1.0),
         ("the pose is in the camera body frame (x forward, ROS), not the optical frame", lambda T: R_ob @ T, 1.0),
@@ -119,7 +128,7 @@ def diagnose(sample: Sample, part: str, erode: int = 1) -> str | None:
         idx = idx[np.random.default_rng(0).choice(idx.size, 4000, replace=False)]
     base = float(np.mean(_distances(sample, part, idx, sample.T_cam_part[part])))
     best = None
-    for text, fix, depth_factor in _alternatives():
+    for text, fix, depth_factor in _alternatives(sample):
         m = float(np.mean(_distances(sample, part, idx, fix(sample.T_cam_part[part]), depth_factor)))
         if m < 0.2 * base and (best is None or m < best[1]):
             best = (text, m)
@@ -257,14 +266,14 @@ def check_dataset(dataset, limit: int | None = None, progress: bool = True, thre
             parts_off.append({"step": step, "part": part, "role": role, "mean_mm": _r(acc.mean), "p95_mm": _r(acc.quantile(0.95)),
                               "worst_id": _gid(dataset, step, worst[(step, part)][1])})
     parts_off.sort(key=lambda d: -(d["mean_mm"] or 0))
-    hints = []
+    hints: list[dict] = []
     for off in parts_off[:3]:
         step, index = off["step"], worst[(off["step"], off["part"])][1]
         try:
             hint = diagnose(dataset.sample(step, index), off["part"], erode)
         except SampleError:
             hint = None
-        if hint:
+        if hint and not any(h["hint"].split(":")[0] == hint.split(":")[0] for h in hints):
             hints.append({"step": step, "part": off["part"], "id": off["worst_id"], "hint": hint})
 
     summary = {"samples": len(keys), "failed": failed, "empty_target": empty,

@@ -7,6 +7,8 @@ or line) at fault, never a bare OpenCV / numpy / json exception. Writers are ato
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import io as _pyio
 import json
 import math
@@ -19,6 +21,35 @@ import numpy as np
 from pvra_viz import geometry
 from pvra_viz.datasets.sample import SampleError
 from pvra_viz.io import atomic_write_bytes
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+_STAGED = contextvars.ContextVar("pvra_viz_staged_writes", default=False)
+
+
+@contextlib.contextmanager
+def staged_writes():
+    """Within this context, :func:`write_bytes` writes files directly (no temporary file, fsync
+    and rename each): for a folder that is itself built aside and moved into place when complete,
+    which makes the whole dataset atomic and its writing several times faster."""
+    token = _STAGED.set(True)
+    try:
+        yield
+    finally:
+        _STAGED.reset(token)
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    """Atomic write (``pvra_viz.io.atomic_write_bytes``), or a plain one inside :func:`staged_writes`."""
+    path = Path(path)
+    if _STAGED.get():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as f:
+            f.write(data)
+    else:
+        atomic_write_bytes(path, data)
+
 
 # ---------------------------------------------------------------------------------------------
 # Images
@@ -44,21 +75,42 @@ def decode_image(path: Path, what: str) -> np.ndarray:
     return img
 
 
+_POOL = None
+
+
+def background(fn, *args):
+    """Run fn(*args) on a small shared thread pool (image decoding releases the GIL); returns a Future."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="pvra-decode")
+    return _POOL.submit(fn, *args)
+
+
 def read_rgb(path: Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB from an 8-bit colour (BGR on disk), BGRA or grey image."""
     img = decode_image(path, "RGB image")
+    return rgb_from_decoded(img, path)
+
+
+def rgb_from_decoded(img: np.ndarray, path: Path) -> np.ndarray:
     if img.dtype != np.uint8:
         raise SampleError(f"{path}: RGB image must be 8-bit, got {img.dtype}")
     if img.ndim == 2:
-        return np.repeat(img[:, :, None], 3, axis=2)
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     if img.ndim != 3 or img.shape[2] not in (3, 4):
         raise SampleError(f"{path}: RGB image must have 3 or 4 channels, got shape {img.shape}")
-    return np.ascontiguousarray(img[:, :, 2::-1])
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
 
 
 def read_depth_m(path: Path, shape: tuple[int, int], depth_scale_mm: float, like: Path | None = None) -> np.ndarray:
     """Depth PNG (uint16, ``value * depth_scale_mm`` = mm) as (H, W) float32 metres, 0 = no measurement."""
-    img = decode_image(path, "depth image")
+    return depth_from_decoded(decode_image(path, "depth image"), path, shape, depth_scale_mm, like)
+
+
+def depth_from_decoded(img: np.ndarray, path: Path, shape: tuple[int, int], depth_scale_mm: float,
+                       like: Path | None = None) -> np.ndarray:
     size = f"{shape[1]}x{shape[0]}"
     if img.ndim != 2 or img.dtype != np.uint16:
         got = f"{img.dtype} with shape {img.shape}"
@@ -66,7 +118,9 @@ def read_depth_m(path: Path, shape: tuple[int, int], depth_scale_mm: float, like
     if img.shape != tuple(shape):
         ref = f" like {like.name}" if like is not None else ""
         raise SampleError(f"{path}: depth image is {img.shape[1]}x{img.shape[0]}, expected {size}{ref}")
-    return img.astype(np.float32) * np.float32(depth_scale_mm / 1000.0)
+    out = img.astype(np.float32)
+    out *= np.float32(depth_scale_mm / 1000.0)
+    return out
 
 
 def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
@@ -79,7 +133,7 @@ def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
     return img > 0
 
 
-def read_label_npy(path: Path, shape: tuple[int, int], n_labels: int) -> np.ndarray:
+def read_label_npy(path: Path, shape: tuple[int, int] | None, n_labels: int) -> np.ndarray:
     """An integer (H, W) label map from .npy (0 = background, 1..n_labels = part index + 1) as uint8."""
     data = _read_bytes(path, "label map")
     try:
@@ -89,7 +143,7 @@ def read_label_npy(path: Path, shape: tuple[int, int], n_labels: int) -> np.ndar
     if not isinstance(arr, np.ndarray) or arr.ndim != 2 or arr.dtype.kind not in "ui":
         raise SampleError(f"{path}: label map must be a 2-D integer array, got {getattr(arr, 'dtype', type(arr))} "
                           f"with shape {getattr(arr, 'shape', '?')}")
-    if arr.shape != tuple(shape):
+    if shape is not None and arr.shape != tuple(shape):
         raise SampleError(f"{path}: label map is {arr.shape[1]}x{arr.shape[0]}, expected {shape[1]}x{shape[0]}")
     if arr.size:
         lo, hi = int(arr.min()), int(arr.max())
@@ -107,17 +161,17 @@ def encode_png(img: np.ndarray, compression: int = 1) -> bytes:
 
 
 def write_rgb_png(path: Path, rgb: np.ndarray) -> None:
-    atomic_write_bytes(path, encode_png(np.ascontiguousarray(rgb[:, :, ::-1])))
+    write_bytes(path, encode_png(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)))
 
 
 def write_png(path: Path, img: np.ndarray) -> None:
-    atomic_write_bytes(path, encode_png(np.ascontiguousarray(img)))
+    write_bytes(path, encode_png(np.ascontiguousarray(img)))
 
 
 def write_npy(path: Path, arr: np.ndarray) -> None:
     buf = _pyio.BytesIO()
     np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
-    atomic_write_bytes(path, buf.getvalue())
+    write_bytes(path, buf.getvalue())
 
 
 def depth_to_png(depth_m: np.ndarray, depth_scale_mm: float) -> np.ndarray:
@@ -140,7 +194,7 @@ def read_json(path: Path, what: str = "JSON file"):
 
 
 def write_json(path: Path, obj, indent: int | None = 1) -> None:
-    atomic_write_bytes(path, json.dumps(obj, indent=indent).encode())
+    write_bytes(path, json.dumps(obj, indent=indent).encode())
 
 
 _LINE_KEY = re.compile(rb'^\s*\{\s*"(\d+)"\s*:')

@@ -207,6 +207,8 @@ class Renderer:
         hy = o[1] + t_tab * dy
         on_table = (np.abs(hx - np.float32(tb.centre[0])) <= np.float32(tb.half_size[0])) & \
             (np.abs(hy - np.float32(tb.centre[1])) <= np.float32(tb.half_size[1])) & down
+        if o[2] <= tb.z:  # a camera below the top does not see it (the table is seen from above only)
+            on_table[:] = False
         on_f = on_table.astype(np.float32)
         t = t_floor + on_f * (t_tab - t_floor)
         hit = down.astype(np.int16) + on_table.astype(np.int16) + np.int16(HIT_MISS)

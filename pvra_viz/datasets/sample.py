@@ -93,10 +93,7 @@ class Sample:
         return self.labels == self.part_label(part)
 
     def _role_lut(self) -> np.ndarray:
-        lut = np.full(max(256, len(self.kit.order) + 1), ROLE_BACKGROUND, np.uint8)
-        lut[self.part_label(self.target)] = ROLE_TARGET
-        lut[self.part_label(self.base)] = ROLE_BASE
-        return lut
+        return role_lut(self.kit, self.step)
 
     def roles(self) -> np.ndarray:
         """(H, W) uint8 ROLE_* per pixel: the step's target, its base, or background."""
@@ -109,32 +106,120 @@ class Sample:
         Normals come from the depth image (central differences, one-sided at depth edges) and
         point towards the camera. A frame with no valid depth gives an empty cloud.
         """
-        H, W = self.depth_m.shape
-        z_img = np.ascontiguousarray(self.depth_m, dtype=np.float32)
-        z_flat = z_img.reshape(-1)
-        idx = np.flatnonzero(z_flat > 0)  # NaN compares False: NaN and inf-free by construction of readers
-        if n_points is not None:
-            if n_points < 0:
-                raise ValueError(f"n_points must be >= 0, got {n_points}")
-            if idx.size == 0 or n_points == 0:
-                return PointCloud.empty()
-            rng = np.random.default_rng(seed)
-            if idx.size >= n_points:
-                pick = np.sort(rng.choice(idx.size, n_points, replace=False))
-            else:
-                pick = np.sort(rng.choice(idx.size, n_points, replace=True))
-            idx = idx[pick]
-        if idx.size == 0:
+        return cloud_geometry(self.depth_m, self.K, self.labels, self._role_lut(), n_points, seed).finish(self.rgb)
+
+
+def role_lut(kit, step: int) -> np.ndarray:
+    """ROLE_* indexed by label value (0 = background, 1 + index into kit.order) at a step."""
+    st = kit.step(step)
+    lut = np.full(max(256, len(kit.order) + 1), ROLE_BACKGROUND, np.uint8)
+    lut[kit.order.index(st.target) + 1] = ROLE_TARGET
+    lut[kit.order.index(st.base) + 1] = ROLE_BASE
+    return lut
+
+
+@dataclass
+class CloudGeometry:
+    """A point cloud without its colours: what depth, K and labels give (readers compute it while
+    the RGB image is still being decoded, then :meth:`finish` it)."""
+
+    idx: np.ndarray
+    xyz: np.ndarray
+    normals: np.ndarray
+    role: np.ndarray
+    part: np.ndarray
+
+    def finish(self, rgb: np.ndarray) -> PointCloud:
+        if self.idx.size == 0:
             return PointCloud.empty()
+        colours = np.take(rgb.reshape(-1, 3), self.idx, axis=0)
+        return PointCloud(self.xyz, colours, self.normals, self.role, self.part, self.idx)
+
+
+def cloud_geometry(depth: np.ndarray, K: np.ndarray, labels: np.ndarray, lut: np.ndarray,
+                   n_points: int | None = None, seed: int = 0) -> CloudGeometry:
+    """Everything of :meth:`Sample.point_cloud` but the colours."""
+    H, W = depth.shape
+    z_img = np.ascontiguousarray(depth, dtype=np.float32)
+    z_flat = z_img.reshape(-1)
+    idx = np.flatnonzero(z_flat > 0)  # readers never give NaN or inf
+    if n_points is not None:
+        if n_points < 0:
+            raise ValueError(f"n_points must be >= 0, got {n_points}")
+        if n_points == 0 or idx.size == 0:
+            idx = idx[:0]
+        else:
+            rng = np.random.default_rng(seed)
+            pick = rng.choice(idx.size, n_points, replace=idx.size < n_points)
+            idx = idx[np.sort(pick)]
+    if idx.size == 0:
+        e = PointCloud.empty()
+        return CloudGeometry(e.pixel, e.xyz, e.normals, e.role, e.part)
+    if idx.size > (H * W) // 8 and float(K[0, 1]) == 0.0:
+        # Most of the image: whole-image arithmetic, then one row gather per array.
+        xyz = np.take(xyz_image(z_img, K).reshape(-1, 3), idx, axis=0)
+        normals = np.take(normal_image(z_img, K).reshape(-1, 3), idx, axis=0)
+    else:
         v, u = np.divmod(idx, W)
         z = z_flat[idx]
-        xyz = backproject(self.K, u, v, z)
-        normals = depth_normals(z_img, self.K, u, v, z)
-        labels = self.labels.reshape(-1)[idx]
-        part = labels.astype(np.int16) - 1
-        role = self._role_lut()[labels]
-        rgb = self.rgb.reshape(-1, 3)[idx]
-        return PointCloud(xyz, rgb, normals, role, part, idx.astype(np.int64))
+        xyz = backproject(K, u, v, z)
+        normals = depth_normals(z_img, K, u, v, z)
+    lab = np.take(labels.reshape(-1), idx)
+    return CloudGeometry(idx.astype(np.int64, copy=False), xyz, normals, lut[lab], lab.astype(np.int16) - 1)
+
+
+_RAY_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _separable_rays(K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """((u - cx) / fx per column, (v - cy) / fy per row), float32, cached."""
+    key = (np.asarray(K, float).tobytes(), width, height)
+    hit = _RAY_CACHE.get(key)
+    if hit is None:
+        xn = ((np.arange(width) - K[0, 2]) / K[0, 0]).astype(np.float32)
+        yn = ((np.arange(height) - K[1, 2]) / K[1, 1]).astype(np.float32)
+        if len(_RAY_CACHE) > 16:
+            _RAY_CACHE.clear()
+        hit = _RAY_CACHE[key] = (xn, yn)
+    return hit
+
+
+def xyz_image(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 optical-frame point of every pixel (camera without skew)."""
+    import cv2
+
+    H, W = depth.shape
+    xn, yn = _separable_rays(K, W, H)
+    return cv2.merge([depth * xn[None, :], depth * yn[:, None], depth])
+
+
+def normal_image(depth: np.ndarray, K: np.ndarray, rel_jump: float = 0.025) -> np.ndarray:
+    """(H, W, 3) float32 unit normals of a depth image, facing the camera (see :func:`depth_normals`
+    for the formula and the neighbour rule); whole-image arithmetic, no per-pixel branches."""
+    import cv2
+
+    H, W = depth.shape
+    z = np.ascontiguousarray(depth, dtype=np.float32)
+    zp = cv2.copyMakeBorder(z, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)  # outside the image = no depth
+    thr = z * np.float32(rel_jump)
+    one = np.float32(1)
+
+    def derivative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """d/dstep from the neighbours before (a) and after (b), central where both count."""
+        fa = ((a > 0) & (np.abs(a - z) < thr)).astype(np.float32)
+        fb = ((b > 0) & (np.abs(b - z) < thr)).astype(np.float32)
+        return (fb * (b - z) + fa * (z - a)) / np.maximum(fa + fb, one)
+
+    z_u = derivative(zp[1:-1, :-2], zp[1:-1, 2:])
+    z_v = derivative(zp[:-2, 1:-1], zp[2:, 1:-1])
+    fx, fy, cx, cy = (np.float32(K[0, 0]), np.float32(K[1, 1]), np.float32(K[0, 2]), np.float32(K[1, 2]))
+    uu = (np.arange(W, dtype=np.float32) - cx)[None, :]
+    vv = (np.arange(H, dtype=np.float32) - cy)[:, None]
+    nx = fx * z_u
+    ny = fy * z_v
+    nz = -(z + uu * z_u + vv * z_v)
+    inv = one / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), np.float32(1e-12))
+    return cv2.merge([nx * inv, ny * inv, nz * inv])
 
 
 def backproject(K: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -212,6 +297,13 @@ class Dataset(ABC):
 
     def __len__(self) -> int:
         return sum(self.count(s) for s in self.steps)
+
+    def sample_with_cloud(self, step: int, index: int, n_points: int | None = None,
+                          seed: int = 0) -> tuple[Sample, PointCloud]:
+        """``sample(step, index)`` and its ``point_cloud(n_points, seed)`` in one call; readers
+        overlap the back-projection with the decoding of the RGB image (the same result, faster)."""
+        s = self.sample(step, index)
+        return s, s.point_cloud(n_points, seed)
 
     def keys(self) -> Iterator[tuple[int, int]]:
         """Every (step, index), step by step."""

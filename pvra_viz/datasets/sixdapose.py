@@ -33,8 +33,8 @@ import trimesh
 
 from pvra_viz import geometry
 from pvra_viz.datasets import files
-from pvra_viz.datasets.sample import Dataset, DatasetError, Sample, SampleError
-from pvra_viz.io import atomic_write_bytes, check_name
+from pvra_viz.datasets.sample import Dataset, DatasetError, Sample, SampleError, cloud_geometry, role_lut
+from pvra_viz.io import check_name
 from pvra_viz.kits.spec import Kit, KitError, kit_to_spec, load_6dapose_kit, load_spec
 
 STAGE_RE = re.compile(r"^stage_(\d+)$")
@@ -150,16 +150,32 @@ class SixDAPoseDataset(Dataset):
         return self.kit.order[i]
 
     def sample(self, step: int, index: int) -> Sample:
+        return self._sample(step, index, None)[0]
+
+    def sample_with_cloud(self, step: int, index: int, n_points: int | None = None, seed: int = 0):
+        return self._sample(step, index, (n_points, seed))
+
+    def _sample(self, step: int, index: int, cloud):
         name = self.name(step, index)
         st = self._stages[step]
         try:
-            return self._read(step, index, name, st)
+            return self._read(step, index, name, st, cloud)
         except SampleError:
             raise
         except (ValueError, TypeError, KeyError, IndexError, OSError) as e:  # a file shaped in a way not foreseen
             raise SampleError(f"{st.path} sample {name}: {type(e).__name__}: {e}") from e
 
-    def _read(self, step: int, index: int, name: int, st: _Stage) -> Sample:
+    def _read(self, step: int, index: int, name: int, st: _Stage, cloud):
+        rgb_path = st.path / "rgb" / f"{name}.png"
+        rgb_job = files.background(files.decode_image, rgb_path, "RGB image")  # decodes while the rest is read
+        try:
+            return self._read_rest(step, index, name, st, rgb_path, rgb_job, cloud)
+        finally:
+            rgb_job.cancel()
+
+    def _read_rest(self, step, index, name, st, rgb_path, rgb_job, cloud):
+        depth_path = st.path / "depth" / f"{name}.png"
+        depth_raw = files.decode_image(depth_path, "depth image")
         cam = st.camera.get(name)
         where = f"{st.camera.path} sample {name}"
         K = files.intrinsics(cam, "dpt_cam_K", where)
@@ -189,14 +205,25 @@ class SixDAPoseDataset(Dataset):
                 raise SampleError(f"{ew}: part listed twice")
             T_cam_part[part] = to_cam @ files.pose_mm(entry, "cam_R_m2c", "cam_t_m2c", ew)
 
-        rgb_path = st.path / "rgb" / f"{name}.png"
-        rgb = files.read_rgb(rgb_path)
-        shape = rgb.shape[:2]
-        depth = files.read_depth_m(st.path / "depth" / f"{name}.png", shape, depth_scale, like=rgb_path)
-        labels = files.read_label_npy(st.path / "seg_maps" / f"{name}_seg_map.npy", shape, len(self.kit.order))
-        return Sample(id=f"stage_{step}/{name}", step=step, index=index, kit=self.kit, rgb=rgb, depth_m=depth, K=K,
-                      T_cam_part=T_cam_part, labels=labels, source=f"{st.path} sample {name}",
-                      T_world_cam=T_world_cam, extras=extras)
+        seg_path = st.path / "seg_maps" / f"{name}_seg_map.npy"
+        labels = files.read_label_npy(seg_path, None, len(self.kit.order))
+        rgb = None
+        if depth_raw.ndim != 2 or depth_raw.shape != labels.shape:  # the RGB image says which one is wrong
+            rgb = files.rgb_from_decoded(rgb_job.result(), rgb_path)
+            depth = files.depth_from_decoded(depth_raw, depth_path, rgb.shape[:2], depth_scale, like=rgb_path)
+            labels = files.read_label_npy(seg_path, rgb.shape[:2], len(self.kit.order))
+        depth = files.depth_from_decoded(depth_raw, depth_path, labels.shape, depth_scale)
+        # Depth and labels agree: back-project while the RGB image is still being decoded.
+        geom = None if cloud is None else cloud_geometry(depth, K, labels, role_lut(self.kit, step), *cloud)
+        if rgb is None:
+            rgb = files.rgb_from_decoded(rgb_job.result(), rgb_path)
+        if rgb.shape[:2] != depth.shape:
+            raise SampleError(f"{rgb_path}: RGB image is {rgb.shape[1]}x{rgb.shape[0]}, but its depth image and label "
+                              f"map are {depth.shape[1]}x{depth.shape[0]}")
+        sample = Sample(id=f"stage_{step}/{name}", step=step, index=index, kit=self.kit, rgb=rgb, depth_m=depth, K=K,
+                        T_cam_part=T_cam_part, labels=labels, source=f"{st.path} sample {name}",
+                        T_world_cam=T_world_cam, extras=extras)
+        return sample, (None if geom is None else geom.finish(rgb))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -256,16 +283,16 @@ class SixDAPoseWriter:
         kit, root = self.kit, self.root
         meshes = root / "model_meshes"
         for p in kit.parts.values():
-            atomic_write_bytes(meshes / f"{p.name}.ply", p.mesh.export(file_type="ply"))
+            files.write_bytes(meshes / f"{p.name}.ply", p.mesh.export(file_type="ply"))
         for s in range(1, kit.n_steps + 1):
             union = trimesh.util.concatenate([kit.parts[n].mesh.copy().apply_transform(kit.parts[n].T_root_part)
                                               for n in kit.order[:s]])
-            atomic_write_bytes(meshes / f"stage_{s}.ply", union.export(file_type="ply"))
+            files.write_bytes(meshes / f"stage_{s}.ply", union.export(file_type="ply"))
         if n_points > 0:
             for i, name in enumerate(kit.order):
                 pts, _ = trimesh.sample.sample_surface(kit.parts[name].mesh, n_points, seed=seed + i)
                 cloud = trimesh.PointCloud(np.asarray(pts, np.float32))
-                atomic_write_bytes(root / "model_pointcloud" / f"{name}.ply", cloud.export(file_type="ply"))
+                files.write_bytes(root / "model_pointcloud" / f"{name}.ply", cloud.export(file_type="ply"))
         poses, info = {}, {}
         for i, name in enumerate(kit.order):
             part = kit.parts[name]
@@ -318,4 +345,4 @@ class SixDAPoseWriter:
     def close(self) -> None:
         for step, per_file in self._lines.items():
             for fname, lines in per_file.items():
-                atomic_write_bytes(self.stage_dir(step) / fname, "".join(lines).encode())
+                files.write_bytes(self.stage_dir(step) / fname, "".join(lines).encode())

@@ -210,15 +210,20 @@ class SceneSampler:
         return out
 
     def _table_textures(self) -> list[np.ndarray]:
-        """A few wood-like grain textures (smooth along one axis, varying along the other, plus
-        speckle), made once per sampler; layouts pick one with a random offset."""
+        """A few wood-like grain textures (long streaks along one axis, plus speckle), periodic so
+        the tiling shows no seams; made once per sampler, layouts pick one with a random offset."""
         trng = np.random.default_rng(np.random.SeedSequence([self.config.seed, 7919]))
+        size = 256
+        fy = np.fft.fftfreq(size)[:, None]
+        fx = np.fft.fftfreq(size)[None, :]
         out = []
         for i in range(4):
-            grain = cv2.resize(trng.standard_normal((96, 12)).astype(np.float32), (256, 256), interpolation=cv2.INTER_CUBIC)
-            speckle = trng.standard_normal((256, 256)).astype(np.float32)
-            tex = 1.0 + 0.10 * grain / max(float(grain.std()), 1e-6) + 0.03 * speckle
-            out.append(np.ascontiguousarray(np.clip(tex if i % 2 == 0 else tex.T, 0.6, 1.4), dtype=np.float32))
+            spectrum = np.exp(-(fx / 0.012) ** 2 - (fy / 0.09) ** 2)
+            grain = np.real(np.fft.ifft2(np.fft.fft2(trng.standard_normal((size, size))) * spectrum))
+            speckle = trng.standard_normal((size, size))
+            tex = 1.0 + 0.10 * grain / max(float(grain.std()), 1e-9) + 0.03 * speckle
+            tex = np.round(np.clip(tex if i % 2 == 0 else tex.T, 0.6, 1.4), 4)  # rounded: same bytes across FFT builds
+            out.append(np.ascontiguousarray(tex, dtype=np.float32))
         return out
 
     def _table(self, rng: np.random.Generator) -> Table:
@@ -362,8 +367,41 @@ def make_writer(folder: Path, kit: Kit, config: SynthConfig):
 SYNTH_INFO_FILE = "pvra_synth.json"
 
 
-def generate_into(kit: Kit, folder: str | Path, config: SynthConfig, progress: bool = True, desc: str = "synth") -> dict:
-    """Generate the dataset into an existing (empty) folder. Returns a summary dict."""
+def _umask() -> int:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)  # no other portable way to read it
+    os.umask(mask)
+    return mask
+
+
+def publish_permissions(folder: Path) -> None:
+    """Give a generated tree the permissions the umask allows (temporary files and folders are
+    created private, 0600 / 0700; a dataset is meant to be shared)."""
+    mask = _umask()
+    dmode, fmode = 0o777 & ~mask, 0o666 & ~mask
+    os.chmod(folder, dmode)
+    for dirpath, dirnames, filenames in os.walk(folder):
+        for d in dirnames:
+            os.chmod(os.path.join(dirpath, d), dmode)
+        for f in filenames:
+            os.chmod(os.path.join(dirpath, f), fmode)
+
+
+def generate_into(kit: Kit, folder: str | Path, config: SynthConfig, progress: bool = True, desc: str = "synth",
+                  staged: bool = False) -> dict:
+    """Generate the dataset into an (empty) folder. Returns a summary dict.
+
+    ``staged``: the folder is a temporary one that will be moved into place once complete, so
+    files are written directly instead of one atomic write each (see ``files.staged_writes``).
+    """
+    if staged:
+        with files.staged_writes():
+            return generate_into(kit, folder, config, progress, desc, staged=False)
     from tqdm import tqdm
 
     folder = Path(folder)
@@ -380,6 +418,7 @@ def generate_into(kit: Kit, folder: str | Path, config: SynthConfig, progress: b
     summary = {"generator_version": GENERATOR_VERSION, "kit": kit.name, "layout": config.format, "samples": total,
                "steps": kit.n_steps, "config": config.to_json()}
     files.write_json(folder / SYNTH_INFO_FILE, summary)
+    publish_permissions(folder)
     return summary
 
 
@@ -400,7 +439,7 @@ def generate(kit: Kit, out: str | Path, config: SynthConfig, progress: bool = Tr
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
-        summary = generate_into(kit, tmp, config, progress)
+        summary = generate_into(kit, tmp, config, progress, staged=True)
         if out.is_dir():
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
             os.rename(out, old / "old")

@@ -50,6 +50,7 @@ class KeypointPanel:
         self._quiet = threading.local()
         self._active = False
         self._framed = False
+        self.framed_part: str | None = None  # the part the camera was last pointed at
         self.part_name: str | None = None
         self.selected_uid: int | None = None
         self._drawn_mesh_key = None
@@ -68,7 +69,8 @@ class KeypointPanel:
         with self.folder:
             self.part = gui.add_dropdown("Part", ("-",))
             self.status = gui.add_markdown("")
-            self.opacity = gui.add_slider("Mesh opacity", min=0.1, max=1.0, step=0.05, initial_value=0.85)
+            self.opacity = gui.add_slider("Mesh opacity", min=0.1, max=1.0, step=0.05, initial_value=1.0,
+                                          hint="below 1 the far side shows through; a click still hits the near side")
             self.keypoint = gui.add_dropdown("Keypoint", ("-",), hint="select a keypoint; or click its sphere")
             self.position_mm = gui.add_vector3("Position (mm)", (0.0, 0.0, 0.0), step=0.001,
                                                hint="the selected keypoint, part frame, mm")
@@ -439,6 +441,7 @@ class KeypointPanel:
             if not self._framed:
                 self._frame_camera(part)
                 self._framed = True
+                self.framed_part = part.name
 
     def _apply_opacity(self, mesh) -> None:
         value = float(self.opacity.value)
@@ -532,9 +535,10 @@ class KeypointPanel:
         d = part.diameter_m
         camera = self.client.camera
         camera.up_direction = (0.0, 0.0, 1.0)
-        camera.look_at = centre
         direction = np.array([1.0, -1.2, 0.8])
+        # viser moves look_at along with position: position first, then look_at.
         camera.position = centre + direction / np.linalg.norm(direction) * d * 1.9
+        camera.look_at = centre
 
     def _update_gui(self, kit, part, state, dirty, undo_label, redo_label, n_undo, n_redo, checks, notes,
                     mesh_changed, flagged) -> None:

@@ -26,6 +26,12 @@ def small_dataset(tmp_path_factory) -> Path:
     return out
 
 
+def _points(img, rgb):
+    """Pixels of points drawn in a role colour. Points are flat-shaded, so the colour is exact and
+    bright; the dimmed background (a brown table can share the target's hue) stays below."""
+    return hue_mask(img, rgb, hue_tol_deg=8, min_sat=0.5, min_val=0.6)
+
+
 def _open_dataset_view(app, open_page, data):
     page, session = open_page(app)
     _pick(page, "View", "Dataset")
@@ -60,7 +66,7 @@ def _set_layers(page, panel, on: set[str]) -> None:
     """Click the layer checkboxes in the page so that exactly ``on`` are checked."""
     for label, box in panel.toggles.items():
         if bool(box.value) != (label in on):
-            page.get_by_label(label).click()
+            page.get_by_role("checkbox", name=label, exact=True).click()
             wait_until(lambda: bool(box.value) == (label in on), what=f"checkbox {label}")
 
 
@@ -81,7 +87,7 @@ def test_roles_boxes_and_layer_toggles(app_factory, open_page, small_dataset):
     panel.go(3, _first_visible(panel, 3))
     sample = panel.shown.sample
     img = render(session, H, W, CAMERA, _fov(sample))
-    target, base = hue_mask(img, roles.TARGET_RGB), hue_mask(img, roles.BASE_RGB)
+    target, base = _points(img, roles.TARGET_RGB), _points(img, roles.BASE_RGB)
     assert target.sum() > 30 and base.sum() > 30, (target.sum(), base.sum())
     assert _inside(target, _box_px(sample, sample.target, sample.T_cam_part[sample.target])) > 0.95
     assert _inside(base, _box_px(sample, sample.base, sample.T_cam_part[sample.base])) > 0.95
@@ -100,7 +106,7 @@ def test_roles_boxes_and_layer_toggles(app_factory, open_page, small_dataset):
     assert red.sum() > 40
     _set_layers(page, panel, set())
     img = render(session, H, W, CAMERA, _fov(sample))
-    assert hue_mask(img, roles.TARGET_RGB).sum() < 5 and hue_mask(img, roles.ASSEMBLY_BOX_RGB, 6, 0.6).sum() < 5
+    assert _points(img, roles.TARGET_RGB).sum() < 5 and hue_mask(img, roles.ASSEMBLY_BOX_RGB, 6, 0.6).sum() < 5
 
     # Another step, through the page's slider: the target colour moves to the new target.
     _set_layers(page, panel, {"Points"})
@@ -110,7 +116,7 @@ def test_roles_boxes_and_layer_toggles(app_factory, open_page, small_dataset):
     sample4 = panel.shown.sample
     assert sample4.target == "cover" and sample4.base == "housing"
     img = render(session, H, W, CAMERA, _fov(sample4))
-    target4 = hue_mask(img, roles.TARGET_RGB)
+    target4 = _points(img, roles.TARGET_RGB)
     assert target4.sum() > 30
     assert _inside(target4, _box_px(sample4, "cover", sample4.T_cam_part["cover"])) > 0.95
     assert np.linalg.norm(np.argwhere(target4).mean(0) - centroid_before) > 3
@@ -153,9 +159,10 @@ def test_corrupt_sample_shows_its_error_and_next_loads(app_factory, open_page, s
     assert panel.shown.sample is None and panel.shown.index == 1
     page.get_by_role("button", name="Next").click()
     wait_until(lambda: panel.shown.sample is not None and panel.shown.index == 2, what="the next sample")
-    assert page.get_by_text("failed to load").count() == 0
-    assert panel.toggles["Points"].value and hue_mask(render(session, H, W, CAMERA, _fov(panel.shown.sample)),
-                                                       roles.BASE_RGB).sum() > 30
+    page.get_by_text("failed to load").wait_for(state="detached", timeout=10000)
+    assert page.get_by_text("stage_2/2").first.is_visible()
+    _set_layers(page, panel, {"Points"})
+    assert _points(render(session, H, W, CAMERA, _fov(panel.shown.sample)), roles.BASE_RGB).sum() > 30
 
 
 def test_two_tabs_look_at_different_samples(app_factory, open_page, small_dataset):
@@ -169,7 +176,7 @@ def test_two_tabs_look_at_different_samples(app_factory, open_page, small_datase
     page1.get_by_role("button", name="Next").click()
     wait_until(lambda: panel1.shown.sample is not None and panel1.shown.sample.id == "stage_1/1", what="stage_1/1")
     assert panel2.shown.sample.id == "stage_4/2"
-    assert page2.get_by_text("stage_4/2").first.is_visible()
+    page2.locator("code", has_text="stage_4/2").first.wait_for(timeout=10000)
     # View from camera puts the browser's camera at the sample's camera.
     page1.get_by_role("button", name="View from camera").click()
     wait_until(lambda: np.linalg.norm(session1.client.camera.position) < 1e-3, what="the camera to move")

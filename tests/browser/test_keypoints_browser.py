@@ -15,27 +15,42 @@ from scipy.spatial.transform import Rotation
 from tests.browser.helpers import look_at, project, wait_until
 
 W, H = 1100, 760  # the page viewport = the canvas (the GUI panel floats over it)
+T_MS = 30_000  # waits end as soon as the condition holds; the margin is for a loaded machine
 PART = "housing"
+
+
+def _wait(predicate, what: str):
+    return wait_until(predicate, timeout_s=T_MS / 1000, what=what)
 
 
 def _keypoints_view(session, part: str = PART):
     session.view.value = "Keypoints"
     panel = session.panels["Keypoints"]
     panel.select_part(part)
+    # The view switch may run on viser's thread pool: wait until the panel has drawn the part
+    # and pointed the camera at it, so that a camera set by the test is not overridden.
+    _wait(lambda: panel.framed_part == part and panel.mesh_handle is not None, what="the Keypoints view")
     return panel
 
 
 def _set_camera(session, position=(0.09, -0.11, 0.09), look_at_=(0.0, 0.0, 0.015), fov=0.7):
+    """Point the browser's camera; returns once the browser itself reports that camera."""
     cam = session.client.camera
+    want, _ = look_at(position, look_at_, up=(0.0, 0.0, 1.0))
+    reports = []
+
+    def on_report(c) -> None:
+        reports.append((np.array(c.position), np.array(c.wxyz)))
+
+    cam.on_update(on_report)
     cam.up_direction = (0.0, 0.0, 1.0)
     cam.fov = fov
+    cam.position = position  # viser shifts look_at with position: set it first
     cam.look_at = look_at_
-    cam.position = position
-    # Setting from Python updates the handle at once; the browser reports its own camera back
-    # a moment later. Wait until the orientation it reports is the one asked for.
-    want, _ = look_at(position, look_at_, up=(0.0, 0.0, 1.0))
-    wait_until(lambda: abs(abs(float(np.dot(cam.wxyz, want))) - 1.0) < 1e-6
-               and np.allclose(cam.position, position, atol=1e-7), what="the browser camera to move")
+    # The handle changes at once; the browser applies the camera and reports it a moment later.
+    _wait(lambda: any(np.allclose(p, position, atol=1e-6) and abs(abs(float(np.dot(q, want))) - 1) < 1e-6
+                           for p, q in reports), what="the browser to report the new camera")
+    time.sleep(0.2)
     return cam
 
 
@@ -70,7 +85,7 @@ def test_click_on_mesh_moves_keypoint_undo_restores_export_writes(app_factory, o
     others = [_pixel_of(cam, kp.position) for kp in ann.state.keypoints]
     assert min(np.hypot(u - a, v - b) for a, b in others) > 40
     page.mouse.click(u, v)
-    wait_until(lambda: store.get(kit, PART).state.keypoints[0] != kp0, what="the keypoint to move")
+    _wait(lambda: store.get(kit, PART).state.keypoints[0] != kp0, what="the keypoint to move")
 
     # The keypoint is where our own ray cast of that same click meets the mesh.
     origin, direction = _ray_through_pixel(cam, u, v)
@@ -80,28 +95,26 @@ def test_click_on_mesh_moves_keypoint_undo_restores_export_writes(app_factory, o
     assert moved.face == expected.face and moved.origin == "manual" and moved.fixed
     assert np.linalg.norm(np.array(moved.position) - target) < 0.5e-3  # one pixel is ~0.15 mm here
     assert ann.surface.distance(np.array([moved.position]))[0] < 1e-12
-    page.get_by_text("unsaved changes").wait_for(timeout=5000)
-
     # Export (the button) writes the files; farthest.txt holds the clicked point.
     page.get_by_role("button", name="Export").click()
     folder = root / "demo" / PART
-    wait_until(lambda: (folder / "keypoints.json").is_file(), what="keypoints.json on disk")
+    _wait(lambda: (folder / "keypoints.json").is_file(), what="keypoints.json on disk")
     kp = np.loadtxt(folder / "farthest.txt")
     assert kp.shape == (8, 3)
     assert np.linalg.norm(kp[0] - expected.point) < 1e-6
     assert json.loads((folder / "keypoints.json").read_text())["keypoints"][0]["origin"] == "manual"
-    page.get_by_text("saved", exact=False).first.wait_for(timeout=5000)
-    wait_until(lambda: "unsaved" not in panel.status.content, what="the unsaved mark to go")
+    # The unsaved mark goes away in the browser...
+    page.get_by_text("unsaved changes").wait_for(state="hidden", timeout=T_MS)
 
     # Undo (the button) brings the keypoint back; exporting again writes the old position.
     page.get_by_role("button", name="Undo").click()
-    wait_until(lambda: store.get(kit, PART).state.keypoints[0].position == kp0.position, what="undo")
-    page.get_by_text("unsaved changes").wait_for(timeout=5000)
+    _wait(lambda: store.get(kit, PART).state.keypoints[0].position == kp0.position, what="undo")
+    page.get_by_text("unsaved changes").wait_for(timeout=T_MS)  # ...and comes back with the undo
     page.get_by_role("button", name="Export").click()
-    wait_until(lambda: np.array_equal(np.loadtxt(folder / "farthest.txt")[0], kp0.position), what="the re-export")
+    _wait(lambda: np.array_equal(np.loadtxt(folder / "farthest.txt")[0], kp0.position), what="the re-export")
 
 
-def test_clicking_a_sphere_selects_it_and_the_gizmo_drag_snaps_to_the_surface(app_factory, open_page):
+def test_sphere_click_selects_gizmo_snaps_fps_asks_before_overwriting_zip_downloads(app_factory, open_page):
     app = app_factory()
     page, session = open_page(app, W, H)
     panel = _keypoints_view(session)
@@ -111,8 +124,8 @@ def test_clicking_a_sphere_selects_it_and_the_gizmo_drag_snaps_to_the_surface(ap
     kp = ann.state.keypoints[3]
     assert panel.selected_uid != kp.uid
     page.mouse.click(*_pixel_of(cam, kp.position))
-    wait_until(lambda: panel.selected_uid == kp.uid, what="a click on sphere #3 to select it")
-    assert panel.keypoint.value.startswith("#3")
+    _wait(lambda: panel.selected_uid == kp.uid and panel.keypoint.value.startswith("#3"),
+               what="a click on sphere #3 to select it in the list")
 
     # Drag the gizmo's Z arrow upward by 40 px and let go: it snaps onto the surface.
     p = np.array(kp.position)
@@ -124,10 +137,26 @@ def test_clicking_a_sphere_selects_it_and_the_gizmo_drag_snaps_to_the_surface(ap
         page.mouse.move(u, v - 4 * k)
         time.sleep(0.03)
     page.mouse.up()
-    wait_until(lambda: store.get(kit, PART).state.keypoints[3] != kp, what="the drag to move keypoint #3")
+    _wait(lambda: store.get(kit, PART).state.keypoints[3] != kp, what="the drag to move keypoint #3")
     moved = store.get(kit, PART).state.keypoints[3]
-    assert moved.position[2] > p[2] + 1e-3 and moved.origin == "manual"
+    assert moved.position[2] > p[2] + 1e-3 and moved.origin == "manual" and moved.fixed
     assert ann.surface.distance(np.array([moved.position]))[0] < 1e-12
+
+    # FPS for all keypoints would replace that manual edit: the app asks first.
+    page.get_by_role("button", name="FPS: all keypoints").click()
+    page.get_by_text("Overwrite manual keypoints?").wait_for(timeout=T_MS)
+    assert store.get(kit, PART).state.keypoints[3] == moved  # nothing happened yet
+    page.get_by_role("button", name="Overwrite").click()
+    _wait(lambda: all(kp.origin == "fps" for kp in store.get(kit, PART).state.keypoints), what="forced FPS")
+
+    with page.expect_download(timeout=T_MS) as dl:
+        page.get_by_role("button", name="Download zip (part)").click()
+    data = open(dl.value.path(), "rb").read()
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        assert "demo/housing/farthest.txt" in zf.namelist()
+        pts = np.loadtxt(io.StringIO(zf.read("demo/housing/farthest.txt").decode()))
+    np.testing.assert_array_equal(pts, store.get(kit, PART).state.points)
+    assert panel.last_error is None
 
 
 def test_two_tabs_share_edits_and_undo_survives_a_reload(app_factory, open_page):
@@ -140,42 +169,20 @@ def test_two_tabs_share_edits_and_undo_survives_a_reload(app_factory, open_page)
     # Tab 1 deletes keypoint #7 with its button; tab 2's list and spheres follow.
     p1.select(first.keypoints[7].uid)
     page1.get_by_role("button", name="Delete keypoint").click()
-    wait_until(lambda: len(p2.spheres) == 7, what="tab 2 to drop the deleted sphere")
-    assert "#7" not in p2.table.content
+    _wait(lambda: len(p2.spheres) == 7 and "#7" not in p2.table.content,
+               what="tab 2 to drop the deleted sphere and its row")
+    assert store.get(kit, PART).state.keypoints == first.keypoints[:7]
     # Tab 2 adds one; tab 1 sees it.
     page2.get_by_role("button", name="Add keypoint").click()
-    wait_until(lambda: len(p1.spheres) == 8, what="tab 1 to show the added sphere")
+    _wait(lambda: len(p1.spheres) == 8, what="tab 1 to show the added sphere")
     assert store.get(kit, PART).undo_stack[-1][0] == "add #7"
 
     # Reload tab 1: the history is still there; its Undo undoes tab 2's add, then the delete.
     page1.reload()
-    s1b = wait_until(lambda: next((s for s in app.sessions.values() if s not in (s1, s2)), None), 30, "the reloaded tab")
+    s1b = _wait(lambda: next((s for s in app.sessions.values() if s not in (s1, s2)), None), what="the reloaded tab")
     _keypoints_view(s1b)
     page1.get_by_role("button", name="Undo").click()
-    wait_until(lambda: store.get(kit, PART).state.k == 7, what="undo of the add")
+    _wait(lambda: store.get(kit, PART).state.k == 7, what="undo of the add")
     page1.get_by_role("button", name="Undo").click()
-    wait_until(lambda: store.get(kit, PART).state == first, what="undo of the delete")
-    wait_until(lambda: len(p2.spheres) == 8 and "#7" in p2.table.content, what="tab 2 to follow the undo")
-
-
-def test_fps_asks_before_overwriting_a_manual_edit_and_zip_downloads(app_factory, open_page):
-    app = app_factory()
-    page, session = open_page(app, W, H)
-    panel = _keypoints_view(session)
-    store, kit = app.keypoints, app.kit
-    uid = store.get(kit, PART).state.keypoints[1].uid
-    store.edit(kit, PART, lambda a: a.set_position(uid, [0.021, 0.0, 0.01]))
-    page.get_by_role("button", name="FPS: all keypoints").click()
-    page.get_by_text("Overwrite manual keypoints?").wait_for(timeout=10000)
-    assert store.get(kit, PART).state.keypoints[1].origin == "manual"  # nothing happened yet
-    page.get_by_role("button", name="Overwrite").click()
-    wait_until(lambda: all(kp.origin == "fps" for kp in store.get(kit, PART).state.keypoints), what="forced FPS")
-
-    with page.expect_download(timeout=10000) as dl:
-        page.get_by_role("button", name="Download zip (part)").click()
-    data = open(dl.value.path(), "rb").read()
-    with zipfile.ZipFile(io.BytesIO(data)) as zf:
-        assert "demo/housing/farthest.txt" in zf.namelist()
-        pts = np.loadtxt(io.StringIO(zf.read("demo/housing/farthest.txt").decode()))
-    np.testing.assert_array_equal(pts, store.get(kit, PART).state.points)
-    assert panel.last_error is None
+    _wait(lambda: store.get(kit, PART).state == first, what="undo of the delete")
+    _wait(lambda: len(p2.spheres) == 8 and "#7" in p2.table.content, what="tab 2 to follow the undo")

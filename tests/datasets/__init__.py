@@ -1,0 +1,1 @@
+"""Tests of pvra_viz.datasets."""

@@ -1,0 +1,94 @@
+"""The synth and check-data commands, called as the CLI calls them."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+
+import pytest
+
+from pvra_viz.commands import check_data, synth
+from pvra_viz.datasets import open_dataset
+
+
+def call(module, argv: list[str]) -> tuple[int, str, str]:
+    parser = argparse.ArgumentParser()
+    module.add_arguments(parser)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = module.run(parser.parse_args(argv))
+    return rc, out.getvalue(), err.getvalue()
+
+
+def test_modules_follow_the_command_convention():
+    for module in (synth, check_data):
+        assert module.__doc__.splitlines()[0].strip()
+        assert callable(module.add_arguments) and callable(module.run)
+
+
+def test_synth_then_check_data_in_each_layout(tmp_path, nema17_spec_path):
+    for fmt in ("6dapose", "bop"):
+        out = tmp_path / fmt
+        rc, o, e = call(synth, ["--kit", str(nema17_spec_path), "--out", str(out), "--views-per-step", "2",
+                                "--width", "128", "--height", "96", "--format", fmt, "--noise", "--distractors", "2",
+                                "--quiet", "--seed", "4"])
+        assert rc == 0, e
+        assert "wrote 8 samples" in o
+        ds = open_dataset(out)
+        assert ds.layout == fmt and len(ds) == 8 and (ds.sample(1, 0).width, ds.sample(1, 0).height) == (128, 96)
+        rc, o, e = call(check_data, [str(out)] + (["--kit", str(nema17_spec_path)] if fmt == "bop" else []))
+        assert rc == 0, e
+        lines = o.strip().splitlines()
+        summary = json.loads(lines[-1])
+        assert summary["samples"] == 8 and summary["failed"] == 0 and summary["reproj_mean_mm"] < 1
+        assert any(line.startswith("step 1 (target sun_gear, base Nema17)") for line in lines)
+
+
+def test_synth_defaults_to_the_demo_kit(tmp_path):
+    rc, o, e = call(synth, ["--out", str(tmp_path / "d"), "--views-per-step", "1", "--width", "64", "--height", "48", "--quiet"])
+    assert rc == 0, e
+    ds = open_dataset(tmp_path / "d")
+    assert ds.kit.name == "demo" and ds.layout == "6dapose" and len(ds) == 4
+
+
+def test_synth_refuses_bad_input_plainly(tmp_path):
+    rc, o, e = call(synth, ["--kit", str(tmp_path / "missing.json"), "--out", str(tmp_path / "x"), "--quiet"])
+    assert rc == 2 and "cannot load kit" in e and "Traceback" not in e
+    rc, o, e = call(synth, ["--out", str(tmp_path / "x"), "--width", "2", "--quiet"])
+    assert rc == 2 and "width" in e
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "keep.txt").write_text("mine")
+    rc, o, e = call(synth, ["--out", str(tmp_path / "full"), "--views-per-step", "1", "--width", "64", "--height", "48", "--quiet"])
+    assert rc == 2 and "not empty" in e and "--overwrite" in e
+    assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
+    rc, o, e = call(synth, ["--out", str(tmp_path / "full"), "--views-per-step", "1", "--width", "64", "--height", "48",
+                            "--quiet", "--overwrite"])
+    assert rc == 0 and not (tmp_path / "full" / "keep.txt").exists() and len(open_dataset(tmp_path / "full")) == 4
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left behind
+
+
+def test_check_data_bad_path_and_failures(tmp_path, nema17_6dapose, copy_of):
+    rc, o, e = call(check_data, [str(tmp_path / "nothing")])
+    assert rc == 2 and "no such folder" in e and "6DAPose" in e
+    rc, o, e = call(check_data, [str(nema17_6dapose), "--limit", "0"])
+    assert rc == 2
+    root = copy_of(nema17_6dapose, tmp_path)
+    (root / "stage_1" / "rgb" / "0.png").write_bytes(b"junk")
+    rc, o, e = call(check_data, [str(root), "--quiet"])
+    assert rc == 1
+    assert "1 of 12 samples failed to load" in e
+    summary = json.loads(o.strip().splitlines()[-1])
+    assert summary["failed"] == 1 and summary["reproj_mean_mm"] < 1
+
+
+@pytest.mark.parametrize("limit", [1, 4, 7])
+def test_check_data_limit_spreads_over_steps(nema17_6dapose, limit):
+    rc, o, e = call(check_data, [str(nema17_6dapose), "--limit", str(limit), "--quiet"])
+    assert rc == 0
+    assert json.loads(o.strip().splitlines()[-1])["samples"] == limit
+    if limit >= 4:
+        from pvra_viz.datasets.check import pick_keys
+
+        assert {s for s, _ in pick_keys(open_dataset(nema17_6dapose), limit)} == {1, 2, 3, 4}

@@ -63,12 +63,10 @@ def bench_load(tmp: Path, repeats: int) -> None:
     sample = ds.sample(step, index)
 
     def ours():
-        s = ds.sample(step, index)
-        pc = s.point_cloud()
-        return pc
+        return ds.sample_with_cloud(step, index)[1]
 
     def ours_sampled():
-        return ds.sample(step, index).point_cloud(12288, seed=0)
+        return ds.sample_with_cloud(step, index, 12288, seed=0)[1]
 
     name = ds.name(step, index)
     rgb_path = str(root / f"stage_{step}" / "rgb" / f"{name}.png")
@@ -94,8 +92,9 @@ def bench_load(tmp: Path, repeats: int) -> None:
     emit("load_backproject_640x480", ours_ms, "ms", ref="open3d create_from_rgbd_image (no normals)", ref_value=round(ref_ms, 3),
          ratio=round(ours_ms / ref_ms, 3), goal="<= 15 ms, ratio <= 1", points=n_ours, ref_points=n_o3d,
          includes="RGB + depth + labels + JSON lines, xyz + rgb + normals + role + part + pixel")
-    emit("load_backproject_640x480_12288", median_ms(ours_sampled, repeats), "ms", ref_value=round(ref_ms, 3),
-         ratio=round(median_ms(ours_sampled, repeats) / ref_ms, 3), points=12288)
+    sampled_ms = median_ms(ours_sampled, repeats)
+    emit("load_backproject_640x480_12288", sampled_ms, "ms", ref_value=round(ref_ms, 3),
+         ratio=round(sampled_ms / ref_ms, 3), points=12288)
 
 
 def bench_synth(tmp: Path, repeats: int) -> None:

@@ -23,7 +23,7 @@ import numpy as np
 
 from pvra_viz import geometry
 from pvra_viz.datasets import files
-from pvra_viz.datasets.sample import Dataset, DatasetError, Sample, SampleError
+from pvra_viz.datasets.sample import Dataset, DatasetError, Sample, SampleError, cloud_geometry, role_lut
 from pvra_viz.datasets.sixdapose import bop_model_info
 from pvra_viz.kits.spec import Kit, KitError, kit_to_spec, load_spec
 
@@ -159,16 +159,26 @@ class BopDataset(Dataset):
         return files.number(self._camera_json, "depth_scale", str(self.root / "camera.json"))
 
     def sample(self, step: int, index: int) -> Sample:
+        return self._sample(step, index, None)[0]
+
+    def sample_with_cloud(self, step: int, index: int, n_points: int | None = None, seed: int = 0):
+        return self._sample(step, index, (n_points, seed))
+
+    def _sample(self, step: int, index: int, cloud):
         name = self.name(step, index)
         sc = self._scenes[step]
+        rgb_path = sc.path / "rgb" / sc.rgb_ext.get(name, f"{name:06d}.png")
+        rgb_job = files.background(files.decode_image, rgb_path, "RGB image")  # decodes while the rest is read
         try:
-            return self._read(step, index, name, sc)
+            return self._read(step, index, name, sc, cloud, rgb_path, rgb_job)
         except SampleError:
             raise
         except (ValueError, TypeError, KeyError, IndexError, OSError) as e:
             raise SampleError(f"{sc.path} image {name}: {type(e).__name__}: {e}") from e
+        finally:
+            rgb_job.cancel()
 
-    def _read(self, step: int, index: int, name: int, sc: _Scene) -> Sample:
+    def _read(self, step: int, index: int, name: int, sc: _Scene, cloud, rgb_path: Path, rgb_job):
         cam = sc.camera.get(name)
         where = f"{sc.camera.path} image {name}"
         K = files.intrinsics(cam, "cam_K", where)
@@ -181,11 +191,20 @@ class BopDataset(Dataset):
         if not isinstance(gts, list):
             raise SampleError(f"{sc.gt.path} image {name}: expected a list of object poses, got {type(gts).__name__}")
 
-        rgb_name = sc.rgb_ext.get(name, f"{name:06d}.png")
-        rgb_path = sc.path / "rgb" / rgb_name
-        rgb = files.read_rgb(rgb_path)
-        shape = rgb.shape[:2]
-        depth = files.read_depth_m(sc.path / "depth" / f"{name:06d}.png", shape, depth_scale, like=rgb_path)
+        rgb = None
+
+        def rgb_now() -> np.ndarray:
+            nonlocal rgb
+            if rgb is None:
+                rgb = files.rgb_from_decoded(rgb_job.result(), rgb_path)
+            return rgb
+
+        depth_path = sc.path / "depth" / f"{name:06d}.png"
+        depth_raw = files.decode_image(depth_path, "depth image")
+        if depth_raw.ndim != 2:
+            files.depth_from_decoded(depth_raw, depth_path, rgb_now().shape[:2], depth_scale, like=rgb_path)
+        shape = depth_raw.shape
+        depth = files.depth_from_decoded(depth_raw, depth_path, shape, depth_scale)
         labels = np.zeros(shape, np.uint8)
         T_cam_part: dict[str, np.ndarray] = {}
         for j, g in enumerate(gts):
@@ -203,10 +222,20 @@ class BopDataset(Dataset):
             if part in T_cam_part:
                 raise SampleError(f"{ew}: part listed twice")
             T_cam_part[part] = files.pose_mm(g, "cam_R_m2c", "cam_t_m2c", ew)
-            mask = files.read_mask(sc.path / "mask_visib" / f"{name:06d}_{j:06d}.png", shape)
+            mask_path = sc.path / "mask_visib" / f"{name:06d}_{j:06d}.png"
+            try:
+                mask = files.read_mask(mask_path, shape)
+            except SampleError:
+                # Is the depth the odd one out? The RGB image decides.
+                files.depth_from_decoded(depth_raw, depth_path, rgb_now().shape[:2], depth_scale, like=rgb_path)
+                raise
             labels[mask] = self.kit.order.index(part) + 1
-        return Sample(id=f"{step:06d}/{name:06d}", step=step, index=index, kit=self.kit, rgb=rgb, depth_m=depth, K=K,
-                      T_cam_part=T_cam_part, labels=labels, source=f"{sc.path} image {name}", T_world_cam=T_world_cam)
+        geom = None if cloud is None else cloud_geometry(depth, K, labels, role_lut(self.kit, step), *cloud)
+        if rgb_now().shape[:2] != shape:
+            files.depth_from_decoded(depth_raw, depth_path, rgb.shape[:2], depth_scale, like=rgb_path)
+        sample = Sample(id=f"{step:06d}/{name:06d}", step=step, index=index, kit=self.kit, rgb=rgb, depth_m=depth, K=K,
+                        T_cam_part=T_cam_part, labels=labels, source=f"{sc.path} image {name}", T_world_cam=T_world_cam)
+        return sample, (None if geom is None else geom.finish(rgb))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -71,8 +71,9 @@ class SampleLayers:
         self.box_handles: dict[str, object] = {}
         self.meshes: dict[str, object] = {}
         self.ghost = None
-        self.keypoint_nodes: list = []
+        self.keypoint_nodes: dict[tuple[str, int], tuple] = {}
         self.frustum = None
+        self._frustum_shape = None
         self.kit = None
 
     # -- per kit -----------------------------------------------------------------------------
@@ -143,25 +144,45 @@ class SampleLayers:
 
     def set_keypoints(self, kp_current_cam: np.ndarray | None, kp_assembled_cam: np.ndarray | None,
                       radius_m: float) -> None:
-        """Keypoints of the target at its current pose (green) and assembled pose (red), numbered."""
-        for node in self.keypoint_nodes:
-            node.remove()
-        self.keypoint_nodes = []
+        """Keypoints of the target at its current pose (green) and assembled pose (red), numbered.
+
+        Nodes are made once per (pose, index, size) and moved afterwards: a new sample sends
+        positions, not spheres."""
+        wanted = set()
         for tag, kps, colour in (("current", kp_current_cam, roles.TARGET_BOX_RGB),
                                  ("assembled", kp_assembled_cam, roles.ASSEMBLY_BOX_RGB)):
-            if kps is None:
-                continue
-            for i, p in enumerate(kps):
-                self.keypoint_nodes.append(self.scene.add_icosphere(
-                    f"{self.root}/keypoints/{tag}/{i}", radius=radius_m, color=colour, position=p, subdivisions=1))
-                self.keypoint_nodes.append(self.scene.add_label(
-                    f"{self.root}/keypoints/{tag}/{i}_label", str(i), position=p, font_screen_scale=0.7))
+            for i, p in enumerate([] if kps is None else kps):
+                key = (tag, i)
+                wanted.add(key)
+                nodes = self.keypoint_nodes.get(key)
+                if nodes is None or nodes[2] != radius_m:
+                    if nodes is not None:
+                        nodes[0].remove(), nodes[1].remove()
+                    sphere = self.scene.add_icosphere(f"{self.root}/keypoints/{tag}/{i}", radius=radius_m,
+                                                      color=colour, position=p, subdivisions=1)
+                    label = self.scene.add_label(f"{self.root}/keypoints/{tag}/{i}_label", str(i), position=p,
+                                                 font_screen_scale=0.7)
+                    self.keypoint_nodes[key] = (sphere, label, radius_m)
+                else:
+                    nodes[0].position = nodes[1].position = p
+                    nodes[0].visible = nodes[1].visible = True
+        for key, nodes in self.keypoint_nodes.items():
+            if key not in wanted:
+                nodes[0].visible = nodes[1].visible = False
 
     def set_camera(self, K: np.ndarray, width: int, height: int, rgb_small: np.ndarray) -> None:
-        """The sample's camera as a frustum textured with its image, at the origin of the frame."""
-        fov_y = 2 * np.arctan2(height / 2, K[1, 1])
+        """The sample's camera as a frustum textured with its image, at the origin of the frame.
+        Same intrinsics as the last sample: only the image is sent."""
+        fov_y = float(2 * np.arctan2(height / 2, K[1, 1]))
+        shape = (round(fov_y, 6), round(width / height, 6))
+        if self.frustum is not None and self._frustum_shape == shape:
+            self.frustum.image = rgb_small
+            return
+        if self.frustum is not None:
+            self.frustum.remove()
+        self._frustum_shape = shape
         self.frustum = self.scene.add_camera_frustum(
-            f"{self.root}/camera/frustum", fov=float(fov_y), aspect=width / height, scale=0.06,
+            f"{self.root}/camera/frustum", fov=fov_y, aspect=width / height, scale=0.06,
             image=rgb_small, format="jpeg", jpeg_quality=80, thickness=1.5, thickness_units="screen")
 
     def set_visible(self, group: str, visible: bool) -> None:

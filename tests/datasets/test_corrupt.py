@@ -249,3 +249,19 @@ def test_6dapose_unknown_ids(nema17_6dapose):
         ds.locate("000001/000000")
     with pytest.raises(IndexError):
         ds.sample(1, 3)
+
+
+def test_rgb_of_the_wrong_size(six):
+    cv2.imwrite(str(six / "stage_2" / "rgb" / "0.png"), np.zeros((60, 80, 3), np.uint8))
+    msg = _error(open_dataset(six), 2, 0)
+    assert "stage_2/rgb/0.png" in msg and "80x60" in msg and "160x120" in msg
+
+
+def test_bop_depth_of_the_wrong_size(bop):
+    cv2.imwrite(str(bop / "train" / "000001" / "depth" / "000001.png"), np.zeros((60, 80), np.uint16))
+    ds = open_dataset(bop)
+    msg = _error(ds, 1, 1)
+    assert "000001/depth/000001.png" in msg and "80x60" in msg and "160x120" in msg  # the depth, not the masks
+    with pytest.raises(SampleError):
+        ds.sample_with_cloud(1, 1)
+    ds.sample(1, 0)

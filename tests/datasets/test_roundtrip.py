@@ -194,3 +194,14 @@ def test_reprojection_errors_of_one_part(nema17_6dapose):
     err = reprojection_errors_m(s, "housing")
     assert err.ndim == 1 and err.size > 20 and err.max() < 0.003
     assert reprojection_errors_m(s, "no_such_part").size == 0
+
+
+@pytest.mark.parametrize("n_points", [None, 700])
+def test_sample_with_cloud_is_sample_then_point_cloud(nema17_6dapose, nema17_bop, n_points):
+    for root in (nema17_6dapose, nema17_bop):
+        ds = open_dataset(root)
+        s, pc = ds.sample_with_cloud(2, 1, n_points, seed=5)
+        ref = ds.sample(2, 1).point_cloud(n_points, seed=5)
+        for field in ("xyz", "rgb", "normals", "role", "part", "pixel"):
+            np.testing.assert_array_equal(getattr(pc, field), getattr(ref, field))
+        assert s.id == ds.global_id(2, 1)

@@ -26,7 +26,8 @@ system:
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
 	    echo "installing system packages:$$missing"; \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing) >/tmp/pvra-viz-apt.log 2>&1 \
+	      || { tail -20 /tmp/pvra-viz-apt.log; echo "could not install:$$missing"; exit 1; }; \
 	  else \
 	    echo "missing system packages:$$missing (install them with your package manager)"; \
 	  fi; \

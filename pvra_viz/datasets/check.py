@@ -20,7 +20,6 @@ import numpy as np
 from pvra_viz import geometry
 from pvra_viz.datasets.sample import Sample, SampleError, backproject
 from pvra_viz.kits.spec import Part
-from pvra_viz.roles import ROLE_NAMES
 
 # Log-spaced histogram of per-pixel errors (mm): exact means from sums, p95 to ~1 % from bins.
 _EDGES_MM = np.concatenate([[0.0], np.geomspace(1e-4, 1e5, 1601)])
@@ -292,8 +291,7 @@ def check_dataset(dataset, limit: int | None = None, progress: bool = True, thre
     for h in hints:
         problems.append(f"step {h['step']} {h['part']} (e.g. {h['id']}): {h['hint']}")
     return {**summary, "steps": steps, "parts_off": parts_off, "errors": errors, "hints": hints,
-            "labelled_without_pose": unposed, "ok": not problems, "problems": problems, "threshold_mm": threshold_mm,
-            "roles": {name: int(v) for v, name in ROLE_NAMES.items()}}
+            "labelled_without_pose": unposed, "ok": not problems, "problems": problems, "threshold_mm": threshold_mm}
 
 
 def _gid(dataset, step: int, index: int) -> str:

@@ -64,12 +64,15 @@ def _read_bytes(path: Path, what: str) -> bytes:
         raise SampleError(f"{path}: cannot read {what} file: {e.strerror or e}") from None
 
 
-def decode_image(path: Path, what: str) -> np.ndarray:
-    """Decode an image file as stored (bit depth and channels kept); SampleError if unreadable."""
+def decode_image(path: Path, what: str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """Decode an image file (by default as stored: bit depth and channels kept); SampleError if unreadable."""
     data = _read_bytes(path, what)
     if not data:
         raise SampleError(f"{path}: {what} file is empty")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as e:
+        raise SampleError(f"{path}: {what} file cannot be decoded: {e}") from None
     if img is None or img.size == 0:
         raise SampleError(f"{path}: {what} file is not a readable image (corrupt or truncated)")
     return img

@@ -83,8 +83,8 @@ def noisy_rgb(planes: list[np.ndarray], rng: np.random.Generator, model: NoiseMo
     H, W = planes[0].shape
     # Luma noise per pixel, chroma noise at half resolution (as after demosaicing), 0.5 of luma.
     luma = fast_normal(rng, (H, W)) * sigma + np.float32(0.5)
-    chroma = fast_normal(rng, ((H + 1) // 2, (W + 1) // 2, 3)) * (sigma * np.float32(0.5))
-    chroma = cv2.split(cv2.resize(chroma, (W, H), interpolation=cv2.INTER_NEAREST))
+    half = fast_normal(rng, (3, (H + 1) // 2, (W + 1) // 2)) * (sigma * np.float32(0.5))
+    chroma = [cv2.resize(half[c], (W, H), interpolation=cv2.INTER_NEAREST) for c in range(3)]
     out = [np.clip(p * np.float32(gain[c] * 255.0) + luma + chroma[c], 0, 255).astype(np.uint8) for c, p in enumerate(planes)]
     return cv2.merge(out)
 

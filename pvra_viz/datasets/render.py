@@ -114,14 +114,24 @@ def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
     return grid
 
 
-def _separable_rays(K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """(x_n per column, y_n per row) of K^-1 [u, v, 1] for a camera without skew."""
+_RAYS: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _separable_rays(K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x_n per column, y_n per row, 1 / |(x_n, y_n, 1)| per pixel, flat) for a camera without skew."""
     K = np.asarray(K, float)
     if K[0, 1] != 0:
         raise ValueError("the renderer needs a camera matrix without skew")
-    xn = ((np.arange(width) - K[0, 2]) / K[0, 0]).astype(np.float32)
-    yn = ((np.arange(height) - K[1, 2]) / K[1, 1]).astype(np.float32)
-    return xn, yn
+    key = (K.tobytes(), width, height)
+    hit = _RAYS.get(key)
+    if hit is None:
+        xn = ((np.arange(width) - K[0, 2]) / K[0, 0]).astype(np.float32)
+        yn = ((np.arange(height) - K[1, 2]) / K[1, 1]).astype(np.float32)
+        inv_len = (1.0 / np.sqrt(xn[None, :].astype(float) ** 2 + yn[:, None].astype(float) ** 2 + 1.0)).astype(np.float32)
+        if len(_RAYS) > 8:
+            _RAYS.clear()
+        hit = _RAYS[key] = (xn, yn, inv_len.reshape(-1))
+    return hit
 
 
 def _tensor(a: np.ndarray) -> o3d.core.Tensor:
@@ -190,7 +200,7 @@ class Renderer:
         tb = self.table
         l = np.asarray(light.direction, np.float32)
         l = l / np.linalg.norm(l)
-        xn, yn = _separable_rays(cam.K, W, H)
+        xn, yn, inv_len_img = _separable_rays(cam.K, W, H)  # a rotation keeps |d|: it is the optical one
 
         # World ray directions (optical z = 1) as broadcast sums: no (H*W, 3) matrix product.
         def comp(i: int) -> np.ndarray:
@@ -223,7 +233,7 @@ class Renderer:
         planes = [(tex * tab_col[c] + off_f * floor_col[c]).reshape(-1) for c in range(3)]
         cos_view = None
         if need_cos_view:
-            cos_view = (np.abs(dz) / np.sqrt(dx * dx + dy * dy + dz * dz)).reshape(-1)
+            cos_view = np.abs(dz.reshape(-1)) * inv_len_img
         t = t.reshape(-1)
         hit = hit.reshape(-1)
         dxf, dyf, dzf = dx.reshape(-1), dy.reshape(-1), dz.reshape(-1)
@@ -255,12 +265,12 @@ class Renderer:
             nx *= sign
             ny *= sign
             nz *= sign
-            inv_len = np.float32(1) / np.sqrt(ddx * ddx + ddy * ddy + ddz * ddz)
+            inv_len = inv_len_img[obj_sel]
             vx, vy, vz = -ddx * inv_len, -ddy * inv_len, -ddz * inv_len
             ndl = np.maximum(nx * l[0] + ny * l[1] + nz * l[2], 0)
             hx_, hy_, hz_ = vx + l[0], vy + l[1], vz + l[2]
             ndh = (nx * hx_ + ny * hy_ + nz * hz_) / np.maximum(np.sqrt(hx_ * hx_ + hy_ * hy_ + hz_ * hz_), np.float32(1e-9))
-            spec = self._ks[k] * np.power(np.maximum(ndh, 0), self._shin[k])
+            spec = self._ks[k] * np.power(np.maximum(ndh, 0), self._shin[k]) * (ndl > 0)
             if cos_view is not None:
                 cos_view[obj_sel] = np.abs(nx * vx + ny * vy + nz * vz)
 
@@ -270,6 +280,10 @@ class Renderer:
         if light.shadows and self.objects and l[2] > 0.05:
             cand = self._shadow_pixels(cam, l)
             cand = cand[hit[cand] >= HIT_TABLE]
+            if obj_sel.size:  # object pixels facing away from the light are dark anyway: no ray
+                facing = np.zeros(H * W, bool)
+                facing[obj_sel] = ndl > 0
+                cand = cand[(hit[cand] == HIT_TABLE) | facing[cand]]
             if cand.size:
                 tc = t[cand]
                 is_obj = hit[cand] >= 0

@@ -10,6 +10,7 @@ This module also defines the :class:`Dataset` interface both readers implement.
 
 from __future__ import annotations
 
+import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,16 +157,14 @@ def cloud_geometry(depth: np.ndarray, K: np.ndarray, labels: np.ndarray, lut: np
         e = PointCloud.empty()
         return CloudGeometry(e.pixel, e.xyz, e.normals, e.role, e.part)
     if idx.size > (H * W) // 8 and float(K[0, 1]) == 0.0:
-        # Most of the image: whole-image arithmetic, then one row gather per array.
-        xyz = np.take(xyz_image(z_img, K).reshape(-1, 3), idx, axis=0)
-        normals = np.take(normal_image(z_img, K).reshape(-1, 3), idx, axis=0)
+        xyz, normals = _dense_cloud(z_img, K, idx)
     else:
         v, u = np.divmod(idx, W)
         z = z_flat[idx]
         xyz = backproject(K, u, v, z)
         normals = depth_normals(z_img, K, u, v, z)
     lab = np.take(labels.reshape(-1), idx)
-    return CloudGeometry(idx.astype(np.int64, copy=False), xyz, normals, lut[lab], lab.astype(np.int16) - 1)
+    return CloudGeometry(idx.astype(np.int64, copy=False), xyz, normals, np.take(lut, lab), lab.astype(np.int16) - 1)
 
 
 _RAY_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
@@ -184,6 +183,113 @@ def _separable_rays(K: np.ndarray, width: int, height: int) -> tuple[np.ndarray,
     return hit
 
 
+def _ray_images(K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat (H*W,) float32 images of (u - cx) / fx and (v - cy) / fy, cached."""
+    key = ("img", np.asarray(K, float).tobytes(), width, height)
+    hit = _RAY_CACHE.get(key)
+    if hit is None:
+        xn, yn = _separable_rays(K, width, height)
+        hit = (np.ascontiguousarray(np.broadcast_to(xn[None, :], (height, width))).reshape(-1),
+               np.ascontiguousarray(np.broadcast_to(yn[:, None], (height, width))).reshape(-1))
+        _RAY_CACHE[key] = hit
+    return hit
+
+
+_ONE_OVER_COUNT = np.array([0.0, 1.0, 0.5], np.float32)  # weight of a difference by how many neighbours count
+_ONE_OVER_COUNT_LUT = np.zeros((256, 1), np.float32)
+_ONE_OVER_COUNT_LUT[:3, 0] = _ONE_OVER_COUNT
+
+
+class _Scratch(threading.local):
+    """Per-thread reusable image buffers: allocating a dozen fresh multi-MB temporaries per frame
+    costs more in page faults than the arithmetic itself."""
+
+    def __init__(self):
+        self.shape = None
+        self.bufs: dict[str, np.ndarray] = {}
+
+    def get(self, shape: tuple[int, ...], names: str, dtype=np.float32) -> list[np.ndarray]:
+        out = []
+        for name in names.split():
+            key = f"{name}:{np.dtype(dtype).str}:{shape}"
+            buf = self.bufs.get(key)
+            if buf is None:
+                if len(self.bufs) > 64:
+                    self.bufs.clear()
+                buf = self.bufs[key] = np.empty(shape, dtype)
+            out.append(buf)
+        return out
+
+
+_SCRATCH = _Scratch()
+
+
+def _depth_derivatives(z: np.ndarray, rel_jump: float, scratch: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(dz/du, dz/dv) images, central where both neighbours count, one-sided where one does, 0 else.
+
+    A neighbour counts if its depth is within ``rel_jump * z``; one without depth (0) differs by z,
+    so it never counts (nor does anything around a pixel without depth: thr = 0). With ``scratch``
+    the results live in per-thread buffers, overwritten by the next call."""
+    import cv2
+
+    H, W = z.shape
+    if scratch:
+        (zp,) = _SCRATCH.get((H + 2, W + 2), "zp")
+        thr, da, db, tmp, w, d_u, d_v = _SCRATCH.get((H, W), "thr da db tmp w du dv")
+        fa, fb = _SCRATCH.get((H, W), "fa fb", np.bool_)
+        (cnt,) = _SCRATCH.get((H, W), "cnt", np.uint8)
+        cv2.copyMakeBorder(z, 1, 1, 1, 1, cv2.BORDER_CONSTANT, dst=zp, value=0)
+    else:
+        zp = cv2.copyMakeBorder(z, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)  # outside the image = no depth
+        thr, da, db, tmp, w, d_u, d_v = (np.empty((H, W), np.float32) for _ in range(7))
+        fa, fb = np.empty((H, W), np.bool_), np.empty((H, W), np.bool_)
+        cnt = np.empty((H, W), np.uint8)
+    np.multiply(z, np.float32(rel_jump), out=thr)
+
+    def derivative(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
+        np.subtract(z, a, out=da)
+        np.subtract(b, z, out=db)
+        np.less(np.abs(da, out=tmp), thr, out=fa)
+        np.less(np.abs(db, out=tmp), thr, out=fb)
+        np.add(fa.view(np.uint8), fb.view(np.uint8), out=cnt)
+        cv2.LUT(cnt, _ONE_OVER_COUNT_LUT, dst=w)
+        np.multiply(da, fa, out=da)
+        np.multiply(db, fb, out=db)
+        np.add(da, db, out=out)
+        return np.multiply(out, w, out=out)
+
+    return derivative(zp[1:-1, :-2], zp[1:-1, 2:], d_u), derivative(zp[:-2, 1:-1], zp[2:, 1:-1], d_v)
+
+
+def _dense_cloud(z: np.ndarray, K: np.ndarray, idx: np.ndarray, rel_jump: float = 0.025) -> tuple[np.ndarray, np.ndarray]:
+    """xyz and normals (N, 3) at flat pixel indices idx covering much of the image (no skew):
+    whole-image arithmetic into per-thread buffers, then one row gather per output."""
+    import cv2
+
+    H, W = z.shape
+    xi, yi = _ray_images(K, W, H)
+    xi, yi = xi.reshape(H, W), yi.reshape(H, W)
+    x, y, nx, ny, nz, t = _SCRATCH.get((H, W), "x y nx ny nz t")
+    xyz_img, n_img = _SCRATCH.get((H, W, 3), "xyz n")
+    cv2.merge([np.multiply(xi, z, out=x), np.multiply(yi, z, out=y), z], dst=xyz_img)
+    d_u, d_v = _depth_derivatives(z, rel_jump, scratch=True)
+    # (fx z_u, fy z_v, -(z + (u - cx) z_u + (v - cy) z_v)), with u - cx = fx xn and v - cy = fy yn.
+    np.multiply(d_u, np.float32(K[0, 0]), out=nx)
+    np.multiply(d_v, np.float32(K[1, 1]), out=ny)
+    np.multiply(xi, nx, out=nz)
+    np.add(nz, np.multiply(yi, ny, out=t), out=nz)
+    np.add(nz, z, out=nz)
+    np.negative(nz, out=nz)
+    np.multiply(nx, nx, out=t)
+    np.add(t, np.multiply(ny, ny, out=x), out=t)
+    np.add(t, np.multiply(nz, nz, out=x), out=t)
+    np.sqrt(t, out=t)
+    np.maximum(t, np.float32(1e-30), out=t)
+    np.divide(np.float32(1), t, out=t)
+    cv2.merge([np.multiply(nx, t, out=nx), np.multiply(ny, t, out=ny), np.multiply(nz, t, out=nz)], dst=n_img)
+    return (np.take(xyz_img.reshape(-1, 3), idx, axis=0), np.take(n_img.reshape(-1, 3), idx, axis=0))
+
+
 def xyz_image(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W, 3) float32 optical-frame point of every pixel (camera without skew)."""
     import cv2
@@ -195,30 +301,19 @@ def xyz_image(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 def normal_image(depth: np.ndarray, K: np.ndarray, rel_jump: float = 0.025) -> np.ndarray:
     """(H, W, 3) float32 unit normals of a depth image, facing the camera (see :func:`depth_normals`
-    for the formula and the neighbour rule); whole-image arithmetic, no per-pixel branches."""
+    for the formula and the neighbour rule); (0, 0, -1) where a pixel has no usable neighbour."""
     import cv2
 
     H, W = depth.shape
     z = np.ascontiguousarray(depth, dtype=np.float32)
-    zp = cv2.copyMakeBorder(z, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)  # outside the image = no depth
-    thr = z * np.float32(rel_jump)
-    one = np.float32(1)
-
-    def derivative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """d/dstep from the neighbours before (a) and after (b), central where both count."""
-        fa = ((a > 0) & (np.abs(a - z) < thr)).astype(np.float32)
-        fb = ((b > 0) & (np.abs(b - z) < thr)).astype(np.float32)
-        return (fb * (b - z) + fa * (z - a)) / np.maximum(fa + fb, one)
-
-    z_u = derivative(zp[1:-1, :-2], zp[1:-1, 2:])
-    z_v = derivative(zp[:-2, 1:-1], zp[2:, 1:-1])
+    z_u, z_v = _depth_derivatives(z, rel_jump)
     fx, fy, cx, cy = (np.float32(K[0, 0]), np.float32(K[1, 1]), np.float32(K[0, 2]), np.float32(K[1, 2]))
     uu = (np.arange(W, dtype=np.float32) - cx)[None, :]
     vv = (np.arange(H, dtype=np.float32) - cy)[:, None]
     nx = fx * z_u
     ny = fy * z_v
     nz = -(z + uu * z_u + vv * z_v)
-    inv = one / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), np.float32(1e-12))
+    inv = np.float32(1) / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), np.float32(1e-12))
     return cv2.merge([nx * inv, ny * inv, nz * inv])
 
 
@@ -243,24 +338,26 @@ def depth_normals(depth: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray
     With P(u, v) = z(u, v) K^-1 [u, v, 1], the cross product dP/du x dP/dv is proportional to
     ``(fx z_u, fy z_v, -(z + (u - cx) z_u + (v - cy) z_v))`` (no skew), whose dot product with P is
     ``-z^2 < 0``: it always faces the camera. A neighbour counts only if it has a depth within
-    ``rel_jump * z`` of the centre (else the one-sided difference is used, or none).
+    ``rel_jump * z`` of the centre: central differences where both count, one-sided where one
+    does, none (a fronto-parallel normal) where neither does.
     """
     H, W = depth.shape
     flat = depth.reshape(-1)
     i = v.astype(np.int64) * W + u
     thr = z * np.float32(rel_jump)
 
-    def neighbour(offset: int, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        zn = flat[np.where(ok, i + offset, i)]
-        good = ok & (zn > 0) & (np.abs(zn - z) < thr)
-        return zn, good
+    def diff(offset: int, inside: np.ndarray, sign: float) -> tuple[np.ndarray, np.ndarray]:
+        zn = flat[np.where(inside, i + offset, i)]
+        d = (zn - z) * np.float32(sign)
+        good = inside & (np.abs(d) < thr)
+        return d, good
 
-    zl, gl = neighbour(-1, u > 0)
-    zr, gr = neighbour(1, u < W - 1)
-    zu_, gu = neighbour(-W, v > 0)
-    zd, gd = neighbour(W, v < H - 1)
-    z_u = np.where(gl & gr, (zr - zl) * np.float32(0.5), np.where(gr, zr - z, np.where(gl, z - zl, 0))).astype(np.float32)
-    z_v = np.where(gu & gd, (zd - zu_) * np.float32(0.5), np.where(gd, zd - z, np.where(gu, z - zu_, 0))).astype(np.float32)
+    dl, gl = diff(-1, u > 0, -1.0)
+    dr, gr = diff(1, u < W - 1, 1.0)
+    du, gu = diff(-W, v > 0, -1.0)
+    dd, gd = diff(W, v < H - 1, 1.0)
+    z_u = (dr * gr + dl * gl) * _ONE_OVER_COUNT[gl.view(np.uint8) + gr.view(np.uint8)]
+    z_v = (dd * gd + du * gu) * _ONE_OVER_COUNT[gu.view(np.uint8) + gd.view(np.uint8)]
     fx, fy, cx, cy = (np.float32(K[0, 0]), np.float32(K[1, 1]), np.float32(K[0, 2]), np.float32(K[1, 2]))
     n = np.empty((z.size, 3), np.float32)
     n[:, 0] = fx * z_u

@@ -25,7 +25,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
-import cv2
 import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
@@ -195,6 +194,7 @@ class SceneSampler:
                                         float(v[:, 2].min()))
         self._renderer_cache: dict[tuple, tuple[Layout, Renderer]] = {}
         self._textures = self._table_textures()
+        self._protos = self._distractor_prototypes()
 
     # -- layout ----------------------------------------------------------------------------------
 
@@ -234,16 +234,28 @@ class SceneSampler:
         return Table(z=TABLE_Z, colour=colour, texture=self._textures[rng.integers(len(self._textures))],
                      texel_m=float(rng.uniform(0.0015, 0.003)), texture_offset=(float(rng.uniform(0, 1)), float(rng.uniform(0, 1))))
 
-    def _distractor(self, rng: np.random.Generator) -> trimesh.Trimesh:
-        kind = rng.integers(3)
-        if kind == 0:
-            mesh = trimesh.creation.box(extents=rng.uniform(0.012, 0.045, 3))
-        elif kind == 1:
-            mesh = trimesh.creation.cylinder(radius=rng.uniform(0.006, 0.02), height=rng.uniform(0.01, 0.05), sections=32)
+    @staticmethod
+    def _distractor_prototypes() -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """Unit shapes (vertices, faces) scaled per layout: cheaper than building meshes each time."""
+        box = trimesh.creation.box(extents=[1.0, 1.0, 1.0])
+        cyl = trimesh.creation.cylinder(radius=1.0, height=1.0, sections=32)
+        cap = trimesh.creation.capsule(height=1.0, radius=0.5, count=[12, 12])
+        cap.apply_transform(geometry.make_T(Rotation.from_euler("y", 90, degrees=True).as_matrix(), [0, 0, 0]))
+        return [(name, np.asarray(m.vertices, float), np.asarray(m.faces, np.int64))
+                for name, m in (("box", box), ("cylinder", cyl), ("capsule", cap))]
+
+    def _distractor(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """A random box, cylinder or lying capsule (vertices centred at the origin, faces)."""
+        kind, v, f = self._protos[int(rng.integers(len(self._protos)))]
+        if kind == "box":
+            scale = rng.uniform(0.012, 0.045, 3)
+        elif kind == "cylinder":
+            r = rng.uniform(0.006, 0.02)
+            scale = np.array([r, r, rng.uniform(0.01, 0.05)])
         else:
-            mesh = trimesh.creation.capsule(height=rng.uniform(0.01, 0.04), radius=rng.uniform(0.005, 0.012), count=[12, 12])
-            mesh.apply_transform(geometry.make_T(Rotation.from_euler("y", 90, degrees=True).as_matrix(), [0, 0, 0]))
-        return mesh
+            r = rng.uniform(0.01, 0.024)
+            scale = np.array([rng.uniform(1.5, 3.0) * r, r, r])
+        return v * scale, f
 
     def layout(self, step: int, rng: np.random.Generator) -> Layout:
         kit, cfg = self.kit, self.config
@@ -256,9 +268,8 @@ class SceneSampler:
         distractors = []
         n_distract = int(rng.integers(cfg.distractors + 1)) if cfg.distractors else 0
         for k in range(n_distract):
-            mesh = self._distractor(rng)
-            v = np.asarray(mesh.vertices)
-            distractors.append(mesh)
+            v, f = self._distractor(rng)
+            distractors.append((v, f))
             items.append((f"distractor_{k}", float(np.linalg.norm(v[:, :2], axis=1).max()), float(v[:, 2].min())))
         places = self._place([r for _, r, _ in items], rng)
         T_world: dict[str, np.ndarray] = {}
@@ -273,10 +284,9 @@ class SceneSampler:
             g = self.geom[name]
             objects.append(SceneObject(name, kit.order.index(name) + 1, geometry.transform_points(T_world_part[name], g.vertices),
                                        g.faces, mats[name]))
-        for k, mesh in enumerate(distractors):
+        for k, (v, f) in enumerate(distractors):
             m = _jitter((METALS + OTHERS)[rng.integers(len(METALS) + len(OTHERS))], rng, 0.15)
-            objects.append(SceneObject(f"distractor_{k}", 0, geometry.transform_points(T_world[f"distractor_{k}"], mesh.vertices),
-                                       np.asarray(mesh.faces), m))
+            objects.append(SceneObject(f"distractor_{k}", 0, geometry.transform_points(T_world[f"distractor_{k}"], v), f, m))
         table = self._table(rng)
         xy = np.array([T[:2, 3] for n, T in T_world_part.items()])
         centre = np.array([*xy.mean(0), TABLE_Z + 0.02])

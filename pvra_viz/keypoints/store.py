@@ -144,7 +144,7 @@ class KeypointStore:
                 notes.append(f"the exported keypoints could not be read: {e}")
             else:
                 notes.extend(imported.warnings)
-                ann = KeypointAnnotation(kit.name, part, settings_state(imported.state),
+                ann = KeypointAnnotation(kit.name, part, imported.state,
                                          made_on_sha256=(imported.meta or {}).get("mesh", {}).get("sha256") or part.mesh_sha256)
                 ann.saved = ann.state
                 return ann
@@ -217,11 +217,13 @@ class KeypointStore:
 
         Undoable; returns the warnings (changed mesh sha256, points off the surface, ...).
         """
-        folder = self.folder(kit.name, part_name) if folder is None else Path(folder)
+        own = self.folder(kit.name, part_name)
+        folder = own if folder is None else Path(folder).expanduser().resolve()
         imported = files.read_export(folder, self._part(kit, part_name))
 
         def do(ann: KeypointAnnotation) -> None:
-            ann.load(imported.state, label=f"import {folder.name}", saved=folder == self.folder(kit.name, part_name))
+            # Read from its own export folder, the keypoints match the files: no unsaved mark.
+            ann.load(imported.state, label=f"import {folder.name}", saved=folder == own)
             sha = (imported.meta or {}).get("mesh", {}).get("sha256")
             ann.made_on_sha256 = sha or ann.part.mesh_sha256
 
@@ -233,7 +235,3 @@ class KeypointStore:
         names = list(kit.parts) if part_names is None else part_names
         return files.zip_bytes([(kit.name, n, self.export_files(kit, n)) for n in names])
 
-
-def settings_state(state):
-    """The imported state as the annotation's starting state (a hook kept for clarity)."""
-    return state

@@ -150,8 +150,15 @@ def test_corrupt_sample_shows_its_error_and_next_loads(app_factory, open_page, s
     data = tmp_path / "corrupt"
     shutil.copytree(small_dataset, data)
     (data / "stage_2" / "rgb" / "1.png").write_bytes(b"not a png")
+    # And a view whose target (the sun gear, label 2 at step 1) is hidden entirely.
+    seg_path = data / "stage_1" / "seg_maps" / "0_seg_map.npy"
+    seg = np.load(seg_path)
+    seg[seg == 2] = 0
+    np.save(seg_path, seg)
     app = app_factory(data=data)
     page, session, panel = _open_dataset_view(app, open_page, data)
+    page.get_by_text("is fully occluded in this view").wait_for(timeout=15000)
+    assert panel.shown.sample.id == "stage_1/0"
     panel.go(2, 0)
     page.get_by_role("button", name="Next").click()
     page.get_by_text("failed to load").wait_for(timeout=15000)

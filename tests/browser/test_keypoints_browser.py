@@ -49,7 +49,7 @@ def _set_camera(session, position=(0.09, -0.11, 0.09), look_at_=(0.0, 0.0, 0.015
     cam.look_at = look_at_
     # The handle changes at once; the browser applies the camera and reports it a moment later.
     _wait(lambda: any(np.allclose(p, position, atol=1e-6) and abs(abs(float(np.dot(q, want))) - 1) < 1e-6
-                           for p, q in reports), what="the browser to report the new camera")
+                      for p, q in reports), what="the browser to report the new camera")
     time.sleep(0.2)
     return cam
 
@@ -95,6 +95,8 @@ def test_click_on_mesh_moves_keypoint_undo_restores_export_writes(app_factory, o
     assert moved.face == expected.face and moved.origin == "manual" and moved.fixed
     assert np.linalg.norm(np.array(moved.position) - target) < 0.5e-3  # one pixel is ~0.15 mm here
     assert ann.surface.distance(np.array([moved.position]))[0] < 1e-12
+    page.get_by_text("unsaved changes").wait_for(timeout=T_MS)  # the panel marks unsaved changes
+
     # Export (the button) writes the files; farthest.txt holds the clicked point.
     page.get_by_role("button", name="Export").click()
     folder = root / "demo" / PART
@@ -133,9 +135,8 @@ def test_sphere_click_selects_gizmo_snaps_fps_asks_before_overwriting_zip_downlo
     page.mouse.move(u, v)
     time.sleep(0.2)
     page.mouse.down()
-    for k in range(1, 11):
-        page.mouse.move(u, v - 4 * k)
-        time.sleep(0.03)
+    for k in range(1, 5):
+        page.mouse.move(u, v - 10 * k)
     page.mouse.up()
     _wait(lambda: store.get(kit, PART).state.keypoints[3] != kp, what="the drag to move keypoint #3")
     moved = store.get(kit, PART).state.keypoints[3]

@@ -92,3 +92,15 @@ def test_check_data_limit_spreads_over_steps(nema17_6dapose, limit):
         from pvra_viz.datasets.check import pick_keys
 
         assert {s for s, _ in pick_keys(open_dataset(nema17_6dapose), limit)} == {1, 2, 3, 4}
+
+
+def test_datasets_import_neither_viser_nor_the_viewer():
+    import subprocess
+    import sys
+
+    code = ("import sys, pvra_viz.datasets, pvra_viz.datasets.synth, pvra_viz.datasets.check, "
+            "pvra_viz.datasets.demo_data, pvra_viz.commands.synth, pvra_viz.commands.check_data; "
+            "bad = [m for m in sys.modules if m == 'viser' or m.startswith(('viser.', 'pvra_viz.viewer'))]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr

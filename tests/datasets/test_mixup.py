@@ -7,7 +7,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from pvra_viz import geometry
 from pvra_viz.commands import check_data

@@ -78,8 +78,9 @@ class AssemblyPanel:
         radius = float(np.linalg.norm(corners.max(0) - corners.min(0))) / 2
         camera = self.session.client.camera
         camera.up_direction = (0.0, 0.0, 1.0)
-        camera.look_at = center
+        # position first: viser's position setter drags look_at along with it.
         camera.position = center + np.array([1.0, -1.0, 0.7]) / np.linalg.norm([1.0, -1.0, 0.7]) * radius * 3.2
+        camera.look_at = center
 
     def update(self) -> None:
         kit = self.kit

@@ -54,6 +54,12 @@ def _set_camera(session, position=(0.09, -0.11, 0.09), look_at_=(0.0, 0.0, 0.015
     return cam
 
 
+def _browser_caught_up(session) -> None:
+    """Messages reach the browser in order: once it returns a render, it has applied everything
+    sent before (the gizmo moved to the selection, spheres redrawn)."""
+    session.client.get_render(48, 64, transport_format="jpeg", timeout=60)
+
+
 def _ray_through_pixel(cam, u: float, v: float) -> tuple[np.ndarray, np.ndarray]:
     """The ray a pinhole camera with the browser's pose and vertical fov casts through (u, v)."""
     w, x, y, z = cam.wxyz
@@ -78,6 +84,7 @@ def test_click_on_mesh_moves_keypoint_undo_restores_export_writes(app_factory, o
     ann = store.get(kit, PART)
     kp0 = ann.state.keypoints[0]
     panel.select(kp0.uid)
+    _browser_caught_up(session)
 
     # A point of the outer wall facing the camera, away from every sphere, label and the gizmo.
     target = np.array([0.021, -0.004, 0.012])
@@ -114,6 +121,7 @@ def test_click_on_mesh_moves_keypoint_undo_restores_export_writes(app_factory, o
     page.get_by_text("unsaved changes").wait_for(timeout=T_MS)  # ...and comes back with the undo
     page.get_by_role("button", name="Export").click()
     _wait(lambda: np.array_equal(np.loadtxt(folder / "farthest.txt")[0], kp0.position), what="the re-export")
+    page.get_by_text("Keypoints exported").first.wait_for(timeout=T_MS)  # and the user is told
 
 
 def test_sphere_click_selects_gizmo_snaps_fps_asks_before_overwriting_zip_downloads(app_factory, open_page):
@@ -127,7 +135,8 @@ def test_sphere_click_selects_gizmo_snaps_fps_asks_before_overwriting_zip_downlo
     assert panel.selected_uid != kp.uid
     page.mouse.click(*_pixel_of(cam, kp.position))
     _wait(lambda: panel.selected_uid == kp.uid and panel.keypoint.value.startswith("#3"),
-               what="a click on sphere #3 to select it in the list")
+          what="a click on sphere #3 to select it in the list")
+    _browser_caught_up(session)  # the gizmo has moved to #3
 
     # Drag the gizmo's Z arrow upward by 40 px and let go: it snaps onto the surface.
     p = np.array(kp.position)

@@ -201,13 +201,14 @@ class DatasetPanel:
             t0 = time.perf_counter()
             self.shown = Shown(step=step, index=index)
             try:
-                sample = self.dataset.sample(step, index)
+                # The reader back-projects while the RGB image decodes on another thread.
+                sample, cloud = self.dataset.sample_with_cloud(step, index, n_points=self._n_points(), seed=0)
             except Exception as e:  # SampleError for bad files; anything else is shown too, never raised
                 self._show_error(step, index, e)
                 return {}
             t1 = time.perf_counter()
             self.shown.sample = sample
-            self._draw_points()
+            self._draw_points(cloud)
             t2 = time.perf_counter()
             self._draw_ground_truth(sample)
             t3 = time.perf_counter()
@@ -225,16 +226,16 @@ class DatasetPanel:
         for group in ("points", "target_box", "assembly_box", "cad", "ghost", "keypoints"):
             self.layers.set_visible(group, False)
 
-    def _displayed_cloud(self, sample):
-        n = POINT_COUNT_CHOICES[self.point_count.value]
-        cloud = sample.point_cloud(n_points=n, seed=0)
-        if n is None and len(cloud) > MAX_POINTS_SHOWN:
-            cloud = sample.point_cloud(n_points=MAX_POINTS_SHOWN, seed=0)
-        return cloud
+    def _n_points(self) -> int | None:
+        return POINT_COUNT_CHOICES[self.point_count.value]
 
-    def _draw_points(self) -> None:
+    def _draw_points(self, cloud=None) -> None:
+        """Send the points; ``cloud`` is the back-projection at the chosen count, if already made."""
         sample = self.shown.sample
-        cloud = self._displayed_cloud(sample)
+        if cloud is None:
+            cloud = sample.point_cloud(n_points=self._n_points(), seed=0)
+        if len(cloud) > MAX_POINTS_SHOWN:  # more than a software-rendered browser draws smoothly
+            cloud = sample.point_cloud(n_points=MAX_POINTS_SHOWN, seed=0)
         self.shown.cloud = cloud
         self.shown.colours = {}
         self.layers.set_cloud(cloud.xyz, self._colours(self.colour_by.value), self.point_size_mm.value / 1000)

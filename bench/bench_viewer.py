@@ -48,8 +48,23 @@ def main() -> None:
             session.view.value = "Dataset"
             panel = session.panels["Dataset"]
             keys = [(s, i) for s in panel.dataset.steps for i in range(panel.dataset.count(s))][: args.samples]
-            timings = [panel.show(*keys[0])]  # warm-up (imports, first mesh scenes)
-            timings = [panel.show(s, i) for s, i in keys]
+            panel.show(*keys[0])  # warm-up (imports, first mesh scenes)
+
+            def switch_times(order):
+                out = []
+                for s, i in order:
+                    # A person clicks once the browser has drawn the last sample; without the wait the
+                    # software-rendering browser competes for the same 2 cores and the figure measures it.
+                    session.client.get_render(120, 160, timeout=60)
+                    time.sleep(0.2)
+                    out.append(panel.show(s, i))
+                return out
+
+            timings = switch_times(keys)  # Next, Next, ...: the neighbours are prefetched
+            rng = __import__("random").Random(0)
+            jumps = [keys[rng.randrange(len(keys))] for _ in range(len(keys))]
+            jumps = [k for a, k in zip([None] + jumps, jumps) if a is None or abs(a[1] - k[1]) > 1 or a[0] != k[0]]
+            jump_timings = switch_times(jumps)  # jumps: nothing prefetched
             # A display toggle: must not reload anything.
             t0 = time.perf_counter()
             panel.toggles["CAD models"].value = False
@@ -61,13 +76,14 @@ def main() -> None:
             n_points = len(panel.shown.cloud)
             browser.close()
         app.stop()
-    for key in ("total", "load", "points", "ground_truth", "images"):
-        median = statistics.median(t[key] for t in timings)
-        fig = {"name": f"dataset_view_switch_{key}_ms", "value": round(median, 2), "unit": "ms (median)",
-               "samples": len(timings), "resolution": "640x480"}
-        if key == "total":
-            fig.update(goal_ms=30, points_shown=n_points)
-        print(json.dumps(fig))
+    for label, runs in (("next", timings), ("jump", jump_timings)):
+        for key in ("total", "load", "points", "ground_truth", "images", "info"):
+            median = statistics.median(t[key] for t in runs)
+            fig = {"name": f"dataset_view_{label}_{key}_ms", "value": round(median, 2), "unit": "ms (median)",
+                   "samples": len(runs), "resolution": "640x480"}
+            if key == "total":
+                fig.update(goal_ms=30, points_shown=n_points)
+            print(json.dumps(fig))
     print(json.dumps({"name": "dataset_view_toggle_layer_ms", "value": round(toggle_ms, 3), "unit": "ms"}))
     print(json.dumps({"name": "dataset_view_recolour_ms", "value": round(recolour_ms, 2), "unit": "ms",
                       "points": n_points}))

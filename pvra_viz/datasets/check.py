@@ -68,13 +68,16 @@ def _distances(sample: Sample, part: str, idx: np.ndarray, T_cam_part: np.ndarra
     return d.astype(np.float64)
 
 
-def reprojection_errors_m(sample: Sample, part: str, erode: int = 1) -> np.ndarray:
+def reprojection_errors_m(sample: Sample, part: str, erode: int = 1, max_pixels: int | None = None) -> np.ndarray:
     """Per visible pixel of ``part``: distance (m) of its back-projected point, moved into the part
     frame with the ground-truth pose, to the part's mesh. Empty if the part is not visible (or has
-    no pose in the sample)."""
+    no pose in the sample). ``max_pixels`` takes an evenly strided subset (the viewer's quick look)."""
     if part not in sample.T_cam_part:
         return np.zeros(0, np.float64)
-    return _distances(sample, part, part_pixels(sample, part, erode), sample.T_cam_part[part])
+    idx = part_pixels(sample, part, erode)
+    if max_pixels is not None and idx.size > max_pixels:
+        idx = idx[:: -(-idx.size // max_pixels)]
+    return _distances(sample, part, idx, sample.T_cam_part[part])
 
 
 # Frame mix-ups to test when a part is off: name -> (T_cam_part -> corrected T, depth factor)

@@ -24,6 +24,7 @@ from pvra_viz.kits.spec import Kit, KitError, load_kit
 
 RECENT_FILE = "recent_datasets.json"
 RECENT_MAX = 8
+REPROJECTION_PIXELS = 1500  # enough for a mean to 0.01 mm, cheap enough for every sample switch
 
 
 class PortBusyError(RuntimeError):
@@ -182,7 +183,7 @@ class ViewerApp:
         out = {}
         for name in (step.target, step.base):
             try:
-                errors = reprojection_errors_m(sample, name)
+                errors = reprojection_errors_m(sample, name, max_pixels=REPROJECTION_PIXELS)
             except Exception:  # a sanity figure never takes the panel down
                 continue
             if len(errors):

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -23,6 +25,44 @@ POINT_COUNT_CHOICES = {"all": None, "12288 (network input)": 12288, "4096": 4096
 LAYER_TOGGLES = {"Points": "points", "Target box": "target_box", "Assembly box": "assembly_box",
                  "CAD models": "cad", "Target ghost (assembled)": "ghost", "Keypoints": "keypoints", "Camera": "camera"}
 PANEL_IMAGE_WIDTH = 320
+PREFETCH_KEEP = 4  # samples kept loaded per tab: the current one and its neighbours
+
+
+class SamplePrefetcher:
+    """Loads the neighbours of the shown sample in the background, so Next and Previous find
+    them ready. One worker thread per tab; a miss loads in the caller's thread as before."""
+
+    def __init__(self, sanity) -> None:
+        self._sanity = sanity  # sample -> {part: reprojection mm}, computed with the load
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pvra-prefetch")
+        self._futures: OrderedDict[tuple, Future] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def _load(self, dataset, step: int, index: int, n_points):
+        sample, cloud = dataset.sample_with_cloud(step, index, n_points=n_points, seed=0)
+        return sample, cloud, self._sanity(sample)
+
+    def get(self, dataset, step: int, index: int, n_points):
+        """(sample, cloud, sanity) for a key: from the prefetched ones if there, else loaded now. Raises what the reader raises."""
+        key = (id(dataset), step, index, n_points)
+        with self._lock:
+            future = self._futures.pop(key, None)
+        if future is not None and not future.cancelled():
+            return future.result()
+        return self._load(dataset, step, index, n_points)
+
+    def prefetch(self, dataset, keys: list[tuple[int, int]], n_points) -> None:
+        with self._lock:
+            for step, index in keys:
+                key = (id(dataset), step, index, n_points)
+                if key not in self._futures:
+                    self._futures[key] = self._pool.submit(self._load, dataset, step, index, n_points)
+                self._futures.move_to_end(key)
+            while len(self._futures) > PREFETCH_KEEP:
+                self._futures.popitem(last=False)[1].cancel()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
 
 
 @dataclass
@@ -35,6 +75,7 @@ class Shown:
     cloud: object | None = None          # the displayed PointCloud
     colours: dict = field(default_factory=dict)  # colouring mode -> (N, 3) uint8
     error: str | None = None
+    sanity: dict = field(default_factory=dict)  # part -> mean GT reprojection error (mm)
     timings_ms: dict = field(default_factory=dict)
 
 
@@ -50,6 +91,8 @@ class DatasetPanel:
         self.shown = Shown()
         self._lock = threading.RLock()
         self._syncing = False  # set while code (not the user) moves a GUI control
+        self.prefetcher = SamplePrefetcher(self.app.reprojection_summary)
+        session.on_disconnect.append(self.prefetcher.close)
         gui = session.client.gui
         self.root_frame = session.client.scene.add_frame(self.root, show_axes=False)
         self.layers = SampleLayers(session.client.scene, self.root)
@@ -202,22 +245,30 @@ class DatasetPanel:
             self.shown = Shown(step=step, index=index)
             try:
                 # The reader back-projects while the RGB image decodes on another thread.
-                sample, cloud = self.dataset.sample_with_cloud(step, index, n_points=self._n_points(), seed=0)
+                sample, cloud, sanity = self.prefetcher.get(self.dataset, step, index, self._n_points())
             except Exception as e:  # SampleError for bad files; anything else is shown too, never raised
                 self._show_error(step, index, e)
                 return {}
             t1 = time.perf_counter()
             self.shown.sample = sample
+            self.shown.sanity = sanity
             self._draw_points(cloud)
             t2 = time.perf_counter()
             self._draw_ground_truth(sample)
             t3 = time.perf_counter()
             self._draw_images(sample)
             t4 = time.perf_counter()
-            self.shown.timings_ms = {"load": (t1 - t0) * 1e3, "points": (t2 - t1) * 1e3,
-                                     "ground_truth": (t3 - t2) * 1e3, "images": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
             self._write_info(sample)
+            t5 = time.perf_counter()
+            self._prefetch_neighbours(step, index)
+            self.shown.timings_ms = {"load": (t1 - t0) * 1e3, "points": (t2 - t1) * 1e3, "ground_truth": (t3 - t2) * 1e3,
+                                     "images": (t4 - t3) * 1e3, "info": (t5 - t4) * 1e3, "total": (t5 - t0) * 1e3}
             return self.shown.timings_ms
+
+    def _prefetch_neighbours(self, step: int, index: int) -> None:
+        count = self.dataset.count(step)
+        keys = [(step, i) for i in (index + 1, index - 1) if 0 <= i < count]
+        self.prefetcher.prefetch(self.dataset, keys, self._n_points())
 
     def _show_error(self, step: int, index: int, error: Exception) -> None:
         self.shown.error = str(error)
@@ -287,7 +338,7 @@ class DatasetPanel:
         size = (PANEL_IMAGE_WIDTH, max(1, round(h * PANEL_IMAGE_WIDTH / w)))
         rgb_small = cv2.resize(sample.rgb, size, interpolation=cv2.INTER_AREA)
         self.rgb_image.image = rgb_small
-        self.depth_image.image = cv2.resize(depth_colour_image(sample.depth_m), size, interpolation=cv2.INTER_NEAREST)
+        self.depth_image.image = depth_colour_image(sample.depth_m, PANEL_IMAGE_WIDTH)
         self.layers.set_camera(sample.K, w, h, rgb_small)
 
     def _write_info(self, sample) -> None:
@@ -297,7 +348,7 @@ class DatasetPanel:
         n_target = int((cloud.role == roles.ROLE_TARGET).sum())
         n_base = int((cloud.role == roles.ROLE_BASE).sum())
         visible_target_px = int((sample.labels == kit.order.index(step.target) + 1).sum())
-        sanity = self.app.reprojection_summary(sample)
+        sanity = self.shown.sanity
         lines = [f"**`{sample.id}`**: step {sample.step}, target `{step.target}`, base `{step.base}`",
                  f"points shown: {len(cloud):,} (target {n_target:,}, base {n_base:,})"
                  + (f", sampled down from more than {MAX_POINTS_SHOWN:,}" if len(cloud) == MAX_POINTS_SHOWN else ""),

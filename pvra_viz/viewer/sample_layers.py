@@ -46,8 +46,11 @@ def point_colours(cloud, mode: str) -> np.ndarray:
     raise ValueError(f"unknown colouring {mode!r}; choose from {POINT_COLOURINGS}")
 
 
-def depth_colour_image(depth_m: np.ndarray) -> np.ndarray:
-    """A turbo colour map of a depth image (RGB uint8); missing depth is black."""
+def depth_colour_image(depth_m: np.ndarray, width: int | None = None) -> np.ndarray:
+    """A turbo colour map of a depth image (RGB uint8), resized to ``width``; missing depth is black."""
+    if width is not None and depth_m.shape[1] != width:
+        height = max(1, round(depth_m.shape[0] * width / depth_m.shape[1]))
+        depth_m = cv2.resize(depth_m, (width, height), interpolation=cv2.INTER_NEAREST)
     valid = depth_m > 0
     out = np.zeros((*depth_m.shape, 3), np.uint8)
     if valid.any():
@@ -70,7 +73,7 @@ class SampleLayers:
         self.cloud_handle = None
         self.box_handles: dict[str, object] = {}
         self.meshes: dict[str, object] = {}
-        self.ghost = None
+        self.ghosts: dict[str, object] = {}
         self.keypoint_nodes: dict[tuple[str, int], tuple] = {}
         self.frustum = None
         self._frustum_shape = None
@@ -81,13 +84,13 @@ class SampleLayers:
         """Send every part's mesh once; samples only move and recolour them."""
         if kit is self.kit:
             return
-        for h in [*self.meshes.values(), *([self.ghost] if self.ghost else [])]:
+        for h in [*self.meshes.values(), *self.ghosts.values()]:
             h.remove()
         self.kit = kit
         self.meshes = {name: draw.add_mesh(self.scene, f"{self.root}/cad/{name}", part.mesh, np.eye(4),
                                            roles.OTHER_RGB, opacity=0.35, visible=False)
                        for name, part in kit.parts.items()}
-        self.ghost = None
+        self.ghosts = {}
 
     # -- per sample ---------------------------------------------------------------------------
     def set_cloud(self, xyz: np.ndarray, colours: np.ndarray, point_size_m: float) -> None:
@@ -127,26 +130,26 @@ class SampleLayers:
                 handle.visible = False
 
     def set_ghost(self, part, T_cam_assembled: np.ndarray | None) -> None:
-        """The target at its assembled pose, faint, in the target colour."""
-        if self.ghost is not None and getattr(self.ghost, "_part", None) is not part:
-            self.ghost.remove()
-            self.ghost = None
+        """The target at its assembled pose, faint, in the target colour (one node per part, kept)."""
+        for name, handle in self.ghosts.items():
+            if name != part.name:
+                handle.visible = False
         if T_cam_assembled is None:
-            if self.ghost is not None:
-                self.ghost.visible = False
+            if part.name in self.ghosts:
+                self.ghosts[part.name].visible = False
             return
-        if self.ghost is None:
-            self.ghost = draw.add_mesh(self.scene, f"{self.root}/ghost/target", part.mesh, T_cam_assembled,
-                                       roles.TARGET_RGB, opacity=0.25)
-            self.ghost._part = part
-        draw.set_pose(self.ghost, T_cam_assembled)
-        self.ghost.visible = True
+        if part.name not in self.ghosts:
+            self.ghosts[part.name] = draw.add_mesh(self.scene, f"{self.root}/ghost/{part.name}", part.mesh,
+                                                   T_cam_assembled, roles.TARGET_RGB, opacity=0.25)
+        ghost = self.ghosts[part.name]
+        draw.set_pose(ghost, T_cam_assembled)
+        ghost.visible = True
 
     def set_keypoints(self, kp_current_cam: np.ndarray | None, kp_assembled_cam: np.ndarray | None,
                       radius_m: float) -> None:
         """Keypoints of the target at its current pose (green) and assembled pose (red), numbered.
 
-        Nodes are made once per (pose, index, size) and moved afterwards: a new sample sends
+        Nodes are made once per (pose, index) and moved afterwards: a new sample sends
         positions, not spheres."""
         wanted = set()
         for tag, kps, colour in (("current", kp_current_cam, roles.TARGET_BOX_RGB),
@@ -155,15 +158,15 @@ class SampleLayers:
                 key = (tag, i)
                 wanted.add(key)
                 nodes = self.keypoint_nodes.get(key)
-                if nodes is None or nodes[2] != radius_m:
-                    if nodes is not None:
-                        nodes[0].remove(), nodes[1].remove()
+                if nodes is None:
                     sphere = self.scene.add_icosphere(f"{self.root}/keypoints/{tag}/{i}", radius=radius_m,
                                                       color=colour, position=p, subdivisions=1)
                     label = self.scene.add_label(f"{self.root}/keypoints/{tag}/{i}_label", str(i), position=p,
                                                  font_screen_scale=0.7)
-                    self.keypoint_nodes[key] = (sphere, label, radius_m)
+                    self.keypoint_nodes[key] = (sphere, label)
                 else:
+                    if nodes[0].radius != radius_m:
+                        nodes[0].radius = radius_m
                     nodes[0].position = nodes[1].position = p
                     nodes[0].visible = nodes[1].visible = True
         for key, nodes in self.keypoint_nodes.items():

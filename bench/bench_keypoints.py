@@ -6,7 +6,7 @@ Figures (goal from issue 4: FPS of K = 8 on 30k points in at most 5 ms):
 - fps_k8_30k: pvra_viz FPS, K = 8 on 30,000 surface samples of the real Nema17 housing (the demo
   housing when ../shared is missing); median ms. References on the same points: the textbook
   vectorised loop ``((pts - p) ** 2).sum(1)`` and open3d's PointCloud.farthest_point_down_sample;
-  ``ratio`` = reference / ours (> 1: ours is faster).
+  ``ratio`` = ours / reference (< 1: ours is faster), as in every bench script.
 - fps_keypoints_k8_part: what the app does on "FPS: all keypoints" (30k surface samples + FPS +
   surface locations), median ms.
 - ray_hit_click: the exact ray-mesh hit behind one click on the mesh, median ms.
@@ -77,9 +77,9 @@ def main() -> None:
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     o3d_ms = median_ms(lambda: pcd.farthest_point_down_sample(8), args.repeats)
     emit("fps_k8_30k", ours, "ms", mesh=label, goal_ms=5.0, reference="textbook numpy loop",
-         reference_ms=round(textbook, 4), ratio=round(textbook / ours, 2))
+         reference_ms=round(textbook, 4), ratio=round(ours / textbook, 3))
     emit("fps_k8_30k_vs_open3d", ours, "ms", mesh=label, reference="open3d farthest_point_down_sample",
-         reference_ms=round(o3d_ms, 4), ratio=round(o3d_ms / ours, 2))
+         reference_ms=round(o3d_ms, 4), ratio=round(ours / o3d_ms, 3))
 
     settings = FPSSettings()
     emit("fps_keypoints_k8_part", median_ms(lambda: sample_keypoints(part.mesh, 8, settings), max(5, args.repeats // 5)),

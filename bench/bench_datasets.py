@@ -29,6 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench._common import emit, median_ms  # noqa: E402
 from pvra_viz.datasets import open_dataset  # noqa: E402
 from pvra_viz.datasets.bop import BopWriter  # noqa: E402
 from pvra_viz.datasets.sixdapose import SixDAPoseWriter  # noqa: E402
@@ -36,19 +37,6 @@ from pvra_viz.datasets.synth import SceneSampler, SynthConfig, generate_into  # 
 from pvra_viz.kits.demo import demo_kit  # noqa: E402
 
 
-def emit(name: str, value: float, unit: str, **extra) -> None:
-    print(json.dumps({"name": name, "value": round(value, 3), "unit": unit, **extra}), flush=True)
-
-
-def median_ms(fn, repeats: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t) * 1000.0)
-    return float(np.median(times))
 
 
 def bench_load(tmp: Path, repeats: int) -> None:

@@ -29,6 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench._common import emit, median_ms  # noqa: E402
 from pvra_viz.keypoints import files  # noqa: E402
 from pvra_viz.keypoints.annotation import initial_annotation  # noqa: E402
 from pvra_viz.keypoints.fps import FPSSettings, fps_indices, fps_indices_reference, sample_keypoints, sample_surface  # noqa: E402
@@ -37,19 +38,6 @@ from pvra_viz.keypoints.surface import MeshSurface  # noqa: E402
 NEMA17 = Path(os.environ.get("PVRA_NEMA17_DIR", ROOT.parent / "shared" / "cad" / "nema17"))
 
 
-def emit(name: str, value: float, unit: str, **extra) -> None:
-    print(json.dumps({"name": name, "value": round(value, 4), "unit": unit, **extra}), flush=True)
-
-
-def median_ms(fn, repeats: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t) * 1000.0)
-    return float(np.median(times))
 
 
 def housing():

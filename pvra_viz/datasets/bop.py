@@ -89,6 +89,10 @@ class _Scene:
 
 class BopDataset(Dataset):
     layout = "bop"
+    LAYOUT_NAME = "BOP"
+    ID_FORMAT = "{step:06d}/{name:06d}"
+    ID_RE = _ID_RE
+    ID_EXAMPLE = "'<scene:06d>/<im:06d>', e.g. '000001/000000'"
 
     def __init__(self, root: str | Path, kit: Kit | None = None, split: str | None = None):
         root = Path(root)
@@ -125,30 +129,12 @@ class BopDataset(Dataset):
         if not self.steps:
             raise DatasetError(f"{root / split}: no scene is an assembly step of kit '{kit.name}' "
                                f"(scene ids {sorted(scenes)}, steps 1..{kit.n_steps})")
-        self._scenes = {s: _Scene(scenes[s]) for s in self.steps}
+        self._scenes = self._groups = {s: _Scene(scenes[s]) for s in self.steps}
         self._camera_json = None
 
-    def count(self, step: int) -> int:
-        sc = self._scenes.get(step)
-        return len(sc.names) if sc else 0
-
-    def name(self, step: int, index: int) -> int:
-        """The BOP image id of a sample."""
-        self._check_index(step, index)
-        return self._scenes[step].names[index]
-
-    def global_id(self, step: int, index: int) -> str:
-        return f"{step:06d}/{self.name(step, index):06d}"
-
-    def locate(self, global_id: str) -> tuple[int, int]:
-        m = _ID_RE.match(str(global_id))
-        if m is None:
-            raise KeyError(f"{global_id!r} is not a BOP sample id (expected '<scene:06d>/<im:06d>', e.g. '000001/000000')")
-        step, name = int(m.group(1)), int(m.group(2))
-        sc = self._scenes.get(step)
-        if sc is None or name not in sc.position:
-            raise KeyError(f"no sample {global_id!r} in {self.root / self.split}")
-        return step, sc.position[name]
+    @property
+    def location(self) -> Path:
+        return self.root / self.split
 
     def _default_depth_scale(self, where: str) -> float:
         if self._camera_json is None:

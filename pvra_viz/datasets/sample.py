@@ -10,6 +10,8 @@ This module also defines the :class:`Dataset` interface both readers implement.
 
 from __future__ import annotations
 
+import re
+
 import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -376,21 +378,47 @@ class Dataset(ABC):
     layout: str  # "6dapose" | "bop"
     steps: list[int]
 
-    @abstractmethod
+    # A reader fills ``_groups`` (step -> an object with ``names``, the file numbers in order, and
+    # ``position``, number -> index) and says how its ids look; ids and lookups are shared here.
+    _groups: dict
+    ID_FORMAT: str  # e.g. "stage_{step}/{name}"
+    ID_RE: "re.Pattern[str]"  # two groups: step, name
+    ID_EXAMPLE: str  # the expected form, for the error message
+    LAYOUT_NAME: str  # "6DAPose" | "BOP"
+
+    @property
+    def location(self) -> Path:
+        """The folder the samples are in (for messages)."""
+        return self.root
+
     def count(self, step: int) -> int:
         """Number of samples of a step (0 for a step the dataset does not have)."""
+        group = self._groups.get(step)
+        return len(group.names) if group else 0
+
+    def name(self, step: int, index: int) -> int:
+        """The number of a sample in its file names."""
+        self._check_index(step, index)
+        return self._groups[step].names[index]
+
+    def global_id(self, step: int, index: int) -> str:
+        """The stable id of a sample (unchanged when other samples are added or removed)."""
+        return self.ID_FORMAT.format(step=step, name=self.name(step, index))
+
+    def locate(self, global_id: str) -> tuple[int, int]:
+        """(step, index) of a global id; KeyError with a clear message if unknown."""
+        m = self.ID_RE.match(str(global_id))
+        if m is None:
+            raise KeyError(f"{global_id!r} is not a {self.LAYOUT_NAME} sample id (expected {self.ID_EXAMPLE})")
+        step, name = int(m.group(1)), int(m.group(2))
+        group = self._groups.get(step)
+        if group is None or name not in group.position:
+            raise KeyError(f"no sample {global_id!r} in {self.location}")
+        return step, group.position[name]
 
     @abstractmethod
     def sample(self, step: int, index: int) -> Sample:
         """Read one sample. Raises SampleError (and nothing else) for bad or missing files."""
-
-    @abstractmethod
-    def global_id(self, step: int, index: int) -> str:
-        """The stable id of a sample (unchanged when other samples are added or removed)."""
-
-    @abstractmethod
-    def locate(self, global_id: str) -> tuple[int, int]:
-        """(step, index) of a global id; KeyError with a clear message if unknown."""
 
     def __len__(self) -> int:
         return sum(self.count(s) for s in self.steps)

@@ -95,6 +95,10 @@ class _Stage:
 
 class SixDAPoseDataset(Dataset):
     layout = "6dapose"
+    LAYOUT_NAME = "6DAPose"
+    ID_FORMAT = "stage_{step}/{name}"
+    ID_RE = _ID_RE
+    ID_EXAMPLE = "'stage_<s>/<n>', e.g. 'stage_1/0'"
 
     def __init__(self, root: str | Path, kit: Kit | None = None):
         root = Path(root)
@@ -115,29 +119,7 @@ class SixDAPoseDataset(Dataset):
         if not self.steps:
             raise DatasetError(f"{root}: none of its stage folders ({', '.join(sorted(p.name for p in stages.values()))}) "
                                f"is a step of kit '{self.kit.name}' (steps 1..{self.kit.n_steps})")
-        self._stages = {s: _Stage(stages[s]) for s in self.steps}
-
-    def count(self, step: int) -> int:
-        st = self._stages.get(step)
-        return len(st.names) if st else 0
-
-    def name(self, step: int, index: int) -> int:
-        """The file name number n of a sample (rgb/<n>.png)."""
-        self._check_index(step, index)
-        return self._stages[step].names[index]
-
-    def global_id(self, step: int, index: int) -> str:
-        return f"stage_{step}/{self.name(step, index)}"
-
-    def locate(self, global_id: str) -> tuple[int, int]:
-        m = _ID_RE.match(str(global_id))
-        if m is None:
-            raise KeyError(f"{global_id!r} is not a 6DAPose sample id (expected 'stage_<s>/<n>', e.g. 'stage_1/0')")
-        step, name = int(m.group(1)), int(m.group(2))
-        st = self._stages.get(step)
-        if st is None or name not in st.position:
-            raise KeyError(f"no sample {global_id!r} in {self.root}")
-        return step, st.position[name]
+        self._stages = self._groups = {s: _Stage(stages[s]) for s in self.steps}
 
     def _part_of(self, obj_id, where: str) -> str:
         try:

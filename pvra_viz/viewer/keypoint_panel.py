@@ -15,7 +15,6 @@ order still end on the latest state.
 
 from __future__ import annotations
 
-import asyncio
 import sys
 import threading
 from typing import Callable
@@ -23,17 +22,12 @@ from typing import Callable
 import numpy as np
 
 from pvra_viz.io import UnsafePathError
-from pvra_viz.keypoints.annotation import (ORIGIN_FPS, ORIGIN_MANUAL, KeypointEditError, ManualOverwriteError)
+from pvra_viz.keypoints.annotation import KeypointEditError, ManualOverwriteError
 from pvra_viz.keypoints.files import KeypointFileError
 from pvra_viz.keypoints.fps import SOURCES, FPSSettings
 from pvra_viz.kits.spec import KitError
-from pvra_viz.viewer import draw
+from pvra_viz.viewer.keypoint_scene import KeypointScene
 
-MESH_RGB = (190, 190, 196)
-FPS_RGB = (40, 120, 220)
-MANUAL_RGB = (150, 60, 200)
-IMPORTED_RGB = (110, 125, 125)
-SELECTED_RGB = (250, 200, 20)
 EDIT_ERRORS = (KeypointEditError, KitError, UnsafePathError, KeypointFileError, OSError, ValueError)
 
 
@@ -53,12 +47,8 @@ class KeypointPanel:
         self.framed_part: str | None = None  # the part the camera was last pointed at
         self.part_name: str | None = None
         self.selected_uid: int | None = None
-        self._drawn_mesh_key = None
-        self.mesh_handle = None
-        self.spheres: dict[int, object] = {}
-        self.labels: dict[int, object] = {}
-        self.gizmo = None
-        self._gizmo_uid: int | None = None
+        self.scene3d = KeypointScene(session.client.scene, self.root, self._lock, on_mesh_click=self.click_ray,
+                                     on_sphere_click=self.select, on_drag_end=self.drag_end)
         self._option_uid: dict[str, int] = {}
         self._modal = None
         self._load_fps_fields = True
@@ -172,8 +162,7 @@ class KeypointPanel:
         @self.opacity.on_update
         def _(_e) -> None:
             with self._lock:
-                if self.mesh_handle is not None:
-                    self._apply_opacity(self.mesh_handle)
+                self.scene3d.apply_opacity(float(self.opacity.value))
 
         @self.keypoint.on_update
         def _(_e) -> None:
@@ -390,7 +379,7 @@ class KeypointPanel:
             self.selected_uid = None
             self._framed = False
             self._load_fps_fields = True
-            self._drawn_mesh_key = None
+            self.scene3d.forget_mesh()
 
         def set_gui() -> None:
             self.part.options = tuple(names) or ("-",)
@@ -435,110 +424,13 @@ class KeypointPanel:
             if self.selected_uid not in uids:
                 self.selected_uid = uids[0] if uids else None
             flagged = {i for c in checks if c.severity == "warning" for i in c.indices}
-            self._draw_scene(kit, part, state, flagged)
+            self.scene3d.draw(kit, part, state, self.selected_uid, flagged, float(self.opacity.value))
             self._update_gui(kit, part, state, dirty, undo_label, redo_label, n_undo, n_redo, checks, notes,
                              mesh_changed, flagged)
             if not self._framed:
-                self._frame_camera(part)
+                self.scene3d.frame_camera(self.client.camera, part)
                 self._framed = True
                 self.framed_part = part.name
-
-    def _apply_opacity(self, mesh) -> None:
-        value = float(self.opacity.value)
-        mesh.opacity = None if value >= 0.999 else value
-        mesh.side = "front" if value >= 0.999 else "double"
-
-    def _draw_scene(self, kit, part, state, flagged: set[int]) -> None:
-        scene = self.client.scene
-        key = (kit.name, part.name, id(part.mesh))
-        if self._drawn_mesh_key != key:
-            if self.mesh_handle is not None:
-                self.mesh_handle.remove()
-            for h in self.spheres.values():
-                h.remove()  # its label is a child node and goes with it
-            self.spheres, self.labels = {}, {}
-            if self.gizmo is not None:
-                self.gizmo.remove()
-                self.gizmo = None
-            self.mesh_handle = draw.add_mesh(scene, f"{self.root}/mesh", part.mesh, np.eye(4), MESH_RGB)
-            self._apply_opacity(self.mesh_handle)
-
-            @self.mesh_handle.on_click
-            def _(event) -> None:
-                self.click_ray(event.ray_origin, event.ray_direction)
-
-            self._drawn_mesh_key = key
-        radius = float(np.clip(0.02 * part.diameter_m, 0.4e-3, 3e-3))
-        seen = set()
-        for i, kp in enumerate(state.keypoints):
-            seen.add(kp.uid)
-            selected = kp.uid == self.selected_uid
-            colour = SELECTED_RGB if selected else (FPS_RGB if kp.origin == ORIGIN_FPS else
-                                                    MANUAL_RGB if kp.origin == ORIGIN_MANUAL else IMPORTED_RGB)
-            sphere = self.spheres.get(kp.uid)
-            if sphere is None:
-                sphere = scene.add_icosphere(f"{self.root}/kp/{kp.uid}", radius=radius, color=colour, subdivisions=2,
-                                             position=kp.position)
-                uid = kp.uid
-
-                @sphere.on_click
-                def _(_event, uid=uid) -> None:
-                    self.select(uid)
-
-                self.spheres[kp.uid] = sphere
-                self.labels[kp.uid] = scene.add_label(f"{self.root}/kp/{kp.uid}/label", "", position=(0.0, 0.0, radius * 1.5),
-                                                      anchor="bottom-left", font_screen_scale=0.9)
-            else:
-                sphere.position = kp.position
-                sphere.color = colour
-            sphere.scale = 1.4 if selected else 1.0
-            text = f"#{i}" + (" !" if i in flagged else "") + (" (fixed)" if kp.fixed else "")
-            if self.labels[kp.uid].text != text:
-                self.labels[kp.uid].text = text
-        for uid in [u for u in self.spheres if u not in seen]:
-            self.labels.pop(uid)
-            self.spheres.pop(uid).remove()
-        self._place_gizmo(part, state)
-
-    def _place_gizmo(self, part, state) -> None:
-        uid = self.selected_uid
-        if uid is None:
-            if self.gizmo is not None:
-                self.gizmo.visible = False
-            return
-        kp = state.keypoints[state.index_of(uid)]
-        if self.gizmo is None:
-            self.gizmo = self.client.scene.add_transform_controls(
-                f"{self.root}/gizmo", scale=float(0.3 * part.diameter_m), disable_rotations=True,
-                depth_test=False, opacity=0.8, position=kp.position)
-            gizmo = self.gizmo
-
-            @gizmo.on_update
-            async def _(event) -> None:
-                # async: phases arrive in order on the event loop; the edit itself (a
-                # closest-point query and a draft write) runs on a worker thread.
-                with self._lock:
-                    drag_uid = self._gizmo_uid
-                    sphere = self.spheres.get(drag_uid) if drag_uid is not None else None
-                position = np.array(event.target.position, dtype=float)
-                if event.phase == "end" and drag_uid is not None:
-                    await asyncio.get_running_loop().run_in_executor(None, self.drag_end, drag_uid, position)
-                elif sphere is not None:
-                    sphere.position = position
-        self.gizmo.visible = True
-        self._gizmo_uid = uid
-        if not np.allclose(self.gizmo.position, kp.position, atol=1e-12):
-            self.gizmo.position = kp.position
-
-    def _frame_camera(self, part) -> None:
-        centre = (part.bbox_min + part.bbox_max) / 2
-        d = part.diameter_m
-        camera = self.client.camera
-        camera.up_direction = (0.0, 0.0, 1.0)
-        direction = np.array([1.0, -1.2, 0.8])
-        # viser moves look_at along with position: position first, then look_at.
-        camera.position = centre + direction / np.linalg.norm(direction) * d * 1.9
-        camera.look_at = centre
 
     def _update_gui(self, kit, part, state, dirty, undo_label, redo_label, n_undo, n_redo, checks, notes,
                     mesh_changed, flagged) -> None:

@@ -29,7 +29,7 @@ def _keypoints_view(session, part: str = PART):
     panel.select_part(part)
     # The view switch may run on viser's thread pool: wait until the panel has drawn the part
     # and pointed the camera at it, so that a camera set by the test is not overridden.
-    _wait(lambda: panel.framed_part == part and panel.mesh_handle is not None, what="the Keypoints view")
+    _wait(lambda: panel.framed_part == part and panel.scene3d.mesh_handle is not None, what="the Keypoints view")
     return panel
 
 
@@ -179,12 +179,12 @@ def test_two_tabs_share_edits_and_undo_survives_a_reload(app_factory, open_page)
     # Tab 1 deletes keypoint #7 with its button; tab 2's list and spheres follow.
     p1.select(first.keypoints[7].uid)
     page1.get_by_role("button", name="Delete keypoint").click()
-    _wait(lambda: len(p2.spheres) == 7 and "#7" not in p2.table.content,
+    _wait(lambda: len(p2.scene3d.spheres) == 7 and "#7" not in p2.table.content,
                what="tab 2 to drop the deleted sphere and its row")
     assert store.get(kit, PART).state.keypoints == first.keypoints[:7]
     # Tab 2 adds one; tab 1 sees it.
     page2.get_by_role("button", name="Add keypoint").click()
-    _wait(lambda: len(p1.spheres) == 8, what="tab 1 to show the added sphere")
+    _wait(lambda: len(p1.scene3d.spheres) == 8, what="tab 1 to show the added sphere")
     assert store.get(kit, PART).undo_stack[-1][0] == "add #7"
 
     # Reload tab 1: the history is still there; its Undo undoes tab 2's add, then the delete.
@@ -195,4 +195,4 @@ def test_two_tabs_share_edits_and_undo_survives_a_reload(app_factory, open_page)
     _wait(lambda: store.get(kit, PART).state.k == 7, what="undo of the add")
     page1.get_by_role("button", name="Undo").click()
     _wait(lambda: store.get(kit, PART).state == first, what="undo of the delete")
-    _wait(lambda: len(p2.spheres) == 8 and "#7" in p2.table.content, what="tab 2 to follow the undo")
+    _wait(lambda: len(p2.scene3d.spheres) == 8 and "#7" in p2.table.content, what="tab 2 to follow the undo")

@@ -8,7 +8,25 @@ from pathlib import Path
 
 import pytest
 
-NEMA17_DIR = Path(os.environ.get("PVRA_NEMA17_DIR", Path(__file__).resolve().parents[2] / "shared" / "cad" / "nema17"))
+def _find_nema17() -> Path:
+    """$PVRA_NEMA17_DIR, else ../shared/cad/nema17 beside the checkout (where CI and sessions have it)."""
+    if os.environ.get("PVRA_NEMA17_DIR"):
+        return Path(os.environ["PVRA_NEMA17_DIR"])
+    candidates = [Path(__file__).resolve().parents[2] / "shared" / "cad" / "nema17", Path("/work/shared/cad/nema17")]
+    return next((c for c in candidates if (c / "Nema17.ply").is_file()), candidates[0])
+
+
+NEMA17_DIR = _find_nema17()
+
+
+def require_nema17() -> Path:
+    """The real meshes, or a skip (a failure in CI: the tests on real data must run there)."""
+    if not (NEMA17_DIR / "Nema17.ply").is_file():
+        reason = f"real Nema17 meshes not found at {NEMA17_DIR} (set PVRA_NEMA17_DIR)"
+        if os.environ.get("CI"):
+            pytest.fail(f"tests on the real Nema17 meshes must run in CI: {reason}")
+        pytest.skip(reason)
+    return NEMA17_DIR
 NEMA17_ORDER = ["Nema17", "sun_gear", "housing", "carrier", "cover"]
 NEMA17_T_MM = {"sun_gear": (0, 0, 58.5), "housing": (0, 0, 50.5), "carrier": (0, 0, 77.5), "cover": (0, 0, 84.5)}
 NEMA17_DIAMETER_MM = {"Nema17": 76.78, "sun_gear": 27.07, "housing": 61.74, "carrier": 35.63, "cover": 53.85}
@@ -30,8 +48,7 @@ def nema17_spec_dict(mesh_dir: Path = NEMA17_DIR, base: dict | None = None) -> d
 
 @pytest.fixture
 def nema17_spec(tmp_path) -> Path:
-    if not NEMA17_DIR.is_dir():
-        pytest.skip(f"real Nema17 meshes not found at {NEMA17_DIR} (set PVRA_NEMA17_DIR)")
+    require_nema17()
     path = tmp_path / "nema17_kit.json"
     path.write_text(json.dumps(nema17_spec_dict()))
     return path

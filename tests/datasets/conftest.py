@@ -17,7 +17,7 @@ from pvra_viz.datasets.synth import SynthConfig, generate
 from pvra_viz.kits.demo import demo_kit
 from pvra_viz.kits.spec import load_spec
 
-NEMA17_DIR = Path(os.environ.get("PVRA_NEMA17_DIR", Path(__file__).resolve().parents[3] / "shared" / "cad" / "nema17"))
+from tests.conftest import NEMA17_DIR, require_nema17  # noqa: E402  (one way to find the real meshes)
 NEMA17_ORDER = ["Nema17", "sun_gear", "housing", "carrier", "cover"]
 NEMA17_T_MM = {"sun_gear": (0, 0, 58.5), "housing": (0, 0, 50.5), "carrier": (0, 0, 77.5), "cover": (0, 0, 84.5)}
 NEMA17_BASE = {"sun_gear": "Nema17", "housing": "Nema17", "carrier": "housing", "cover": "housing"}
@@ -43,8 +43,7 @@ def write_nema17_spec(folder: Path) -> Path:
 
 @pytest.fixture(scope="session")
 def nema17_spec_path(tmp_path_factory) -> Path:
-    if not (NEMA17_DIR / "Nema17.ply").is_file():
-        pytest.skip(f"real Nema17 meshes not found at {NEMA17_DIR} (set PVRA_NEMA17_DIR)")
+    require_nema17()
     return write_nema17_spec(tmp_path_factory.mktemp("nema17_spec"))
 
 

@@ -203,6 +203,16 @@ def write_json(path: Path, obj, indent: int | None = 1) -> None:
 _LINE_KEY = re.compile(rb'^\s*\{\s*"(\d+)"\s*:')
 
 
+def read_bytes_or_error(path: Path) -> tuple[bytes | None, str | None]:
+    """A file's bytes, or None and the message a sample that needs it will report."""
+    try:
+        return path.read_bytes(), None
+    except FileNotFoundError:
+        return None, f"{path}: file is missing"
+    except OSError as e:
+        return None, f"{path}: cannot read: {e.strerror or e}"
+
+
 class JsonLines:
     """Lazy index of a JSON-lines file whose line n is ``{"<n>": value}`` (the 6DAPose convention).
 
@@ -216,13 +226,8 @@ class JsonLines:
         self.error: str | None = None
         self.keys: dict[int, tuple[int, int, int]] = {}  # sample name -> (start, end, line number)
         self.lines: list[tuple[int, int, int]] = []  # every non-empty line, in order
-        try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            self.error = f"{path}: file is missing"
-            return
-        except OSError as e:
-            self.error = f"{path}: cannot read: {e.strerror or e}"
+        data, self.error = read_bytes_or_error(path)
+        if data is None:
             return
         start = 0
         for lineno, line in enumerate(data.split(b"\n"), 1):
@@ -284,13 +289,8 @@ class JsonKeyIndex:
         self.error: str | None = None
         self._data: dict | None = None
         self.key_set: set[int] = set()
-        try:
-            raw = path.read_bytes()
-        except FileNotFoundError:
-            self.error = f"{path}: file is missing"
-            return
-        except OSError as e:
-            self.error = f"{path}: cannot read: {e.strerror or e}"
+        raw, self.error = read_bytes_or_error(path)
+        if raw is None:
             return
         self._raw: bytes | None = raw
         self.key_set = {int(m.group(1)) for m in self._KEY.finditer(raw)}

@@ -95,9 +95,9 @@ class SampleLayers:
     # -- per sample ---------------------------------------------------------------------------
     def set_cloud(self, xyz: np.ndarray, colours: np.ndarray, point_size_m: float) -> None:
         # float32: float16 would round sensor coordinates to ~0.1 mm steps at 0.5 m.
-        self.cloud_handle = self.scene.add_point_cloud(
-            f"{self.root}/points/cloud", xyz.astype(np.float32), colours, point_size=point_size_m,
-            point_shape="square", precision="float32", point_shading="flat")
+        name = f"{self.root}/points/cloud"
+        self.cloud_handle = self.scene.add_point_cloud(name, xyz.astype(np.float32), colours, precision="float32",
+                                                       point_size=point_size_m, point_shape="square", point_shading="flat")
 
     def set_colours(self, colours: np.ndarray) -> None:
         if self.cloud_handle is not None:

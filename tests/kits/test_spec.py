@@ -87,7 +87,7 @@ def _write(tmp_path, spec) -> str:
     return str(path)
 
 
-def _bad(tmp_path, mutate, match):
+def assert_bad_kit(tmp_path, mutate, match):
     spec = nema17_spec_dict()
     mutate(spec)
     path = _write(tmp_path, spec)
@@ -98,53 +98,53 @@ def _bad(tmp_path, mutate, match):
 
 
 def test_missing_mesh(tmp_path):
-    msg = _bad(tmp_path, lambda s: s["parts"][1].update(mesh="/nonexistent/sun.ply"), r"mesh file not found")
+    msg = assert_bad_kit(tmp_path, lambda s: s["parts"][1].update(mesh="/nonexistent/sun.ply"), r"mesh file not found")
     assert "parts[1] ('sun_gear')" in msg and "/nonexistent/sun.ply" in msg
 
 
 def test_unreadable_mesh(tmp_path):
     (tmp_path / "junk.ply").write_bytes(b"ply\nformat nonsense\n\x00\x01")
-    _bad(tmp_path, lambda s: s["parts"][0].update(mesh=str(tmp_path / "junk.ply")), r"parts\[0\].*(cannot read mesh|is empty)")
+    assert_bad_kit(tmp_path, lambda s: s["parts"][0].update(mesh=str(tmp_path / "junk.ply")), r"parts\[0\].*(cannot read mesh|is empty)")
 
 
 def test_empty_mesh(tmp_path):
     (tmp_path / "empty.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
                                         "property float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n")
-    _bad(tmp_path, lambda s: s["parts"][2].update(mesh=str(tmp_path / "empty.ply")), r"parts\[2\].*(empty|cannot read)")
+    assert_bad_kit(tmp_path, lambda s: s["parts"][2].update(mesh=str(tmp_path / "empty.ply")), r"parts\[2\].*(empty|cannot read)")
 
 
 def test_nan_vertices(tmp_path):
     (tmp_path / "nan.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
                                       "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
                                       "0 0 0\nnan 0 0\n0 1 0\n3 0 1 2\n")
-    _bad(tmp_path, lambda s: s["parts"][3].update(mesh=str(tmp_path / "nan.ply")), r"parts\[3\].*NaN")
+    assert_bad_kit(tmp_path, lambda s: s["parts"][3].update(mesh=str(tmp_path / "nan.ply")), r"parts\[3\].*NaN")
 
 
 def test_part_in_order_not_in_parts(tmp_path):
-    _bad(tmp_path, lambda s: s["order"].append("planet"), r"order\[5\].*'planet' is not in 'parts'")
+    assert_bad_kit(tmp_path, lambda s: s["order"].append("planet"), r"order\[5\].*'planet' is not in 'parts'")
 
 
 def test_rotation_not_orthonormal(tmp_path):
-    _bad(tmp_path, lambda s: s["assembled"]["housing"].update(R=[1, 0, 0, 0, 2, 0, 0, 0, 1]),
+    assert_bad_kit(tmp_path, lambda s: s["assembled"]["housing"].update(R=[1, 0, 0, 0, 2, 0, 0, 0, 1]),
          r"assembled\.housing'\.R.*not a rotation")
 
 
 def test_reflection_is_not_a_rotation(tmp_path):
-    _bad(tmp_path, lambda s: s["assembled"]["cover"].update(R=[1, 0, 0, 0, 1, 0, 0, 0, -1]), r"determinant")
+    assert_bad_kit(tmp_path, lambda s: s["assembled"]["cover"].update(R=[1, 0, 0, 0, 1, 0, 0, 0, -1]), r"determinant")
 
 
 def test_unknown_unit(tmp_path):
-    _bad(tmp_path, lambda s: s.update(units="cm"), r"field 'units': expected 'm' or 'mm', got 'cm'")
+    assert_bad_kit(tmp_path, lambda s: s.update(units="cm"), r"field 'units': expected 'm' or 'mm', got 'cm'")
 
 
 def test_base_assembled_after_its_target(tmp_path):
-    msg = _bad(tmp_path, lambda s: s["base"].update(housing="cover", cover="Nema17"),
+    msg = assert_bad_kit(tmp_path, lambda s: s["base"].update(housing="cover", cover="Nema17"),
                r"base\.housing'.*'cover' must be assembled before its target 'housing'")
     assert "step 4" in msg
 
 
 def test_base_cycle(tmp_path):
-    _bad(tmp_path, lambda s: s["base"].update(housing="carrier", carrier="housing"), r"cycle (housing|carrier) -> ")
+    assert_bad_kit(tmp_path, lambda s: s["base"].update(housing="carrier", carrier="housing"), r"cycle (housing|carrier) -> ")
 
 
 def test_not_json(tmp_path):

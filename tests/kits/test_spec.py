@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from pvra_viz.kits.spec import KitError, load_kit, write_kit
-from tests.conftest import NEMA17_DIAMETER_MM, NEMA17_DIR, NEMA17_ORDER, NEMA17_T_MM, nema17_spec_dict
+from tests.conftest import NEMA17_DIAMETER_MM, NEMA17_DIR, NEMA17_ORDER, NEMA17_T_MM, nema17_spec_dict, require_nema17
+
+
+@pytest.fixture(autouse=True)
+def _real_meshes():
+    """Every test here reads the real Nema17 meshes (or makes bad copies of them)."""
+    require_nema17()
 
 
 def test_real_nema17_kit_from_spec(nema17_spec):

@@ -72,7 +72,7 @@ class ViewerApp:
         self.annotations_root = Path(annotations_root)
         self.keypoints = KeypointStore(self.annotations_root)
         self.sessions: dict[int, ClientSession] = {}
-        self._datasets: dict[str, object] = {}
+        self._datasets: dict[tuple, object] = {}
         self._keypoint_cache: dict[tuple[str, str], tuple] = {}
         check_port_free(host, port)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -120,23 +120,30 @@ class ViewerApp:
     def dataset(self, path: str, progress: Callable[[str], None] | None = None):
         """The reader of a dataset folder ('demo' = the built-in demo dataset), opened once and
         shared by every tab. Raises the reader's DatasetError (it says what layout it expected)."""
-        from pvra_viz.datasets import open_dataset
+        from pvra_viz.datasets import detect_layout, open_dataset
 
-        with self.lock:
-            key = path if path == "demo" else str(Path(path).expanduser().resolve())
-            if key in self._datasets:
-                return self._datasets[key]
         if path == "demo":
             from pvra_viz.datasets.demo_data import demo_dataset_path
             from pvra_viz.kits.demo import demo_kit
 
+            key, kit, folder = ("demo",), None, None
+        else:
+            folder = Path(path).expanduser().resolve()
+            layout, root, _ = detect_layout(folder)
+            # 6DAPose datasets carry their kit; a BOP dataset uses its kit.json if it has one, else
+            # the app's current kit (parts matched by obj_id).
+            kit = None if layout == "6dapose" or (root / "kit.json").is_file() else self.kit
+            key = (str(folder), id(kit))
+        with self.lock:
+            if key in self._datasets:
+                return self._datasets[key]
+        if folder is None:
             if progress:
                 progress("Preparing the demo dataset (first use generates it, under a minute)...")
             dataset = open_dataset(demo_dataset_path(progress=True), kit=demo_kit())
         else:
-            # A BOP dataset needs a kit (parts matched by obj_id): the app's current one.
-            dataset = open_dataset(Path(key), kit=self.kit)
-            self._remember_dataset(key)
+            dataset = open_dataset(folder, kit=kit)
+            self._remember_dataset(str(folder))
         with self.lock:
             return self._datasets.setdefault(key, dataset)
 

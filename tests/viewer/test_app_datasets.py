@@ -1,0 +1,48 @@
+"""Which kit a dataset opened in the app uses, and the recent-datasets list."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pvra_viz.kits.spec import load_kit
+from pvra_viz.viewer.app import ViewerApp
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _synth(kit: str, out: Path, fmt: str) -> Path:
+    subprocess.run([sys.executable, "-m", "pvra_viz.cli", "synth", "--kit", kit, "--out", str(out), "--format", fmt,
+                    "--views-per-step", "1", "--width", "96", "--height", "72", "--quiet"],
+                   cwd=ROOT, check=True, capture_output=True, timeout=300)
+    return out
+
+
+@pytest.fixture
+def app():
+    a = ViewerApp(load_kit("demo"), port=0)
+    yield a
+    a.stop()
+
+
+def test_a_6dapose_dataset_brings_its_own_kit(app, nema17_spec, tmp_path):
+    data = _synth(str(nema17_spec), tmp_path / "n6", "6dapose")
+    dataset = app.dataset(str(data))
+    assert dataset.layout == "6dapose"
+    assert dataset.kit.name == "nema17_reducer"  # not the app's demo kit
+    assert app.dataset(str(data)) is dataset  # opened once, shared by every tab
+    assert app.recent_datasets()[0] == str(data.resolve())
+
+
+def test_a_bop_dataset_without_kit_json_uses_the_apps_kit(app, nema17_spec, tmp_path):
+    data = _synth(str(nema17_spec), tmp_path / "nb", "bop")
+    (data / "kit.json").unlink()
+    assert app.dataset(str(data)).kit.name == "demo"  # BOP files name no parts: the app's kit decides
+    app.open_kit(nema17_spec)  # the user opens the right kit: the dataset is read again with it
+    dataset = app.dataset(str(data))
+    assert dataset.layout == "bop" and dataset.kit.name == "nema17_reducer"
+    assert dataset.sample(2, 0).target == "housing"

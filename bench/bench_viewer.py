@@ -65,6 +65,15 @@ def main() -> None:
             jumps = [keys[rng.randrange(len(keys))] for _ in range(len(keys))]
             jumps = [k for a, k in zip([None] + jumps, jumps) if a is None or abs(a[1] - k[1]) > 1 or a[0] != k[0]]
             jump_timings = switch_times(jumps)  # jumps: nothing prefetched
+            # The same switches with the Dataset view hidden in the browser: every message is still
+            # built and sent, but the software renderer no longer draws 300k points on one of the
+            # two cores (a GPU browser would not use the CPU for that).
+            session.view.value = "Assembly"
+            wait = time.time() + 10
+            while panel.root_frame.visible and time.time() < wait:
+                time.sleep(0.05)
+            server_next = switch_times(keys)
+            server_jump = switch_times(jumps)
             # A display toggle: must not reload anything.
             t0 = time.perf_counter()
             panel.toggles["CAD models"].value = False
@@ -76,7 +85,8 @@ def main() -> None:
             n_points = len(panel.shown.cloud)
             browser.close()
         app.stop()
-    for label, runs in (("next", timings), ("jump", jump_timings)):
+    for label, runs in (("next", timings), ("jump", jump_timings), ("next_server_only", server_next),
+                        ("jump_server_only", server_jump)):
         for key in ("total", "load", "points", "ground_truth", "images", "info"):
             median = statistics.median(t[key] for t in runs)
             fig = {"name": f"dataset_view_{label}_{key}_ms", "value": round(median, 2), "unit": "ms (median)",

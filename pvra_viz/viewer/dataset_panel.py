@@ -42,14 +42,19 @@ class SamplePrefetcher:
         sample, cloud = dataset.sample_with_cloud(step, index, n_points=n_points, seed=0)
         return sample, cloud, self._sanity(sample)
 
-    def get(self, dataset, step: int, index: int, n_points):
-        """(sample, cloud, sanity) for a key: from the prefetched ones if there, else loaded now. Raises what the reader raises."""
+    def get(self, dataset, step: int, index: int, n_points) -> tuple[object, object, Future]:
+        """(sample, cloud, sanity future) for a key: from the prefetched ones if there, else loaded
+        now, its sanity figures then computed in the background. Raises what the reader raises."""
         key = (id(dataset), step, index, n_points)
         with self._lock:
             future = self._futures.pop(key, None)
         if future is not None and not future.cancelled():
-            return future.result()
-        return self._load(dataset, step, index, n_points)
+            sample, cloud, sanity = future.result()
+            done: Future = Future()
+            done.set_result(sanity)
+            return sample, cloud, done
+        sample, cloud = dataset.sample_with_cloud(step, index, n_points=n_points, seed=0)
+        return sample, cloud, self._pool.submit(self._sanity, sample)
 
     def prefetch(self, dataset, keys: list[tuple[int, int]], n_points) -> None:
         with self._lock:
@@ -75,7 +80,7 @@ class Shown:
     cloud: object | None = None          # the displayed PointCloud
     colours: dict = field(default_factory=dict)  # colouring mode -> (N, 3) uint8
     error: str | None = None
-    sanity: dict = field(default_factory=dict)  # part -> mean GT reprojection error (mm)
+    sanity: dict | None = None  # part -> mean GT reprojection error (mm); None while computing
     timings_ms: dict = field(default_factory=dict)
 
 
@@ -251,7 +256,10 @@ class DatasetPanel:
                 return {}
             t1 = time.perf_counter()
             self.shown.sample = sample
-            self.shown.sanity = sanity
+            if sanity.done():
+                self.shown.sanity = sanity.result()
+            else:  # a jump: the figures follow when ready, off the path of the switch
+                sanity.add_done_callback(lambda f, sample=sample: self._sanity_ready(sample, f))
             self._draw_points(cloud)
             t2 = time.perf_counter()
             self._draw_ground_truth(sample)
@@ -264,6 +272,14 @@ class DatasetPanel:
             self.shown.timings_ms = {"load": (t1 - t0) * 1e3, "points": (t2 - t1) * 1e3, "ground_truth": (t3 - t2) * 1e3,
                                      "images": (t4 - t3) * 1e3, "info": (t5 - t4) * 1e3, "total": (t5 - t0) * 1e3}
             return self.shown.timings_ms
+
+    def _sanity_ready(self, sample, future: Future) -> None:
+        if future.cancelled() or future.exception() is not None:
+            return
+        with self._lock:
+            if self.shown.sample is sample:
+                self.shown.sanity = future.result()
+                self._write_info(sample)
 
     def _prefetch_neighbours(self, step: int, index: int) -> None:
         count = self.dataset.count(step)
@@ -354,8 +370,9 @@ class DatasetPanel:
                  + (f", sampled down from more than {MAX_POINTS_SHOWN:,}" if len(cloud) == MAX_POINTS_SHOWN else ""),
                  f"visible target pixels: {visible_target_px:,}"]
         for part_name, label in ((step.target, "target"), (step.base, "base")):
-            err = sanity.get(part_name)
-            lines.append(f"GT reprojection ({label}): " + ("not visible" if err is None else f"{err:.2f} mm mean"))
+            err = None if sanity is None else sanity.get(part_name)
+            lines.append(f"GT reprojection ({label}): " + ("computing..." if sanity is None else
+                                                          "not visible" if err is None else f"{err:.2f} mm mean"))
         if visible_target_px == 0:
             lines.insert(1, f"\n> **The target `{step.target}` is fully occluded in this view.** "
                          "Its boxes and CAD model are still drawn from the ground truth.\n")

@@ -22,6 +22,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, default=8080, help="port to listen on (default 8080; 0 = any free port)")
 
 
+def _prepare_dataset(app, path: str) -> None:
+    """Open (for the demo: generate on first use) the dataset while the user looks at the kit, so
+    the Dataset view opens at once. A bad dataset is reported here and again in the view."""
+    try:
+        dataset = app.dataset(path)
+    except Exception as e:  # reported, never fatal: the other views work without a dataset
+        print(f"pvra-viz: cannot open dataset {path}: {e}", file=sys.stderr, flush=True)
+        return
+    print(f"pvra-viz: dataset {dataset.root} ({dataset.layout}, {len(dataset)} samples)", flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     """Start the server, print its URL and serve until Ctrl-C."""
     from pvra_viz.kits.spec import KitError, load_kit
@@ -41,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"pvra-viz: {e}", file=sys.stderr)
         return 2
     print(f"pvra-viz: kit '{kit.name}' ({len(kit.parts)} parts, {kit.n_steps} steps)")
+    threading.Thread(target=_prepare_dataset, args=(app, args.data or "demo"), daemon=True).start()
     print(f"pvra-viz: open {app.url} in a browser (Ctrl-C to stop)", flush=True)
     try:
         threading.Event().wait()

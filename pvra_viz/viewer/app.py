@@ -73,6 +73,7 @@ class ViewerApp:
         self.keypoints = KeypointStore(self.annotations_root)
         self.sessions: dict[int, ClientSession] = {}
         self._datasets: dict[tuple, object] = {}
+        self._opening: dict[tuple, threading.Lock] = {}
         self._keypoint_cache: dict[tuple[str, str], tuple] = {}
         check_port_free(host, port)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -135,17 +136,20 @@ class ViewerApp:
             kit = None if layout == "6dapose" or (root / "kit.json").is_file() else self.kit
             key = (str(folder), id(kit))
         with self.lock:
-            if key in self._datasets:
-                return self._datasets[key]
-        if folder is None:
-            if progress:
-                progress("Preparing the demo dataset (first use generates it, under a minute)...")
-            dataset = open_dataset(demo_dataset_path(progress=True), kit=demo_kit())
-        else:
-            dataset = open_dataset(folder, kit=kit)
-            self._remember_dataset(str(folder))
-        with self.lock:
-            return self._datasets.setdefault(key, dataset)
+            opening = self._opening.setdefault(key, threading.Lock())
+        with opening:  # two tabs (or the start-up thread) asking at once open it once
+            with self.lock:
+                if key in self._datasets:
+                    return self._datasets[key]
+            if folder is None:
+                if progress:
+                    progress("Preparing the demo dataset (first use generates it, under a minute)...")
+                dataset = open_dataset(demo_dataset_path(progress=True), kit=demo_kit())
+            else:
+                dataset = open_dataset(folder, kit=kit)
+                self._remember_dataset(str(folder))
+            with self.lock:
+                return self._datasets.setdefault(key, dataset)
 
     def recent_datasets(self) -> list[str]:
         try:

@@ -18,11 +18,9 @@ Figures (goals from issue 3; a benchmark, not a timed test):
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np

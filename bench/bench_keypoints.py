@@ -17,11 +17,9 @@ Figures (goal from issue 4: FPS of K = 8 on 30k points in at most 5 ms):
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np

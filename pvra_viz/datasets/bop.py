@@ -144,12 +144,6 @@ class BopDataset(Dataset):
             raise SampleError(f"{where}: missing field 'depth_scale' (and {self.root / 'camera.json'} has none)")
         return files.number(self._camera_json, "depth_scale", str(self.root / "camera.json"))
 
-    def sample(self, step: int, index: int) -> Sample:
-        return self._sample(step, index, None)[0]
-
-    def sample_with_cloud(self, step: int, index: int, n_points: int | None = None, seed: int = 0):
-        return self._sample(step, index, (n_points, seed))
-
     def _sample(self, step: int, index: int, cloud):
         name = self.name(step, index)
         sc = self._scenes[step]

@@ -416,9 +416,13 @@ class Dataset(ABC):
             raise KeyError(f"no sample {global_id!r} in {self.location}")
         return step, group.position[name]
 
-    @abstractmethod
     def sample(self, step: int, index: int) -> Sample:
         """Read one sample. Raises SampleError (and nothing else) for bad or missing files."""
+        return self._sample(step, index, None)[0]
+
+    @abstractmethod
+    def _sample(self, step: int, index: int, cloud: tuple[int | None, int] | None) -> tuple[Sample, PointCloud | None]:
+        """Read one sample and, if ``cloud`` = (n_points, seed), its point cloud too."""
 
     def __len__(self) -> int:
         return sum(self.count(s) for s in self.steps)
@@ -427,8 +431,7 @@ class Dataset(ABC):
                           seed: int = 0) -> tuple[Sample, PointCloud]:
         """``sample(step, index)`` and its ``point_cloud(n_points, seed)`` in one call; readers
         overlap the back-projection with the decoding of the RGB image (the same result, faster)."""
-        s = self.sample(step, index)
-        return s, s.point_cloud(n_points, seed)
+        return self._sample(step, index, (n_points, seed))
 
     def keys(self) -> Iterator[tuple[int, int]]:
         """Every (step, index), step by step."""

@@ -131,12 +131,6 @@ class SixDAPoseDataset(Dataset):
                               f"({len(self.kit.order)} parts: 0..{len(self.kit.order) - 1})")
         return self.kit.order[i]
 
-    def sample(self, step: int, index: int) -> Sample:
-        return self._sample(step, index, None)[0]
-
-    def sample_with_cloud(self, step: int, index: int, n_points: int | None = None, seed: int = 0):
-        return self._sample(step, index, (n_points, seed))
-
     def _sample(self, step: int, index: int, cloud):
         name = self.name(step, index)
         st = self._stages[step]

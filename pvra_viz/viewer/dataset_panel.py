@@ -328,7 +328,7 @@ class DatasetPanel:
     def _draw_ground_truth(self, sample) -> None:
         kit = sample.kit
         step = kit.step(sample.step)
-        target, base = kit.parts[step.target], kit.parts[step.base]
+        target = kit.parts[step.target]
         T_cam_target = sample.T_cam_part.get(step.target)
         T_cam_base = sample.T_cam_part.get(step.base)
         T_cam_assembled = T_cam_base @ kit.T_base_target(step.target) if T_cam_base is not None else None

@@ -7,7 +7,6 @@ import os
 import shutil
 
 import cv2
-import numpy as np
 
 from pvra_viz import roles
 from tests.browser.helpers import hue_mask, wait_until

@@ -7,7 +7,6 @@ generated once per session at small resolutions, and a test that modifies one wo
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 

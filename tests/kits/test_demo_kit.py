@@ -10,7 +10,6 @@ import pytest
 
 from pvra_viz.geometry import raycasting_scene
 from pvra_viz.kits.demo import DEMO_SYMMETRY_ORDER, demo_kit
-from pvra_viz.geometry import raycasting_scene
 from pvra_viz.kits.spec import geometry_sha256
 
 HASH_SCRIPT = ("from pvra_viz.kits.demo import demo_kit; from pvra_viz.kits.spec import geometry_sha256; "

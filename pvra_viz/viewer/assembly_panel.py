@@ -55,11 +55,9 @@ class AssemblyPanel:
         self.meshes = {name: draw.add_mesh(scene, f"{self.root}/parts/{name}", part.mesh, part.T_root_part, roles.OTHER_RGB)
                        for name, part in kit.parts.items() if name in kit.order}
         self.labels = {}
-        for name in kit.order:
-            part = kit.parts[name]
-            top = part.T_root_part @ np.array([*(part.bbox_min + part.bbox_max) / 2, 1.0])
-            self.labels[name] = scene.add_label(f"{self.root}/labels/{name}", name, position=top[:3],
-                                                anchor="center-left", font_screen_scale=0.9)
+        for name in kit.order:  # placed beside their part by update()
+            self.labels[name] = scene.add_label(f"{self.root}/labels/{name}", name, anchor="center-left",
+                                                font_screen_scale=0.9)
         self.kit_info.content = f"**{kit.name}**: {len(kit.parts)} parts, {kit.n_steps} steps  \nsource: `{kit.source or 'built in'}`"
         # A slider's max must exceed its min; a one-step kit keeps max 2 and clamps the value.
         self.step.max = max(2, kit.n_steps)

@@ -389,7 +389,6 @@ class DatasetPanel:
             entries += [("#888888", f"points coloured by {mode}", "fill")]
         entries += [(roles.TARGET_BOX_HEX, "target box, ground truth (current pose)", "dashed"),
                     (roles.ASSEMBLY_BOX_HEX, "assembly box, ground truth (assembled pose)", "dashed"),
-                    (roles.TARGET_BOX_HEX, "prediction (later): solid", "solid"),
                     (roles.TARGET_HEX, "CAD: target (faint: its assembled pose)", "fill"),
                     (roles.BASE_HEX, "CAD: base", "fill"), (roles.OTHER_HEX, "CAD: other assembled parts", "fill"),
                     (roles.TARGET_BOX_HEX, "keypoints at the current pose", "fill"),

@@ -58,6 +58,12 @@ def test_role_colours_follow_the_step_slider(app_factory, open_page):
     cover_lo, cover_hi = _projected_box(kit, "cover", camera)
     below = target[int(cover_hi[1]) + 5:, :]
     assert below.sum() < 20
+    # Lifting the target in the page raises the orange off its seat.
+    v_seated = np.nonzero(target)[0].mean()
+    set_slider(page, "Lift target (mm)", "End")
+    wait_until(lambda: panel.lift_mm.value == 60, what="the lift slider")
+    lifted = hue_mask(render(session, H, W, camera, FOV), roles.TARGET_RGB)
+    assert np.nonzero(lifted)[0].mean() < v_seated - 15
     # The legend says so too.
     assert page.get_by_text("target: cover").is_visible()
 

@@ -121,6 +121,16 @@ def test_roles_boxes_and_layer_toggles(app_factory, open_page, small_dataset):
     assert _inside(target4, _box_px(sample4, "cover", sample4.T_cam_part["cover"])) > 0.95
     assert np.linalg.norm(np.argwhere(target4).mean(0) - centroid_before) > 3
 
+    # Colour by RGB in the page: the role colours go, the points stay.
+    _pick(page, "Colour points by", "rgb")
+    wait_until(lambda: panel.colour_by.value == "rgb", what="the colouring switch")
+    img = render(session, H, W, CAMERA, _fov(sample4))
+    assert _points(img, roles.TARGET_RGB).sum() < 5 and (img.sum(2) > 60).mean() > 0.3
+    # Fewer points, as the network would see them: the count in the panel says so.
+    _pick(page, "Points shown", "4096")
+    page.get_by_text("points shown: 4,096").wait_for(timeout=15000)
+    assert len(panel.shown.cloud) == 4096
+
 
 def test_drawn_boxes_are_the_cad_box_at_the_ground_truth_poses(app_factory, open_page, small_dataset):
     app = app_factory(data=small_dataset)
@@ -164,6 +174,11 @@ def test_corrupt_sample_shows_its_error_and_next_loads(app_factory, open_page, s
     page.get_by_text("failed to load").wait_for(timeout=15000)
     assert page.get_by_text("1.png").first.is_visible()
     assert panel.shown.sample is None and panel.shown.index == 1
+    # A wrong dataset path typed in the page: a notification, and the open dataset stays.
+    input_for(page, "Dataset path").fill(str(tmp_path / "no_such_dataset"))
+    page.get_by_role("button", name="Open dataset").click()
+    page.get_by_text("Cannot open dataset").wait_for(timeout=10000)
+    assert panel.dataset.root == data
     page.get_by_role("button", name="Next").click()
     wait_until(lambda: panel.shown.sample is not None and panel.shown.index == 2, what="the next sample")
     page.get_by_text("failed to load").wait_for(state="detached", timeout=10000)
@@ -184,6 +199,12 @@ def test_two_tabs_look_at_different_samples(app_factory, open_page, small_datase
     wait_until(lambda: panel1.shown.sample is not None and panel1.shown.sample.id == "stage_1/1", what="stage_1/1")
     assert panel2.shown.sample.id == "stage_4/2"
     page2.locator("code", has_text="stage_4/2").first.wait_for(timeout=10000)
-    # View from camera puts the browser's camera at the sample's camera.
+    # The dataset is in tab 2's Recent list; choosing it there opens it again (at the shown step).
+    _pick(page2, "Recent", str(small_dataset.resolve()))
+    wait_until(lambda: panel2.shown.sample is not None and panel2.shown.sample.id == "stage_4/0", what="stage_4/0")
+    assert panel1.shown.sample.id == "stage_1/1"
+    # View from camera puts the browser's camera back at the sample's camera.
+    session1.client.camera.position = (0.3, -0.2, 0.1)
+    wait_until(lambda: np.linalg.norm(session1.client.camera.position) > 0.1, what="the camera to move away")
     page1.get_by_role("button", name="View from camera").click()
-    wait_until(lambda: np.linalg.norm(session1.client.camera.position) < 1e-3, what="the camera to move")
+    wait_until(lambda: np.linalg.norm(session1.client.camera.position) < 1e-3, what="the camera to come back")

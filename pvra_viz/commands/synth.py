@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth-scale", type=float, default=None, metavar="MM",
                         help="mm per depth unit in the depth PNGs (default 1.0 for 6dapose, 0.1 for bop)")
     parser.add_argument("--split", default="train", help="BOP split folder (default train)")
-    parser.add_argument("--overwrite", action="store_true", help="replace the output folder if it is not empty")
+    parser.add_argument("--overwrite", action="store_true", help="replace the output folder if it is a dataset this generator wrote (it holds pvra_synth.json and nothing else); any other non-empty folder is refused and left untouched")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -17,8 +17,10 @@ a textured table of random colour, the assembly's place and yaw, optional distra
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import asdict, dataclass, field, replace
@@ -436,21 +438,62 @@ class OutputExistsError(FileExistsError):
     pass
 
 
+# What the generator writes at the top of a dataset, in either layout (the BOP split folder is
+# read from the old dataset's pvra_synth.json). Anything else in the folder is the user's.
+_GENERATED_TOP_LEVEL = {SYNTH_INFO_FILE, "kit.json", "model_meshes", "model_pointcloud", "gt_assembly_poses.json",
+                        "models_info.json", "models", "camera.json"}
+_STAGE_FOLDER = re.compile(r"stage_\d+")
+
+
+def check_replaceable(out: Path) -> None:
+    """Raise OutputExistsError unless ``--overwrite`` may replace ``out``: a missing or empty folder,
+    or one this generator wrote (it holds pvra_synth.json) and nothing else. Reads only."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise OutputExistsError(f"{out}: exists and is not a folder; nothing was changed")
+    entries = sorted(p.name for p in out.iterdir())
+    if not entries:
+        return
+    refuse = (f"{out}: refusing to overwrite: --overwrite only replaces an empty folder or a dataset that "
+              f"pvra-viz synth wrote, and this folder {{why}}. Nothing was changed; choose another --out, "
+              f"or move the folder's content away yourself.")
+    info = out / SYNTH_INFO_FILE
+    try:
+        summary = json.loads(info.read_text())
+        split = str(summary["config"]["split"])
+        if not isinstance(summary.get("generator_version"), int):
+            raise ValueError("no generator_version")
+    except FileNotFoundError:
+        raise OutputExistsError(refuse.format(why=f"has no {SYNTH_INFO_FILE} (it holds "
+                                                  f"{', '.join(entries[:3])}{', ...' if len(entries) > 3 else ''})")) from None
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise OutputExistsError(refuse.format(why=f"has a {SYNTH_INFO_FILE} that the generator did not write ({e})")) from None
+    foreign = [n for n in entries if n not in _GENERATED_TOP_LEVEL and n != split and not _STAGE_FOLDER.fullmatch(n)]
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise OutputExistsError(refuse.format(why=f"also holds files the generator did not write: {shown}"))
+
+
 def generate(kit: Kit, out: str | Path, config: SynthConfig, progress: bool = True, overwrite: bool = False) -> dict:
     """Generate into a temporary sibling of ``out``, then move it into place (never a half-written dataset).
 
-    ``out`` must not exist or be empty, unless ``overwrite`` (its old content is then replaced).
+    ``out`` must not exist or be empty, unless ``overwrite``: then it may also be a dataset this
+    generator wrote (see :func:`check_replaceable`), which is replaced. Anything else is refused
+    before anything is written.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise OutputExistsError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise OutputExistsError(f"{out}: folder exists and is not empty (pass --overwrite to replace it)")
+    check_replaceable(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         summary = generate_into(kit, tmp, config, progress, staged=True)
         if out.is_dir():
+            check_replaceable(out)  # again: generating takes a while, and someone may have written there meanwhile
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
             os.rename(out, old / "old")
             os.rename(tmp, out)

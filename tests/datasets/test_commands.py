@@ -63,9 +63,55 @@ def test_synth_refuses_bad_input_plainly(tmp_path):
     rc, o, e = call(synth, ["--out", str(tmp_path / "full"), "--views-per-step", "1", "--width", "64", "--height", "48", "--quiet"])
     assert rc == 2 and "not empty" in e and "--overwrite" in e
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
-    rc, o, e = call(synth, ["--out", str(tmp_path / "full"), "--views-per-step", "1", "--width", "64", "--height", "48",
-                            "--quiet", "--overwrite"])
-    assert rc == 0 and not (tmp_path / "full" / "keep.txt").exists() and len(open_dataset(tmp_path / "full")) == 4
+
+
+def tree(folder) -> dict:
+    """Every path under a folder with its bytes (files) or None (folders) and its mtime."""
+    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None, p.stat().st_mtime_ns)
+            for p in sorted(folder.rglob("*"))}
+
+
+SMALL = ["--views-per-step", "1", "--width", "64", "--height", "48", "--quiet"]
+
+
+def test_synth_overwrite_refuses_a_folder_of_user_files(tmp_path):
+    """`synth --out ~ --overwrite` (a typo away from ~/data) must not touch the home folder."""
+    home = tmp_path / "home"
+    (home / "thesis").mkdir(parents=True)
+    (home / "thesis" / "chapter1.tex").write_text("months of work")
+    (home / "notes.txt").write_text("mine")
+    before = tree(home)
+    rc, o, e = call(synth, ["--out", str(home), "--overwrite", *SMALL])
+    assert rc == 2 and "Traceback" not in e
+    assert "refusing to overwrite" in e and "pvra_synth.json" in e and "Nothing was changed" in e
+    assert str(home) in e
+    assert tree(home) == before  # every file and folder as it was, bytes and times
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["home"]  # no temporary folder left beside it
+
+
+def test_synth_overwrite_replaces_only_what_it_wrote(tmp_path):
+    data = tmp_path / "data"
+    rc, o, e = call(synth, ["--out", str(data), "--seed", "1", *SMALL])
+    assert rc == 0, e
+    rc, o, e = call(synth, ["--out", str(data), "--seed", "2", "--overwrite", *SMALL])
+    assert rc == 0, e  # a dataset this generator wrote is replaced
+    assert json.loads((data / "pvra_synth.json").read_text())["config"]["seed"] == 2
+    (data / "my_checkpoints").mkdir()
+    (data / "my_checkpoints" / "best.pt").write_bytes(b"weights")
+    before = tree(data)
+    rc, o, e = call(synth, ["--out", str(data), "--seed", "3", "--overwrite", *SMALL])
+    assert rc == 2 and "did not write: my_checkpoints" in e and "Nothing was changed" in e
+    assert tree(data) == before
+    fake = tmp_path / "fake"  # a marker file alone does not make a folder the generator's
+    fake.mkdir()
+    (fake / "pvra_synth.json").write_text("{}")
+    (fake / "keep.txt").write_text("mine")
+    rc, o, e = call(synth, ["--out", str(fake), "--overwrite", *SMALL])
+    assert rc == 2 and "did not write" in e and (fake / "keep.txt").read_text() == "mine"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    rc, o, e = call(synth, ["--out", str(empty), "--overwrite", *SMALL])
+    assert rc == 0 and len(open_dataset(empty)) == 4
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary folder left behind
 
 

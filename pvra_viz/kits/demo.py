@@ -130,15 +130,18 @@ def _parts_mm() -> list[tuple[str, int, list[tuple[Radius, float]], int, float]]
                          (spur_gear(12, 8.0, 10.0), 21.0), (2.5, 21.0)], 192, SUN_Z),
         ("housing", 3, [(12.0, 0.0), (housing_outer, 0.0), (housing_outer, 31.0), (ring_gear, 31.0),
                         (ring_gear, 2.0), (12.0, 2.0)], 288, HOUSING_Z),
-        ("carrier", 4, [(0, 0.0), (lobes(3, 10.0, 15.5), 0.0), (lobes(3, 10.0, 15.5), 6.0), (5.0, 6.0),
+        ("carrier", 4, [(0, 0.0), (lobes(4, 10.0, 15.5), 0.0), (lobes(4, 10.0, 15.5), 6.0), (5.0, 6.0),
                         (5.0, 14.0), (0, 14.0)], 192, CARRIER_Z),
         ("cover", 5, [(6.0, 0.0), (housing_outer, 0.0), (housing_outer, 8.0), (15.0, 8.0), (15.0, 7.0),
                       (6.0, 7.0)], 192, COVER_Z),
     ]
 
 
-# The exact rotational symmetry of each part about its Z axis (the teeth decide it).
-DEMO_SYMMETRY_ORDER = {"Nema17": 4, "sun_gear": 12, "housing": 4, "carrier": 3, "cover": 4}
+# The exact rotational symmetry of each part about its Z axis (the teeth decide it). Every
+# target's symmetry group contains its base's (the carrier has 4 planets, like the housing's
+# square): otherwise the base's appearance could not decide the target's assembled orientation
+# (a 3-lobed carrier in a square housing is ambiguous by 30 degrees, about 0.28 d of MSSD).
+DEMO_SYMMETRY_ORDER = {"Nema17": 4, "sun_gear": 12, "housing": 4, "carrier": 4, "cover": 4}
 
 
 @lru_cache(maxsize=1)

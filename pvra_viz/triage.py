@@ -1,0 +1,370 @@
+"""Failure triage: the per-sample table of an evaluation, filtered and ranked worst first, the
+samples where one method passes and another fails, and the tags and notes a person writes about
+samples. Plain Python (no viewer import), so the Failures view, tests and benchmarks share it.
+
+Rows come from ``samples.csv`` written by ``pvra-viz evaluate`` (issue 8): one row per sample and
+method. A sample where the method gave no pose has no ``e_step``; it ranks as the worst (a
+missing pose is a miss at every threshold), its failure reason shown instead of a number.
+
+Tags and notes are about a sample, whichever method looked at it ("bad label" is a fact of the
+sample; "symmetry flip" tells what a method did there, and the note can say which). They live in
+``triage.json`` beside the evaluation output, written atomically, merged with what another tab or
+process wrote since (never overwriting another sample's edit).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+TRIAGE_FILE = "triage.json"
+TRIAGE_VERSION = 1
+SUGGESTED_TAGS = ("occluded", "symmetry flip", "bad label", "truncated", "wrong base", "clutter")
+OUTCOMES = ("all", "pass", "fail", "no pose")
+MAX_TAG_CHARS = 40
+MAX_NOTE_CHARS = 4000
+
+
+class TriageError(ValueError):
+    """A samples.csv or triage.json that cannot be read; the message names the file and line."""
+
+
+@dataclass
+class Row:
+    """One sample scored for one method (a line of samples.csv)."""
+
+    method: str
+    sample_id: str
+    step: int
+    target: str
+    base: str
+    e_step: float | None          # None: no pose (see ``failure``)
+    passed: bool                  # e_step < the pass threshold (0.15 d); False without a pose
+    e_target: float | None = None
+    e_assembly: float | None = None
+    mssd_target_mm: float | None = None
+    mssd_assembly_mm: float | None = None
+    iou_target: float | None = None
+    iou_base: float | None = None
+    time_s: float | None = None
+    failure: str = ""             # empty when the method gave a pose
+
+    @property
+    def rank_key(self) -> float:
+        """Larger = worse: a missing pose is worse than any error."""
+        return math.inf if self.e_step is None else self.e_step
+
+    @property
+    def outcome(self) -> str:
+        return "no pose" if self.e_step is None else "pass" if self.passed else "fail"
+
+
+# samples.csv columns, by what they mean; the first name is the one ``pvra-viz evaluate`` writes,
+# the others are accepted so that a hand-made or older table still reads.
+_COLUMNS = {
+    "method": ("method",),
+    "sample_id": ("sample_id", "id", "sample"),
+    "step": ("step",),
+    "target": ("target",),
+    "base": ("base",),
+    "e_step": ("e_step",),
+    "passed": ("pass", "passed", "pass_0.15", "pass@0.15"),
+    "e_target": ("e_target",),
+    "e_assembly": ("e_assembly",),
+    "mssd_target_mm": ("mssd_target_mm", "target_mssd_mm"),
+    "mssd_assembly_mm": ("mssd_assembly_mm", "assembly_mssd_mm"),
+    "iou_target": ("iou_target", "IoU_target"),
+    "iou_base": ("iou_base", "IoU_base"),
+    "time_s": ("time_s", "time"),
+    "failure": ("failure", "failure_reason", "reason"),
+}
+_REQUIRED = ("method", "sample_id", "step", "e_step")
+_TRUE = {"1", "true", "yes", "pass", "True"}
+
+
+def _float(text: str, where: str, column: str) -> float | None:
+    text = (text or "").strip()
+    if text == "" or text.lower() in ("nan", "none", "null"):
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise TriageError(f"{where}: column {column!r} must be a number, got {text!r}") from None
+
+
+def read_samples_csv(path: str | Path) -> list[Row]:
+    """Every row of an evaluation's samples.csv. Raises TriageError naming the file and line."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise TriageError(f"{path}: cannot read the evaluation table ({e})") from None
+    reader = csv.DictReader(io.StringIO(text))
+    header = reader.fieldnames or []
+    column = {}
+    for key, names in _COLUMNS.items():
+        found = next((n for n in names if n in header), None)
+        if found is not None:
+            column[key] = found
+    missing = [k for k in _REQUIRED if k not in column]
+    if missing:
+        raise TriageError(f"{path}: line 1: no column {', '.join(repr(_COLUMNS[k][0]) for k in missing)} "
+                          f"(the header is {', '.join(header) or 'empty'}); expected pvra-viz evaluate's samples.csv")
+    rows = []
+    for line_no, rec in enumerate(reader, start=2):
+        where = f"{path}: line {line_no}"
+        get = lambda key: (rec.get(column[key]) or "") if key in column else ""  # noqa: E731
+        try:
+            step = int(get("step"))
+        except ValueError:
+            raise TriageError(f"{where}: column 'step' must be an integer, got {get('step')!r}") from None
+        sample_id = get("sample_id").strip()
+        if not sample_id:
+            raise TriageError(f"{where}: empty sample id")
+        e_step = _float(get("e_step"), where, column["e_step"])
+        passed_text = get("passed").strip()
+        passed = (passed_text in _TRUE) if passed_text else (e_step is not None and e_step < 0.15)
+        rows.append(Row(
+            method=get("method").strip(), sample_id=sample_id, step=step, target=get("target").strip(),
+            base=get("base").strip(), e_step=e_step, passed=bool(passed and e_step is not None),
+            e_target=_float(get("e_target"), where, "e_target"), e_assembly=_float(get("e_assembly"), where, "e_assembly"),
+            mssd_target_mm=_float(get("mssd_target_mm"), where, "mssd_target_mm"),
+            mssd_assembly_mm=_float(get("mssd_assembly_mm"), where, "mssd_assembly_mm"),
+            iou_target=_float(get("iou_target"), where, "iou_target"), iou_base=_float(get("iou_base"), where, "iou_base"),
+            time_s=_float(get("time_s"), where, "time_s"), failure=get("failure").strip()))
+    return rows
+
+
+def methods_of(rows: Iterable[Row]) -> list[str]:
+    """Method names in the order they first appear."""
+    return list(dict.fromkeys(r.method for r in rows))
+
+
+@dataclass
+class Filter:
+    """What the Failures view shows; every field's default lets everything through."""
+
+    method: str | None = None
+    steps: frozenset[int] | None = None     # None = every step
+    outcome: str = "all"                    # one of OUTCOMES
+    failure: str | None = None              # a failure reason, exactly; None = any
+    target: str | None = None               # a target part; None = any
+    e_min: float | None = None              # e_step range, inclusive; rows without a pose pass a
+    e_max: float | None = None              # range only when it is open above (e_max None)
+    tag: str | None = None                  # only samples carrying this tag
+
+    def __post_init__(self) -> None:
+        if self.outcome not in OUTCOMES:
+            raise ValueError(f"outcome {self.outcome!r}: choose from {', '.join(OUTCOMES)}")
+
+
+def filter_rows(rows: Sequence[Row], f: Filter, tags: dict[str, Sequence[str]] | None = None) -> list[Row]:
+    """The rows ``f`` lets through, ranked worst first (no pose, then e_step descending; ties by id)."""
+    out = []
+    for r in rows:
+        if f.method is not None and r.method != f.method:
+            continue
+        if f.steps is not None and r.step not in f.steps:
+            continue
+        if f.outcome != "all" and r.outcome != f.outcome:
+            continue
+        if f.failure is not None and r.failure != f.failure:
+            continue
+        if f.target is not None and r.target != f.target:
+            continue
+        if f.e_min is not None or f.e_max is not None:
+            e = r.rank_key
+            if (f.e_min is not None and e < f.e_min) or (f.e_max is not None and e > f.e_max):
+                continue
+        if f.tag is not None and (tags is None or f.tag not in tags.get(r.sample_id, ())):
+            continue
+        out.append(r)
+    return rank(out)
+
+
+def rank(rows: Iterable[Row]) -> list[Row]:
+    """Worst first: missing poses, then e_step from high to low; ties by sample id."""
+    return sorted(rows, key=lambda r: (-r.rank_key, r.sample_id))
+
+
+def failure_reasons(rows: Iterable[Row]) -> list[str]:
+    """The distinct failure reasons, most frequent first."""
+    counts: dict[str, int] = {}
+    for r in rows:
+        if r.failure:
+            counts[r.failure] = counts.get(r.failure, 0) + 1
+    return sorted(counts, key=lambda k: (-counts[k], k))
+
+
+@dataclass
+class Disagreement:
+    sample_id: str
+    step: int
+    passes: Row     # the method that passes here
+    fails: Row      # the one that fails (or gave no pose)
+
+
+def disagreements(rows: Sequence[Row], method_a: str, method_b: str) -> tuple[list[Disagreement], list[Disagreement]]:
+    """(samples where A passes and B fails, samples where B passes and A fails), each ranked by the
+    failing method's error, worst first. Samples only one of them scored are left out."""
+    by_a = {r.sample_id: r for r in rows if r.method == method_a}
+    by_b = {r.sample_id: r for r in rows if r.method == method_b}
+    a_only, b_only = [], []
+    for sid, ra in by_a.items():
+        rb = by_b.get(sid)
+        if rb is None or ra.passed == rb.passed:
+            continue
+        if ra.passed:
+            a_only.append(Disagreement(sid, ra.step, ra, rb))
+        else:
+            b_only.append(Disagreement(sid, ra.step, rb, ra))
+    key = lambda d: (-d.fails.rank_key, d.sample_id)  # noqa: E731
+    return sorted(a_only, key=key), sorted(b_only, key=key)
+
+
+def ids_csv(rows: Sequence[Row], tags: dict[str, Sequence[str]] | None = None) -> str:
+    """The rows as CSV, sample ids first (one per line, in the shown order), for retraining or sharing."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["sample_id", "method", "step", "target", "e_step", "outcome", "failure", "tags"])
+    for r in rows:
+        w.writerow([r.sample_id, r.method, r.step, r.target, "" if r.e_step is None else f"{r.e_step:.6f}",
+                    r.outcome, r.failure, ";".join((tags or {}).get(r.sample_id, ()))])
+    return buf.getvalue()
+
+
+# -- tags and notes ---------------------------------------------------------------------------------
+
+@dataclass
+class SampleNotes:
+    tags: list[str] = field(default_factory=list)
+    note: str = ""
+
+
+def clean_tag(tag: str) -> str:
+    """A tag as stored: trimmed, single-spaced, lower case; ValueError if empty or too long."""
+    t = " ".join(str(tag).split()).lower()
+    if not t:
+        raise ValueError("a tag cannot be empty")
+    if len(t) > MAX_TAG_CHARS or any(c in t for c in ";,\n"):
+        raise ValueError(f"tag {tag!r}: at most {MAX_TAG_CHARS} characters, no ';' or ','")
+    return t
+
+
+class TriageNotes:
+    """Tags and notes of the samples of one evaluation folder (``<dir>/triage.json``).
+
+    One object per folder per process (:func:`notes_for`): every tab edits the same one. Each
+    edit re-reads the file if something else wrote it since, changes only that sample, and
+    writes atomically, so edits of other samples (another process, a hand edit) are kept.
+    """
+
+    def __init__(self, folder: str | Path) -> None:
+        self.path = Path(folder) / TRIAGE_FILE
+        self._lock = threading.RLock()
+        self._stamp: tuple | None = None
+        self._notes: dict[str, SampleNotes] = {}
+        self.load()
+
+    def _file_stamp(self) -> tuple | None:
+        try:
+            st = self.path.stat()
+            return (st.st_mtime_ns, st.st_size)
+        except FileNotFoundError:
+            return None
+
+    def load(self) -> None:
+        """Read the file (a missing file is no notes). Raises TriageError for a malformed one."""
+        with self._lock:
+            stamp = self._file_stamp()
+            if stamp is None:
+                self._notes, self._stamp = {}, None
+                return
+            try:
+                data = json.loads(self.path.read_text(encoding="utf-8"))
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+                raise TriageError(f"{self.path}: cannot read the tags and notes ({e})") from None
+            samples = data.get("samples") if isinstance(data, dict) else None
+            if not isinstance(samples, dict):
+                raise TriageError(f"{self.path}: expected {{\"version\": {TRIAGE_VERSION}, \"samples\": {{id: {{tags, note}}}}}}")
+            notes = {}
+            for sid, entry in samples.items():
+                if not isinstance(entry, dict):
+                    raise TriageError(f"{self.path}: sample {sid!r}: expected an object with 'tags' and 'note'")
+                tags = entry.get("tags", [])
+                if not isinstance(tags, list) or not all(isinstance(t, str) for t in tags):
+                    raise TriageError(f"{self.path}: sample {sid!r}: 'tags' must be a list of strings")
+                notes[str(sid)] = SampleNotes(list(tags), str(entry.get("note", "")))
+            self._notes, self._stamp = notes, stamp
+
+    def _refresh(self) -> None:
+        if self._file_stamp() != self._stamp:
+            self.load()
+
+    def get(self, sample_id: str) -> SampleNotes:
+        with self._lock:
+            self._refresh()
+            n = self._notes.get(sample_id)
+            return SampleNotes(list(n.tags), n.note) if n else SampleNotes()
+
+    def tags(self) -> dict[str, list[str]]:
+        """sample id -> its tags (a copy)."""
+        with self._lock:
+            self._refresh()
+            return {sid: list(n.tags) for sid, n in self._notes.items() if n.tags}
+
+    def all_tags(self) -> list[str]:
+        """Every tag in use, then the suggested ones, without repeats."""
+        used = sorted({t for n in self.tags().values() for t in n})
+        return list(dict.fromkeys([*used, *SUGGESTED_TAGS]))
+
+    def set(self, sample_id: str, tags: Sequence[str] | None = None, note: str | None = None) -> SampleNotes:
+        """Replace a sample's tags and/or note and save. Returns what is stored."""
+        from pvra_viz.io import atomic_write_text
+
+        if note is not None and len(note) > MAX_NOTE_CHARS:
+            raise ValueError(f"a note is at most {MAX_NOTE_CHARS} characters (this one has {len(note)})")
+        clean = None if tags is None else list(dict.fromkeys(clean_tag(t) for t in tags))
+        with self._lock:
+            self._refresh()
+            current = self._notes.get(sample_id, SampleNotes())
+            entry = SampleNotes(current.tags if clean is None else clean, current.note if note is None else note)
+            if entry.tags or entry.note:
+                self._notes[sample_id] = entry
+            else:
+                self._notes.pop(sample_id, None)
+            data = {"version": TRIAGE_VERSION,
+                    "samples": {sid: {"tags": n.tags, "note": n.note} for sid, n in sorted(self._notes.items())}}
+            atomic_write_text(self.path, json.dumps(data, indent=1) + "\n")
+            self._stamp = self._file_stamp()
+            return SampleNotes(list(entry.tags), entry.note)
+
+    def add_tag(self, sample_id: str, tag: str) -> SampleNotes:
+        with self._lock:
+            return self.set(sample_id, tags=[*self.get(sample_id).tags, tag])
+
+    def remove_tag(self, sample_id: str, tag: str) -> SampleNotes:
+        with self._lock:
+            t = clean_tag(tag)
+            return self.set(sample_id, tags=[x for x in self.get(sample_id).tags if x != t])
+
+
+_NOTES: dict[str, TriageNotes] = {}
+_NOTES_LOCK = threading.Lock()
+
+
+def notes_for(folder: str | Path) -> TriageNotes:
+    """The shared TriageNotes of an evaluation folder (one per resolved path in this process)."""
+    key = os.path.realpath(folder)
+    with _NOTES_LOCK:
+        notes = _NOTES.get(key)
+        if notes is None:
+            notes = _NOTES[key] = TriageNotes(key)
+        return notes

@@ -1,0 +1,280 @@
+"""``--pred NAME[=VALUE]``: from what a user types to a :class:`Method` that ``evaluate``, the
+viewer and ``pvra-viz predict`` all use the same way.
+
+Grammar:
+
+- ``NAME=FILE.csv``: a BOP results CSV (:mod:`pvra_viz.predictors.bop_csv`).
+- ``NAME=FILE`` (any other file): prediction records (:mod:`pvra_viz.predictors.records`).
+- ``NAME=CKPT.pth`` (``.pt``, ``.ckpt``): a PVRA checkpoint (:func:`_checkpoint_method`).
+- ``NAME=package.module:factory``: a plugin Predictor (:func:`_plugin_method`).
+- ``NAME`` alone: a built-in method: ``gt`` (the ground-truth oracle), ``pvra`` (the demo
+  checkpoint), ``icp-gt`` / ``icp-<method>`` (CAD-ICP-PCA on ground-truth masks or another
+  method's roles). A built-in that this install does not have yet is a clear error, never a
+  fallback to something else.
+
+NAME labels the method's column in reports and its rows in samples.csv: letters, digits, ``.``,
+``_``, ``-``. A :class:`Method` is a :class:`~pvra_viz.predictors.Predictor` too (``name``,
+``predict``). ``prediction(sample)`` never raises: a sample that a file has no record of is the
+failure "no prediction", a predictor that raises is a failure with its reason. For worker
+processes (``evaluate --jobs``) a Method is rebuilt from its ``spec`` string
+(:func:`resolve_method` in the worker), never pickled.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+import traceback
+from pathlib import Path
+
+from pvra_viz.io import UnsafePathError, check_name
+from pvra_viz.predictors import Prediction, Predictor, failed
+
+CHECKPOINT_SUFFIXES = (".pth", ".pt", ".ckpt")
+_PLUGIN_RE = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_]\w*$")
+BUILTINS = ("gt", "pvra", "icp-gt", "icp-<method>")
+
+
+class MethodError(ValueError):
+    """A ``--pred`` spec that cannot be resolved; the message names the spec (and file, line)."""
+
+
+class Method:
+    """A named method: ``prediction(sample) -> Prediction``, never raising.
+
+    ``spec``: the ``--pred`` text it was resolved from (what a worker process resolves again);
+    ``kind``: 'builtin', 'records', 'bop_csv', 'checkpoint', 'plugin' or 'predictor';
+    ``source``: the file or object behind it, for messages and reports.
+    """
+
+    kind = "predictor"
+
+    def __init__(self, name: str, spec: str | None = None, source: str = ""):
+        self.name = name
+        self.spec = spec
+        self.source = source
+
+    def prediction(self, sample) -> Prediction:
+        try:
+            p = self._predict(sample)
+            if not isinstance(p, Prediction):
+                return failed(sample, self.name, f"the method returned {type(p).__name__}, not a Prediction")
+        except Exception as e:  # a method's bug or bad input is that sample's failure, not a crash
+            last = traceback.extract_tb(e.__traceback__)[-1:]
+            where = f" ({Path(last[0].filename).name}:{last[0].lineno})" if last else ""
+            return failed(sample, self.name, f"{type(e).__name__}: {e}{where}")
+        p.method = self.name
+        return p
+
+    def predict(self, sample) -> Prediction:  # the Predictor protocol
+        return self.prediction(sample)
+
+    def _predict(self, sample) -> Prediction:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release files (records' .npz)."""
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.name!r} {self.kind} {self.source}>"
+
+
+class PredictorMethod(Method):
+    """Any Predictor (the oracle, a checkpoint, a plugin) as a Method; fills ``time_s`` with the
+    wall time of ``predict`` when the predictor does not."""
+
+    def __init__(self, name: str, predictor: Predictor, spec: str | None = None, kind: str = "predictor",
+                 source: str = ""):
+        super().__init__(name, spec, source or type(predictor).__name__)
+        self.predictor = predictor
+        self.kind = kind
+
+    def _predict(self, sample) -> Prediction:
+        t0 = time.perf_counter()
+        p = self.predictor.predict(sample)
+        if isinstance(p, Prediction) and p.time_s is None:
+            p.time_s = time.perf_counter() - t0
+        return p
+
+
+class RecordsMethod(Method):
+    """Predictions read from a records file (checked against the dataset when one is given)."""
+
+    kind = "records"
+
+    def __init__(self, name: str, path: str | Path, dataset=None, spec: str | None = None):
+        from pvra_viz.predictors.records import RecordError, RecordFile
+
+        super().__init__(name, spec, str(path))
+        try:
+            self.file = RecordFile(path)
+        except RecordError as e:
+            raise MethodError(str(e)) from None
+        if dataset is not None:
+            for sample_id in self.file.ids:
+                try:
+                    dataset.locate(sample_id)
+                except KeyError:
+                    raise MethodError(f"{path}: line {self.file.line_of(sample_id)}: a record for sample "
+                                      f"{sample_id!r}, which is not in the dataset {dataset.location}") from None
+
+    def _predict(self, sample) -> Prediction:
+        if sample.id not in self.file:
+            return failed(sample, self.name, f"no prediction ({Path(self.source).name} has no record of this sample)")
+        p = self.file.get(sample.id)
+        if p.pixel is not None and len(p.pixel) and (p.pixel.min() < 0 or p.pixel.max() >= sample.width * sample.height):
+            return failed(sample, self.name, f"{self.source}: line {self.file.line_of(sample.id)}: pixel indices "
+                                             f"outside the {sample.width}x{sample.height} image")
+        return p
+
+    def close(self) -> None:
+        self.file.close()
+
+
+class BopCsvMethod(Method):
+    """Poses from a BOP results CSV: target row -> T_cam_target, base row -> T_cam_base and the
+    assembled pose from the kit; no roles."""
+
+    kind = "bop_csv"
+
+    def __init__(self, name: str, path: str | Path, dataset=None, spec: str | None = None):
+        from pvra_viz.predictors import bop_csv
+
+        super().__init__(name, spec, str(path))
+        try:
+            rows = bop_csv.read_bop_csv(path)
+            if dataset is not None:
+                bop_csv.check_rows(path, rows, dataset)
+        except bop_csv.BopCsvError as e:
+            raise MethodError(str(e)) from None
+        self._rows = bop_csv.rows_by_image(rows)
+
+    def _predict(self, sample) -> Prediction:
+        from pvra_viz.predictors.bop_csv import prediction_from_rows
+
+        key = (sample.step, _number_of(sample.id))
+        rows = self._rows.get(key)
+        if not rows:
+            return failed(sample, self.name, f"no prediction ({Path(self.source).name} has no row with "
+                                             f"scene_id {key[0]}, im_id {key[1]})")
+        return prediction_from_rows(rows, sample.id, sample.step, sample.kit, self.name, Path(self.source).name)
+
+
+def _number_of(sample_id: str) -> int:
+    """The sample's number in its file names: the last part of its id (both layouts)."""
+    return int(str(sample_id).rsplit("/", 1)[-1])
+
+
+# ---------------------------------------------------------------------------------------------
+# Resolution
+
+
+def parse_spec(spec: str) -> tuple[str, str | None]:
+    """(NAME, VALUE or None) of ``NAME[=VALUE]``; MethodError for an empty or unsafe name."""
+    text = str(spec).strip()
+    name, sep, value = text.partition("=")
+    name, value = name.strip(), value.strip()
+    if not name:
+        raise MethodError(f"--pred {spec!r}: expected NAME=FILE or a built-in name ({', '.join(BUILTINS)})")
+    try:
+        check_name(name, "method name")
+    except UnsafePathError as e:
+        raise MethodError(f"--pred {spec!r}: {e}") from None
+    if sep and not value:
+        raise MethodError(f"--pred {spec!r}: nothing after '=' (expected NAME=FILE)")
+    return name, (value if sep else None)
+
+
+def resolve_method(spec: str, dataset=None, *, kit=None) -> Method:
+    """The Method a ``--pred`` spec names (see the module docstring for the grammar).
+
+    ``dataset``: when given, prediction files are checked against it (every record and row must be
+    one of its samples, every obj_id one of its kit's parts) and built-ins may use its kit; ``kit``
+    is used where no dataset is given. Raises MethodError naming the spec, file and line.
+    """
+    name, value = parse_spec(spec)
+    kit = kit if kit is not None else getattr(dataset, "kit", None)
+    if value is None:
+        return _builtin_method(name, spec, dataset, kit)
+    path = Path(value).expanduser()
+    if path.suffix.lower() == ".csv":
+        return BopCsvMethod(name, path, dataset, spec=spec)
+    if path.suffix.lower() in CHECKPOINT_SUFFIXES:
+        return _checkpoint_method(name, path, dataset, kit, spec)
+    if _PLUGIN_RE.match(value) and not path.exists():
+        return _plugin_method(name, value, dataset, kit, spec)
+    if path.is_dir():
+        raise MethodError(f"--pred {spec!r}: {path} is a folder; expected a prediction records file (.jsonl) "
+                          "or a BOP results CSV (.csv)")
+    return RecordsMethod(name, path, dataset, spec=spec)
+
+
+def resolve_methods(specs: list[str], dataset=None, *, kit=None) -> list[Method]:
+    """Every spec resolved; MethodError for two methods of one name."""
+    methods: list[Method] = []
+    for spec in specs:
+        m = resolve_method(spec, dataset, kit=kit)
+        if any(other.name == m.name for other in methods):
+            raise MethodError(f"--pred {spec!r}: a second method named {m.name!r} (each --pred needs its own NAME)")
+        methods.append(m)
+    return methods
+
+
+def method_from_predictor(predictor: Predictor, name: str | None = None) -> Method:
+    """Wrap a Predictor object made in code (no spec: it cannot be rebuilt in a worker process)."""
+    if isinstance(predictor, Method):
+        return predictor
+    return PredictorMethod(name or predictor.name, predictor)
+
+
+def _builtin_method(name: str, spec: str, dataset, kit) -> Method:
+    if name == "gt":
+        from pvra_viz.predictors.oracle import GroundTruthPredictor
+
+        return PredictorMethod("gt", GroundTruthPredictor("gt"), spec=spec, kind="builtin",
+                               source="the dataset's ground truth")
+    if name == "pvra":
+        return _demo_checkpoint_method(name, dataset, kit, spec)
+    if name.startswith("icp-") and len(name) > 4:
+        return _icp_method(name, name[4:], dataset, kit, spec)
+    if Path(name).suffix or Path(name).exists():
+        raise MethodError(f"--pred {spec!r}: a file needs a name for its column: NAME=FILE, e.g. "
+                          f"mine={name}")
+    raise MethodError(f"--pred {spec!r}: unknown method {name!r}: built-in methods are {', '.join(BUILTINS)}; "
+                      "a file is given as NAME=FILE (.csv: BOP results; other: prediction records)")
+
+
+# ---------------------------------------------------------------------------------------------
+# Dispatch points of methods that other parts of the project provide. Each raises a clear
+# MethodError until its owner fills it in; none falls back to another method.
+
+
+class MethodNotAvailable(MethodError):
+    """A method that this install of pvra-viz does not provide yet."""
+
+
+def _checkpoint_method(name: str, path: Path, dataset, kit, spec: str) -> Method:
+    """LEAD (issue 9): ``NAME=ckpt.pth`` -> ``pvra_viz.predictors.pvra.PvraPredictor``.
+    Return ``PredictorMethod(name, predictor, spec=spec, kind="checkpoint", source=str(path))``."""
+    raise MethodNotAvailable(f"--pred {spec!r}: PVRA checkpoints need pvra_viz.predictors.pvra (issue 9), "
+                             "which this install does not provide yet")
+
+
+def _demo_checkpoint_method(name: str, dataset, kit, spec: str) -> Method:
+    """LEAD (issue 9): the name ``pvra`` alone = the demo checkpoint (``_checkpoint_method`` on it)."""
+    raise MethodNotAvailable(f"--pred {spec!r}: the built-in 'pvra' (the demo checkpoint) comes with issue 9 "
+                             "and is not available in this install yet; give a checkpoint as NAME=FILE.pth")
+
+
+def _plugin_method(name: str, target: str, dataset, kit, spec: str) -> Method:
+    """LEAD: ``NAME=package.module:factory`` -> the factory's Predictor (``kind="plugin"``)."""
+    raise MethodNotAvailable(f"--pred {spec!r}: plugin Predictors (package.module:factory) are not available "
+                             "in this install yet")
+
+
+def _icp_method(name: str, masks: str, dataset, kit, spec: str) -> Method:
+    """ICP helper (issue 11): ``icp-gt`` (ground-truth masks) and ``icp-<method>`` (the roles of
+    the built-in ``<method>``, resolved with :func:`resolve_method`) ->
+    ``pvra_viz.predictors.icp_pca``; ``kind="builtin"``."""
+    raise MethodNotAvailable(f"--pred {spec!r}: the CAD-ICP-PCA baseline ({name}) comes with issue 11 and is "
+                             "not available in this install yet")

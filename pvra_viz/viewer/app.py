@@ -75,6 +75,9 @@ class ViewerApp:
         self._datasets: dict[tuple, object] = {}
         self._opening: dict[tuple, threading.Lock] = {}
         self._keypoint_cache: dict[tuple[str, str], tuple] = {}
+        from pvra_viz.viewer.prediction_methods import MethodRegistry
+
+        self.methods = MethodRegistry()  # loaded checkpoints / plugins / prediction files, shared by every tab
         check_port_free(host, port)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         if port != 0 and self.server.get_port() != port:
@@ -203,6 +206,7 @@ class ViewerApp:
 
     def stop(self) -> None:
         self.server.stop()
+        self.methods.stop()
 
 
 class ClientSession:
@@ -211,6 +215,7 @@ class ClientSession:
     def __init__(self, app: ViewerApp, client: viser.ClientHandle) -> None:
         from pvra_viz.viewer.assembly_panel import AssemblyPanel
         from pvra_viz.viewer.dataset_panel import DatasetPanel
+        from pvra_viz.viewer.failures_panel import FailuresPanel
         from pvra_viz.viewer.keypoint_panel import KeypointPanel
 
         self.app = app
@@ -218,7 +223,7 @@ class ClientSession:
         self.on_disconnect: list[Callable[[], None]] = []
         client.scene.set_up_direction("+z")
         client.gui.configure_theme(control_width="large")
-        panel_types: list[type] = [AssemblyPanel, KeypointPanel, DatasetPanel]
+        panel_types: list[type] = [AssemblyPanel, KeypointPanel, DatasetPanel, FailuresPanel]
         self.view = client.gui.add_dropdown("View", [t.title for t in panel_types], initial_value=panel_types[0].title)
         self.panels: dict[str, Panel] = {}
         for panel_type in panel_types:

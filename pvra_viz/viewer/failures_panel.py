@@ -1,0 +1,456 @@
+"""The Failures view: every sample a method was evaluated on, worst first, to walk through why
+it failed, tag what is wrong and hand a list of sample ids on.
+
+The rows are an evaluation's ``samples.csv`` (``pvra-viz evaluate`` or the Evaluation view);
+filtering and ranking are :mod:`pvra_viz.triage` (no viser there). viser has no table widget, so
+the current page is a column of buttons, one per row, whose label is the row (rank, sample id,
+step, e_step, pass / fail or the failure reason): one click opens that sample in the Dataset view
+with the method's predictions, nothing needs selecting first, and the buttons are reused (a filter
+change relabels them, it does not rebuild the GUI). The clicked row's numbers, its tags and its
+note stay below the list. Tags and notes are saved in ``triage.json`` beside ``samples.csv``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import threading
+from pathlib import Path
+
+from pvra_viz import triage
+from pvra_viz.triage import Filter, Row, TriageError
+
+PAGE_ROWS = 12
+ANY = "any"
+ALL = "all"
+OFF = "off"
+QUICK_TAGS = triage.SUGGESTED_TAGS[:3]  # occluded, symmetry flip, bad label
+_RANGE = re.compile(r"^\s*([0-9.eE+-]*)\s*(?:-|to|\.\.)\s*([0-9.eE+-]*)\s*$")
+
+
+def parse_range(text: str) -> tuple[float | None, float | None]:
+    """'0.15-0.5' -> (0.15, 0.5); '0.15-' -> (0.15, None); '-0.1' -> (None, 0.1); '' -> (None, None);
+    '>0.2' / '<0.1' work too. ValueError with the expected form otherwise."""
+    t = text.strip()
+    if not t:
+        return None, None
+    try:
+        if t[0] in "<>":
+            v = float(t[1:].lstrip("="))
+            return (v, None) if t[0] == ">" else (None, v)
+        m = _RANGE.match(t)
+        if m is None:
+            raise ValueError
+        lo = float(m.group(1)) if m.group(1) else None
+        hi = float(m.group(2)) if m.group(2) else None
+    except ValueError:
+        raise ValueError(f"e_step range {text!r}: write MIN-MAX (0.15-0.5), MIN- (0.15-), -MAX or >MIN") from None
+    if lo is not None and hi is not None and lo > hi:
+        raise ValueError(f"e_step range {text!r}: the minimum is above the maximum")
+    return lo, hi
+
+
+def row_label(rank: int, row: Row, tags: list[str]) -> str:
+    """The text of a row's button."""
+    result = (f"no pose ({row.failure or 'no reason given'})" if row.e_step is None
+              else f"e_step {row.e_step:.3f} {'pass' if row.passed else 'fail'}")
+    tag_text = f" [{', '.join(tags)}]" if tags else ""
+    return f"{rank}. {row.sample_id} (step {row.step}, {row.target}): {result}{tag_text}"
+
+
+def read_evaluation_info(folder: Path) -> dict:
+    """What report.json says about the run (dataset path, methods), {} if it says nothing."""
+    try:
+        data = json.loads((folder / "report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def evaluation_dataset(info: dict) -> str | None:
+    """The dataset folder an evaluation ran on, if report.json names it."""
+    for key in ("dataset", "data", "dataset_path"):
+        value = info.get(key)
+        if isinstance(value, dict):
+            value = value.get("path") or value.get("root")
+        if isinstance(value, str) and value:
+            return value
+    return None
+
+
+class FailuresPanel:
+    title = "Failures"
+    root = "/failures"
+    up_direction = "-y"
+
+    def __init__(self, session) -> None:
+        self.session = session
+        self.app = session.app
+        self._lock = threading.RLock()
+        self._syncing = False
+        self.folder_path: Path | None = None
+        self.info: dict = {}
+        self.rows: list[Row] = []
+        self.shown: list[Row] = []          # the filtered, ranked rows
+        self.page = 0
+        self.selected: Row | None = None
+        self.notes: triage.TriageNotes | None = None
+        self._note_loaded: str = ""         # the selected sample's note as it was when shown here
+        self._conflict_pending = False
+        gui = session.client.gui
+        self.root_frame = session.client.scene.add_frame(self.root, show_axes=False)
+        self.folder = gui.add_folder("Failures")
+        with self.folder:
+            self.path = gui.add_text("Evaluation folder", initial_value=str(getattr(self.app, "evaluation_dir", None) or ""),
+                                     hint="a pvra-viz evaluate output folder (samples.csv, report.json)")
+            self.open_button = gui.add_button("Open evaluation")
+            self.eval_info = gui.add_markdown("No evaluation open: run one in the *Evaluation* view, or type an "
+                                              "evaluate output folder and *Open evaluation*.")
+            self.method = gui.add_dropdown("Method", ["-"], initial_value="-")
+            self.compare = gui.add_dropdown("Compare", [OFF], initial_value=OFF,
+                                            hint="list the samples where one method passes and the other fails")
+            with gui.add_folder("Filters"):
+                self.step = gui.add_dropdown("Step", [ALL], initial_value=ALL)
+                self.outcome = gui.add_dropdown("Outcome", list(triage.OUTCOMES), initial_value="all")
+                self.failure = gui.add_dropdown("Failure reason", [ANY], initial_value=ANY)
+                self.target = gui.add_dropdown("Target part", [ANY], initial_value=ANY)
+                self.e_range = gui.add_text("e_step range", initial_value="",
+                                            hint="MIN-MAX, e.g. 0.15-0.5; 0.15- for at least 0.15; empty = all")
+                self.tag_filter = gui.add_dropdown("Tagged", [ANY], initial_value=ANY)
+            self.summary = gui.add_markdown("")
+            self.row_buttons = [gui.add_button(f"row {i + 1}", visible=False) for i in range(PAGE_ROWS)]
+            self.prev_page = gui.add_button("Previous page", visible=False)
+            self.next_page = gui.add_button("Next page", visible=False)
+            self.export_button = gui.add_button("Export CSV of these sample ids", disabled=True)
+            with gui.add_folder("Selected sample"):
+                self.details = gui.add_markdown("Click a row to open its sample in the Dataset view.")
+                self.quick_tags = gui.add_button_group("Toggle tag", list(QUICK_TAGS), visible=False)
+                self.tags_text = gui.add_text("Tags", initial_value="", disabled=True,
+                                              hint="comma-separated, e.g. occluded, bad label")
+                self.note_text = gui.add_text("Note", initial_value="", multiline=True, disabled=True)
+                self.save_button = gui.add_button("Save tags and note", disabled=True)
+                self.reopen_button = gui.add_button("Show in Dataset view", disabled=True)
+        self._wire()
+        self.opened_once = False
+
+    # -- wiring --------------------------------------------------------------------------------
+    def _wire(self) -> None:
+        self.open_button.on_click(lambda _e: self.open_folder(self.path.value))
+        for control in (self.method, self.compare, self.step, self.outcome, self.failure, self.target, self.e_range,
+                        self.tag_filter):
+            control.on_update(lambda _e: self._filters_changed())
+        for i, button in enumerate(self.row_buttons):
+            button.on_click(lambda _e, i=i: self.click_row(self.page * PAGE_ROWS + i))
+        self.prev_page.on_click(lambda _e: self.set_page(self.page - 1))
+        self.next_page.on_click(lambda _e: self.set_page(self.page + 1))
+        self.export_button.on_click(lambda e: self.export(e.client))
+        self.quick_tags.on_click(lambda _e: self.toggle_tag(self.quick_tags.value))
+        self.save_button.on_click(lambda _e: self.save_notes(self.tags_text.value, self.note_text.value))
+        self.reopen_button.on_click(lambda _e: self.selected is not None and self.open_in_dataset_view(self.selected))
+
+    # -- panel protocol -------------------------------------------------------------------------
+    def set_active(self, active: bool) -> None:
+        self.folder.visible = active
+        self.root_frame.visible = active
+        if active and not self.opened_once:
+            self.opened_once = True
+            if self.folder_path is None and self.path.value.strip():
+                self.open_folder(self.path.value)
+
+    def on_kit_changed(self) -> None:
+        pass  # the rows are numbers from samples.csv; the kit matters only in the Dataset view
+
+    # -- opening --------------------------------------------------------------------------------
+    def open_folder(self, path: str | Path) -> bool:
+        """Open an evaluation folder (or its samples.csv); on failure say why, keep what was shown."""
+        p = Path(str(path).strip()).expanduser()
+        folder = p.parent if p.name == "samples.csv" else p
+        try:
+            if not str(path).strip():
+                raise TriageError("type an evaluation folder (the --out of pvra-viz evaluate)")
+            if not (folder / "samples.csv").is_file():
+                raise TriageError(f"{folder}: no samples.csv here; expected the output folder of pvra-viz evaluate")
+            rows = triage.read_samples_csv(folder / "samples.csv")
+            notes = triage.notes_for(folder)
+        except TriageError as e:
+            self.session.notify("Cannot open evaluation", str(e), error=True)
+            self.eval_info.content = f"**Cannot open** `{folder}`: {e}"
+            return False
+        with self._lock:
+            self.folder_path, self.rows, self.notes = folder.resolve(), rows, notes
+            self.info = read_evaluation_info(folder)
+            self.selected = None
+            methods = triage.methods_of(rows) or ["-"]
+            self._syncing = True
+            try:
+                self.path.value = str(self.folder_path)
+                self.method.options = methods
+                self.method.value = methods[0]
+                self.step.options = [ALL, *[str(s) for s in sorted({r.step for r in rows})]]
+                self.step.value = ALL
+                self.outcome.value = "all"
+                self.target.options = [ANY, *sorted({r.target for r in rows if r.target})]
+                self.target.value = ANY
+                self.e_range.value = ""
+            finally:
+                self._syncing = False
+            dataset = evaluation_dataset(self.info)
+            n_samples = len({r.sample_id for r in rows})
+            self.eval_info.content = (f"**{len(rows)} rows**: {n_samples} samples x {len(methods)} method(s) "
+                                      f"({', '.join(methods)})  \n`{self.folder_path}`"
+                                      + (f"  \ndataset `{dataset}`" if dataset else ""))
+            self._refresh_method_choices()
+            self.refresh()
+            self._show_selected(None)
+        return True
+
+    def _refresh_method_choices(self) -> None:
+        """Failure reasons, tags and comparisons for the chosen method."""
+        method = self.method.value
+        others = [m for m in triage.methods_of(self.rows) if m != method]
+        compare = [OFF, *[f"{method} passes, {o} fails" for o in others], *[f"{o} passes, {method} fails" for o in others]]
+        reasons = triage.failure_reasons(r for r in self.rows if r.method == method)
+        tags = self.notes.all_tags() if self.notes else []
+        self._syncing = True
+        try:
+            for control, options in ((self.compare, compare), (self.failure, [ANY, *reasons]),
+                                     (self.tag_filter, [ANY, *tags])):
+                keep = control.value if control.value in options else options[0]
+                control.options = options
+                control.value = keep
+        finally:
+            self._syncing = False
+
+    # -- filtering ------------------------------------------------------------------------------
+    def current_filter(self) -> Filter:
+        """The Filter the controls describe. Raises ValueError for a malformed e_step range."""
+        lo, hi = parse_range(self.e_range.value)
+        return Filter(method=None if self.method.value == "-" else self.method.value,
+                      steps=None if self.step.value == ALL else frozenset({int(self.step.value)}),
+                      outcome=self.outcome.value,
+                      failure=None if self.failure.value == ANY else self.failure.value,
+                      target=None if self.target.value == ANY else self.target.value,
+                      e_min=lo, e_max=hi,
+                      tag=None if self.tag_filter.value == ANY else self.tag_filter.value)
+
+    def _filters_changed(self) -> None:
+        if self._syncing:
+            return
+        with self._lock:
+            self._refresh_method_choices()
+            self.page = 0
+            self.refresh()
+
+    def refresh(self) -> None:
+        """Re-filter and redraw the list (keeps the page where possible)."""
+        with self._lock:
+            if self.folder_path is None:
+                return
+            try:
+                f = self.current_filter()
+            except ValueError as e:
+                self.summary.content = f"**{e}**"
+                return
+            tags = self.notes.tags() if self.notes else {}
+            compare = self.compare.value
+            if compare != OFF:
+                rows = self._disagreeing_rows(f, compare, tags)
+            else:
+                rows = triage.filter_rows(self.rows, f, tags)
+            self.shown = rows
+            self._draw_page(tags)
+
+    def _disagreeing_rows(self, f: Filter, compare: str, tags) -> list[Row]:
+        """The rows of the failing method where ``compare`` ('A passes, B fails') holds, filtered by
+        everything but method and outcome (the comparison decides those)."""
+        passing, failing = compare.split(" passes, ")
+        failing = failing[: -len(" fails")]
+        a_only, _ = triage.disagreements(self.rows, passing, failing)
+        keep = {(d.fails.sample_id) for d in a_only}
+        candidates = [r for r in self.rows if r.method == failing and r.sample_id in keep]
+        g = Filter(steps=f.steps, failure=f.failure, target=f.target, e_min=f.e_min, e_max=f.e_max, tag=f.tag)
+        return triage.filter_rows(candidates, g, tags)
+
+    def set_page(self, page: int) -> None:
+        with self._lock:
+            n_pages = max(1, -(-len(self.shown) // PAGE_ROWS))
+            self.page = max(0, min(page, n_pages - 1))
+            self._draw_page(self.notes.tags() if self.notes else {})
+
+    def _draw_page(self, tags: dict) -> None:
+        n = len(self.shown)
+        n_pages = max(1, -(-n // PAGE_ROWS))
+        self.page = max(0, min(self.page, n_pages - 1))
+        start = self.page * PAGE_ROWS
+        for i, button in enumerate(self.row_buttons):
+            k = start + i
+            if k < n:
+                row = self.shown[k]
+                button.label = row_label(k + 1, row, tags.get(row.sample_id, []))
+                button.color = None if row.passed else "orange" if row.e_step is not None else "red"
+                button.visible = True
+            else:
+                button.visible = False
+        self.prev_page.visible = self.next_page.visible = n_pages > 1
+        self.prev_page.disabled = self.page == 0
+        self.next_page.disabled = self.page >= n_pages - 1
+        self.export_button.disabled = n == 0
+        scope = f"method **{self.method.value}**" if self.compare.value == OFF else f"**{self.compare.value}**"
+        total = sum(1 for r in self.rows if r.method == self.method.value)
+        order = "worst first (no pose, then e_step from high to low)"
+        self.summary.content = (f"{n} of {total} samples of {scope}, {order}"
+                                + (f"; page {self.page + 1} of {n_pages}" if n_pages > 1 else "")
+                                + ("" if n else "  \n*Nothing matches these filters.*"))
+
+    # -- a row ----------------------------------------------------------------------------------
+    def click_row(self, k: int) -> None:
+        """Select row k of the filtered list and open its sample in the Dataset view."""
+        with self._lock:
+            if not 0 <= k < len(self.shown):
+                return
+            row = self.shown[k]
+            self._show_selected(row)
+        self.open_in_dataset_view(row)
+
+    def _show_selected(self, row: Row | None) -> None:
+        self.selected = row
+        self._conflict_pending = False
+        enabled = row is not None
+        self.quick_tags.visible = enabled  # viser's button groups cannot be disabled
+        for control in (self.tags_text, self.note_text, self.save_button, self.reopen_button):
+            control.disabled = not enabled
+        if row is None:
+            self.details.content = "Click a row to open its sample in the Dataset view."
+            self._syncing = True
+            try:
+                self.tags_text.value = self.note_text.value = ""
+            finally:
+                self._syncing = False
+            return
+        entry = self.notes.get(row.sample_id) if self.notes else triage.SampleNotes()
+        self._note_loaded = entry.note
+        self._syncing = True
+        try:
+            self.tags_text.value = ", ".join(entry.tags)
+            self.note_text.value = entry.note
+        finally:
+            self._syncing = False
+        self.details.content = self._details_markdown(row)
+
+    def _details_markdown(self, row: Row) -> str:
+        def num(v, fmt):
+            return "-" if v is None else format(v, fmt)
+
+        others = [r for r in self.rows if r.sample_id == row.sample_id and r.method != row.method]
+        lines = [f"**`{row.sample_id}`** (step {row.step}, target `{row.target}`, base `{row.base}`), method **{row.method}**",
+                 "", "| | value |", "|---|---|",
+                 f"| T/A MSSD | {num(row.mssd_target_mm, '.2f')} / {num(row.mssd_assembly_mm, '.2f')} mm |",
+                 f"| e_target / e_assembly | {num(row.e_target, '.4f')} / {num(row.e_assembly, '.4f')} |",
+                 f"| e_step | {num(row.e_step, '.4f')} ({row.outcome}) |",
+                 f"| IoU target / base | {num(row.iou_target, '.3f')} / {num(row.iou_base, '.3f')} |",
+                 f"| time | {num(None if row.time_s is None else row.time_s * 1e3, '.0f')} ms |"]
+        if row.failure:
+            lines.append(f"| failure | {row.failure} |")
+        for o in others:
+            lines.append(f"| {o.method}: e_step | {num(o.e_step, '.4f')} ({o.outcome}{', ' + o.failure if o.failure else ''}) |")
+        return "\n".join(lines)
+
+    def open_in_dataset_view(self, row: Row) -> None:
+        """Switch this tab to the Dataset view on the row's sample, with the row's method shown.
+
+        The dataset is the one report.json names when the Dataset view has another one open.
+        Predictions: the Dataset view's ``show_method(name)`` hook (issue 10 part 2) when it exists.
+        """
+        dataset_panel = self.session.panels.get("Dataset")
+        if dataset_panel is None:
+            return
+        wanted = evaluation_dataset(self.info)
+        open_ds = dataset_panel.dataset
+        if wanted and (open_ds is None or not _same_dataset(open_ds, wanted)):
+            dataset_panel.path.value = wanted
+            dataset_panel.opened_once = True  # it is opened here, not again on activation
+            if not dataset_panel.open(wanted):
+                return
+        elif open_ds is None:
+            dataset_panel.opened_once = True
+            if not dataset_panel.open(dataset_panel.path.value):
+                return
+        show_method = getattr(dataset_panel, "show_method", None)
+        if callable(show_method):
+            show_method(row.method)
+        dataset_panel.go_to_id(row.sample_id)
+        if self.session.view.value != "Dataset":
+            self.session.view.value = "Dataset"
+
+    # -- tags and notes -------------------------------------------------------------------------
+    def toggle_tag(self, tag: str) -> None:
+        with self._lock:
+            row = self.selected
+            if row is None or self.notes is None:
+                return
+            current = self.notes.get(row.sample_id)
+            try:
+                entry = (self.notes.remove_tag(row.sample_id, tag) if tag in current.tags
+                         else self.notes.add_tag(row.sample_id, tag))
+            except (OSError, ValueError) as e:
+                self.session.notify("Cannot save the tag", str(e), error=True)
+                return
+            self._syncing = True
+            try:
+                self.tags_text.value = ", ".join(entry.tags)
+            finally:
+                self._syncing = False
+            self._refresh_method_choices()
+            self._draw_page(self.notes.tags())
+
+    def save_notes(self, tags_text: str, note: str) -> bool:
+        """Save the selected sample's tags and note. If someone else changed its note since it was
+        shown here, the first Save says so and shows theirs; a second Save replaces it."""
+        with self._lock:
+            row = self.selected
+            if row is None or self.notes is None:
+                return False
+            tags = [t for t in (x.strip() for x in tags_text.split(",")) if t]
+            stored = self.notes.get(row.sample_id)
+            if stored.note != self._note_loaded and stored.note != note and not self._conflict_pending:
+                self._conflict_pending = True
+                self.session.notify("Note changed elsewhere",
+                                    f"Another tab or program changed the note of {row.sample_id} to: "
+                                    f"{stored.note!r}. Save again to replace it with yours.", error=True)
+                return False
+            try:
+                entry = self.notes.set(row.sample_id, tags=tags, note=note)
+            except (OSError, ValueError) as e:
+                self.session.notify("Cannot save", str(e), error=True)
+                return False
+            self._conflict_pending = False
+            self._note_loaded = entry.note
+            self._syncing = True
+            try:
+                self.tags_text.value = ", ".join(entry.tags)
+            finally:
+                self._syncing = False
+            self._refresh_method_choices()
+            self._draw_page(self.notes.tags())
+        self.session.notify("Saved", f"{row.sample_id}: tags and note saved to {self.notes.path}")
+        return True
+
+    # -- export ---------------------------------------------------------------------------------
+    def export_csv(self) -> tuple[str, bytes]:
+        """(file name, CSV bytes) of the filtered list, sample ids first, in the shown order."""
+        with self._lock:
+            name = re.sub(r"[^A-Za-z0-9._-]+", "_", f"failures_{self.method.value}") + ".csv"
+            return name, triage.ids_csv(self.shown, self.notes.tags() if self.notes else {}).encode("utf-8")
+
+    def export(self, client) -> None:
+        if client is None or not self.shown:
+            return
+        name, data = self.export_csv()
+        client.send_file_download(name, data)
+
+
+def _same_dataset(dataset, path: str) -> bool:
+    try:
+        return Path(path).expanduser().resolve() == Path(dataset.root).resolve()
+    except OSError:
+        return False

@@ -180,7 +180,10 @@ class IcpPcaPredictor:
     # -- Predictor -----------------------------------------------------------------------------
 
     def predict(self, sample) -> Prediction:
-        """Register target and base; never raises for a bad sample (a failed Prediction says why)."""
+        """Register target and base; never raises for a bad sample (a failed Prediction says why).
+
+        ``time_s`` is the registration's own time (masks included for ``gt``); the time another
+        method took to give its masks is ``info["masks_time_s"]``."""
         t0 = time.perf_counter()
         if isinstance(self.masks, str):
             try:
@@ -192,21 +195,25 @@ class IcpPcaPredictor:
             mask_prediction = self.masks.predict(sample)
         except Exception as e:
             return self._failed(sample, f"masks from {self.masks.name!r} raised {type(e).__name__}: {e}", t0)
-        return self.predict_with_masks(sample, mask_prediction, t0=t0)
+        if mask_prediction.time_s is None:
+            mask_prediction.time_s = time.perf_counter() - t0
+        return self.predict_with_masks(sample, mask_prediction)
 
-    def predict_with_masks(self, sample, mask_prediction: Prediction, t0: float | None = None) -> Prediction:
-        """Register with the roles of an existing Prediction of another method (its run time is
-        not counted unless ``t0`` is given: evaluate runs that method once for both columns)."""
-        t0 = time.perf_counter() if t0 is None else t0
+    def predict_with_masks(self, sample, mask_prediction: Prediction) -> Prediction:
+        """Register with the roles of an existing Prediction of another method (what ``evaluate``
+        does with a method it runs for its own column anyway)."""
+        t0 = time.perf_counter()
         source = mask_prediction.method
+        info = {"masks": source, "masks_time_s": mask_prediction.time_s}
         if mask_prediction.role is None or mask_prediction.pixel is None:
             why = mask_prediction.failure or "it gave no roles"
-            return self._failed(sample, f"no masks from {source!r}: {why}", t0)
+            return self._failed(sample, f"no masks from {source!r}: {why}", t0, info=info)
         try:
             points = predicted_mask_points(sample, mask_prediction)
         except Exception as e:
-            return self._failed(sample, f"cannot use the masks from {source!r}: {type(e).__name__}: {e}", t0)
-        return self._register_all(sample, points, t0, {"masks": source})
+            return self._failed(sample, f"cannot use the masks from {source!r}: {type(e).__name__}: {e}", t0,
+                                info=info)
+        return self._register_all(sample, points, t0, info)
 
     # -- the method ----------------------------------------------------------------------------
 
@@ -484,3 +491,81 @@ def predicted_mask_points(sample, prediction: Prediction) -> MaskPoints:
         xyz = backproject(sample.K, u, v, z).astype(np.float64)
         good = z > 0
     return MaskPoints(pixel[good], role[good], xyz[good])
+
+
+# ---------------------------------------------------------------------------------------------
+# ``--pred icp-gt`` / ``--pred icp-<method>`` (wired in pvra_viz.predictors.methods)
+
+
+def link_mask_specs(specs: list[str]) -> list[str]:
+    """``icp-X`` (no value) next to ``--pred X=VALUE`` on the same command line becomes
+    ``icp-X=VALUE``: the masks of that very method, in a spec that a worker process can resolve
+    on its own. Other specs are returned unchanged."""
+    given = {}
+    for spec in specs:
+        name, sep, value = str(spec).strip().partition("=")
+        if sep and value.strip():
+            given.setdefault(name.strip(), value.strip())
+    out = []
+    for spec in specs:
+        name, sep, _ = str(spec).strip().partition("=")
+        name = name.strip()
+        masks = name[4:] if name.startswith("icp-") else ""
+        if not sep and masks and masks != GT_MASKS and masks in given:
+            out.append(f"{name}={given[masks]}")
+        else:
+            out.append(spec)
+    return out
+
+
+def icp_method(name: str, masks: str, dataset=None, kit=None, spec: str | None = None,
+               masks_value: str | None = None):
+    """The Method of ``--pred icp-gt`` or ``--pred icp-<masks>[=VALUE]``.
+
+    ``icp-gt``: ground-truth masks. ``icp-X=VALUE``: the roles of the method ``X=VALUE`` (a
+    checkpoint, a records file, a plugin); ``icp-X``: of the built-in ``X``. Raises MethodError
+    naming the spec when the mask method cannot be resolved.
+    """
+    from pvra_viz.predictors.methods import Method, MethodError, PredictorMethod, resolve_method
+
+    spec = spec or name
+    if masks == GT_MASKS:
+        if masks_value is not None:
+            raise MethodError(f"--pred {spec!r}: icp-gt registers the dataset's own masks and takes no file "
+                              "(write --pred icp-gt)")
+        return PredictorMethod(name, IcpPcaPredictor(GT_MASKS, name=name), spec=spec, kind="builtin",
+                               source="CAD-ICP-PCA on the ground-truth masks")
+    masks_spec = masks if masks_value is None else f"{masks}={masks_value}"
+    try:
+        mask_method = resolve_method(masks_spec, dataset, kit=kit)
+    except MethodError as e:
+        raise MethodError(f"--pred {spec!r}: its masks come from the method {masks_spec!r}, which cannot be "
+                          f"used: {e}") from None
+
+    class IcpMethod(Method):
+        """CAD-ICP-PCA on the roles of another Method (``masks``), which it runs per sample;
+        ``prediction_with_masks`` takes that method's Prediction where the caller has it."""
+
+        kind = "builtin"
+
+        def __init__(self):
+            super().__init__(name, spec, f"CAD-ICP-PCA on the roles of {mask_method.name} ({mask_method.source})")
+            self.masks = mask_method
+            self.masks_from = mask_method.name
+            self.predictor = IcpPcaPredictor(mask_method, name=name)
+
+        def _predict(self, sample) -> Prediction:
+            return self.predictor.predict_with_masks(sample, self.masks.prediction(sample))
+
+        def prediction_with_masks(self, sample, mask_prediction: Prediction) -> Prediction:
+            try:
+                p = self.predictor.predict_with_masks(sample, mask_prediction)
+            except Exception as e:  # predict_with_masks does not raise; belt and braces for a caller's loop
+                return failed(sample, self.name, f"{type(e).__name__}: {e}")
+            p.method = self.name
+            return p
+
+        def close(self) -> None:
+            self.masks.close()
+
+    return IcpMethod()

@@ -9,8 +9,9 @@ Grammar:
 - ``NAME=package.module:factory``: a plugin Predictor (:func:`_plugin_method`).
 - ``NAME`` alone: a built-in method: ``gt`` (the ground-truth oracle), ``pvra`` (the demo
   checkpoint), ``icp-gt`` / ``icp-<method>`` (CAD-ICP-PCA on ground-truth masks or another
-  method's roles). A built-in that this install does not have yet is a clear error, never a
-  fallback to something else.
+  method's roles: the ``--pred <method>=VALUE`` on the same command line, else the built-in
+  ``<method>``; ``icp-<method>=VALUE`` names the mask method's file itself). A built-in that
+  this install does not have yet is a clear error, never a fallback to something else.
 
 NAME labels the method's column in reports and its rows in samples.csv: letters, digits, ``.``,
 ``_``, ``-``. A :class:`Method` is a :class:`~pvra_viz.predictors.Predictor` too (``name``,
@@ -196,6 +197,8 @@ def resolve_method(spec: str, dataset=None, *, kit=None) -> Method:
     kit = kit if kit is not None else getattr(dataset, "kit", None)
     if value is None:
         return _builtin_method(name, spec, dataset, kit)
+    if name.startswith("icp-") and len(name) > 4:  # icp-X=VALUE: the masks of the method X=VALUE
+        return _icp_method(name, name[4:], dataset, kit, spec, value)
     path = Path(value).expanduser()
     if path.suffix.lower() == ".csv":
         return BopCsvMethod(name, path, dataset, spec=spec)
@@ -210,9 +213,12 @@ def resolve_method(spec: str, dataset=None, *, kit=None) -> Method:
 
 
 def resolve_methods(specs: list[str], dataset=None, *, kit=None) -> list[Method]:
-    """Every spec resolved; MethodError for two methods of one name."""
+    """Every spec resolved; MethodError for two methods of one name. ``icp-X`` takes the masks
+    of the ``--pred X=VALUE`` given beside it."""
+    from pvra_viz.predictors.icp_pca import link_mask_specs
+
     methods: list[Method] = []
-    for spec in specs:
+    for spec in link_mask_specs(list(specs)):
         m = resolve_method(spec, dataset, kit=kit)
         if any(other.name == m.name for other in methods):
             raise MethodError(f"--pred {spec!r}: a second method named {m.name!r} (each --pred needs its own NAME)")
@@ -272,9 +278,9 @@ def _plugin_method(name: str, target: str, dataset, kit, spec: str) -> Method:
                              "in this install yet")
 
 
-def _icp_method(name: str, masks: str, dataset, kit, spec: str) -> Method:
-    """ICP helper (issue 11): ``icp-gt`` (ground-truth masks) and ``icp-<method>`` (the roles of
-    the built-in ``<method>``, resolved with :func:`resolve_method`) ->
-    ``pvra_viz.predictors.icp_pca``; ``kind="builtin"``."""
-    raise MethodNotAvailable(f"--pred {spec!r}: the CAD-ICP-PCA baseline ({name}) comes with issue 11 and is "
-                             "not available in this install yet")
+def _icp_method(name: str, masks: str, dataset, kit, spec: str, masks_value: str | None = None) -> Method:
+    """ICP helper (issue 11): ``icp-gt`` (ground-truth masks) and ``icp-<method>[=VALUE]`` (the
+    roles of the method ``<method>[=VALUE]``, resolved with :func:`resolve_method`)."""
+    from pvra_viz.predictors.icp_pca import icp_method
+
+    return icp_method(name, masks, dataset, kit, spec, masks_value)

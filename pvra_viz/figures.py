@@ -181,7 +181,7 @@ def qualitative_figure(samples: Sequence, methods: Sequence, score: Callable | N
 
 def default_score() -> Callable:
     """The metrics module's per-sample scoring, as ``score(sample, prediction) -> record``."""
-    from pvra_viz.metrics import score_sample  # issue 8: the same scores evaluate writes
+    from pvra_viz.metrics.errors import score_sample  # issue 8: the same scores evaluate writes
 
     return score_sample
 

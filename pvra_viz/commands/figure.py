@@ -27,9 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def method_specs(args: argparse.Namespace) -> list[str]:
-    """The methods in row order, as resolve_method specs; the demo checkpoint when none is given."""
-    specs = [f"checkpoint={c}" for c in args.checkpoint] + list(args.pred)
-    return specs or ["pvra"]
+    """The methods in row order, as ``--pred`` specs; the demo checkpoint when none is given. A
+    checkpoint's row is named after its file (``runs/best.pth`` -> ``best``)."""
+    import re
+    from pathlib import Path
+
+    specs = [f"{re.sub(r'[^A-Za-z0-9._-]+', '_', Path(c).stem).lstrip('.') or 'checkpoint'}={c}" for c in args.checkpoint]
+    return specs + list(args.pred) or ["pvra"]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,13 +68,13 @@ def run(args: argparse.Namespace) -> int:
         except SampleError as e:
             print(f"pvra-viz figure: sample {sid} cannot be read: {e}", file=sys.stderr)
             return 2
-    methods = []
-    for spec in method_specs(args):
-        try:
-            methods.append(resolve(spec, dataset))
-        except Exception as e:  # the resolver's errors name the file and why
-            print(f"pvra-viz figure: cannot load method {spec!r}: {e}", file=sys.stderr)
-            return 2
+    from pvra_viz.predictors.methods import MethodError, resolve_methods
+
+    try:
+        methods = resolve_methods(method_specs(args), dataset)
+    except MethodError as e:  # names the spec, the file and the line
+        print(f"pvra-viz figure: {e}", file=sys.stderr)
+        return 2
     image, tiles = qualitative_figure(samples, methods, tile_width=args.tile_width)
     try:
         path = write_png(args.out, image)
@@ -83,9 +87,3 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {path} ({image.shape[1]}x{image.shape[0]} px, {len(methods)} methods x {len(samples)} samples)")
     return 0
 
-
-def resolve(spec: str, dataset):
-    """A method from a ``--pred NAME[=VALUE]`` spec, through the same resolver evaluate uses."""
-    from pvra_viz.predictors.methods import resolve_method
-
-    return resolve_method(spec, dataset=dataset)

@@ -1,0 +1,230 @@
+"""Score methods on a dataset: the engine behind ``pvra-viz evaluate`` and the viewer's
+evaluation panel.
+
+``evaluate(dataset, methods, ...)`` reads each sample once, asks every method for its Prediction
+(:meth:`pvra_viz.predictors.methods.Method.prediction`, which never raises), scores it
+(:func:`pvra_viz.metrics.errors.score_sample`) and returns an :class:`EvaluationResult` holding
+every per-sample score; Table 2's figures are computed from those (``overall()``, ``per_step()``).
+A sample that cannot be read is recorded with its error and counted for no method. With
+``jobs > 1`` the samples are spread over worker processes (spawned: safe beside threads and
+torch), each of which opens the dataset and resolves the methods from their spec strings again.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from pvra_viz.metrics.errors import SampleScore, score_sample
+from pvra_viz.metrics.summary import summarise
+
+CHUNK = 8  # samples per task given to a worker process (small: Stop answers quickly)
+
+
+@dataclass
+class MethodInfo:
+    name: str
+    spec: str | None = None
+    kind: str = "predictor"
+    source: str = ""
+
+
+@dataclass
+class EvaluationResult:
+    """Every (sample, method) score of one evaluation, and what it was run on."""
+
+    dataset: str                    # the dataset's folder
+    layout: str
+    split: str | None
+    kit: str                        # the kit's name
+    steps: list[int]
+    limit: int | None
+    methods: list[MethodInfo]
+    scores: list[SampleScore]       # sample by sample (dataset order), methods in order
+    n_samples: int                  # samples asked for (after --steps and --limit)
+    unreadable: dict[str, str] = field(default_factory=dict)  # sample id -> why it could not be read
+    stopped: bool = False           # stopped before every sample was scored
+    elapsed_s: float = 0.0
+
+    @property
+    def method_names(self) -> list[str]:
+        return [m.name for m in self.methods]
+
+    @property
+    def n_done(self) -> int:
+        """Samples scored (read or found unreadable) so far."""
+        return len({s.sample_id for s in self.scores})
+
+    def scores_of(self, method: str, step: int | None = None) -> list[SampleScore]:
+        return [s for s in self.scores if s.method == method and (step is None or s.step == step)]
+
+    def overall(self) -> dict[str, dict]:
+        """Table 2's figures per method over every scored sample."""
+        return {m: summarise(self.scores_of(m)) for m in self.method_names}
+
+    def per_step(self) -> dict[int, dict[str, dict]]:
+        """The same per assembly step."""
+        steps = sorted({s.step for s in self.scores})
+        return {t: {m: summarise(self.scores_of(m, t)) for m in self.method_names} for t in steps}
+
+
+ProgressFn = Callable[[int, int], None]
+
+
+def _stop_requested(stop) -> bool:
+    if stop is None:
+        return False
+    is_set = getattr(stop, "is_set", None)
+    return bool(is_set() if callable(is_set) else stop())
+
+
+def select_keys(dataset, steps: Sequence[int] | None = None, limit: int | None = None) -> list[tuple[int, int]]:
+    """(step, index) of the samples to score: the given steps (default all), and ``limit`` of them
+    spread evenly (every step represented), as check-data picks them."""
+    if steps is not None:
+        unknown = sorted(set(steps) - set(dataset.steps))
+        if unknown:
+            raise ValueError(f"{dataset.location}: no step {', '.join(map(str, unknown))} "
+                             f"(the dataset has steps {', '.join(map(str, dataset.steps))})")
+    keys = [k for k in dataset.keys() if steps is None or k[0] in set(steps)]
+    if limit is None or limit >= len(keys):
+        return keys
+    if limit <= 0:
+        return []
+    pos = np.unique(np.linspace(0, len(keys) - 1, limit).round().astype(int))
+    return [keys[i] for i in pos]
+
+
+def score_key(dataset, methods, key: tuple[int, int]) -> tuple[list[SampleScore], str | None, str | None]:
+    """(scores of every method, unreadable sample id, its error) for one sample; never raises for
+    a bad sample or method."""
+    from pvra_viz.datasets import SampleError
+
+    step, index = key
+    try:
+        sample = dataset.sample(step, index)
+    except SampleError as e:
+        sample_id = dataset.global_id(step, index)
+        st = dataset.kit.step(step)
+        error = str(e)
+        return ([SampleScore(sample_id=sample_id, method=m.name, step=step, target=st.target, base=st.base,
+                             failure=f"the sample could not be read: {error}", roles_failure="the sample could not be read",
+                             readable=False) for m in methods], sample_id, error)
+    out = []
+    for m in methods:
+        prediction = m.prediction(sample)
+        try:
+            out.append(score_sample(sample, prediction))
+        except Exception as e:  # a prediction the metrics cannot use (e.g. a non-finite pose) is its failure
+            out.append(SampleScore(sample_id=sample.id, method=m.name, step=sample.step, target=sample.target,
+                                   base=sample.base, time_s=prediction.time_s,
+                                   failure=f"cannot be scored: {type(e).__name__}: {e}",
+                                   roles_failure="cannot be scored"))
+    return out, None, None
+
+
+def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, limit: int | None = None,
+             jobs: int = 1, progress: ProgressFn | None = None, stop=None, kit=None,
+             split: str | None = None) -> EvaluationResult:
+    """Score every method on the dataset's samples.
+
+    ``dataset``: a Dataset or a folder (opened with ``kit`` and ``split``). ``methods``: Method
+    objects or ``--pred`` spec strings (resolved against the dataset; MethodError names a bad
+    one). ``steps``: the assembly steps (default all); ``limit``: that many samples spread over
+    them. ``jobs``: worker processes (needs methods with a spec). ``progress(done, total)`` is
+    called after every sample; ``stop`` (a callable, or an object with ``is_set()`` such as a
+    threading.Event) ends the run early: the result holds what was scored and ``stopped`` is True.
+    """
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.predictors.methods import Method, method_from_predictor, resolve_methods
+
+    t0 = time.perf_counter()
+    if isinstance(dataset, (str, os.PathLike)):
+        dataset = open_dataset(dataset, kit=kit, split=split)
+    specs = [m for m in methods if isinstance(m, str)]
+    resolved = resolve_methods(specs, dataset) if specs else []
+    it = iter(resolved)
+    method_objs: list[Method] = [next(it) if isinstance(m, str) else method_from_predictor(m) for m in methods]
+    names = [m.name for m in method_objs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"two methods share a name: {names}")
+    keys = select_keys(dataset, steps, limit)
+    result = EvaluationResult(
+        dataset=str(dataset.root), layout=dataset.layout, split=getattr(dataset, "split", None), kit=dataset.kit.name,
+        steps=sorted({k[0] for k in keys}), limit=limit,
+        methods=[MethodInfo(m.name, m.spec, m.kind, m.source) for m in method_objs], scores=[], n_samples=len(keys))
+    if jobs > 1 and len(keys) > CHUNK:
+        missing = [m.name for m in method_objs if not m.spec]
+        if missing:
+            raise ValueError(f"jobs > 1 rebuilds each method in a worker process from its --pred spec; "
+                             f"{', '.join(missing)} has none (run it with jobs=1)")
+        _run_parallel(dataset, [m.spec for m in method_objs], keys, jobs, result, progress, stop)
+    else:
+        for done, key in enumerate(keys, start=1):
+            if _stop_requested(stop):
+                result.stopped = True
+                break
+            scores, bad_id, error = score_key(dataset, method_objs, key)
+            result.scores.extend(scores)
+            if bad_id is not None:
+                result.unreadable[bad_id] = error
+            if progress is not None:
+                progress(done, len(keys))
+    result.elapsed_s = time.perf_counter() - t0
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Worker processes
+
+_WORKER: dict = {}
+
+
+def _worker_init(root: str, kit, split: str | None, specs: list[str]) -> None:
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.predictors.methods import resolve_methods
+
+    dataset = open_dataset(root, kit=kit, split=split)
+    _WORKER["dataset"] = dataset
+    _WORKER["methods"] = resolve_methods(specs, dataset)
+
+
+def _worker_run(keys: list[tuple[int, int]]) -> list[tuple[tuple[int, int], list[SampleScore], str | None, str | None]]:
+    dataset, methods = _WORKER["dataset"], _WORKER["methods"]
+    return [(key, *score_key(dataset, methods, key)) for key in keys]
+
+
+def _run_parallel(dataset, specs: list[str], keys, jobs: int, result: EvaluationResult, progress, stop) -> None:
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    chunks = [keys[i:i + CHUNK] for i in range(0, len(keys), CHUNK)]
+    ctx = multiprocessing.get_context("spawn")
+    by_key: dict[tuple[int, int], list[SampleScore]] = {}
+    done = 0
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(chunks)), mp_context=ctx, initializer=_worker_init,
+                               initargs=(str(dataset.root), dataset.kit, getattr(dataset, "split", None), specs))
+    try:
+        pending = {pool.submit(_worker_run, c) for c in chunks}
+        while pending:
+            if _stop_requested(stop):
+                result.stopped = True
+                break
+            finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                for key, scores, bad_id, error in fut.result():
+                    by_key[key] = scores
+                    if bad_id is not None:
+                        result.unreadable[bad_id] = error
+                    done += 1
+                    if progress is not None:
+                        progress(done, len(keys))
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    for key in keys:  # dataset order, whatever order the workers finished in
+        result.scores.extend(by_key.get(key, []))

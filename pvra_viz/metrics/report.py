@@ -1,0 +1,286 @@
+"""The files ``pvra-viz evaluate`` writes, and reading them back.
+
+Into the output folder:
+
+- ``samples.csv``: one row per sample and method (:data:`SAMPLES_COLUMNS`); empty cells where a
+  figure is missing (no pose, no roles), ``failure`` / ``roles_failure`` saying why.
+- ``report.json``: what was evaluated (dataset, kit, steps, methods and their specs), the
+  definitions used, Table 2's figures overall and per step, the unreadable samples.
+- ``report.md``: the paper's Table 2 layout (one column per method) overall and per step.
+- ``curves.png``: step accuracy against the threshold (0 to 0.50 d) per method.
+
+A folder is written only if it is empty, new, or holds a previous evaluation's files and nothing
+else (then they are replaced); every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from pvra_viz.io import atomic_write_bytes, atomic_write_text
+from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, HEADLINE_THRESHOLD, accuracy_curve
+from pvra_viz.metrics.errors import SampleScore
+from pvra_viz.metrics.evaluate import EvaluationResult, MethodInfo
+from pvra_viz.metrics.summary import AUC_ROWS
+
+REPORT_FORMAT = "pvra-viz-evaluation"
+REPORT_VERSION = 1
+OUTPUT_FILES = ("report.md", "report.json", "samples.csv", "curves.png")
+SAMPLES_COLUMNS = ("sample_id", "method", "step", "target", "base", "mssd_target_mm", "mssd_assembly_mm",
+                   "e_target", "e_assembly", "e_step", "pass", "iou_target", "iou_base", "ssa", "time_s",
+                   "failure", "roles_failure", "readable", "diameter_mm")
+FIRST_AUC = "bop"
+
+DEFINITIONS = {
+    "mssd": "BOP's MSSD: min over the part's declared symmetries (discrete, and continuous ones exactly, not "
+            "discretised) of the max over the model's vertices of ||T_est x - T_gt S x||, mm",
+    "e_target": "MSSD(T_est_target, T_gt_target) / d, d = the target's diameter",
+    "e_assembly": "MSSD(T_est_assembled, T_gt_assembled) / d, T_gt_assembled = T_cam_base @ T_base_target",
+    "e_step": "(e_target + e_assembly) / 2",
+    "step_acc": "fraction of samples with e_step < k, k = 0.05, 0.10, 0.15 (headline), 0.20",
+    "auc": "area under accuracy(threshold) for thresholds 0 .. 0.50 d, normalised to 1; 'bop' (shown first): "
+           "the mean of the accuracies at 0.05, 0.10, ..., 0.50; 'integral': the exact area, mean(max(0.5 - e, 0) / 0.5)",
+    "target_auc": "AUC of e_target", "assembly_auc": "AUC of e_assembly", "sla_auc": "AUC of e_step",
+    "ssa": "(IoU_target + IoU_base) / 2 over the points the method labelled, averaged over the samples; a role "
+           "absent from both ground truth and prediction is left out of that sample's mean",
+    "samples": "samples the method gave both poses for, of the readable samples",
+    "with_failures": "the same figure over every readable sample, each failure counted as a miss",
+}
+
+
+class OutputDirError(ValueError):
+    """An output folder evaluate will not write into; the message says why."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The output folder
+
+
+def check_output_dir(out_dir: str | Path) -> Path:
+    """The folder, if evaluate may write into it: new, empty, or a previous evaluation's output."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise OutputDirError(f"{out}: is a file, not a folder")
+    if out.is_dir():
+        others = sorted(p.name for p in out.iterdir() if p.name not in OUTPUT_FILES and not p.name.startswith(".report"))
+        if others:
+            shown = ", ".join(others[:5]) + (" ..." if len(others) > 5 else "")
+            raise OutputDirError(f"{out}: holds files that are not a previous evaluate output ({shown}); "
+                                 "choose a new or empty folder (evaluate replaces only its own report.md, "
+                                 "report.json, samples.csv and curves.png)")
+    return out
+
+
+def write_report(result: EvaluationResult, out_dir: str | Path) -> dict[str, Path]:
+    """Write samples.csv, report.json, report.md and curves.png; returns their paths by name."""
+    out = check_output_dir(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    overall, per_step = result.overall(), result.per_step()
+    paths = {name: out / name for name in OUTPUT_FILES}
+    atomic_write_text(paths["samples.csv"], samples_csv_text(result.scores))
+    atomic_write_text(paths["report.json"], json.dumps(report_json(result, overall, per_step), indent=1, allow_nan=False) + "\n")
+    atomic_write_text(paths["report.md"], report_markdown(result, overall, per_step))
+    atomic_write_bytes(paths["curves.png"], curves_png(result))
+    return paths
+
+
+# ---------------------------------------------------------------------------------------------
+# samples.csv
+
+
+def _cell(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "1" if value else "0"
+    if isinstance(value, float):
+        return "" if not math.isfinite(value) else f"{value:.6g}" if abs(value) >= 1e-3 or value == 0 else f"{value:.6e}"
+    return str(value)
+
+
+def samples_csv_text(scores: list[SampleScore]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(SAMPLES_COLUMNS)
+    for s in scores:
+        d = s.to_dict()
+        d["pass"] = s.passed
+        w.writerow([_cell(d[c]) for c in SAMPLES_COLUMNS])
+    return buf.getvalue()
+
+
+def read_samples_csv(path: str | Path) -> list[SampleScore]:
+    """The scores of a samples.csv written by :func:`write_report`; ValueError naming file and line."""
+    path = Path(path)
+    floats = {"mssd_target_mm", "mssd_assembly_mm", "e_target", "e_assembly", "e_step", "iou_target", "iou_base",
+              "ssa", "time_s", "diameter_mm"}
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in ("sample_id", "method", "step", "e_step") if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"{path}: line 1: missing columns {', '.join(missing)} (not an evaluate samples.csv)")
+        out = []
+        for lineno, row in enumerate(reader, start=2):
+            try:
+                d = {k: (float(v) if v else None) if k in floats else (v or None) for k, v in row.items() if k in SAMPLES_COLUMNS}
+                d["step"] = int(row["step"])
+                d["readable"] = row.get("readable", "1") != "0"
+                d.pop("pass", None)
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"{path}: line {lineno}: {e}") from None
+            out.append(SampleScore.from_dict(d))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# report.json
+
+
+def report_json(result: EvaluationResult, overall: dict | None = None, per_step: dict | None = None) -> dict:
+    overall = result.overall() if overall is None else overall
+    per_step = result.per_step() if per_step is None else per_step
+    return {
+        "format": REPORT_FORMAT, "version": REPORT_VERSION,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "dataset": result.dataset, "layout": result.layout, "split": result.split, "kit": result.kit,
+        "steps": result.steps, "limit": result.limit, "n_samples": result.n_samples,
+        "n_scored": result.n_done, "stopped": result.stopped, "elapsed_s": round(result.elapsed_s, 3),
+        "methods": [vars(m) for m in result.methods],
+        "auc_shown_first": FIRST_AUC, "definitions": DEFINITIONS,
+        "overall": overall, "per_step": {str(t): v for t, v in per_step.items()},
+        "unreadable": result.unreadable,
+    }
+
+
+def load_evaluation(out_dir: str | Path) -> EvaluationResult:
+    """An evaluation folder read back (report.json + samples.csv), e.g. for the viewer."""
+    out = Path(out_dir)
+    path = out / "report.json"
+    try:
+        report = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"{out}: no report.json (not a pvra-viz evaluate output folder)") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: cannot read: {e}") from None
+    if not isinstance(report, dict) or report.get("format") != REPORT_FORMAT:
+        raise ValueError(f"{path}: not a pvra-viz evaluation report (field 'format' is not {REPORT_FORMAT!r})")
+    if report.get("version", 0) > REPORT_VERSION:
+        raise ValueError(f"{path}: report version {report['version']} is newer than this pvra-viz reads ({REPORT_VERSION})")
+    return EvaluationResult(
+        dataset=report["dataset"], layout=report["layout"], split=report.get("split"), kit=report["kit"],
+        steps=list(report["steps"]), limit=report.get("limit"),
+        methods=[MethodInfo(**m) for m in report["methods"]], scores=read_samples_csv(out / "samples.csv"),
+        n_samples=report["n_samples"], unreadable=dict(report.get("unreadable", {})),
+        stopped=bool(report.get("stopped")), elapsed_s=float(report.get("elapsed_s", 0.0)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Table 2 (report.md and the terminal)
+
+
+def _f(x) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def table_rows(summaries: dict[str, dict]) -> list[tuple[str, list[str]]]:
+    """(label, one cell per method) for Table 2's rows."""
+    names = list(summaries)
+    rows = [("Samples", [f"{summaries[m]['evaluated']} / {summaries[m]['samples']}" for m in names]),
+            ("SSA", [_f(summaries[m]["ssa"]) for m in names])]
+    for key, label, _ in AUC_ROWS:
+        cells = []
+        for m in names:
+            a = summaries[m][key]
+            cells.append(f"{_f(a['bop']['value'])} ({_f(a['bop']['with_failures'])}); "
+                         f"∫ {_f(a['integral']['value'])} ({_f(a['integral']['with_failures'])})")
+        rows.append((label, cells))
+    for k in ACC_THRESHOLDS:
+        label = f"Step Acc@{k:.2f}d" + (" (headline)" if k == HEADLINE_THRESHOLD else "")
+        rows.append((label, [f"{_f(summaries[m]['step_acc'][f'{k:.2f}']['value'])} "
+                             f"({_f(summaries[m]['step_acc'][f'{k:.2f}']['with_failures'])})" for m in names]))
+    return rows
+
+
+def format_table(summaries: dict[str, dict]) -> list[str]:
+    """Table 2 as markdown lines (one column per method)."""
+    lines = ["| metric | " + " | ".join(summaries) + " |", "|---|" + "---|" * len(summaries)]
+    lines += [f"| {label} | " + " | ".join(cells) + " |" for label, cells in table_rows(summaries)]
+    return lines
+
+
+TABLE_LEGEND = (
+    "Samples: samples with both poses / readable samples. Each accuracy and AUC: over the evaluated samples, "
+    "in brackets with every failure counted as a miss. AUC over 0 to 0.50 d: first BOP's definition (the mean "
+    "of the accuracies at 0.05, 0.10, ..., 0.50), then ∫ the exact integral, mean(max(0.5 - e, 0) / 0.5). "
+    "SSA = (IoU_target + IoU_base) / 2 over the points each method labelled; a role absent from both ground "
+    "truth and prediction is left out of that sample's mean (a method without roles shows -)."
+)
+
+
+def report_markdown(result: EvaluationResult, overall: dict, per_step: dict) -> str:
+    lines = [f"# Evaluation: {Path(result.dataset).name}", "",
+             f"Dataset `{result.dataset}` ({result.layout}{', split ' + result.split if result.split else ''}), "
+             f"kit `{result.kit}`, steps {', '.join(map(str, result.steps)) or '-'}; "
+             f"{result.n_done} of {result.n_samples} samples scored"
+             + (" (stopped early)" if result.stopped else "") + f" in {result.elapsed_s:.1f} s.", ""]
+    lines += ["| method | given as |", "|---|---|"]
+    lines += [f"| {m.name} | `{m.spec or m.source}` ({m.kind}) |" for m in result.methods]
+    lines += ["", "## All steps", ""] + format_table(overall) + ["", TABLE_LEGEND, ""]
+    if result.unreadable:
+        lines += [f"{len(result.unreadable)} sample(s) could not be read and count for no method:", ""]
+        lines += [f"- `{sid}`: {err}" for sid, err in list(result.unreadable.items())[:20]]
+        lines += [""]
+    lines += ["## Failures", ""]
+    for m, summ in overall.items():
+        fails = summ["failures"]
+        n = sum(fails.values())
+        lines.append(f"- **{m}**: {n} sample(s) without a step error" + (":" if n else ""))
+        lines += [f"  - {count} x {reason}" for reason, count in list(fails.items())[:10]]
+    for t, summaries in per_step.items():
+        lines += ["", f"## Step {t}", ""] + format_table(summaries)
+    lines += ["", "![step accuracy against threshold](curves.png)", ""]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# curves.png
+
+
+def curves_png(result: EvaluationResult) -> bytes:
+    """Step accuracy against threshold (0 to 0.50 d) per method: over the evaluated samples, and
+    with failures counted as misses."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    thresholds = np.linspace(0.0, AUC_MAX, 201)
+    fig = Figure(figsize=(10, 4.2), dpi=110)
+    axes = fig.subplots(1, 2, sharey=True)
+    for ax, with_failures in zip(axes, (False, True)):
+        for m in result.method_names:
+            scores = [s for s in result.scores_of(m) if s.readable]
+            e = [np.inf if s.e_step is None else s.e_step for s in scores] if with_failures else \
+                [s.e_step for s in scores if s.e_step is not None]
+            if not e:
+                continue
+            ax.plot(thresholds, accuracy_curve(e, thresholds), label=f"{m} (n = {len(e)})", linewidth=1.8)
+        ax.axvline(HEADLINE_THRESHOLD, color="0.6", linestyle="--", linewidth=0.8)
+        ax.set_xlim(0, AUC_MAX)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("threshold on e_step (fraction of the target's diameter)")
+        ax.set_title("failures counted as misses" if with_failures else "evaluated samples")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    axes[0].set_ylabel("step accuracy")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()

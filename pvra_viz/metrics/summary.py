@@ -1,0 +1,59 @@
+"""The figures of one method over a set of samples: the rows of the paper's Table 2.
+
+Every accuracy and AUC is given twice: ``value``, over the samples the method evaluated (as the
+paper reports them, beside the number of samples), and ``with_failures``, over every readable
+sample with each failure counted as a miss (error = infinity), so a method cannot look better by
+failing on the hard samples. Samples that could not be read at all are nobody's failure and
+count in neither.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, accuracy, auc_bop, auc_integral
+from pvra_viz.metrics.errors import SampleScore
+
+# Table 2's AUC rows: the report key, the label, the per-sample error it is over.
+AUC_ROWS = (("target_auc", "Target AUC", "e_target"), ("assembly_auc", "Assembly AUC", "e_assembly"),
+            ("sla_auc", "SLA-AUC", "e_step"))
+
+
+def _errors(scores: list[SampleScore], attr: str) -> tuple[np.ndarray, np.ndarray]:
+    """(errors of the evaluated samples, the same with inf for every failure)."""
+    values = [getattr(s, attr) for s in scores]
+    evaluated = np.array([v for v in values if v is not None], dtype=float)
+    with_failures = np.array([np.inf if v is None else v for v in values], dtype=float)
+    return evaluated, with_failures
+
+
+def _pair(fn, evaluated: np.ndarray, with_failures: np.ndarray) -> dict:
+    return {"value": fn(evaluated) if evaluated.size else None,
+            "with_failures": fn(with_failures) if with_failures.size else None}
+
+
+def summarise(scores: list[SampleScore]) -> dict:
+    """Table 2's figures (JSON-ready) of one method's scores; unreadable samples are left out."""
+    scores = [s for s in scores if s.readable]
+    out: dict = {"samples": len(scores)}
+    step_eval, step_all = _errors(scores, "e_step")
+    out["evaluated"] = int(step_eval.size)
+    out["evaluated_target"] = sum(s.e_target is not None for s in scores)
+    out["evaluated_assembly"] = sum(s.e_assembly is not None for s in scores)
+    ssas = [s.ssa for s in scores if s.ssa is not None]
+    out["evaluated_roles"] = len(ssas)
+    out["ssa"] = float(np.mean(ssas)) if ssas else None
+    for key, _, attr in AUC_ROWS:
+        ev, al = _errors(scores, attr)
+        out[key] = {"bop": _pair(auc_bop, ev, al), "integral": _pair(auc_integral, ev, al)}
+    out["step_acc"] = {f"{k:.2f}": _pair(lambda e, k=k: accuracy(e, k), step_eval, step_all) for k in ACC_THRESHOLDS}
+    for attr in ("mssd_target_mm", "mssd_assembly_mm"):
+        v = [getattr(s, attr) for s in scores if getattr(s, attr) is not None]
+        out[f"{attr}_median"] = float(np.median(v)) if v else None
+    times = [s.time_s for s in scores if s.time_s is not None]
+    out["time_s_mean"] = float(np.mean(times)) if times else None
+    out["failures"] = dict(Counter(s.failure for s in scores if s.e_step is None).most_common())
+    out["roles_failures"] = dict(Counter(s.roles_failure for s in scores if s.ssa is None).most_common())
+    return out

@@ -159,8 +159,11 @@ class Kit:
 
 
 def geometry_sha256(mesh: trimesh.Trimesh) -> str:
+    """The mesh's identity for keypoint files and checkpoints. Vertices are hashed as float32:
+    PLY files store float32, so a mesh and its copy written into a dataset (model_meshes/)
+    hash the same, while any real edit (far above 1e-8 m) changes the hash."""
     h = hashlib.sha256()
-    h.update(np.ascontiguousarray(mesh.vertices, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(mesh.vertices, dtype="<f4").tobytes())
     h.update(np.ascontiguousarray(mesh.faces, dtype="<i8").tobytes())
     return h.hexdigest()
 

@@ -20,6 +20,14 @@ POINT_COLOURINGS = ("role", "part", "rgb", "depth")
 PART_PALETTE = np.array([[148, 103, 189], [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207],
                          [44, 160, 44], [255, 187, 120], [152, 223, 138], [197, 176, 213], [196, 156, 148]], np.uint8)
 BACKGROUND_DIM = 0.45  # background points keep their own RGB, dimmed, so the roles stand out
+FRUSTUM_DEPTH_M = 0.06  # the camera frustum's image plane, this far in front of the sample's camera
+
+
+def _viser_frustum_volume_scale(fov_y: float, aspect: float) -> float:
+    """viser (client/src/CameraFrustumVariants.tsx) divides a frustum's depth by this before applying
+    ``scale``; multiplying by it puts the image plane at exactly ``scale`` metres."""
+    y = np.tan(fov_y / 2)
+    return float(np.cbrt(y * y * aspect / 3.0))
 
 
 def point_colours(cloud, mode: str) -> np.ndarray:
@@ -77,6 +85,8 @@ class SampleLayers:
         self.keypoint_nodes: dict[tuple[str, int], tuple] = {}
         self.frustum = None
         self._frustum_shape = None
+        self._camera_image = None
+        self.camera_image_shown = False  # the panel shows it once the browser's camera is away from the sample's
         self.kit = None
 
     # -- per kit -----------------------------------------------------------------------------
@@ -175,18 +185,42 @@ class SampleLayers:
 
     def set_camera(self, K: np.ndarray, width: int, height: int, rgb_small: np.ndarray) -> None:
         """The sample's camera as a frustum textured with its image, at the origin of the frame.
-        Same intrinsics as the last sample: only the image is sent."""
+        Same intrinsics as the last sample: only the image is sent (if it is shown, see
+        :meth:`show_camera_image`)."""
         fov_y = float(2 * np.arctan2(height / 2, K[1, 1]))
         shape = (round(fov_y, 6), round(width / height, 6))
+        self._camera_image = rgb_small
         if self.frustum is not None and self._frustum_shape == shape:
-            self.frustum.image = rgb_small
+            if self.camera_image_shown:
+                self.frustum.image = rgb_small
             return
         if self.frustum is not None:
             self.frustum.remove()
         self._frustum_shape = shape
         self.frustum = self.scene.add_camera_frustum(
-            f"{self.root}/camera/frustum", fov=fov_y, aspect=width / height, scale=0.06,
-            image=rgb_small, format="jpeg", jpeg_quality=80, thickness=1.5, thickness_units="screen")
+            f"{self.root}/camera/frustum", fov=fov_y, aspect=width / height,
+            scale=FRUSTUM_DEPTH_M * _viser_frustum_volume_scale(fov_y, width / height),
+            image=rgb_small if self.camera_image_shown else None, format="jpeg", jpeg_quality=80,
+            thickness=1.5, thickness_units="screen")
+
+    def show_camera_image(self, shown: bool) -> None:
+        """Show or hide the image in the frustum (hidden while it would fill the browser's view)."""
+        if shown == self.camera_image_shown:
+            return
+        self.camera_image_shown = shown
+        if self.frustum is not None:
+            self.frustum.image = self._camera_image if shown else None
+
+    def camera_image_covers(self, position, fov_view: float) -> float:
+        """About how much of a browser view's height the frustum's image takes from ``position``
+        (this frame's coordinates): its diagonal over the view's height at its distance."""
+        if self._frustum_shape is None:
+            return 0.0
+        fov_y, aspect = self._frustum_shape
+        half_h = FRUSTUM_DEPTH_M * np.tan(fov_y / 2)
+        diagonal = 2 * half_h * np.hypot(1.0, aspect)
+        distance = max(float(np.linalg.norm(np.asarray(position, float) - (0.0, 0.0, FRUSTUM_DEPTH_M))), 1e-6)
+        return float(diagonal / (2 * distance * np.tan(fov_view / 2)))
 
     def set_visible(self, group: str, visible: bool) -> None:
         self.groups[group].visible = visible

@@ -21,9 +21,8 @@ def test_default_app_shows_the_demo_dataset(app_factory, open_page, tmp_path):
     wait_until(lambda: panel.shown.sample is not None, timeout_s=120, what="the demo dataset's first sample")
     assert panel.dataset.layout == "6dapose" and panel.dataset.kit.name == "demo"
     assert len(panel.dataset) >= 4 * 4 and panel.dataset.steps == [1, 2, 3, 4]
-    panel.go(3, 1, move_camera=True)
-    for label in ("Camera", "Target ghost (assembled)"):
-        panel.toggles[label].value = False
+    # The screenshot is the view as it opens: first sample, every layer as shipped, the camera at the sample's.
+    assert all(box.value for box in panel.toggles.values())
     page.get_by_text("GT reprojection (target)").wait_for()
     close = page.locator("button.mantine-Notification-closeButton")
     for i in range(close.count()):

@@ -1,0 +1,198 @@
+"""Each view as a new user first meets it: `python app.py` with no options, every layer and
+control as shipped, the browser's camera where the app puts it. Nothing is switched off first.
+
+The pictures are the browser's own frames (``client.get_render`` with the tab's camera); set
+PVRA_VIZ_DEFAULTS_DIR to keep them as PNGs to look at."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pvra_viz import geometry, roles
+from tests.browser.helpers import hue_mask, project, render, wait_until
+
+H, W = 760, 1100  # the test page's size: what the browser shows
+
+
+def _keep(img: np.ndarray, name: str) -> None:
+    folder = os.environ.get("PVRA_VIZ_DEFAULTS_DIR")
+    if folder:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(Path(folder) / f"{name}.png"), img[..., ::-1])
+
+
+def _tab_camera(session):
+    """The tab's camera as the browser reports it: (wxyz, position), vertical fov."""
+    cam = session.client.camera
+    return (np.asarray(cam.wxyz, float), np.asarray(cam.position, float)), float(cam.fov)
+
+
+def _box_px(corners_world, camera, fov) -> tuple[np.ndarray, np.ndarray]:
+    uv = project(corners_world, *camera, fov, H, W)
+    return uv.min(0), uv.max(0)
+
+
+def _inside(mask, box, margin=4) -> float:
+    v, u = np.nonzero(mask)
+    lo, hi = box
+    ok = (u >= lo[0] - margin) & (u <= hi[0] + margin) & (v >= lo[1] - margin) & (v <= hi[1] + margin)
+    return float(ok.mean()) if len(u) else 0.0
+
+
+def _points(img, rgb):
+    """Pixels of flat-shaded points in a role colour (exact and bright; the dimmed background,
+    a brown table can share the target's hue, stays below)."""
+    return hue_mask(img, rgb, hue_tol_deg=8, min_sat=0.5, min_val=0.6)
+
+
+def _pieces(mask: np.ndarray) -> int:
+    """Separate drawn pieces in a mask (8-connected): a solid box outline is one, a dashed one many."""
+    return cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)[0] - 1
+
+
+def test_dataset_view_untouched_defaults(app_factory, open_page):
+    """Switch View to Dataset and look: the role-coloured cloud inside its dashed boxes, not the
+    camera frustum's photo (issue 12: the image at 0.06 m in front of the camera filled the view)."""
+    app = app_factory()
+    page, session = open_page(app)
+    page.get_by_label("View").click()
+    page.get_by_role("option", name="Dataset", exact=True).click()
+    panel = session.panels["Dataset"]
+    wait_until(lambda: panel.shown.sample is not None, timeout_s=120, what="the demo dataset's first sample")
+    assert all(box.value for box in panel.toggles.values())  # every layer as shipped
+    # The app puts the tab's camera at the sample's camera; wait until the browser reports it.
+    wait_until(lambda: np.linalg.norm(session.client.camera.position) < 1e-3, what="the camera at the sample's")
+    camera, fov = _tab_camera(session)
+    img = render(session, H, W, camera, fov)
+    _keep(img, "dataset_default")
+    sample = panel.shown.sample
+    kit = sample.kit
+    target_part = kit.parts[sample.target]
+    T_cam_target = sample.T_cam_part[sample.target]
+    T_cam_assembled = sample.T_cam_part[sample.base] @ kit.T_base_target(sample.target)
+    target_box = _box_px(geometry.transform_points(T_cam_target, target_part.bbox_corners), camera, fov)
+    base_box = _box_px(geometry.transform_points(sample.T_cam_part[sample.base], kit.parts[sample.base].bbox_corners),
+                       camera, fov)
+
+    target, base = _points(img, roles.TARGET_RGB), _points(img, roles.BASE_RGB)
+    assert target.sum() > 30 and base.sum() > 100, (target.sum(), base.sum())
+    assert _inside(target, target_box) > 0.9
+    assert _inside(base, base_box) > 0.9
+    # Not a flat photo: the photo has no pixel of the exact role colours; most of the view is
+    # the dimmed scene (the photo was bright), and the scene's own background is visible.
+    photo_like = (img.astype(int).sum(2) > 3 * 200).mean()
+    assert photo_like < 0.5, f"{photo_like:.0%} of the view is bright: the frustum's photo?"
+
+    # The dashed green target box and red assembly box, each where its corners project.
+    # Lines are drawn unlit in their exact colour; the dimmed scene (a green-painted part) stays darker.
+    for corners, rgb, tol, sat in ((geometry.transform_points(T_cam_target, target_part.bbox_corners),
+                                    roles.TARGET_BOX_RGB, 12, 0.35),
+                                   (geometry.transform_points(T_cam_assembled, target_part.bbox_corners),
+                                    roles.ASSEMBLY_BOX_RGB, 6, 0.6)):
+        mask = hue_mask(img, rgb, hue_tol_deg=tol, min_sat=sat, min_val=0.55)
+        assert mask.sum() > 40, (rgb, mask.sum())
+        assert _inside(mask, _box_px(corners, camera, fov), margin=8) > 0.8
+        # Dashed: 12 edges of 6 dashes, merged where edges meet or cross on screen; solid would be 1-2 pieces.
+        assert _pieces(mask) >= 8, (rgb, _pieces(mask))
+
+
+def test_dataset_view_photo_shows_in_the_frustum_once_the_camera_moves_away(app_factory, open_page):
+    """The frustum keeps its photo for views from elsewhere; View from camera hides it again."""
+    from pvra_viz.viewer.sample_layers import FRUSTUM_DEPTH_M
+    from tests.browser.helpers import look_at
+
+    app = app_factory()
+    page, session = open_page(app)
+    page.get_by_label("View").click()
+    page.get_by_role("option", name="Dataset", exact=True).click()
+    panel = session.panels["Dataset"]
+    wait_until(lambda: panel.shown.sample is not None, timeout_s=120, what="the first sample")
+    wait_until(lambda: np.linalg.norm(session.client.camera.position) < 1e-3, what="the camera at the sample's")
+    # A person orbits out to look at the sample's camera from above and behind.
+    wxyz, position = look_at((0.0, -0.25, -0.3), (0.0, 0.0, FRUSTUM_DEPTH_M), up=(0.0, -1.0, 0.0))
+    cam = session.client.camera
+    cam.position, cam.wxyz = position, wxyz
+    wait_until(lambda: panel.layers.camera_image_shown, what="the photo to come back in the frustum")
+    camera, fov = _tab_camera(session)
+    img = render(session, H, W, camera, fov)
+    _keep(img, "dataset_frustum_from_behind")
+    sample = panel.shown.sample
+    fov_y = float(2 * np.arctan2(sample.height / 2, sample.K[1, 1]))
+    half_h = FRUSTUM_DEPTH_M * np.tan(fov_y / 2)
+    half_w = half_h * sample.width / sample.height
+    quad = np.array([[-half_w, -half_h, FRUSTUM_DEPTH_M], [half_w, -half_h, FRUSTUM_DEPTH_M],
+                     [half_w, half_h, FRUSTUM_DEPTH_M], [-half_w, half_h, FRUSTUM_DEPTH_M]])
+    uv = project(quad, *camera, fov, H, W).astype(np.float32)
+    photo = cv2.resize(sample.rgb, (160, 120), interpolation=cv2.INTER_AREA).astype(float)
+    seen = cv2.warpPerspective(img, cv2.getPerspectiveTransform(uv, np.float32([[0, 0], [160, 0], [160, 120], [0, 120]])),
+                               (160, 120)).astype(float)
+    inner = (slice(10, -10), slice(10, -10))  # away from the frustum's lines
+    corr = np.corrcoef(seen[inner].mean(2).ravel(), photo[inner].mean(2).ravel())[0, 1]
+    assert corr > 0.6, f"the frustum does not show the sample's photo (correlation {corr:.2f})"
+    page.get_by_role("button", name="View from camera").click()
+    wait_until(lambda: not panel.layers.camera_image_shown, what="the photo to hide at the sample's camera")
+
+
+def test_assembly_view_untouched_defaults(app_factory, open_page):
+    """The view the app opens on: the kit assembled at step 1, target orange on its blue base,
+    seen from where the app puts the camera."""
+    app = app_factory()
+    page, session = open_page(app)
+    panel = session.panels["Assembly"]
+    assert session.view.value == "Assembly" and panel.step.value == 1
+    kit = app.kit
+    step = kit.step(1)
+    # The app frames the kit as the tab connects; messages arrive in order, so once the browser
+    # has returned a frame it has applied that camera.
+    wait_until(lambda: np.linalg.norm(session.client.camera.position) > 0.05, what="the framed camera")
+    session.client.get_render(48, 64, transport_format="jpeg", timeout=60)
+    camera, fov = _tab_camera(session)
+    img = render(session, H, W, camera, fov)
+    _keep(img, "assembly_default")
+
+    def box(name):
+        part = kit.parts[name]
+        return _box_px(geometry.transform_points(part.T_root_part, part.bbox_corners), camera, fov)
+
+    target, base = hue_mask(img, roles.TARGET_RGB), hue_mask(img, roles.BASE_RGB)
+    assert target.mean() > 0.002 and base.mean() > 0.01, (target.mean(), base.mean())
+    assert _inside(target, box(step.target)) > 0.97
+    assert _inside(base, box(step.base)) > 0.97
+    # The whole kit is in view: every assembled part's box projects inside the picture.
+    for name in kit.order:
+        lo, hi = box(name)
+        assert (lo > -1).all() and (hi < (W + 1, H + 1)).all(), f"{name} is cut off by the framing"
+
+
+def test_keypoints_view_untouched_defaults(app_factory, open_page):
+    """Switch View to Keypoints: the first part's mesh with its K = 8 FPS keypoints as spheres."""
+    from pvra_viz.viewer.keypoint_scene import FPS_RGB, MESH_RGB
+
+    app = app_factory()
+    page, session = open_page(app)
+    page.get_by_label("View").click()
+    page.get_by_role("option", name="Keypoints", exact=True).click()
+    panel = session.panels["Keypoints"]
+    wait_until(lambda: panel.framed_part is not None and panel.scene3d.mesh_handle is not None, timeout_s=60,
+               what="the Keypoints view to draw its first part")
+    part = app.kit.parts[panel.part_name]
+    assert panel.part_name == app.kit.order[0]
+    wait_until(lambda: np.linalg.norm(session.client.camera.position) > 0.01, what="the camera framing the part")
+    session.client.get_render(48, 64, transport_format="jpeg", timeout=60)  # the browser has applied it
+    camera, fov = _tab_camera(session)
+    img = render(session, H, W, camera, fov)
+    _keep(img, "keypoints_default")
+    lo, hi = _box_px(part.bbox_corners, camera, fov)
+    assert (lo > 0).all() and (hi < (W, H)).all(), "the part is not wholly in view"
+    grey = np.all(np.abs(img.astype(int) - MESH_RGB) < 60, axis=2) & (img.std(axis=2) < 12)  # the shaded mesh
+    assert _inside(grey, (lo, hi), margin=2) > 0.97 and grey.sum() > 0.02 * H * W
+    spheres = hue_mask(img, FPS_RGB, hue_tol_deg=10, min_sat=0.5)
+    n_keypoints = panel.store.get(app.kit, panel.part_name).state.k
+    assert n_keypoints == 8
+    pieces = _pieces(cv2.morphologyEx(spheres.astype(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8)))
+    assert 4 <= pieces <= 8, f"{pieces} keypoint spheres seen"  # those on the far side are hidden by the mesh
+    assert _inside(spheres, (lo, hi), margin=6) > 0.97

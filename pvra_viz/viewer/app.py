@@ -211,6 +211,7 @@ class ClientSession:
     def __init__(self, app: ViewerApp, client: viser.ClientHandle) -> None:
         from pvra_viz.viewer.assembly_panel import AssemblyPanel
         from pvra_viz.viewer.dataset_panel import DatasetPanel
+        from pvra_viz.viewer.evaluation_panel import EvaluationPanel
         from pvra_viz.viewer.failures_panel import FailuresPanel
         from pvra_viz.viewer.keypoint_panel import KeypointPanel
 
@@ -219,7 +220,7 @@ class ClientSession:
         self.on_disconnect: list[Callable[[], None]] = []
         client.scene.set_up_direction("+z")
         client.gui.configure_theme(control_width="large")
-        panel_types: list[type] = [AssemblyPanel, KeypointPanel, DatasetPanel, FailuresPanel]
+        panel_types: list[type] = [AssemblyPanel, KeypointPanel, DatasetPanel, EvaluationPanel, FailuresPanel]
         self.view = client.gui.add_dropdown("View", [t.title for t in panel_types], initial_value=panel_types[0].title)
         self.panels: dict[str, Panel] = {}
         for panel_type in panel_types:

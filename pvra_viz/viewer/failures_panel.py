@@ -185,7 +185,8 @@ class FailuresPanel:
             try:
                 self.path.value = str(self.folder_path)
                 self.method.options = methods
-                self.method.value = methods[0]
+                # The oracle passes everywhere: start on the first method that can fail.
+                self.method.value = next((m for m in methods if m != "gt"), methods[0])
                 self.step.options = [ALL, *[str(s) for s in sorted({r.step for r in rows})]]
                 self.step.value = ALL
                 self.outcome.value = "all"
@@ -375,12 +376,49 @@ class FailuresPanel:
             dataset_panel.opened_once = True
             if not dataset_panel.open(dataset_panel.path.value):
                 return
-        show_method = getattr(dataset_panel, "show_method", None)
-        if callable(show_method):
-            show_method(row.method)
+        self._show_method(dataset_panel, row.method)
         dataset_panel.go_to_id(row.sample_id)
         if self.session.view.value != "Dataset":
             self.session.view.value = "Dataset"
+
+    def method_spec(self, name: str) -> str | None:
+        """The --pred spec report.json gives for a method (what evaluate resolved), if any."""
+        for m in self.info.get("methods", []) or []:
+            if isinstance(m, dict) and m.get("name") == name and isinstance(m.get("spec"), str) and m["spec"]:
+                return m["spec"]
+        return None
+
+    def _show_method(self, dataset_panel, name: str) -> None:
+        """Make the row's method the one the Dataset view shows: the Dataset view's own
+        ``show_method`` hook if it has one; else load it into the app's methods (from its spec in
+        report.json) when it is not loaded yet, and choose it in the vote inspector."""
+        show_method = getattr(dataset_panel, "show_method", None)
+        if callable(show_method):
+            show_method(name)
+            return
+        registry = getattr(self.app, "methods", None)
+        if registry is None or not hasattr(registry, "get"):
+            return
+        if registry.get(name) is None:
+            spec = self.method_spec(name)
+            if spec is None:
+                self.session.notify("Predictions not shown", f"method {name!r} is not loaded in the app and "
+                                    "report.json does not say how to load it", error=True)
+                return
+            dataset = dataset_panel.dataset
+            kit = getattr(dataset, "kit", None)
+            try:
+                try:
+                    registry.load("predictions", spec, dataset=dataset, kit=kit)
+                except TypeError:  # a registry whose load() takes no dataset
+                    registry.load("predictions", spec, kit=kit)
+            except Exception as e:  # MethodLoadError and the loaders' own errors name the file
+                self.session.notify("Cannot load method", f"{name} ({spec}): {e}", error=True)
+                return
+        predictions = getattr(dataset_panel, "predictions", None)
+        inspect = getattr(predictions, "inspect", None)
+        if inspect is not None and name in list(inspect.options):
+            inspect.value = name
 
     # -- tags and notes -------------------------------------------------------------------------
     def toggle_tag(self, tag: str) -> None:

@@ -17,6 +17,7 @@ COMMANDS = {
     "synth": "synth",
     "check-data": "check_data",
     "keypoints": "keypoints",
+    "evaluate": "evaluate",
     "figure": "figure",
 }
 
@@ -25,6 +26,7 @@ _HELP = {
     "synth": "Generate a synthetic progressive-assembly RGB-D dataset (6DAPose or BOP layout).",
     "check-data": "Check a dataset's ground truth: reprojection error against the CAD models, counts.",
     "keypoints": "Pick keypoints on every part of a kit by farthest point sampling and export them.",
+    "evaluate": "Score methods (prediction files, BOP CSV, gt) with the paper's metrics: Table 2, curves, per-sample table.",
     "figure": "Write the qualitative figure: chosen samples x methods, predicted boxes solid, ground truth dashed.",
 }
 

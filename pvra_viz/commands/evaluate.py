@@ -1,0 +1,114 @@
+"""Score methods on a dataset with the paper's metrics: Table 2, threshold curves, per-sample table.
+
+Each --pred NAME=FILE reads a BOP results CSV (.csv: scene_id = step, im_id = the sample's number)
+or a prediction-records file (any other name); --pred gt scores the dataset's own ground truth
+(every error 0, every accuracy 1: a test of the pipeline on your data). Writes into --out:
+samples.csv (one row per sample and method), report.json, report.md (Table 2 overall and per
+step) and curves.png; prints the table. --out must be new, empty or a previous evaluate output.
+Exit code 0 on success, 2 for bad input (the message names the file and line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _steps(text: str) -> list[int]:
+    try:
+        steps = sorted({int(s) for s in text.split(",") if s.strip()})
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected step numbers separated by commas, e.g. 1,2,3; got {text!r}") from None
+    if not steps:
+        raise argparse.ArgumentTypeError("no step given")
+    return steps
+
+
+def _positive(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return n
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("data", metavar="DATA", help="dataset folder (6DAPose or BOP layout)")
+    parser.add_argument("--kit", default=None, metavar="SPEC",
+                        help="assembly spec .json (needed for BOP unless the dataset has kit.json; "
+                             "default for 6DAPose: the dataset's own kit)")
+    parser.add_argument("--split", default=None, help="BOP split folder (default: train, else the one that exists)")
+    parser.add_argument("--pred", action="append", required=True, metavar="NAME[=FILE]",
+                        help="a method to score, repeatable: NAME=FILE.csv (BOP results), NAME=FILE (prediction "
+                             "records) or a built-in name (gt)")
+    parser.add_argument("--steps", type=_steps, default=None, metavar="1,2,3", help="only these assembly steps")
+    parser.add_argument("--limit", type=_positive, default=None, metavar="N",
+                        help="score N samples spread over the (chosen) steps")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (new, empty, or a previous evaluate output)")
+    parser.add_argument("--jobs", type=_positive, default=1, metavar="N", help="worker processes (default 1)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``pvra-viz evaluate``: resolve the methods, score every sample, write and print the report."""
+    from pvra_viz.datasets import DatasetError, open_dataset
+    from pvra_viz.metrics.evaluate import evaluate, select_keys
+    from pvra_viz.metrics.report import OutputDirError, check_output_dir, format_table, write_report
+    from pvra_viz.predictors.methods import MethodError, resolve_methods
+
+    def fail(message: str) -> int:
+        print(f"pvra-viz evaluate: {message}", file=sys.stderr)
+        return 2
+
+    try:
+        check_output_dir(args.out)
+    except OutputDirError as e:
+        return fail(str(e))
+    try:
+        dataset = open_dataset(args.data, kit=args.kit, split=args.split)
+    except DatasetError as e:
+        return fail(str(e))
+    for w in getattr(dataset, "warnings", []):
+        print(f"pvra-viz evaluate: warning: {w}", file=sys.stderr)
+    try:
+        keys = select_keys(dataset, args.steps, args.limit)
+        methods = resolve_methods(args.pred, dataset)
+    except (MethodError, ValueError) as e:
+        return fail(str(e))
+    if not keys:
+        return fail(f"{dataset.location}: no samples to score")
+    if not args.quiet:
+        print(f"{dataset.layout} dataset {dataset.root}: kit '{dataset.kit.name}', scoring {len(keys)} samples "
+              f"with {', '.join(m.name for m in methods)}", flush=True)
+
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(keys), desc="evaluate", unit="sample", file=sys.stderr)
+
+    def progress(done: int, total: int) -> None:
+        if bar is not None:
+            bar.update(done - bar.n)
+
+    try:
+        result = evaluate(dataset, methods, steps=args.steps, limit=args.limit, jobs=args.jobs, progress=progress)
+    except KeyboardInterrupt:
+        return fail("interrupted; nothing written")
+    finally:
+        if bar is not None:
+            bar.close()
+        for m in methods:
+            m.close()
+    try:
+        paths = write_report(result, args.out)
+    except (OutputDirError, OSError) as e:
+        return fail(str(e))
+    for line in format_table(result.overall()):
+        print(line)
+    if result.unreadable:
+        print(f"{len(result.unreadable)} sample(s) could not be read (see report.md)")
+    print(f"wrote {', '.join(str(p) for p in paths.values())}", flush=True)
+    return 0

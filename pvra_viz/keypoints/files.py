@@ -166,28 +166,37 @@ class Imported:
     warnings: list[str] = field(default_factory=list)
 
 
-def read_points(path: Path) -> np.ndarray:
+def parse_points(data: bytes, where: str | Path) -> np.ndarray:
+    """One ``x y z`` line per keypoint (PVN3D's numpy.loadtxt format); ``where`` names the file in errors."""
     try:
-        a = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        a = np.loadtxt(_io.BytesIO(data), dtype=np.float64, ndmin=2)
     except (OSError, ValueError) as e:
-        raise KeypointFileError(f"{path}: cannot read keypoints (one 'x y z' line per keypoint): {e}") from e
+        raise KeypointFileError(f"{where}: cannot read keypoints (one 'x y z' line per keypoint): {e}") from e
     if a.shape[1] != 3 or len(a) == 0:
-        raise KeypointFileError(f"{path}: expected lines of 3 numbers (x y z), got an array of shape {a.shape}")
+        raise KeypointFileError(f"{where}: expected lines of 3 numbers (x y z), got an array of shape {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise KeypointFileError(f"{path}: contains NaN or infinite coordinates")
+        raise KeypointFileError(f"{where}: contains NaN or infinite coordinates")
     return a
 
 
-def _farthest_files(folder: Path) -> dict[int, Path]:
-    """K -> file for every farthest*.txt; farthest.txt counts as K = 8 (upstream)."""
-    found: dict[int, Path] = {}
-    for p in sorted(folder.iterdir()):
-        if p.name == "farthest.txt":
-            found.setdefault(8, p)
+def read_points(path: Path) -> np.ndarray:
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise KeypointFileError(f"{path}: cannot read keypoints (one 'x y z' line per keypoint): {e}") from e
+    return parse_points(data, path)
+
+
+def _farthest_files(names) -> dict[int, str]:
+    """K -> file name for every farthest*.txt; farthest.txt counts as K = 8 (upstream)."""
+    found: dict[int, str] = {}
+    for name in sorted(names):
+        if name == "farthest.txt":
+            found.setdefault(8, name)
         else:
-            m = _FARTHEST.match(p.name)
+            m = _FARTHEST.match(name)
             if m and int(m.group(1)) > 0:
-                found[int(m.group(1))] = p
+                found[int(m.group(1))] = name
     return found
 
 
@@ -202,12 +211,25 @@ def read_export(folder: str | Path, part: Part | None = None, k: int | None = No
     folder = Path(folder)
     if not folder.is_dir():
         raise KeypointFileError(f"{folder}: no such folder")
+    names = [p.name for p in folder.iterdir() if p.is_file()]
+    return read_export_files(folder, names, lambda name: (folder / name).read_bytes(), part, k)
+
+
+def read_export_bytes(where: str | Path, files: dict[str, bytes], part: Part | None = None,
+                      k: int | None = None) -> Imported:
+    """:func:`read_export` on files held in memory (an upload); ``where`` names them in messages."""
+    return read_export_files(Path(where), list(files), files.__getitem__, part, k)
+
+
+def read_export_files(folder: Path, names: list[str], read, part: Part | None = None, k: int | None = None) -> Imported:
+    """The reader behind :func:`read_export`: ``names`` are the files there, ``read(name)`` their bytes."""
+    present = set(names)
     warnings: list[str] = []
     meta = None
     json_path = folder / JSON_NAME
-    if json_path.is_file():
+    if JSON_NAME in present:
         try:
-            meta = json.loads(json_path.read_text())
+            meta = json.loads(read(JSON_NAME).decode("utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise KeypointFileError(f"{json_path}: not valid JSON: {e}") from e
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
@@ -215,22 +237,27 @@ def read_export(folder: str | Path, part: Part | None = None, k: int | None = No
         if int(meta.get("version", 0)) > FORMAT_VERSION:
             raise KeypointFileError(f"{json_path}: format version {meta.get('version')} is newer than this reader ({FORMAT_VERSION})")
 
-    files = _farthest_files(folder)
+    files = _farthest_files(present)
     if k is None:
         if meta is not None:
             k = int(meta["k"])
         elif files:
             k = 8 if 8 in files else min(files)
             if len(files) > 1:
-                others = ", ".join(p.name for kk, p in sorted(files.items()) if kk != k)
-                warnings.append(f"{folder}: several keypoint files; read {files[k].name} (also there: {others})")
+                others = ", ".join(name for kk, name in sorted(files.items()) if kk != k)
+                warnings.append(f"{folder}: several keypoint files; read {files[k]} (also there: {others})")
     pts = None
     source = json_path
+    source_bytes = b""
     if k is not None:
         for name in farthest_names(k) + [f"farthest{k}.txt"]:
-            if (folder / name).is_file():
+            if name in present:
                 source = folder / name
-                pts = read_points(source)
+                try:
+                    source_bytes = read(name)
+                except OSError as e:
+                    raise KeypointFileError(f"{source}: cannot read keypoints: {e}") from e
+                pts = parse_points(source_bytes, source)
                 break
     if pts is None and meta is None:
         raise KeypointFileError(f"{folder}: no keypoint file (farthest.txt, farthest_<K>.txt or {JSON_NAME})")
@@ -247,7 +274,7 @@ def read_export(folder: str | Path, part: Part | None = None, k: int | None = No
             pts = json_pts
         else:
             recorded = meta.get("files", {}).get(source.name)
-            actual = hashlib.sha256(source.read_bytes()).hexdigest()
+            actual = hashlib.sha256(source_bytes).hexdigest()
             if len(json_pts) != len(pts) or not np.array_equal(json_pts, pts) or (recorded and recorded != actual):
                 warnings.append(f"{source}: differs from {JSON_NAME} (edited by hand, or an export was interrupted); "
                                 f"using {source.name}")

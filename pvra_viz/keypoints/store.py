@@ -31,6 +31,14 @@ from pvra_viz.kits.spec import Kit, KitError
 T = TypeVar("T")
 
 
+class UnsavedEditsError(RuntimeError):
+    """Loading files would replace edits that were never exported; ask, then retry with replace_unsaved."""
+
+    def __init__(self, parts: list[str]) -> None:
+        self.parts = parts
+        super().__init__(f"unsaved edits of {', '.join(parts)} would be replaced (they were never exported)")
+
+
 @dataclass(frozen=True)
 class Change:
     """What listeners hear after an edit (they read the current state from the store)."""
@@ -229,6 +237,37 @@ class KeypointStore:
 
         self.edit(kit, part_name, do, client_id=client_id)
         return imported.warnings
+
+    def import_upload(self, kit: Kit, upload, *, replace_unsaved: bool = False,
+                      client_id: int | None = None) -> list[str]:
+        """Load the parts of an uploaded zip (:func:`pvra_viz.keypoints.upload.read_upload`) into
+        the editor, each undoable and unsaved until exported. All or nothing: a part that cannot be
+        read leaves every part as it was. Parts with unsaved edits raise UnsavedEditsError unless
+        ``replace_unsaved``. Returns the warnings (changed mesh, points off the surface, skipped)."""
+        read = [(u, files.read_export_bytes(u.where, u.files, self._part(kit, u.part))) for u in upload.parts]
+        warnings = list(upload.notes)
+        changes = []
+        with self.lock:  # the check and the loads at once: no edit slips in between
+            at_risk = [u.part for u, _ in read if self._has_unsaved_edits(kit, u.part)]
+            if at_risk and not replace_unsaved:
+                raise UnsavedEditsError(at_risk)
+            for u, imported in read:
+                ann = self.get(kit, u.part)
+                before = ann.revision
+                ann.load(imported.state, label=f"upload {u.where}", saved=False)
+                ann.made_on_sha256 = (imported.meta or {}).get("mesh", {}).get("sha256") or ann.part.mesh_sha256
+                if ann.revision != before:
+                    self._save_draft(ann)
+                    changes.append(Change(kit.name, u.part, ann.revision, ann.last_label, client_id))
+                warnings.extend(imported.warnings)
+        for change in changes:  # outside the lock, as edit() does: listeners take their own locks
+            self._notify(change)
+        return warnings
+
+    def _has_unsaved_edits(self, kit: Kit, part_name: str) -> bool:
+        """Edits someone made and did not export (a fresh FPS result, never edited, is not one)."""
+        ann = self.get(kit, part_name)
+        return ann.dirty and ann.can_undo()
 
     def zip_bytes(self, kit: Kit, part_names: list[str] | None = None) -> bytes:
         """The export files of the given parts (default: all) as one zip, ``<kit>/<part>/<file>``."""

@@ -25,6 +25,8 @@ from pvra_viz.io import UnsafePathError
 from pvra_viz.keypoints.annotation import KeypointEditError, ManualOverwriteError
 from pvra_viz.keypoints.files import KeypointFileError
 from pvra_viz.keypoints.fps import SOURCES, FPSSettings
+from pvra_viz.keypoints.store import UnsavedEditsError
+from pvra_viz.keypoints.upload import read_upload
 from pvra_viz.kits.spec import KitError
 from pvra_viz.viewer.keypoint_scene import KeypointScene
 
@@ -92,6 +94,11 @@ class KeypointPanel:
                 self.import_button = gui.add_button("Import")
                 self.zip_part = gui.add_button("Download zip (part)")
                 self.zip_kit = gui.add_button("Download zip (all parts)")
+                self.upload = gui.add_upload_button(
+                    "Upload zip", mime_type=".zip,application/zip",
+                    hint="keypoint folders from your computer: a zip as Download writes it (<kit>/<part>/), "
+                         "of <part>/ folders, or of one part's files; loaded unsaved, Export writes them")
+                self.export_all_button = gui.add_button("Export (all parts)")
         self.root_frame = self.client.scene.add_frame(self.root, show_axes=False, visible=False)
         self._connect_callbacks()
         self._unsubscribe = self.store.subscribe(self._on_store_change)
@@ -238,6 +245,15 @@ class KeypointPanel:
         def _(_e) -> None:
             self.download_zip(all_parts=True)
 
+        @self.upload.on_upload
+        def _(event) -> None:
+            uploaded = event.target.value
+            self.upload_zip(uploaded.name, uploaded.content)
+
+        @self.export_all_button.on_click
+        def _(_e) -> None:
+            self.export_all()
+
     # -- actions (also the Python API the tests drive) ---------------------------------------
 
     def select_part(self, name: str) -> None:
@@ -319,6 +335,46 @@ class KeypointPanel:
         else:
             self.session.notify("Keypoints imported", folder or str(self.store.folder(self.kit.name, part)))
 
+    def upload_zip(self, zip_name: str, data: bytes, replace_unsaved: bool = False) -> list[str] | None:
+        """Load the keypoint folders of an uploaded zip into the editor (the same checks as Import).
+        Asks first when it would replace edits that were never exported. Returns the parts loaded."""
+        kit = self.kit
+        try:
+            upload = read_upload(zip_name, data, kit, self.part_name)
+            warnings = self.store.import_upload(kit, upload, replace_unsaved=replace_unsaved,
+                                                client_id=self.client.client_id)
+        except UnsavedEditsError as e:
+            self._confirm_overwrite(
+                f"The upload **{zip_name}** would replace unsaved edits of **{', '.join(e.parts)}** "
+                "(never exported). The upload can be undone per part.",
+                lambda: self.upload_zip(zip_name, data, replace_unsaved=True),
+                title="Replace unsaved edits?", ok_label="Replace")
+            return None
+        except EDIT_ERRORS as e:
+            self._error("Cannot upload", e)
+            return None
+        parts = [u.part for u in upload.parts]
+        if self.part_name not in parts:
+            self.select_part(parts[0])
+        where = self.store.root / kit.name
+        body = (f"{', '.join(parts)} loaded from {zip_name}, not yet saved: Export (or Export (all parts)) "
+                f"writes them to {where}/<part>/.")
+        if warnings:
+            self.session.notify("Uploaded, with warnings", body + "\n" + "\n".join(warnings), error=True)
+        else:
+            self.session.notify("Keypoints uploaded", body)
+        return parts
+
+    def export_all(self) -> None:
+        kit = self.kit
+        try:
+            written = {name: self.store.export(kit, name, client_id=self.client.client_id) for name in kit.parts}
+        except EDIT_ERRORS as e:
+            self._error("Cannot export", e)
+            return
+        folder = self.store.root / kit.name
+        self.session.notify("Keypoints exported", f"{folder}: {', '.join(written)}")
+
     def download_zip(self, all_parts: bool) -> None:
         part = self.part_name
         kit = self.kit
@@ -330,16 +386,17 @@ class KeypointPanel:
         name = f"{kit.name}_keypoints.zip" if all_parts else f"{kit.name}_{part}_keypoints.zip"
         self.client.send_file_download(name, data, save_immediately=True)
 
-    def _confirm_overwrite(self, message: str, retry: Callable[[], None]) -> None:
+    def _confirm_overwrite(self, message: str, retry: Callable[[], None], title: str = "Overwrite manual keypoints?",
+                           ok_label: str = "Overwrite") -> None:
         gui = self.client.gui
         with self._lock:
             if self._modal is not None:
                 self._modal.close()
-            modal = gui.add_modal("Overwrite manual keypoints?")
+            modal = gui.add_modal(title)
             self._modal = modal
         with modal:
             gui.add_markdown(message)
-            ok = gui.add_button("Overwrite", color="red")
+            ok = gui.add_button(ok_label, color="red")
             cancel = gui.add_button("Cancel")
 
         def close() -> None:

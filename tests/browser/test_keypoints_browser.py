@@ -196,3 +196,51 @@ def test_two_tabs_share_edits_and_undo_survives_a_reload(app_factory, open_page)
     page1.get_by_role("button", name="Undo").click()
     _wait(lambda: store.get(kit, PART).state == first, what="undo of the delete")
     _wait(lambda: len(p2.scene3d.spheres) == 8 and "#7" in p2.table.content, what="tab 2 to follow the undo")
+
+
+def test_upload_the_downloaded_zip_asks_before_replacing_unsaved_edits(app_factory, open_page, tmp_path):
+    """The app on a workstation, the browser on a laptop: the user brings keypoint folders as a zip
+    (here the one Download zip produced), through the page's file input."""
+    app = app_factory()
+    page, session = open_page(app, W, H)
+    panel = _keypoints_view(session)
+    store, kit = app.keypoints, app.kit
+    with page.expect_download(timeout=T_MS) as dl:
+        page.get_by_role("button", name="Download zip (all parts)").click()
+    data = open(dl.value.path(), "rb").read()
+    downloaded = store.get(kit, PART).state.points
+
+    # An edit the user has not exported: the upload must not replace it without asking.
+    panel.select(store.get(kit, PART).state.keypoints[7].uid)
+    page.get_by_role("button", name="Delete keypoint").click()
+    _wait(lambda: store.get(kit, PART).state.k == 7, what="the delete")
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*") if p.is_file()}
+    upload_input = page.locator('input[type="file"]')
+    upload_input.set_input_files(files=[{"name": "demo_keypoints.zip", "mimeType": "application/zip", "buffer": data}])
+    page.get_by_text("Replace unsaved edits?").wait_for(timeout=T_MS)
+    assert store.get(kit, PART).state.k == 7  # nothing happened yet
+    page.get_by_role("button", name="Replace").click()
+    page.get_by_text("Keypoints uploaded").wait_for(timeout=T_MS)
+    np.testing.assert_array_equal(store.get(kit, PART).state.points, downloaded)  # exactly what was downloaded
+    _wait(lambda: len(panel.scene3d.spheres) == 8, what="the 8 spheres back in the view")
+    # Loaded into the editor, not exported: only the autosaved drafts were written, inside annotations/.
+    changed = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")
+                     if p.is_file() and before.get(p) != p.stat().st_mtime_ns)
+    assert changed and all(c.startswith("annotations/demo/") and c.endswith("/keypoints.draft.json") for c in changed)
+    page.get_by_role("button", name="Export (all parts)").click()
+    page.get_by_text("Keypoints exported").wait_for(timeout=T_MS)
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        for name in kit.parts:
+            assert (tmp_path / "annotations" / "demo" / name / "farthest.txt").read_bytes() == \
+                zf.read(f"demo/{name}/farthest.txt")
+
+    # A zip whose entry climbs out of its folder: refused, named, nothing written anywhere.
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        zf.writestr("demo/../../../evil/farthest.txt", "0 0 0\n")
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")}
+    upload_input.set_input_files(files=[{"name": "evil.zip", "mimeType": "application/zip", "buffer": buf.getvalue()}])
+    page.get_by_text("Cannot upload").wait_for(timeout=T_MS)
+    assert "evil.zip" in panel.last_error and "refused" in panel.last_error
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")} == before
+    assert not list(tmp_path.parent.rglob("evil"))

@@ -20,6 +20,7 @@ import json
 import math
 import os
 import threading
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -356,15 +357,17 @@ class TriageNotes:
             return self.set(sample_id, tags=[x for x in self.get(sample_id).tags if x != t])
 
 
-_NOTES: dict[str, TriageNotes] = {}
+_NOTES: "weakref.WeakKeyDictionary[object, dict[str, TriageNotes]]" = weakref.WeakKeyDictionary()
 _NOTES_LOCK = threading.Lock()
 
 
-def notes_for(folder: str | Path) -> TriageNotes:
-    """The shared TriageNotes of an evaluation folder (one per resolved path in this process)."""
+def notes_for(folder: str | Path, owner: object) -> TriageNotes:
+    """The TriageNotes of an evaluation folder shared by everything of ``owner`` (the running app:
+    every tab edits the same object; a new app reads the file afresh)."""
     key = os.path.realpath(folder)
     with _NOTES_LOCK:
-        notes = _NOTES.get(key)
+        per_owner = _NOTES.setdefault(owner, {})
+        notes = per_owner.get(key)
         if notes is None:
-            notes = _NOTES[key] = TriageNotes(key)
+            notes = per_owner[key] = TriageNotes(key)
         return notes

@@ -171,7 +171,7 @@ class FailuresPanel:
             if not (folder / "samples.csv").is_file():
                 raise TriageError(f"{folder}: no samples.csv here; expected the output folder of pvra-viz evaluate")
             rows = triage.read_samples_csv(folder / "samples.csv")
-            notes = triage.notes_for(folder)
+            notes = triage.notes_for(folder, owner=self.app)
         except TriageError as e:
             self.session.notify("Cannot open evaluation", str(e), error=True)
             self.eval_info.content = f"**Cannot open** `{folder}`: {e}"
@@ -484,7 +484,7 @@ class FailuresPanel:
         if client is None or not self.shown:
             return
         name, data = self.export_csv()
-        client.send_file_download(name, data)
+        client.send_file_download(name, data, save_immediately=True)
 
 
 def _same_dataset(dataset, path: str) -> bool:

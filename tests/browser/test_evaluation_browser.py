@@ -1,0 +1,274 @@
+"""The Evaluation and Failures views in a real browser, on a generated dataset scored with the
+ground-truth oracle (`gt`) and a BOP results CSV of ground-truth poses perturbed by known amounts
+(until the PVRA checkpoint exists; keep these tests then)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pvra_viz.predictors import Prediction
+from tests.browser.helpers import input_for, wait_until
+
+ROOT = Path(__file__).resolve().parents[2]
+T_MS = 20000
+
+
+@pytest.fixture(scope="module")
+def scored(tmp_path_factory) -> dict:
+    """A small dataset, a perturbed BOP CSV and `pvra-viz evaluate` run on both (gt and pert)."""
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.datasets.synth import SynthConfig, generate
+    from pvra_viz.kits.demo import demo_kit
+    from pvra_viz.predictors.bop_csv import write_bop_csv
+
+    base = tmp_path_factory.mktemp("eval")
+    data = base / "data"
+    generate(demo_kit(), data, SynthConfig(views_per_step=3, width=320, height=240, seed=7), progress=False)
+    ds = open_dataset(data)
+    preds = []
+    for k, (step, index) in enumerate(ds.keys()):
+        s = ds.sample(step, index)
+        T = s.T_cam_part[s.target].copy()
+        T[:3, 3] += np.array([1.0, 0.0, 0.0]) * (0.002 + 0.0025 * k)  # 2 mm, 4.5 mm, ... off: some pass, some fail
+        T_base = s.T_cam_part[s.base]
+        preds.append(Prediction(s.id, "pert", T, T_base @ s.kit.T_base_target(s.target), T_cam_base=T_base))
+    csv_path = write_bop_csv(base / "pert.csv", preds, ds)
+    out = base / "cli"
+    r = subprocess.run([sys.executable, "-m", "pvra_viz.cli", "evaluate", str(data), "--pred", "gt",
+                        "--pred", f"pert={csv_path}", "--out", str(out), "--quiet"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return {"data": data, "csv": csv_path, "cli": out, "base": base}
+
+
+def _pick(page, label: str, option: str) -> None:
+    page.get_by_label(label).click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _table(markdown: str, heading: str) -> list[str]:
+    """The markdown table lines under a heading of report.md (or the panel's copy of it)."""
+    lines = markdown.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.lstrip("#").strip() == heading)
+    table = []
+    for line in lines[start + 1:]:
+        if line.startswith("|"):
+            table.append(line)
+        elif table:
+            break
+    return table
+
+
+def test_evaluation_in_the_panel_gives_the_numbers_of_pvra_viz_evaluate(app_factory, open_page, scored, tmp_path):
+    app = app_factory(data=scored["data"])
+    page, session = open_page(app)
+    _pick(page, "View", "Evaluation")
+    panel = session.panels["Evaluation"]
+    assert panel.gt_box.value  # nothing loaded: the oracle is ticked
+    input_for(page, "More methods").fill(f"pert={scored['csv']}")
+    input_for(page, "Output folder").fill(str(tmp_path / "app_out"))
+    wait_until(lambda: panel.more.value.startswith("pert=") and panel.out_text.value.endswith("app_out"),
+               what="the typed inputs to reach the server")
+    page.get_by_role("button", name="Run evaluation").click()
+    page.get_by_text("Done (12 of 12 samples").wait_for(timeout=60000)
+
+    # The Table 2 the panel shows is the command's, line for line, overall and per step.
+    cli_md = (scored["cli"] / "report.md").read_text()
+    for heading in ("All steps", "Step 1", "Step 4"):
+        assert _table(panel.report.content, heading) == _table(cli_md, heading)
+    # ...and the browser draws those numbers: every cell of the command's Acc@0.15 row is in the page.
+    acc_row = next(line for line in _table(cli_md, "All steps") if "Acc@0.15" in line)
+    cells = [c.strip() for c in acc_row.strip("|").split("|")]
+    table_text = page.locator("table").filter(has_text="Step Acc@0.15d").first.inner_text()
+    assert "Step Acc@0.15d (headline)" in table_text
+    for cell in cells[1:]:
+        assert cell in table_text, (cell, table_text)
+    # The per-sample files match too (run times aside).
+    app_rows, cli_rows = _rows(tmp_path / "app_out" / "samples.csv"), _rows(scored["cli"] / "samples.csv")
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "time_s"} for r in rows]  # noqa: E731
+    assert strip(app_rows) == strip(cli_rows)
+    # The threshold curves are drawn: the oracle's accuracy is 1 from the first threshold on.
+    assert panel.plot is not None
+    data = [np.asarray(d, float) for d in panel.plot.data]
+    assert np.all(data[1][1:] == 1.0) and data[3][0] == 0.0 and data[3][-1] == 1.0
+    assert page.get_by_text("Step accuracy against threshold").is_visible()
+    # The Failures view opened the result.
+    assert session.panels["Failures"].folder_path == (tmp_path / "app_out").resolve()
+
+
+class Slow:
+    """A method that takes its time, so that Stop can be pressed mid-run."""
+
+    name = "slow"
+
+    def predict(self, sample) -> Prediction:
+        time.sleep(0.4)
+        return Prediction(sample.id, self.name, None, None, failure="slow method gives no pose")
+
+
+def test_progress_and_stop(app_factory, open_page, scored, tmp_path):
+    app = app_factory(data=scored["data"])
+    if not hasattr(app, "methods"):
+        pytest.skip("the app has no method registry yet (issue 10 part 1)")
+    app.methods.add(Slow(), "test: slow")
+    page, session = open_page(app)
+    _pick(page, "View", "Evaluation")
+    panel = session.panels["Evaluation"]
+    wait_until(lambda: "slow" in panel.method_boxes, what="the slow method's checkbox")
+    page.get_by_role("checkbox", name="gt (ground-truth oracle)").uncheck()
+    input_for(page, "Output folder").fill(str(tmp_path / "stopped"))
+    wait_until(lambda: panel.out_text.value.endswith("stopped") and not panel.gt_box.value, what="inputs")
+    page.get_by_role("button", name="Run evaluation").click()
+    page.get_by_text("Scored 2 / 12").wait_for(timeout=T_MS)
+    assert panel.progress.visible and 0 < panel.progress.value < 100
+    page.get_by_role("button", name="Stop").click()
+    page.get_by_text("Done (stopped early").wait_for(timeout=T_MS)
+    report = json.loads((tmp_path / "stopped" / "report.json").read_text())
+    assert report["stopped"] is True and 2 <= report["n_scored"] < 12
+    assert len(_rows(tmp_path / "stopped" / "samples.csv")) == report["n_scored"]
+
+
+def _worst(cli: Path, method: str) -> str:
+    rows = [r for r in _rows(cli / "samples.csv") if r["method"] == method]
+    return max(rows, key=lambda r: float(r["e_step"]))["sample_id"]
+
+
+def _open_failures(page, session, folder: Path):
+    _pick(page, "View", "Failures")
+    panel = session.panels["Failures"]
+    input_for(page, "Evaluation folder").fill(str(folder))
+    wait_until(lambda: panel.path.value == str(folder), what="the typed folder")
+    page.get_by_role("button", name="Open evaluation").click()
+    wait_until(lambda: panel.folder_path == folder.resolve(), what="the evaluation to open")
+    return panel
+
+
+def test_failures_worst_first_opens_the_sample_and_tags_survive_a_restart(app_factory, open_page, scored):
+    cli = scored["cli"]
+    app = app_factory(data=scored["data"])
+    page, session = open_page(app)
+    panel = _open_failures(page, session, cli)
+    assert panel.method.value == "pert"  # the oracle (first column) passes everywhere: not the default
+    worst = _worst(cli, "pert")
+    first = page.get_by_role("button", name=f"1. {worst} ")
+    first.wait_for(timeout=T_MS)
+    first.click()
+    wait_until(lambda: session.view.value == "Dataset", what="the Dataset view")
+    dataset_panel = session.panels["Dataset"]
+    wait_until(lambda: dataset_panel.shown.sample is not None and dataset_panel.shown.sample.id == worst,
+               timeout_s=30, what=f"sample {worst} in the Dataset view")
+    page.get_by_text(f"{worst}").first.wait_for(timeout=T_MS)
+    if hasattr(app, "methods"):  # the row's method is loaded from report.json and shown with its boxes
+        wait_until(lambda: app.methods.get("pert") is not None, what="the pert method to load")
+
+    # Back in the Failures view: tag the sample, write a note, save.
+    _pick(page, "View", "Failures")
+    page.get_by_role("button", name="occluded", exact=True).click()
+    wait_until(lambda: panel.notes.get(worst).tags == ["occluded"], what="the tag")
+    page.get_by_role("button", name=f"1. {worst} (").filter(has_text="[occluded]").wait_for(timeout=T_MS)
+    note = page.locator("xpath=//label[normalize-space(text())='Note']/ancestor::div[.//textarea][1]//textarea").first
+    note.fill("motor hides half the gear")
+    wait_until(lambda: panel.note_text.value == "motor hides half the gear", what="the typed note")
+    page.get_by_role("button", name="Save tags and note").click()
+    wait_until(lambda: "motor hides" in (cli / "triage.json").read_text() if (cli / "triage.json").exists() else False,
+               what="triage.json")
+    saved = json.loads((cli / "triage.json").read_text())
+    assert saved["samples"][worst] == {"tags": ["occluded"], "note": "motor hides half the gear"}
+
+    # A server restart: a new app reads the tags and the note back from the evaluation folder.
+    app.stop()
+    app2 = app_factory(data=scored["data"])
+    page2, session2 = open_page(app2)
+    panel2 = _open_failures(page2, session2, cli)
+    assert panel2.notes is not panel.notes
+    row = page2.get_by_role("button", name=f"1. {worst} (")
+    row.filter(has_text="[occluded]").wait_for(timeout=T_MS)
+    _pick(page2, "Tagged", "occluded")
+    wait_until(lambda: [r.sample_id for r in panel2.shown] == [worst], what="the tag filter")
+    row.click()
+    wait_until(lambda: panel2.note_text.value == "motor hides half the gear", what="the note, reloaded")
+
+
+def test_failures_filters_compare_and_export(app_factory, open_page, scored):
+    cli = scored["cli"]
+    rows = [r for r in _rows(cli / "samples.csv") if r["method"] == "pert"]
+    app = app_factory(data=scored["data"])
+    page, session = open_page(app)
+    panel = _open_failures(page, session, cli)
+    ranked = [r["sample_id"] for r in sorted(rows, key=lambda r: -float(r["e_step"]))]
+    assert [r.sample_id for r in panel.shown] == ranked
+
+    _pick(page, "Outcome", "pass")
+    passing = [r["sample_id"] for r in sorted(rows, key=lambda r: -float(r["e_step"])) if r["pass"] == "1"]
+    wait_until(lambda: [r.sample_id for r in panel.shown] == passing, what="outcome = pass")
+    assert 0 < len(passing) < len(rows)
+    page.get_by_text(f"{len(passing)} of {len(rows)} samples").wait_for(timeout=T_MS)
+    _pick(page, "Outcome", "all")
+    _pick(page, "Step", "3")
+    wait_until(lambda: {r.step for r in panel.shown} == {3} and len(panel.shown) == 3, what="step 3")
+    _pick(page, "Step", "all")
+    input_for(page, "e_step range").fill("0.1-0.2")
+    wait_until(lambda: panel.e_range.value == "0.1-0.2", what="the typed range")
+    in_range = [r["sample_id"] for r in sorted(rows, key=lambda r: -float(r["e_step"])) if 0.1 <= float(r["e_step"]) <= 0.2]
+    wait_until(lambda: [r.sample_id for r in panel.shown] == in_range, what="the e_step range")
+    input_for(page, "e_step range").fill("")
+    wait_until(lambda: len(panel.shown) == len(rows), what="the range cleared")
+
+    # Compare: the samples where the oracle passes and pert fails = pert's failures.
+    _pick(page, "Compare", "gt passes, pert fails")
+    failing = [r["sample_id"] for r in sorted(rows, key=lambda r: -float(r["e_step"])) if r["pass"] == "0"]
+    wait_until(lambda: [r.sample_id for r in panel.shown] == failing, what="the comparison")
+
+    # Export: the shown list as a CSV of sample ids, in the shown order.
+    with page.expect_download(timeout=T_MS) as dl:
+        page.get_by_role("button", name="Export CSV of these sample ids").click()
+    with open(dl.value.path(), newline="") as f:
+        exported = list(csv.DictReader(f))
+    assert [r["sample_id"] for r in exported] == failing
+    assert dl.value.suggested_filename == "failures_pert.csv"
+
+
+def test_views_untouched_defaults(app_factory, open_page, scored):
+    """Failures and Evaluation as a new user meets them: nothing open, nothing drawn; and with an
+    evaluation given at start (app.evaluation_dir), the Failures view opens it, every filter off."""
+    app = app_factory(data=scored["data"])
+    page, session = open_page(app)
+    _pick(page, "View", "Failures")
+    failures = session.panels["Failures"]
+    page.get_by_text("No evaluation open").wait_for(timeout=T_MS)
+    assert failures.folder_path is None and not any(b.visible for b in failures.row_buttons)
+    assert failures.export_button.disabled and failures.save_button.disabled and not failures.quick_tags.visible
+    assert (failures.method.value, failures.compare.value, failures.step.value, failures.outcome.value,
+            failures.failure.value, failures.target.value, failures.e_range.value, failures.tag_filter.value) == \
+        ("-", "off", "all", "all", "any", "any", "", "any")
+    _pick(page, "View", "Evaluation")
+    evaluation = session.panels["Evaluation"]
+    assert evaluation.gt_box.value and evaluation.steps.value == "all" and evaluation.limit.value == 0
+    assert evaluation.out_text.value == "" and evaluation.stop_button.disabled and not evaluation.progress.visible
+    assert evaluation.plot is None and evaluation.report.content == ""
+    assert page.get_by_role("button", name="Run evaluation").is_enabled()
+
+    app2 = app_factory(data=scored["data"])
+    app2.evaluation_dir = str(scored["cli"])
+    page2, session2 = open_page(app2)
+    _pick(page2, "View", "Failures")
+    panel = session2.panels["Failures"]
+    worst = _worst(scored["cli"], "pert")
+    page2.get_by_role("button", name=f"1. {worst} ").wait_for(timeout=T_MS)
+    assert (panel.method.value, panel.compare.value, panel.step.value, panel.outcome.value, panel.e_range.value) == \
+        ("pert", "off", "all", "all", "")
+    assert len(panel.shown) == 12 and sum(b.visible for b in panel.row_buttons) == 12

@@ -89,9 +89,8 @@ class Part:
 
     @cached_property
     def mesh_sha256(self) -> str:
-        """sha256 of the mesh file's bytes, or of the geometry for a mesh built in code."""
-        if self.mesh_path is not None and self.mesh_path.is_file():
-            return hashlib.sha256(self.mesh_path.read_bytes()).hexdigest()
+        """sha256 of the geometry (float32 vertices, faces), not of the file's bytes: the same
+        mesh written again (a dataset's model_meshes/, another PLY encoding) keeps its identity."""
         return geometry_sha256(self.mesh)
 
     @property

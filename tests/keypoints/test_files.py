@@ -12,6 +12,8 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from pvra_viz.kits.spec import geometry_sha256
 import pytest
 
 from pvra_viz.io import UnsafePathError
@@ -61,7 +63,7 @@ def test_export_writes_pvn3d_files_that_numpy_reads_in_metres_on_the_mesh(nema17
         meta = json.loads((folder / "keypoints.json").read_text())
         assert meta["kit"] == "nema17_reducer" and meta["part"] == name and meta["k"] == 8
         assert meta["mesh"] == {"file": f"{name}.ply", "units": "m",
-                                "sha256": hashlib.sha256(Path(part.mesh_path).read_bytes()).hexdigest()}
+                                "sha256": geometry_sha256(part.mesh)}
         assert meta["method"] == {"algorithm": "fps", "source": "surface", "n_samples": 20000, "seed": 3, "init_center": False}
         assert [k["origin"] for k in meta["keypoints"]] == ["fps", "manual", "fps", "manual", "fps", "fps", "fps", "fps"]
         assert [k["fixed"] for k in meta["keypoints"]][:4] == [False, True, True, True]

@@ -1,4 +1,4 @@
-"""python app.py [--kit PATH] [--data PATH] [--host H] [--port P]: run the pvra-viz viewer."""
+"""python app.py [--kit PATH] [--data PATH] [--checkpoint FILE ...] [--model M:F ...] [--predictions NAME=FILE ...] [--host H] [--port P]: run the pvra-viz viewer."""
 
 import sys
 

@@ -20,17 +20,67 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 opens the app to the network)")
     parser.add_argument("--port", type=int, default=8080, help="port to listen on (default 8080; 0 = any free port)")
+    parser.add_argument("--checkpoint", action="append", default=[], metavar="FILE",
+                        help="a PVRA checkpoint to run on the shown sample (repeatable; default: the demo checkpoint "
+                             "on the demo dataset)")
+    parser.add_argument("--model", action="append", default=[], metavar="package.module:factory",
+                        help="a plugin: factory() returns a pvra_viz.predictors.Predictor (repeatable)")
+    parser.add_argument("--predictions", action="append", default=[], metavar="NAME=FILE",
+                        help="predictions from a file: prediction records, or a BOP results CSV (.csv) (repeatable)")
 
 
-def _prepare_dataset(app, path: str) -> None:
+def _prepare_dataset(app, path: str, methods: list[tuple[str, str]] | None = None) -> None:
     """Open (for the demo: generate on first use) the dataset while the user looks at the kit, so
-    the Dataset view opens at once. A bad dataset is reported here and again in the view."""
+    the Dataset view opens at once, then load the methods against it. A bad dataset is reported
+    here and again in the view."""
     try:
         dataset = app.dataset(path)
     except Exception as e:  # reported, never fatal: the other views work without a dataset
         print(f"pvra-viz: cannot open dataset {path}: {e}", file=sys.stderr, flush=True)
-        return
-    print(f"pvra-viz: dataset {dataset.root} ({dataset.layout}, {len(dataset)} samples)", flush=True)
+        dataset = None
+    else:
+        print(f"pvra-viz: dataset {dataset.root} ({dataset.layout}, {len(dataset)} samples)", flush=True)
+    load_methods(app, methods or [], dataset, default_demo=path == "demo")
+
+
+def method_options(args: argparse.Namespace) -> list[tuple[str, str]]:
+    """(kind, value) of every --checkpoint, --model and --predictions, in that order."""
+    return ([("checkpoint", v) for v in args.checkpoint] + [("model", v) for v in args.model]
+            + [("predictions", v) for v in args.predictions])
+
+
+def load_methods(app, methods: list[tuple[str, str]], dataset, default_demo: bool) -> None:
+    """Load the methods into the app. A bad one is printed and shown to each tab as a red
+    notification; the others load. With none given on the demo dataset, the demo checkpoint."""
+    from pvra_viz.viewer.prediction_methods import MethodLoadError
+
+    registry = app.methods
+    kit = dataset.kit if dataset is not None else app.kit
+    if not methods and default_demo:
+        path = _demo_checkpoint()
+        if path is None:
+            registry.default_note = "No method loaded (the demo checkpoint is not in this install yet)."
+            return
+        methods = [("checkpoint", str(path))]
+    for kind, value in methods:
+        try:
+            method = registry.load(kind, value, dataset=dataset, kit=kit)
+        except MethodLoadError as e:
+            print(f"pvra-viz: cannot load method: {e}", file=sys.stderr, flush=True)
+            registry.start_messages.append(("Cannot load method", str(e), True))
+            registry.notify_all("Cannot load method", str(e), True)
+            continue
+        print(f"pvra-viz: method {method.name} from {value}", flush=True)
+
+
+def _demo_checkpoint():
+    """The demo checkpoint's path if this install has one."""
+    try:
+        from pvra_viz.predictors.pvra import demo_checkpoint_path
+    except ImportError:
+        return None
+    path = demo_checkpoint_path()
+    return path if path is not None and path.is_file() else None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"pvra-viz: {e}", file=sys.stderr)
         return 2
     print(f"pvra-viz: kit '{kit.name}' ({len(kit.parts)} parts, {kit.n_steps} steps)")
-    threading.Thread(target=_prepare_dataset, args=(app, args.data or "demo"), daemon=True).start()
+    threading.Thread(target=_prepare_dataset, args=(app, args.data or "demo", method_options(args)), daemon=True).start()
     print(f"pvra-viz: open {app.url} in a browser (Ctrl-C to stop)", flush=True)
     try:
         threading.Event().wait()

@@ -75,6 +75,9 @@ class ViewerApp:
         self._datasets: dict[tuple, object] = {}
         self._opening: dict[tuple, threading.Lock] = {}
         self._keypoint_cache: dict[tuple[str, str], tuple] = {}
+        from pvra_viz.viewer.prediction_methods import MethodRegistry
+
+        self.methods = MethodRegistry()  # loaded checkpoints / plugins / prediction files, shared by every tab
         check_port_free(host, port)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         if port != 0 and self.server.get_port() != port:
@@ -203,6 +206,7 @@ class ViewerApp:
 
     def stop(self) -> None:
         self.server.stop()
+        self.methods.stop()
 
 
 class ClientSession:

@@ -18,6 +18,8 @@ import numpy as np
 
 from pvra_viz import roles
 from pvra_viz.viewer import draw
+from pvra_viz.viewer.prediction_layers import PREDICTION_COLOURINGS
+from pvra_viz.viewer.prediction_panel import PredictionPanel
 from pvra_viz.viewer.sample_layers import POINT_COLOURINGS, SampleLayers, box_corners_cam, depth_colour_image, point_colours
 
 MAX_POINTS_SHOWN = 500_000  # what a software-rendered browser still draws at ~19 fps
@@ -26,9 +28,6 @@ LAYER_TOGGLES = {"Points": "points", "Target box": "target_box", "Assembly box":
                  "CAD models": "cad", "Target ghost (assembled)": "ghost", "Keypoints": "keypoints", "Camera": "camera"}
 PANEL_IMAGE_WIDTH = 320
 PREFETCH_KEEP = 4  # samples kept loaded per tab: the current one and its neighbours
-# The frustum's photo is drawn only while it takes less than this share of the view's height:
-# seen from the sample's camera (where the view opens) it would hide the whole scene.
-CAMERA_IMAGE_MAX_COVER = 0.3
 
 
 class SamplePrefetcher:
@@ -68,6 +67,11 @@ class SamplePrefetcher:
                 self._futures.move_to_end(key)
             while len(self._futures) > PREFETCH_KEEP:
                 self._futures.popitem(last=False)[1].cancel()
+
+    def pending(self, dataset, step: int, index: int, n_points) -> Future | None:
+        """The prefetch of a key, if one is queued or done (predictions chain on it)."""
+        with self._lock:
+            return self._futures.get((id(dataset), step, index, n_points))
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
@@ -121,13 +125,15 @@ class DatasetPanel:
             self.sample_info = gui.add_markdown("")
             self.rgb_image = gui.add_image(np.zeros((12, 16, 3), np.uint8), label="RGB", format="jpeg")
             self.depth_image = gui.add_image(np.zeros((12, 16, 3), np.uint8), label="Depth", format="jpeg")
-            self.colour_by = gui.add_dropdown("Colour points by", POINT_COLOURINGS, initial_value="role")
+            self.colour_by = gui.add_dropdown("Colour points by", [*POINT_COLOURINGS, *PREDICTION_COLOURINGS],
+                                              initial_value="role")
             self.point_count = gui.add_dropdown("Points shown", list(POINT_COUNT_CHOICES), initial_value="all")
             self.point_size_mm = gui.add_slider("Point size (mm)", min=0.3, max=5.0, step=0.1, initial_value=1.2)
             self.toggles = {label: gui.add_checkbox(label, initial_value=True) for label in LAYER_TOGGLES}
             self.view_from_camera = gui.add_button("View from camera")
             self.legend = gui.add_html(self._legend())
         self._wire()
+        self.predictions = PredictionPanel(self)  # its own folder below; hooks: show, prefetch, points
         self._refresh_recent()
         self.opened_once = False
 
@@ -154,12 +160,6 @@ class DatasetPanel:
             self.toggles[label].on_update(lambda _e, label=label, group=group:
                                           self.layers.set_visible(group, bool(self.toggles[label].value)))
         self.view_from_camera.on_click(lambda _e: self.camera_to_sample())
-        self.session.client.camera.on_update(self._camera_moved)
-
-    def _camera_moved(self, camera) -> None:
-        with self._lock:
-            self.layers.show_camera_image(self.layers.camera_image_covers(camera.position, camera.fov)
-                                          < CAMERA_IMAGE_MAX_COVER)
 
     def _user_moved(self, step: int, index: int) -> None:
         if not self._syncing:
@@ -168,6 +168,7 @@ class DatasetPanel:
     # -- panel protocol -------------------------------------------------------------------------
     def set_active(self, active: bool) -> None:
         self.folder.visible = active
+        self.predictions.set_active(active)
         self.root_frame.visible = active
         if active and not self.opened_once:
             self.opened_once = True
@@ -265,6 +266,7 @@ class DatasetPanel:
                 return {}
             t1 = time.perf_counter()
             self.shown.sample = sample
+            self.predictions.sample_shown(sample)  # cached predictions drawn now, others when ready
             if sanity.done():
                 self.shown.sanity = sanity.result()
             else:  # a jump: the figures follow when ready, off the path of the switch
@@ -294,9 +296,11 @@ class DatasetPanel:
         count = self.dataset.count(step)
         keys = [(step, i) for i in (index + 1, index - 1) if 0 <= i < count]
         self.prefetcher.prefetch(self.dataset, keys, self._n_points())
+        self.predictions.prefetch(keys)
 
     def _show_error(self, step: int, index: int, error: Exception) -> None:
         self.shown.error = str(error)
+        self.predictions.sample_shown(None)
         gid = self.dataset.global_id(step, index) if self.dataset.count(step) else f"step {step}"
         self.sample_info.content = f"**Sample `{gid}` failed to load**\n\n```\n{error}\n```\n\nUse Next to go on."
         for group in ("points", "target_box", "assembly_box", "cad", "ghost", "keypoints"):
@@ -314,6 +318,10 @@ class DatasetPanel:
             cloud = sample.point_cloud(n_points=MAX_POINTS_SHOWN, seed=0)
         self.shown.cloud = cloud
         self.shown.colours = {}
+        if self.predictions.draws_points(self.colour_by.value):  # a method's own labelled points
+            self.predictions.draw_points(self.colour_by.value)
+            return
+        self.predictions.points_drawn = False
         self.layers.set_cloud(cloud.xyz, self._colours(self.colour_by.value), self.point_size_mm.value / 1000)
         self.layers.set_visible("points", bool(self.toggles["Points"].value))
 
@@ -325,7 +333,10 @@ class DatasetPanel:
     def _recolour(self) -> None:
         with self._lock:
             if self.shown.cloud is not None:
-                self.layers.set_colours(self._colours(self.colour_by.value))
+                if self.predictions.draws_points(self.colour_by.value) or self.predictions.points_drawn:
+                    self._draw_points(self.shown.cloud)  # other points than the sample's: send them
+                else:
+                    self.layers.set_colours(self._colours(self.colour_by.value))
                 self.legend.content = self._legend()
 
     def _redraw_points(self) -> None:
@@ -413,7 +424,6 @@ class DatasetPanel:
         h, w = sample.depth_m.shape
         valid = sample.depth_m[sample.depth_m > 0]
         distance = float(np.median(valid)) if valid.size else 0.4
-        self.layers.show_camera_image(False)  # from there the photo would fill the view
         camera = self.session.client.camera
         camera.fov = float(2 * np.arctan2(h / 2, sample.K[1, 1]))
         camera.up_direction = (0.0, -1.0, 0.0)

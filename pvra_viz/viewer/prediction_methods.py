@@ -1,0 +1,288 @@
+"""The methods loaded into the app (checkpoints, plugins, prediction files) and the predictions
+they made, shared by every browser tab.
+
+A method is anything that implements :class:`pvra_viz.predictors.Predictor`; how a checkpoint,
+a ``package.module:factory`` plugin or a prediction file becomes one is decided by
+``pvra_viz.predictors.methods.resolve_method`` (the same resolution ``evaluate`` uses), so the
+viewer never parses a model file itself. Predictions run on one worker thread (the machine has
+two cores; a second worker would slow the shown sample down) with the shown sample first and
+Next / Previous prefetches after it, and each result is scored once with ``pvra_viz.metrics``
+and kept per (dataset, sample, method).
+"""
+
+from __future__ import annotations
+
+import itertools
+import queue
+import threading
+import time
+import traceback
+from collections import OrderedDict
+from concurrent.futures import Future
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from pvra_viz.predictors import Prediction, Predictor, failed
+
+CACHE_KEEP = 256          # predictions kept (a prediction with its votes is ~1 MB at N = 12288)
+PRIORITY_SHOWN = 0        # the sample a tab shows runs before any prefetch
+PRIORITY_PREFETCH = 1
+
+
+class MethodLoadError(Exception):
+    """A method that cannot be loaded; the message names the file or spec and why."""
+
+
+@dataclass
+class LoadedMethod:
+    name: str
+    predictor: Predictor
+    source: str      # what the user gave: a path, a module:factory, NAME=FILE
+    slot: int        # draw order: 0 gets the paper's colours, later ones lighter shades
+
+
+@dataclass
+class Scored:
+    """A prediction with its per-sample scores (``pvra_viz.metrics``), or why they are missing."""
+
+    prediction: Prediction
+    scores: object | None = None
+    score_error: str | None = None
+    run_ms: float = 0.0
+
+
+def load_method(kind: str, value: str, dataset=None, kit=None) -> Predictor:
+    """A Predictor from a command-line or GUI spec. ``kind``: 'checkpoint' (a file), 'model'
+    ('package.module:factory'), 'predictions' ('NAME=FILE', or a built-in NAME such as ``gt``) or
+    'auto' (what the text looks like). Prediction files are checked against ``dataset``.
+    Raises MethodLoadError naming ``value`` and the reason; nothing of a refused file is run."""
+    from pvra_viz.predictors.methods import MethodNotAvailable, resolve_method
+
+    value = value.strip()
+    if not value:
+        raise MethodLoadError("no method given: type a checkpoint file, package.module:factory or NAME=FILE")
+    if kind == "auto":
+        kind = guess_kind(value)
+    spec = method_spec(kind, value)
+    try:
+        try:
+            return _checked(resolve_method(spec, dataset, kit=kit), value)
+        except MethodNotAvailable:
+            if kind != "model":
+                raise
+            # Until methods.py resolves plugins itself: importing the factory is all there is to it.
+            from pvra_viz.predictors.methods import method_from_predictor, parse_spec
+
+            return _checked(method_from_predictor(_checked(_plugin(value), value), parse_spec(spec)[0]), value)
+    except MethodLoadError:
+        raise
+    except Exception as e:  # MethodError, ImportError, a factory that raises: each says why
+        text = str(e)
+        raise MethodLoadError(text if value in text else f"{value}: {text}") from e
+
+
+def guess_kind(value: str) -> str:
+    """'predictions' for NAME=FILE (and a bare built-in name), 'model' for package.module:factory,
+    else 'checkpoint' (a file)."""
+    if "=" in value or (value.replace("-", "_").isidentifier() and not Path(value).exists()):
+        return "predictions"
+    head, sep, tail = value.partition(":")
+    if sep and tail.isidentifier() and all(p.isidentifier() for p in head.split(".")) and not Path(value).exists():
+        return "model"
+    return "checkpoint"
+
+
+def method_spec(kind: str, value: str) -> str:
+    """The ``--pred NAME[=VALUE]`` text resolve_method reads: a checkpoint is named after its file,
+    a plugin after its factory."""
+    if kind == "predictions":
+        return value
+    if kind == "model":
+        return f"{_safe_name(value.rpartition(':')[2])}={value}"
+    return f"{_safe_name(Path(value).stem)}={value}"
+
+
+def _safe_name(text: str) -> str:
+    import re
+
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("._") or "method"
+
+
+def _plugin(value: str) -> Predictor:
+    import importlib
+
+    module_name, _, factory_name = value.partition(":")
+    module = importlib.import_module(module_name)
+    factory = getattr(module, factory_name, None)
+    if factory is None:
+        raise MethodLoadError(f"{value}: module {module_name} has no {factory_name!r}")
+    return factory()
+
+
+def _checked(predictor, value: str) -> Predictor:
+    if not isinstance(predictor, Predictor) or not callable(getattr(predictor, "predict", None)):
+        raise MethodLoadError(f"{value}: {type(predictor).__name__} is not a Predictor (it needs a name and predict(sample))")
+    return predictor
+
+
+def score(sample, prediction: Prediction):
+    """The metrics module's per-sample scores of a prediction (MSSD target / assembly in mm,
+    e_step, pass at 0.15 d, SSA); raises what it raises."""
+    from pvra_viz.metrics import score_sample
+
+    return score_sample(sample, prediction)
+
+
+def run_predictor(predictor: Predictor, name: str, sample) -> Scored:
+    """predict() and score(), never raising: a predictor that raises is a failure with its reason."""
+    t0 = time.perf_counter()
+    try:
+        prediction = predictor.predict(sample)
+        if not isinstance(prediction, Prediction):
+            prediction = failed(sample, name, f"predict() returned {type(prediction).__name__}, not a Prediction")
+    except Exception as e:  # a plugin's bug: shown as this sample's failure, the app keeps going
+        traceback.print_exc()
+        prediction = failed(sample, name, f"predict() raised {type(e).__name__}: {e}")
+    run_ms = (time.perf_counter() - t0) * 1e3
+    prediction.method = name  # the name the app shows (two checkpoints may call themselves the same)
+    scored = Scored(prediction, run_ms=run_ms)
+    try:
+        scored.scores = score(sample, prediction)
+    except Exception as e:  # metrics unavailable or a bad pose: the boxes are still worth drawing
+        scored.score_error = f"{type(e).__name__}: {e}"
+    return scored
+
+
+class PredictionRunner:
+    """One worker thread running predictions by priority; results kept (LRU) per key."""
+
+    def __init__(self) -> None:
+        self._queue: queue.PriorityQueue = queue.PriorityQueue()
+        self._order = itertools.count()
+        self._futures: OrderedDict[tuple, Future] = OrderedDict()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._work, name="pvra-predict", daemon=True)
+        self._stopped = False
+        self._thread.start()
+
+    def get(self, key: tuple, job: Callable[[], Scored], priority: int = PRIORITY_SHOWN) -> Future:
+        """The future of ``key``: cached, queued, or queued now. A shown request moves a queued
+        prefetch of the same key to the front."""
+        with self._lock:
+            future = self._futures.get(key)
+            if future is not None and not future.cancelled():
+                self._futures.move_to_end(key)
+                if priority == PRIORITY_SHOWN and not future.done() and not future.running():
+                    # queued as a prefetch: queue it again at the front; the worker skips the later copy
+                    self._queue.put((priority, next(self._order), key, future, job))
+                return future
+            future = Future()
+            self._futures[key] = future
+            while len(self._futures) > CACHE_KEEP:
+                self._futures.popitem(last=False)
+            self._queue.put((priority, next(self._order), key, future, job))
+            return future
+
+    def cached(self, key: tuple) -> Scored | None:
+        with self._lock:
+            future = self._futures.get(key)
+        if future is not None and future.done() and not future.cancelled() and future.exception() is None:
+            return future.result()
+        return None
+
+    def _work(self) -> None:
+        while True:
+            priority, _, key, future, job = self._queue.get()
+            if job is None:
+                return
+            if future.done() or future.running():
+                continue
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(job())
+            except Exception as e:  # run_predictor never raises; this is a bug, reported on the future
+                future.set_exception(e)
+
+    def forget(self, match: Callable[[tuple], bool]) -> None:
+        with self._lock:
+            for key in [k for k in self._futures if match(k)]:
+                self._futures.pop(key)
+
+    def stop(self) -> None:
+        self._stopped = True
+        self._queue.put((-1, -1, None, None, None))
+
+
+class MethodRegistry:
+    """The loaded methods, shared by every tab; listeners hear when the list changes."""
+
+    def __init__(self) -> None:
+        self._lock = threading.RLock()
+        self._methods: dict[str, LoadedMethod] = {}
+        self.listeners: list[Callable[[], None]] = []
+        self.runner = PredictionRunner()
+        self.start_messages: list[tuple[str, str, bool]] = []  # (title, body, error) shown to each new tab
+        self.notifiers: list[Callable[[str, str, bool], None]] = []  # the open tabs' notify(title, body, error)
+        self.default_note: str | None = None  # why no method is loaded, when none was asked for
+
+    def methods(self) -> list[LoadedMethod]:
+        with self._lock:
+            return sorted(self._methods.values(), key=lambda m: m.slot)
+
+    def get(self, name: str) -> LoadedMethod | None:
+        with self._lock:
+            return self._methods.get(name)
+
+    def add(self, predictor: Predictor, source: str) -> LoadedMethod:
+        """Add a loaded Predictor; a name already taken gets a suffix (two checkpoints of one run)."""
+        with self._lock:
+            base = str(getattr(predictor, "name", "") or "method")
+            name = base
+            for i in itertools.count(2):
+                if name not in self._methods:
+                    break
+                name = f"{base} ({i})"
+            used = {m.slot for m in self._methods.values()}
+            slot = next(i for i in itertools.count() if i not in used)
+            method = LoadedMethod(name, predictor, source, slot)
+            self._methods[name] = method
+        self._changed()
+        return method
+
+    def load(self, kind: str, value: str, dataset=None, kit=None) -> LoadedMethod:
+        """Load and add; raises MethodLoadError (the registry is unchanged then)."""
+        return self.add(load_method(kind, value, dataset=dataset, kit=kit), value)
+
+    def remove(self, name: str) -> None:
+        with self._lock:
+            method = self._methods.pop(name, None)
+        if method is not None:
+            self.runner.forget(lambda key: key[2] == name)
+            self._changed()
+
+    def notify_all(self, title: str, body: str, error: bool = False) -> None:
+        for notify in list(self.notifiers):
+            try:
+                notify(title, body, error)
+            except Exception:  # a tab closing meanwhile
+                pass
+
+    def _changed(self) -> None:
+        for listener in list(self.listeners):
+            try:
+                listener()
+            except Exception:  # one broken tab must not stop the others hearing
+                traceback.print_exc()
+
+    def prediction(self, dataset, sample, method: LoadedMethod, priority: int = PRIORITY_SHOWN) -> Future:
+        """Future[Scored] of ``method`` on ``sample``, run at most once per (dataset, sample, method)."""
+        key = (id(dataset), sample.id, method.name, id(method.predictor))
+        return self.runner.get(key, lambda: run_predictor(method.predictor, method.name, sample), priority)
+
+    def cached(self, dataset, sample_id: str, method: LoadedMethod) -> Scored | None:
+        return self.runner.cached((id(dataset), sample_id, method.name, id(method.predictor)))
+
+    def stop(self) -> None:
+        self.runner.stop()

@@ -28,6 +28,9 @@ LAYER_TOGGLES = {"Points": "points", "Target box": "target_box", "Assembly box":
                  "CAD models": "cad", "Target ghost (assembled)": "ghost", "Keypoints": "keypoints", "Camera": "camera"}
 PANEL_IMAGE_WIDTH = 320
 PREFETCH_KEEP = 4  # samples kept loaded per tab: the current one and its neighbours
+# The frustum's photo is drawn only while it takes less than this share of the view's height:
+# seen from the sample's camera (where the view opens) it would hide the whole scene.
+CAMERA_IMAGE_MAX_COVER = 0.3
 
 
 class SamplePrefetcher:
@@ -160,6 +163,12 @@ class DatasetPanel:
             self.toggles[label].on_update(lambda _e, label=label, group=group:
                                           self.layers.set_visible(group, bool(self.toggles[label].value)))
         self.view_from_camera.on_click(lambda _e: self.camera_to_sample())
+        self.session.client.camera.on_update(self._camera_moved)
+
+    def _camera_moved(self, camera) -> None:
+        with self._lock:
+            self.layers.show_camera_image(self.layers.camera_image_covers(camera.position, camera.fov)
+                                          < CAMERA_IMAGE_MAX_COVER)
 
     def _user_moved(self, step: int, index: int) -> None:
         if not self._syncing:
@@ -424,6 +433,7 @@ class DatasetPanel:
         h, w = sample.depth_m.shape
         valid = sample.depth_m[sample.depth_m > 0]
         distance = float(np.median(valid)) if valid.size else 0.4
+        self.layers.show_camera_image(False)  # from there the photo would fill the view
         camera = self.session.client.camera
         camera.fov = float(2 * np.arctan2(h / 2, sample.K[1, 1]))
         camera.up_direction = (0.0, -1.0, 0.0)

@@ -55,7 +55,8 @@ def auc_integral(errors, max_threshold: float = AUC_MAX) -> float | None:
     e = _errors(errors)
     if e.size == 0:
         return None
-    return float(np.mean(np.maximum(max_threshold - e, 0.0) / max_threshold))
+    # 1 - min(e, T) / T is max(T - e, 0) / T, written so that e ~ 1e-17 gives exactly 1.
+    return float(np.mean(1.0 - np.minimum(e, max_threshold) / max_threshold))
 
 
 def auc(errors, definition: str = "bop") -> float | None:

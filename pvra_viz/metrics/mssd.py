@@ -94,8 +94,11 @@ def part_geometry(part) -> MssdGeometry:
 
 def mssd_m(part_or_geometry, T_est: np.ndarray, T_gt: np.ndarray) -> float:
     """MSSD in metres of an estimated pose against the ground truth (4x4, metres, same frame)."""
+    T_est, T_gt = np.asarray(T_est, dtype=float), np.asarray(T_gt, dtype=float)
+    if np.array_equal(T_est, T_gt):
+        return 0.0  # exactly, not the 1e-17 m that rounding in T_gt^-1 T_est would leave
     geom = part_or_geometry if isinstance(part_or_geometry, MssdGeometry) else part_geometry(part_or_geometry)
-    delta = np.linalg.solve(np.asarray(T_gt, dtype=float), np.asarray(T_est, dtype=float))  # T_gt^-1 T_est
+    delta = np.linalg.solve(T_gt, T_est)  # T_gt^-1 T_est
     return math.sqrt(max(_mssd_squared(geom, delta), 0.0))
 
 

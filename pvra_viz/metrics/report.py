@@ -101,7 +101,7 @@ def _cell(value) -> str:
     if isinstance(value, bool):
         return "1" if value else "0"
     if isinstance(value, float):
-        return "" if not math.isfinite(value) else f"{value:.6g}" if abs(value) >= 1e-3 or value == 0 else f"{value:.6e}"
+        return "" if not math.isfinite(value) else repr(value)  # shortest text that reads back exactly
     return str(value)
 
 

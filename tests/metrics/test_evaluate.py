@@ -1,0 +1,178 @@
+"""pvra-viz evaluate and the evaluate() API: gt scores perfectly, a perturbed BOP CSV gives the
+perturbations back, failures are results, the output folder is protected."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import threading
+
+import numpy as np
+import pytest
+
+from pvra_viz.cli import main
+from pvra_viz.datasets import open_dataset
+from pvra_viz.datasets.bop import bop_obj_ids
+from pvra_viz.metrics import evaluate as evaluate_module
+from pvra_viz.metrics.evaluate import evaluate
+from pvra_viz.metrics.report import OUTPUT_FILES, load_evaluation, write_report
+from pvra_viz.predictors.bop_csv import BOP_HEADER
+from pvra_viz import geometry
+
+from tests.tiny_data import shifted, tiny_6dapose, tiny_bop  # noqa: F401  (fixtures)
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("layout", ["6dapose", "bop"])
+def test_gt_scores_every_error_zero_and_every_accuracy_one(layout, tiny_6dapose, tiny_bop, tmp_path, capsys):
+    data = tiny_6dapose if layout == "6dapose" else tiny_bop
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(data), "--pred", "gt", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "| Samples | 8 / 8 |" in printed and "| Step Acc@0.15d (headline) | 1.000 (1.000) |" in printed
+    assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUT_FILES)
+    rows = _rows(out / "samples.csv")
+    assert len(rows) == 8 and {r["method"] for r in rows} == {"gt"}
+    for r in rows:
+        assert float(r["mssd_target_mm"]) < 1e-6 and float(r["mssd_assembly_mm"]) < 1e-6
+        assert float(r["e_step"]) == 0.0 and r["pass"] == "1" and float(r["ssa"]) == 1.0 and r["failure"] == ""
+    report = json.loads((out / "report.json").read_text())
+    gt = report["overall"]["gt"]
+    assert gt["samples"] == gt["evaluated"] == 8 and gt["ssa"] == 1.0
+    for key in ("target_auc", "assembly_auc", "sla_auc"):
+        for definition in ("bop", "integral"):
+            assert gt[key][definition] == {"value": 1.0, "with_failures": 1.0}
+    assert all(v == {"value": 1.0, "with_failures": 1.0} for v in gt["step_acc"].values())
+    assert report["auc_shown_first"] == "bop" and set(report["per_step"]) == {"1", "2", "3", "4"}
+    md = (out / "report.md").read_text()
+    assert "## Step 4" in md and "a role absent from both ground truth and prediction is left out" in md
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _perturbed_csv(dataset, path, skip: str):
+    """Every sample but ``skip``: the target shifted by (n + 1) mm along x, the base by
+    2 (n + 1) mm along z (camera frame), n = the sample's position."""
+    ids = bop_obj_ids(dataset.kit)
+    lines, expected = [",".join(BOP_HEADER)], {}
+    for n, (step, index) in enumerate(dataset.keys()):
+        s = dataset.sample(step, index)
+        if s.id == skip:
+            continue
+        T_t = shifted(s.T_cam_part[s.target], dx_m=(n + 1) / 1000)
+        T_b = shifted(s.T_cam_part[s.base], dz_m=2 * (n + 1) / 1000)
+        for part, T in ((s.target, T_t), (s.base, T_b)):
+            R, t = geometry.T_to_bop(T)
+            lines.append(f"{step},{dataset.name(step, index)},{ids[part]},0.9,{' '.join(map(repr, R))},"
+                         f"{' '.join(map(repr, t))},0.05")
+        expected[s.id] = (n + 1.0, 2 * (n + 1.0), s.kit.parts[s.target].diameter_mm)
+    path.write_text("\n".join(lines) + "\n")
+    return expected
+
+
+def test_perturbed_bop_csv_gives_the_perturbations(tiny_6dapose, tmp_path, capsys):
+    ds = open_dataset(tiny_6dapose)
+    skip = "stage_2/1"
+    expected = _perturbed_csv(ds, tmp_path / "fp.csv", skip)
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--pred", f"fp={tmp_path / 'fp.csv'}",
+                 "--out", str(out), "--quiet"]) == 0
+    assert "| Samples | 8 / 8 | 7 / 8 |" in capsys.readouterr().out
+    rows = {r["sample_id"]: r for r in _rows(out / "samples.csv") if r["method"] == "fp"}
+    for sid, (target_mm, base_mm, d_mm) in expected.items():
+        r = rows[sid]
+        assert float(r["mssd_target_mm"]) == pytest.approx(target_mm, abs=1e-6)
+        # the assembled pose comes from the base row: its error is the base's shift, not the target's
+        assert float(r["mssd_assembly_mm"]) == pytest.approx(base_mm, abs=1e-6)
+        assert float(r["e_step"]) == pytest.approx((target_mm + base_mm) / 2 / d_mm, rel=1e-6)
+        assert r["pass"] == ("1" if (target_mm + base_mm) / 2 / d_mm < 0.15 else "0")
+        assert r["ssa"] == "" and r["roles_failure"] == "no roles" and float(r["time_s"]) == 0.05
+    missing = rows[skip]
+    assert missing["e_step"] == "" and missing["pass"] == "0"
+    assert missing["failure"] == "no prediction (fp.csv has no row with scene_id 2, im_id 1)"
+    fp = json.loads((out / "report.json").read_text())["overall"]["fp"]
+    assert fp["samples"] == 8 and fp["evaluated"] == 7 and fp["ssa"] is None
+    e_steps = sorted((t + b) / 2 / d for t, b, d in expected.values())
+    acc = fp["step_acc"]["0.05"]
+    assert acc["value"] == pytest.approx(np.mean(np.array(e_steps) < 0.05))
+    assert acc["with_failures"] == pytest.approx(np.sum(np.array(e_steps) < 0.05) / 8)
+    assert fp["failures"] == {missing["failure"]: 1}
+    assert "| SSA | 1.000 | - |" in (out / "report.md").read_text()
+
+
+def test_api_progress_stop_jobs_and_reload(tiny_6dapose, tmp_path, monkeypatch):
+    seen = []
+    full = evaluate(tiny_6dapose, ["gt"], progress=lambda done, total: seen.append((done, total)))
+    assert seen == [(i, 8) for i in range(1, 9)] and not full.stopped and full.n_done == 8
+
+    stop = threading.Event()
+    part = evaluate(tiny_6dapose, ["gt"], progress=lambda done, total: done == 3 and stop.set(), stop=stop)
+    assert part.stopped and part.n_done == 3
+    write_report(part, tmp_path / "partial")
+    assert "3 of 8 samples scored (stopped early)" in (tmp_path / "partial" / "report.md").read_text()
+
+    monkeypatch.setattr(evaluate_module, "CHUNK", 2)  # 4 tasks over 2 worker processes
+    parallel = evaluate(tiny_6dapose, ["gt"], jobs=2, steps=[1, 2, 3, 4])
+    assert [s.sample_id for s in parallel.scores] == [s.sample_id for s in full.scores]
+    assert [s.e_step for s in parallel.scores] == [s.e_step for s in full.scores]
+    assert [s.ssa for s in parallel.scores] == [s.ssa for s in full.scores]
+
+    write_report(full, tmp_path / "full")
+    back = load_evaluation(tmp_path / "full")
+    assert back.method_names == ["gt"] and back.n_samples == 8
+    assert json.dumps(back.overall(), sort_keys=True) == json.dumps(full.overall(), sort_keys=True)
+
+
+def test_steps_and_limit(tiny_bop, tmp_path):
+    r = evaluate(tiny_bop, ["gt"], steps=[2, 4])
+    assert {s.step for s in r.scores} == {2, 4} and r.n_samples == 4
+    r = evaluate(tiny_bop, ["gt"], limit=3)
+    assert r.n_samples == 3
+    with pytest.raises(ValueError, match="no step 7"):
+        evaluate(tiny_bop, ["gt"], steps=[7])
+
+
+def test_output_folder_is_protected(tiny_6dapose, tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("my notes")
+    assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "holds files that are not a previous evaluate output (notes.txt)" in err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"] and (out / "notes.txt").read_text() == "my notes"
+    # a previous evaluate output is replaced
+    again = tmp_path / "again"
+    assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(again), "--quiet", "--limit", "2"]) == 0
+    assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(again), "--quiet"]) == 0
+    assert len(_rows(again / "samples.csv")) == 8
+
+
+def test_bad_pred_file_names_file_and_line(tiny_6dapose, tmp_path, capsys):
+    bad = tmp_path / "fp.csv"
+    bad.write_text(",".join(BOP_HEADER) + "\n1,0,2,1.0,1 0 0 0 1 0 0 0 1,0 0 500,-1\n1,0,2,1.0,1 0 0,0 0 500,-1\n")
+    assert main(["evaluate", str(tiny_6dapose), "--pred", f"fp={bad}", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}: line 3: column 'R' must be 9 space-separated finite numbers" in err
+    assert not (tmp_path / "o").exists()
+    assert main(["evaluate", str(tiny_6dapose), "--pred", "nothing", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "unknown method 'nothing'" in capsys.readouterr().err
+
+
+def test_an_unreadable_sample_counts_for_no_method(tiny_6dapose, tmp_path):
+    data = tmp_path / "broken"
+    shutil.copytree(tiny_6dapose, data)
+    (data / "stage_3" / "depth" / "0.png").write_bytes(b"not a png")
+    r = evaluate(data, ["gt"])
+    assert list(r.unreadable) == ["stage_3/0"] and "depth" in r.unreadable["stage_3/0"]
+    summary = r.overall()["gt"]
+    assert summary["samples"] == 7 and summary["evaluated"] == 7
+    assert summary["step_acc"]["0.15"] == {"value": 1.0, "with_failures": 1.0}
+    write_report(r, tmp_path / "out")
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "1 sample(s) could not be read and count for no method" in md and "`stage_3/0`" in md
+    row = next(x for x in _rows(tmp_path / "out" / "samples.csv") if x["sample_id"] == "stage_3/0")
+    assert row["readable"] == "0" and row["failure"].startswith("the sample could not be read")

@@ -156,8 +156,8 @@ class BopCsvMethod(Method):
         key = (sample.step, _number_of(sample.id))
         rows = self._rows.get(key)
         if not rows:
-            return failed(sample, self.name, f"no prediction ({Path(self.source).name} has no row with "
-                                             f"scene_id {key[0]}, im_id {key[1]})")
+            # The same words for every such sample, so the report counts them as one reason.
+            return failed(sample, self.name, f"no prediction ({Path(self.source).name} has no row for this image)")
         return prediction_from_rows(rows, sample.id, sample.step, sample.kit, self.name, Path(self.source).name)
 
 

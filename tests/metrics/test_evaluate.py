@@ -93,7 +93,7 @@ def test_perturbed_bop_csv_gives_the_perturbations(tiny_6dapose, tmp_path, capsy
         assert r["ssa"] == "" and r["roles_failure"] == "no roles" and float(r["time_s"]) == 0.05
     missing = rows[skip]
     assert missing["e_step"] == "" and missing["pass"] == "0"
-    assert missing["failure"] == "no prediction (fp.csv has no row with scene_id 2, im_id 1)"
+    assert missing["failure"] == "no prediction (fp.csv has no row for this image)"
     fp = json.loads((out / "report.json").read_text())["overall"]["fp"]
     assert fp["samples"] == 8 and fp["evaluated"] == 7 and fp["ssa"] is None
     e_steps = sorted((t + b) / 2 / d for t, b, d in expected.values())

@@ -125,5 +125,5 @@ def test_sample_without_rows_is_a_failure(tiny_dataset, tmp_path):
     m = resolve_method(f"fp={path}", ds)
     other = ds.sample(1, 0)
     p = m.prediction(other)
-    assert p.T_cam_target is None and p.failure.startswith("no prediction (est.csv has no row")
+    assert p.T_cam_target is None and p.failure == "no prediction (est.csv has no row for this image)"
     assert m.prediction(s).has_pose

@@ -114,8 +114,8 @@ class FailuresPanel:
                 self.outcome = gui.add_dropdown("Outcome", list(triage.OUTCOMES), initial_value="all")
                 self.failure = gui.add_dropdown("Failure reason", [ANY], initial_value=ANY)
                 self.target = gui.add_dropdown("Target part", [ANY], initial_value=ANY)
-                self.e_range = gui.add_text("e_step range", initial_value="",
-                                            hint="MIN-MAX, e.g. 0.15-0.5; 0.15- for at least 0.15; empty = all")
+                self.e_range = gui.add_text("Error range", initial_value="",
+                                            hint="a range of e_step: MIN-MAX, e.g. 0.15-0.5; 0.15- for at least 0.15; empty = all")
                 self.tag_filter = gui.add_dropdown("Tagged", [ANY], initial_value=ANY)
             self.summary = gui.add_markdown("")
             self.row_buttons = [gui.add_button(f"row {i + 1}", visible=False) for i in range(PAGE_ROWS)]

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from pvra_viz.predictors import Prediction
-from tests.browser.helpers import input_for, wait_until
+from pvra_viz import roles
+from tests.browser.helpers import hue_mask, input_for, render, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 T_MS = 20000
@@ -154,6 +155,7 @@ def _open_failures(page, session, folder: Path):
     wait_until(lambda: panel.path.value == str(folder), what="the typed folder")
     page.get_by_role("button", name="Open evaluation").click()
     wait_until(lambda: panel.folder_path == folder.resolve(), what="the evaluation to open")
+    page.get_by_text("samples of method").wait_for(timeout=T_MS)  # the list is drawn
     return panel
 
 
@@ -221,11 +223,11 @@ def test_failures_filters_compare_and_export(app_factory, open_page, scored):
     _pick(page, "Step", "3")
     wait_until(lambda: {r.step for r in panel.shown} == {3} and len(panel.shown) == 3, what="step 3")
     _pick(page, "Step", "all")
-    input_for(page, "e_step range").fill("0.1-0.2")
+    input_for(page, "Error range").fill("0.1-0.2")
     wait_until(lambda: panel.e_range.value == "0.1-0.2", what="the typed range")
     in_range = [r["sample_id"] for r in sorted(rows, key=lambda r: -float(r["e_step"])) if 0.1 <= float(r["e_step"]) <= 0.2]
     wait_until(lambda: [r.sample_id for r in panel.shown] == in_range, what="the e_step range")
-    input_for(page, "e_step range").fill("")
+    input_for(page, "Error range").fill("")
     wait_until(lambda: len(panel.shown) == len(rows), what="the range cleared")
 
     # Compare: the samples where the oracle passes and pert fails = pert's failures.
@@ -261,6 +263,21 @@ def test_views_untouched_defaults(app_factory, open_page, scored):
     assert evaluation.out_text.value == "" and evaluation.stop_button.disabled and not evaluation.progress.visible
     assert evaluation.plot is None and evaluation.report.content == ""
     assert page.get_by_role("button", name="Run evaluation").is_enabled()
+    # Neither view draws a 3D scene of its own: after the Dataset view has drawn a sample, the
+    # Failures view shows none of its points or boxes.
+    _pick(page, "View", "Dataset")
+    dataset_panel = session.panels["Dataset"]
+    wait_until(lambda: dataset_panel.shown.sample is not None, timeout_s=60, what="the first sample")
+    sample = dataset_panel.shown.sample
+    camera = (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))  # the sample's camera
+    fov = float(2 * np.arctan2(sample.height / 2, sample.K[1, 1]))
+    seen = render(session, 240, 320, camera, fov)
+    assert hue_mask(seen, roles.BASE_RGB, 8, 0.5, 0.6).sum() > 30  # the Dataset view draws the base's points
+    _pick(page, "View", "Failures")
+    wait_until(lambda: not dataset_panel.root_frame.visible, what="the Dataset view's scene to hide")
+    hidden = render(session, 240, 320, camera, fov)
+    assert hue_mask(hidden, roles.BASE_RGB, 8, 0.5, 0.6).sum() < 5
+    assert hue_mask(hidden, roles.TARGET_BOX_RGB, 12).sum() < 5
 
     app2 = app_factory(data=scored["data"])
     app2.evaluation_dir = str(scored["cli"])

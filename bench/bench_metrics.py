@@ -1,0 +1,197 @@
+"""Benchmark of the metrics: one JSON line per figure.
+
+    .venv/bin/python bench/bench_metrics.py [--repeats N] [--samples 1724]
+
+Figures (goals from issue 8; a benchmark, not a timed test):
+- mssd_continuous_10k_nema17: MSSD of one pose on the real Nema17 motor mesh subdivided to 10k
+  vertices, continuous symmetry about its axis: ours (exact: hull vertices + certified branch and
+  bound) against a 315-step discretisation like bop_toolkit's (every vertex, one pass per
+  symmetry) in the same run. Goal: at least 10x faster, and never above it
+  (``max_excess_mm`` over the poses: ours - discretised, <= 0).
+- mssd_continuous_10k_cylinder: the same on a 10k-vertex cylinder, where every vertex is on the
+  convex hull: the envelope algorithm alone, without the hull's help.
+- mssd_continuous_10k_nema17_all_vertices: ours on every vertex (no hull), for the split of the gain.
+- mssd_real_part: ours per call on the real (not subdivided) Nema17 parts, mean over the parts.
+- evaluation_1724x2: scoring 1,724 samples x 2 poses (target and assembled, MSSD each with the
+  continuous symmetry) on the real Nema17 kit, plus Table 2 per method and per step and samples.csv;
+  synthetic poses (ground truth perturbed at random), no disk I/O (reading samples is the
+  datasets benchmark's figure). Goal: <= 10 s on this 2-core machine.
+- evaluate_demo_gt_per_sample: ``evaluate(demo dataset, ["gt"])``, samples read from disk
+  (640x480), per sample: what a real run costs, I/O included.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._common import emit, median_ms  # noqa: E402
+from pvra_viz import geometry  # noqa: E402
+from pvra_viz.kits.spec import ContinuousSymmetry, Part, load_spec  # noqa: E402
+from pvra_viz.metrics.mssd import make_geometry, mssd_discretised_m, mssd_m  # noqa: E402
+
+NEMA17_DIR = Path(__file__).resolve().parents[2] / "shared" / "cad" / "nema17"
+if not (NEMA17_DIR / "Nema17.ply").is_file():
+    NEMA17_DIR = Path("/work/shared/cad/nema17")
+
+
+def _nema17_spec(mesh_dir: Path) -> dict:
+    """The paper's Nema17 kit (continuous z symmetry for every part), as tests/conftest.py has it."""
+    order = ["Nema17", "sun_gear", "housing", "carrier", "cover"]
+    t_mm = {"sun_gear": (0, 0, 58.5), "housing": (0, 0, 50.5), "carrier": (0, 0, 77.5), "cover": (0, 0, 84.5)}
+    return {"name": "nema17_reducer", "units": "m",
+            "parts": [{"name": n, "mesh": str(mesh_dir / f"{n}.ply"), "obj_id": i + 1,
+                       "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]} for i, n in enumerate(order)],
+            "order": order, "assembled": {n: {"R": [1, 0, 0, 0, 1, 0, 0, 0, 1], "t": list(t)} for n, t in t_mm.items()},
+            "base": {"sun_gear": "Nema17", "housing": "Nema17", "carrier": "housing", "cover": "housing"}}
+
+
+def _poses(n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        T_gt = geometry.make_T(Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(),
+                               [0, 0, 0.4] + rng.normal(size=3) * 0.05)
+        noise = geometry.make_T(Rotation.from_rotvec(rng.normal(size=3) * 0.2).as_matrix(), rng.normal(size=3) * 0.005)
+        out.append((T_gt @ noise, T_gt))
+    return out
+
+
+def _to_10k(mesh):
+    """The mesh with faces subdivided (midpoints) until it has 10,000 vertices or just over."""
+    mesh = mesh.subdivide()
+    lo, hi = 0, len(mesh.faces)
+    while lo < hi:  # fewest faces of a second subdivision that reach 10k vertices
+        mid = (lo + hi) // 2
+        if len(mesh.subdivide(face_index=np.arange(mid)).vertices) >= 10_000:
+            hi = mid
+        else:
+            lo = mid + 1
+    return mesh.subdivide(face_index=np.arange(lo))
+
+
+def bench_mssd_10k(name: str, mesh, repeats: int) -> None:
+    axis = ContinuousSymmetry(np.array([0.0, 0.0, 1.0]), np.zeros(3))
+    part = Part(name, mesh, symmetries_continuous=[axis])
+    geom = make_geometry(mesh.vertices, [], [axis])
+    geom_all = make_geometry(mesh.vertices, [], [axis], use_hull=False)
+    poses = _poses(20, seed=1)
+    excess = max((mssd_m(geom, Te, Tg) - mssd_discretised_m(part, Te, Tg)) * 1000 for Te, Tg in poses)
+    gap = float(np.mean([(mssd_discretised_m(part, Te, Tg) - mssd_m(geom, Te, Tg)) * 1000 for Te, Tg in poses]))
+    state = {"i": 0}
+
+    def runner(fn):
+        def run():
+            Te, Tg = poses[state["i"] % len(poses)]
+            state["i"] += 1
+            fn(Te, Tg)
+        return run
+
+    ours = median_ms(runner(lambda Te, Tg: mssd_m(geom, Te, Tg)), repeats * 10)
+    ref = median_ms(runner(lambda Te, Tg: mssd_discretised_m(part, Te, Tg)), repeats)
+    emit(f"mssd_continuous_10k_{name}", ours, "ms", ref="315-step discretisation, every vertex (bop_toolkit's mssd)",
+         ref_value=round(ref, 3), ratio=round(ours / ref, 4), vertices=len(mesh.vertices), hull_vertices=len(geom.points),
+         max_excess_mm=float(f"{excess:.3g}"), mean_gap_mm=round(gap, 6), goal="ratio <= 0.1, max_excess_mm <= 0")
+    if len(geom.points) < len(mesh.vertices):
+        all_v = median_ms(runner(lambda Te, Tg: mssd_m(geom_all, Te, Tg)), repeats * 2)
+        emit(f"mssd_continuous_10k_{name}_all_vertices", all_v, "ms", ref_value=round(ref, 3), ratio=round(all_v / ref, 4),
+             vertices=len(mesh.vertices), note="ours without the convex hull")
+
+
+def bench_real_parts(kit, repeats: int) -> None:
+    poses = _poses(50, seed=2)
+    times = []
+    for part in kit.parts.values():
+        mssd_m(part, *poses[0])  # the hull, once per part
+        i = iter(range(10 ** 9))
+        times.append(median_ms(lambda: mssd_m(part, *poses[next(i) % len(poses)]), repeats * 20))
+    emit("mssd_real_part", float(np.mean(times)), "ms", parts=len(times), note="mean over the Nema17 parts, continuous z")
+
+
+def bench_evaluation(kit, n_samples: int) -> None:
+    from pvra_viz.datasets.sample import Sample
+    from pvra_viz.metrics.errors import score_sample
+    from pvra_viz.metrics.evaluate import EvaluationResult, MethodInfo
+    from pvra_viz.metrics.report import samples_csv_text, table_rows
+    from pvra_viz.predictors import Prediction
+
+    rng = np.random.default_rng(3)
+    tiny = dict(rgb=np.zeros((1, 1, 3), np.uint8), depth_m=np.zeros((1, 1), np.float32), K=np.eye(3),
+                labels=np.zeros((1, 1), np.uint8), source="synthetic")
+    samples, predictions = [], []
+    poses = _poses(n_samples, seed=4)
+    for n in range(n_samples):
+        step = 1 + n % kit.n_steps
+        st = kit.step(step)
+        T_base = poses[n][1]
+        T_target = T_base @ geometry.make_T(np.eye(3), [0.1, 0.0, 0.0])
+        s = Sample(id=f"stage_{step}/{n}", step=step, index=n, kit=kit,
+                   T_cam_part={st.base: T_base, st.target: T_target}, **tiny)
+        noise = lambda: geometry.rotation_about_axis(rng.normal(size=3), rng.normal() * 0.1) @ geometry.make_T(np.eye(3), rng.normal(size=3) * 0.003)  # noqa: E731
+        T_base_est = T_base @ noise()
+        predictions.append(Prediction(sample_id=s.id, method="m", T_cam_target=T_target @ noise(),
+                                      T_cam_assembled=T_base_est @ kit.T_base_target(st.target), T_cam_base=T_base_est))
+        samples.append(s)
+    for part in kit.parts.values():  # hulls, as the first sample of each part would in a run
+        mssd_m(part, *poses[0])
+    t0 = time.perf_counter()
+    scores = [score_sample(s, p) for s, p in zip(samples, predictions)]
+    t_score = time.perf_counter() - t0
+    result = EvaluationResult(dataset="synthetic", layout="6dapose", split=None, kit=kit.name, steps=list(range(1, kit.n_steps + 1)),
+                              limit=None, methods=[MethodInfo("m")], scores=scores, n_samples=n_samples)
+    table_rows(result.overall())
+    for summaries in result.per_step().values():
+        table_rows(summaries)
+    samples_csv_text(scores)
+    total = time.perf_counter() - t0
+    emit("evaluation_1724x2", total, "s", samples=n_samples, poses=2 * n_samples, scoring_s=round(t_score, 3),
+         per_pose_ms=round(t_score / (2 * n_samples) * 1000, 4), goal="<= 10 s",
+         note="synthetic poses on the real Nema17 kit (continuous symmetries), no disk I/O; Table 2 overall and per step, samples.csv text")
+
+
+def bench_demo_gt() -> None:
+    from pvra_viz.datasets.demo_data import demo_dataset_path
+    from pvra_viz.metrics.evaluate import evaluate
+
+    root = demo_dataset_path(progress=False)
+    evaluate(root, ["gt"], limit=2)  # warm-up: imports, first reads
+    r = evaluate(root, ["gt"])
+    emit("evaluate_demo_gt_per_sample", r.elapsed_s / r.n_done * 1000, "ms", samples=r.n_done,
+         note="640x480 samples read from disk, the gt oracle, scoring; jobs=1")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--samples", type=int, default=1724)
+    args = ap.parse_args(argv)
+    import trimesh
+
+    if not (NEMA17_DIR / "Nema17.ply").is_file():
+        print(json.dumps({"skipped": f"real Nema17 meshes not found at {NEMA17_DIR}"}))
+        return 0
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = Path(tmp) / "kit.json"
+        spec.write_text(json.dumps(_nema17_spec(NEMA17_DIR)))
+        kit = load_spec(spec)
+    motor = trimesh.load(NEMA17_DIR / "Nema17.ply", force="mesh")
+    bench_mssd_10k("nema17", _to_10k(motor), args.repeats)
+    bench_mssd_10k("cylinder", trimesh.creation.cylinder(radius=0.02, height=0.03, sections=5000), args.repeats)
+    bench_real_parts(kit, args.repeats)
+    bench_evaluation(kit, args.samples)
+    bench_demo_gt()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -61,7 +61,7 @@ def load_methods(app, methods: list[tuple[str, str]], dataset, default_demo: boo
         if path is None:
             registry.default_note = "No method loaded (the demo checkpoint is not in this install yet)."
             return
-        methods = [("checkpoint", str(path))]
+        methods = [("predictions", "pvra")]  # the built-in name of the demo checkpoint
     for kind, value in methods:
         try:
             method = registry.load(kind, value, dataset=dataset, kit=kit)

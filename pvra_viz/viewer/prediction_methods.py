@@ -57,7 +57,7 @@ def load_method(kind: str, value: str, dataset=None, kit=None) -> Predictor:
     ('package.module:factory'), 'predictions' ('NAME=FILE', or a built-in NAME such as ``gt``) or
     'auto' (what the text looks like). Prediction files are checked against ``dataset``.
     Raises MethodLoadError naming ``value`` and the reason; nothing of a refused file is run."""
-    from pvra_viz.predictors.methods import MethodNotAvailable, resolve_method
+    from pvra_viz.predictors.methods import resolve_method
 
     value = value.strip()
     if not value:
@@ -66,20 +66,11 @@ def load_method(kind: str, value: str, dataset=None, kit=None) -> Predictor:
         kind = guess_kind(value)
     spec = method_spec(kind, value)
     try:
-        try:
-            return _checked(resolve_method(spec, dataset, kit=kit), value)
-        except MethodNotAvailable:
-            if kind != "model":
-                raise
-            # Until methods.py resolves plugins itself: importing the factory is all there is to it.
-            from pvra_viz.predictors.methods import method_from_predictor, parse_spec
-
-            return _checked(method_from_predictor(_checked(_plugin(value), value), parse_spec(spec)[0]), value)
-    except MethodLoadError:
-        raise
-    except Exception as e:  # MethodError, ImportError, a factory that raises: each says why
+        method = resolve_method(spec, dataset, kit=kit)
+    except Exception as e:  # MethodError (bad file, refused pickle, other kit), a plugin's own error
         text = str(e)
         raise MethodLoadError(text if value in text else f"{value}: {text}") from e
+    return _checked(method, value)
 
 
 def guess_kind(value: str) -> str:
@@ -100,24 +91,20 @@ def method_spec(kind: str, value: str) -> str:
         return value
     if kind == "model":
         return f"{_safe_name(value.rpartition(':')[2])}={value}"
-    return f"{_safe_name(Path(value).stem)}={value}"
+    from pvra_viz.predictors.methods import CHECKPOINT_SUFFIXES
+
+    stem = Path(value).name
+    for suffix in sorted(CHECKPOINT_SUFFIXES, key=len, reverse=True):
+        if stem.lower().endswith(suffix):
+            stem = stem[: -len(suffix)]
+            break
+    return f"{_safe_name(stem)}={value}"
 
 
 def _safe_name(text: str) -> str:
     import re
 
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("._") or "method"
-
-
-def _plugin(value: str) -> Predictor:
-    import importlib
-
-    module_name, _, factory_name = value.partition(":")
-    module = importlib.import_module(module_name)
-    factory = getattr(module, factory_name, None)
-    if factory is None:
-        raise MethodLoadError(f"{value}: module {module_name} has no {factory_name!r}")
-    return factory()
 
 
 def _checked(predictor, value: str) -> Predictor:

@@ -175,11 +175,14 @@ def test_role_confusion_colours_where_roles_were_swapped(app_factory, open_page,
     wrong_target = hue_mask(img, roles.hex_to_rgb(CONFUSION_HEX[CONFUSION_WRONG_TARGET]), 8, 0.5, 0.5)
     wrong_base = hue_mask(img, roles.hex_to_rgb(CONFUSION_HEX[CONFUSION_WRONG_BASE]), 8, 0.5, 0.5)
     # The base's points were called target: "wrongly labelled target" lies on the base, and the other way round.
-    base_mask = sample.mask(sample.base)
-    target_mask = sample.mask(sample.target)
+    import cv2
+
+    grow = np.ones((5, 5), np.uint8)  # square points spill a pixel or two over the mask's edge
+    base_mask = cv2.dilate(sample.mask(sample.base).astype(np.uint8), grow).astype(bool)
+    target_mask = cv2.dilate(sample.mask(sample.target).astype(np.uint8), grow).astype(bool)
     assert wrong_target.sum() > 30 and wrong_base.sum() > 10, (wrong_target.sum(), wrong_base.sum())
-    assert base_mask[wrong_target].mean() > 0.8
-    assert target_mask[wrong_base].mean() > 0.8
+    assert base_mask[wrong_target].mean() > 0.9, base_mask[wrong_target].mean()
+    assert target_mask[wrong_base].mean() > 0.9, target_mask[wrong_base].mean()
     prediction = panel.predictions.results["perturbed"].prediction
     truth = sample.roles().reshape(-1)[prediction.pixel]
     n_base = int((truth == roles.ROLE_BASE).sum())
@@ -261,17 +264,94 @@ def test_two_methods_at_once_each_with_its_toggles(app_factory, open_page, small
     box2 = _edge_mask(_boxes(sample, second.T_cam_target, second.T_cam_assembled)[0], camera)
     first = panel.predictions.results["first"].prediction
     box1 = _edge_mask(_boxes(sample, first.T_cam_target, first.T_cam_assembled)[0], camera)
-    only2, only1 = box2 & ~box1, box1 & ~box2
+    gt_t, gt_a = _boxes(sample, *_gt_poses(sample))
+    gt_edges = _edge_mask(gt_t, camera, 4) | _edge_mask(gt_a, camera, 4)
+    only2, only1 = box2 & ~box1 & ~gt_edges, box1 & ~box2 & ~gt_edges
     img = _render(session, camera)
-    assert (hue_mask(img, light_green, 10, 0.3) & only2).sum() > 30
+    light_before = (hue_mask(img, light_green, 10, 0.3) & only2).sum()
+    assert light_before > 30
     assert (hue_mask(img, roles.TARGET_BOX_RGB, 12) & only1).sum() > 30
     # The legend names both.
     page.get_by_text("target box, make_shifted (solid)").wait_for(timeout=5000)
     page.get_by_role("checkbox", name="make_shifted: boxes", exact=True).click()
     wait_until(lambda: not panel.predictions.rows["make_shifted"]["boxes"].value, what="the toggle")
     img = _render(session, camera)
-    assert (hue_mask(img, light_green, 10, 0.3) & only2).sum() < 10
+    assert (hue_mask(img, light_green, 10, 0.3) & only2).sum() < 0.15 * light_before
     assert (hue_mask(img, roles.TARGET_BOX_RGB, 12) & only1).sum() > 30
+
+
+def _untrained_checkpoint(path: Path, annotations: Path, kit_name: str | None = None) -> Path:
+    """A real checkpoint file of the small preset (untrained weights), for the demo kit or, with
+    ``kit_name``, claiming another kit."""
+    from pvra_viz.kits.demo import demo_kit
+    from pvra_viz.models.checkpoint import save_checkpoint
+    from pvra_viz.models.config import ModelConfig
+    from pvra_viz.models.network import PvraNet
+    from pvra_viz.models.targets import load_kit_keypoints
+
+    kit = demo_kit()
+    cfg = ModelConfig.from_preset("small")
+    net = PvraNet(cfg)
+    config = {"model": cfg.to_dict(), "kit": {"name": kit_name or kit.name, "order": list(kit.order)},
+              "keypoints": load_kit_keypoints(kit, annotations).to_config(),
+              "offset_normalisation": cfg.offset_normalisation}
+    return save_checkpoint(path, epoch=0, it=0, best_prec=0.0, model_state=net.state_dict(), optimizer_state=None,
+                           config=config)
+
+
+def test_methods_from_the_command_line_and_a_bad_one_notified(app_factory, open_page, small_dataset, annotations,
+                                                               tmp_path):
+    from pvra_viz.commands.app import add_arguments, load_methods, method_options
+
+    import argparse
+
+    broken = tmp_path / "broken.pth"
+    broken.write_bytes(b"not a checkpoint")
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--model", "tests.viewer.perturbed_predictor:make", "--checkpoint", str(broken),
+                              "--checkpoint", str(_untrained_checkpoint(tmp_path / "untrained.pth", annotations))])
+    app = app_factory(data=small_dataset, annotations_root=annotations)
+    load_methods(app, method_options(args), app.dataset(str(small_dataset)), default_demo=False)
+    assert [m.name for m in app.methods.methods()] == ["untrained", "make"]
+    page, session, panel = _open(app, open_page)
+    page.locator(".mantine-Notification-root", has_text="broken.pth").first.wait_for(timeout=15000)
+    page.get_by_text("make: boxes").wait_for(timeout=10000)
+    page.get_by_text("untrained: boxes").wait_for(timeout=10000)
+    # Both run on the shown sample; the untrained network's result is a result too (drawn or a reason).
+    wait_until(lambda: {"make", "untrained"} <= set(panel.predictions.results), timeout_s=60, what="both predictions")
+    assert "untrained" in panel.predictions.caption.content and "make" in panel.predictions.caption.content
+
+
+def test_demo_checkpoint_is_the_default_on_the_demo_dataset(app_factory, open_page, tmp_path):
+    from pvra_viz.commands.app import load_methods
+    from pvra_viz.predictors.pvra import demo_checkpoint_path
+
+    if not demo_checkpoint_path().is_file():
+        pytest.skip(f"the demo checkpoint {demo_checkpoint_path()} is not built yet (issue 9)")
+    app = app_factory(annotations_root=ROOT / "annotations")
+    load_methods(app, [], app.dataset("demo"), default_demo=True)
+    assert [m.name for m in app.methods.methods()] == ["pvra"]
+    page, session, panel = _open(app, open_page)
+    sample = _show(panel, 3, _visible_sample(panel, 3), "pvra")
+    prediction = panel.predictions.results["pvra"].prediction
+    assert prediction.has_pose, prediction.failure
+    camera = _close_camera(sample)
+    gt_t, gt_a = _boxes(sample, *_gt_poses(sample))
+    pred_t, pred_a = _boxes(sample, prediction.T_cam_target, prediction.T_cam_assembled)
+    img = _render(session, camera)
+    green = hue_mask(img, roles.TARGET_BOX_RGB, hue_tol_deg=12)
+    red = hue_mask(img, roles.ASSEMBLY_BOX_RGB, hue_tol_deg=6, min_sat=0.6)
+    near_pred_t, near_pred_a = (green & _edge_mask(pred_t, camera)).sum(), (red & _edge_mask(pred_a, camera)).sum()
+    assert near_pred_t > 40 and near_pred_a > 40
+    page.get_by_role("checkbox", name="pvra: boxes", exact=True).click()
+    wait_until(lambda: not panel.predictions.rows["pvra"]["boxes"].value, what="the boxes toggle")
+    img = _render(session, camera)
+    green = hue_mask(img, roles.TARGET_BOX_RGB, hue_tol_deg=12)
+    # What stays green is the dashed ground truth: fewer pixels along the predicted edges, and the
+    # ground truth's own edges still drawn.
+    assert (green & _edge_mask(pred_t, camera)).sum() < near_pred_t
+    assert (green & _edge_mask(gt_t, camera)).sum() > 20
 
 
 class _WritesAFile:
@@ -293,9 +373,10 @@ def test_bad_checkpoints_are_refused_with_a_notification(app_factory, open_page,
     truncated = tmp_path / "truncated.pth"
     torch.save({"model_state": {"w": torch.zeros(100, 100)}}, truncated)
     truncated.write_bytes(truncated.read_bytes()[:2000])
+    other_kit = _untrained_checkpoint(tmp_path / "other_kit.pth", annotations, kit_name="nema17_reducer")
     app = app_factory(data=small_dataset, annotations_root=annotations)
     page, session, panel = _open(app, open_page)
-    for path in (crafted, truncated, tmp_path / "missing.pth"):
+    for path in (crafted, truncated, tmp_path / "missing.pth", other_kit):
         input_for(page, "Method").fill(str(path))
         page.get_by_role("button", name="Load method").click()
         page.locator(".mantine-Notification-root", has_text=path.name).first.wait_for(timeout=15000)

@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """``pvra-viz evaluate``: resolve the methods, score every sample, write and print the report."""
     from pvra_viz.datasets import DatasetError, open_dataset
-    from pvra_viz.metrics.evaluate import evaluate, select_keys
+    from pvra_viz.metrics.evaluate import EvaluationError, evaluate, select_keys
     from pvra_viz.metrics.report import OutputDirError, check_output_dir, format_table, write_report
     from pvra_viz.predictors.methods import MethodError, resolve_methods
 
@@ -97,6 +97,8 @@ def run(args: argparse.Namespace) -> int:
         result = evaluate(dataset, methods, steps=args.steps, limit=args.limit, jobs=args.jobs, progress=progress)
     except KeyboardInterrupt:
         return fail("interrupted; nothing written")
+    except EvaluationError as e:
+        return fail(str(e))
     finally:
         if bar is not None:
             bar.close()

@@ -80,6 +80,13 @@ def score_sample(sample, prediction) -> SampleScore:
         s.roles_failure = s.failure
         return s
     T_gt_target, T_gt_assembled = ground_truth_poses(sample)
+    bad = [name for name, T in (("target", prediction.T_cam_target), ("assembled", prediction.T_cam_assembled))
+           if T is not None and (np.shape(T) != (4, 4) or not np.all(np.isfinite(T)))]
+    if bad:  # a method's NaN pose is its failure, not a crash or a NaN in the tables
+        s.failure = f"the {' and '.join(bad)} pose is not a finite 4x4 matrix"
+        s.iou_target, s.iou_base, s.roles_failure = _roles(sample, prediction)
+        s.ssa = ssa(s.iou_target, s.iou_base)
+        return s
     if prediction.T_cam_target is not None:
         s.mssd_target_mm = mssd_m(part, prediction.T_cam_target, T_gt_target) * 1000.0
         s.e_target = s.mssd_target_mm / 1000.0 / d_m

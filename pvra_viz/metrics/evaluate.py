@@ -26,6 +26,10 @@ from pvra_viz.metrics.summary import summarise
 CHUNK = 8  # samples per task given to a worker process (small: Stop answers quickly)
 
 
+class EvaluationError(RuntimeError):
+    """An evaluation that could not run to its end (not a bad sample or method: those are results)."""
+
+
 @dataclass
 class MethodInfo:
     name: str
@@ -202,6 +206,7 @@ def _worker_run(keys: list[tuple[int, int]]) -> list[tuple[tuple[int, int], list
 def _run_parallel(dataset, specs: list[str], keys, jobs: int, result: EvaluationResult, progress, stop) -> None:
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
 
     chunks = [keys[i:i + CHUNK] for i in range(0, len(keys), CHUNK)]
     ctx = multiprocessing.get_context("spawn")
@@ -217,7 +222,12 @@ def _run_parallel(dataset, specs: list[str], keys, jobs: int, result: Evaluation
                 break
             finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
             for fut in finished:
-                for key, scores, bad_id, error in fut.result():
+                try:
+                    chunk = fut.result()
+                except BrokenProcessPool as e:  # a worker died (killed, out of memory) or could not start
+                    raise EvaluationError(f"a worker process of --jobs {jobs} stopped: {e}; "
+                                          "run with --jobs 1 to see the error") from None
+                for key, scores, bad_id, error in chunk:
                     by_key[key] = scores
                     if bad_id is not None:
                         result.unreadable[bad_id] = error

@@ -176,3 +176,19 @@ def test_an_unreadable_sample_counts_for_no_method(tiny_6dapose, tmp_path):
     assert "1 sample(s) could not be read and count for no method" in md and "`stage_3/0`" in md
     row = next(x for x in _rows(tmp_path / "out" / "samples.csv") if x["sample_id"] == "stage_3/0")
     assert row["readable"] == "0" and row["failure"].startswith("the sample could not be read")
+
+
+class _NanPredictor:
+    name = "nan"
+
+    def predict(self, sample):
+        from pvra_viz.predictors import Prediction
+
+        T = np.full((4, 4), np.nan)
+        return Prediction(sample_id=sample.id, method="nan", T_cam_target=T, T_cam_assembled=np.eye(4))
+
+
+def test_a_non_finite_pose_is_a_failure(tiny_6dapose):
+    r = evaluate(tiny_6dapose, [_NanPredictor()], limit=2)
+    assert [s.failure for s in r.scores] == ["the target pose is not a finite 4x4 matrix"] * 2
+    assert r.overall()["nan"]["evaluated"] == 0 and r.overall()["nan"]["step_acc"]["0.15"]["with_failures"] == 0.0

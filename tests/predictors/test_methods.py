@@ -9,7 +9,7 @@ import pytest
 
 from tests.tiny_data import tiny_6dapose, tiny_bop, tiny_dataset  # noqa: F401  (fixtures)
 from pvra_viz.predictors import Prediction, Predictor
-from pvra_viz.predictors.methods import (BopCsvMethod, MethodError, MethodNotAvailable, RecordsMethod,
+from pvra_viz.predictors.methods import (BopCsvMethod, MethodError, RecordsMethod,
                                          method_from_predictor, parse_spec, resolve_method, resolve_methods)
 from pvra_viz.predictors.records import write_records
 from pvra_viz.roles import ROLE_BASE, ROLE_TARGET
@@ -72,21 +72,14 @@ def test_bad_specs(spec, message):
     assert message in str(e.value)
 
 
-@pytest.mark.parametrize("spec, message", [
-    ("pvra", "the built-in 'pvra' (the demo checkpoint)"),
-    ("net=model.pth", "PVRA checkpoints need pvra_viz.predictors.pvra"),
-    ("plug=mypkg.mod:make", "plugin Predictors (package.module:factory)"),
-])
-def test_not_yet_available_is_an_error_not_a_fallback(spec, message, tmp_path, monkeypatch):
+@pytest.mark.parametrize("spec", ["net=model.pth", "plug=mypkg.mod:make"])
+def test_a_method_that_cannot_be_had_is_an_error_not_a_fallback(spec, tmp_path, monkeypatch):
+    """A checkpoint that is not there, a plugin that cannot be imported: each a MethodError naming
+    the spec, never another method in its place."""
     monkeypatch.chdir(tmp_path)  # model.pth does not exist here
-    try:
-        m = resolve_method(spec)
-    except MethodNotAvailable as e:  # the dispatch point is not filled in yet: a clear error
-        assert message in str(e)
-    except MethodError as e:  # filled in: a missing checkpoint or module is its own clear error
-        assert spec.split("=")[-1] in str(e)
-    else:
-        raise AssertionError(f"{spec!r} resolved to {m!r} without the file or module it names")
+    with pytest.raises(MethodError) as e:
+        resolve_method(spec)
+    assert f"--pred {spec!r}" in str(e.value)
 
 
 def test_duplicate_names_and_unreadable_file(tmp_path):

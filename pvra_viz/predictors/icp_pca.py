@@ -61,8 +61,11 @@ class IcpSettings:
     keep: int = 3  # hypotheses refined at full resolution
     yaw_steps: int = 8  # rotations tried about the distinct axis of a model with two similar extents
     similar_extent: float = 0.8  # principal variances within this ratio count as similar
+    tilt_deg: float = 25.0  # a model with a distinct axis also gets each hypothesis tilted by +-this
+    # about the two other axes: the distinct axis of a partial view's PCA is often this far off
     coarse_distance: float = 0.15  # ICP correspondence distance of the ranking stage, x d
-    coarse_iterations: int = 20
+    coarse_rounds: tuple[int, ...] = (6, 6, 8)  # ranking ICP iterations per round; half the hypotheses go on after each
+    grid_cells: int = 40  # the ranking's nearest-point lookup: voxels of d / grid_cells
     schedule: tuple[float, ...] = (0.08, 0.03, 0.012)  # refinement correspondence distances, x d
     iterations: int = 12  # at most, per refinement level
     converged: float = 1e-4  # a level stops when fitness and RMSE change by less than this (relative)
@@ -105,6 +108,7 @@ class ModelSample:
     tree: object  # scipy cKDTree of ``points``
     pcd: object  # open3d PointCloud with normals (the ICP target)
     factors: np.ndarray  # (F, 3, 3) rotation hypotheses less the observed axes (see rotation_factors)
+    grid: "NearestGrid"  # approximate nearest model point by voxel lookup (the ranking stage)
 
 
 @dataclass
@@ -277,22 +281,35 @@ class IcpPcaPredictor:
 
         centroid, axes_obs, _ = principal_axes(fine)
         rotations = hypotheses(axes_obs, model, s)
+        T_cam_model = np.stack([geometry.make_T(R, centroid - R @ _facing_centroid(model, R, centroid))
+                                for R in rotations])
+        # Ranking: a few ICP iterations of every hypothesis at once (vectorised; one open3d call
+        # per hypothesis would cost more in call overhead than in arithmetic), then the score.
+        # Successive halving: after each round only the better half goes on iterating.
+        T_model_cam = _invert_batch(T_cam_model)
+        for r, iterations in enumerate(s.coarse_rounds):
+            if r:
+                order = np.argsort(scores, kind="stable")
+                T_model_cam = T_model_cam[order[: max(s.keep, (len(order) + 1) // 2)]]
+            T_model_cam = batched_icp(coarse, model, T_model_cam, max(s.coarse_distance * d, s.min_distance_m),
+                                      iterations)
+            scores = batched_scores(_invert_batch(T_model_cam), coarse, model, free_space, s, exact=False)
+        T_cam_model = _invert_batch(T_model_cam)
+        ranked = [(float(scores[i]), T_cam_model[i]) for i in np.argsort(scores, kind="stable")]
         coarse_pcd = _pcd(coarse)
         fine_pcd = _pcd(fine)
-        ranked = []
-        for R in rotations:
-            T_cam_model = geometry.make_T(R, centroid - R @ _facing_centroid(model, R, centroid))
-            T = self._icp(coarse_pcd, model, T_cam_model, [s.coarse_distance], s.coarse_iterations, 1e-6)
-            ranked.append((self.score(T, coarse, model, free_space), T))
-        ranked.sort(key=lambda st: st[0])
         t_rank = time.perf_counter() - t0
+        # The best few are refined through the schedule on the ranking points, and the winner
+        # once more at the finest distance on all the registered points (most of the ICP time
+        # would go into refining losers at full resolution).
         best = None
         for _, T in ranked[: s.keep]:
-            T = self._icp(fine_pcd, model, T, s.schedule, s.iterations, s.converged)
+            T = self._icp(coarse_pcd, model, T, s.schedule[:-1], s.iterations, s.converged)
             sc = self.score(T, fine, model, free_space)
             if best is None or sc < best[0]:
                 best = (sc, T)
-        score, T_cam_part = best
+        T_cam_part = self._icp(fine_pcd, model, best[1], s.schedule[-1:], s.iterations, s.converged)
+        score = self.score(T_cam_part, fine, model, free_space)
         dist = model.tree.query(geometry.transform_points(geometry.invert_T(T_cam_part), fine))[0]
         return PartFit(T_cam_part, points=fine_idx, info={
             "n_points": int(n), "n_registered": int(len(fine)), "hypotheses": len(rotations), "score": float(score),
@@ -321,15 +338,75 @@ class IcpPcaPredictor:
         return geometry.invert_T(T_model_cam)
 
     def score(self, T_cam_model: np.ndarray, observed: np.ndarray, model: ModelSample, free_space: "_FreeSpace") -> float:
-        """Lower is better: mean squared truncated distance of the observed points to the model
-        (x 1 / tau^2, so in 0..1) + weight x the fraction of camera-facing model points the depth
-        image sees through."""
-        s = self.settings
-        tau = max(s.score_distance * model.diameter_m, s.min_distance_m)
-        local = geometry.transform_points(geometry.invert_T(T_cam_model), observed)
-        dist = model.tree.query(local, distance_upper_bound=tau)[0]
-        fit = float(np.mean(np.minimum(dist, tau) ** 2)) / (tau * tau)
-        return fit + s.free_space_weight * free_space.see_through(T_cam_model, model, s.free_space_points)
+        """Lower is better (see :func:`batched_scores`)."""
+        return float(batched_scores(T_cam_model[None], observed, model, free_space, self.settings)[0])
+
+
+def _invert_batch(T: np.ndarray) -> np.ndarray:
+    """Inverses of (H, 4, 4) rigid transforms."""
+    Rt = np.transpose(T[:, :3, :3], (0, 2, 1))
+    out = np.zeros_like(T)
+    out[:, :3, :3] = Rt
+    out[:, :3, 3] = -np.einsum("hij,hj->hi", Rt, T[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def batched_icp(observed: np.ndarray, model: ModelSample, T_model_cam: np.ndarray, max_distance_m: float,
+                iterations: int) -> np.ndarray:
+    """Point-to-plane ICP of the observed points (camera frame) onto the model for H initial
+    transforms at once, (H, 4, 4) -> (H, 4, 4); Tukey weights with k = max_distance_m, as the
+    refinement's open3d estimation. Each step linearises the rotation (Gauss-Newton)."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.array(T_model_cam, dtype=float)
+    H, n = len(T), len(observed)
+    k = np.float32(max_distance_m)
+    obs = np.asarray(observed, np.float32)
+    points, normals = model.grid.points32, model.grid.normals32
+    J = np.empty((H, n, 6), np.float32)
+    for _ in range(iterations):
+        Rt = np.transpose(T[:, :3, :3], (0, 2, 1)).astype(np.float32)
+        Q = obs @ Rt + T[:, None, :3, 3].astype(np.float32)  # (H, n, 3) in the model frame
+        dist, idx = model.grid.query(Q.reshape(-1, 3))
+        dist, idx = dist.reshape(H, n), idx.reshape(H, n)
+        normal = normals[idx]
+        r = ((Q - points[idx]) * normal).sum(-1)
+        w = np.where((dist < k) & (np.abs(r) < k), np.square(1.0 - np.square(r / k)), np.float32(0))
+        # d r / d (omega, v) for Q' = Q + omega x Q + v: (Q x normal, normal)
+        J[..., 0] = Q[..., 1] * normal[..., 2] - Q[..., 2] * normal[..., 1]
+        J[..., 1] = Q[..., 2] * normal[..., 0] - Q[..., 0] * normal[..., 2]
+        J[..., 2] = Q[..., 0] * normal[..., 1] - Q[..., 1] * normal[..., 0]
+        J[..., 3:] = normal
+        Jw = J * w[..., None]
+        A = (np.transpose(Jw, (0, 2, 1)) @ J).astype(np.float64)
+        b = -(np.transpose(Jw, (0, 2, 1)) @ r[..., None])[..., 0].astype(np.float64)
+        ok = ((w > 0).sum(1) >= 6) & (np.abs(np.linalg.det(A)) > 1e-30)
+        if not ok.any():
+            break
+        x = np.zeros((H, 6))
+        x[ok] = np.linalg.solve(A[ok] + 1e-12 * np.eye(6), b[ok][..., None])[..., 0]
+        dR = Rotation.from_rotvec(x[:, :3]).as_matrix()
+        T[:, :3, :3] = dR @ T[:, :3, :3]
+        T[:, :3, 3] = np.einsum("hij,hj->hi", dR, T[:, :3, 3]) + x[:, 3:]
+    return T
+
+
+def batched_scores(T_cam_model: np.ndarray, observed: np.ndarray, model: ModelSample, free_space: "_FreeSpace",
+                   settings: IcpSettings, exact: bool = True) -> np.ndarray:
+    """(H,) scores of H poses, lower is better: the mean squared truncated distance of the
+    observed points to the model (/ tau^2, so in 0..1) + weight x the fraction of the model's
+    camera-facing points that the depth image sees through (:class:`_FreeSpace`)."""
+    tau = max(settings.score_distance * model.diameter_m, settings.min_distance_m)
+    T_model_cam = _invert_batch(T_cam_model)
+    local = observed @ np.transpose(T_model_cam[:, :3, :3], (0, 2, 1)) + T_model_cam[:, None, :3, 3]
+    if exact:
+        dist = model.tree.query(local.reshape(-1, 3), distance_upper_bound=tau)[0]
+    else:
+        dist = model.grid.query(local.reshape(-1, 3))[0]
+    dist = dist.reshape(len(T_cam_model), -1)
+    fit = np.mean(np.minimum(dist, tau) ** 2, axis=1) / (tau * tau)
+    return fit + settings.free_space_weight * free_space.see_through(T_cam_model, model, settings.free_space_points)
 
 
 class _FreeSpace:
@@ -341,27 +418,29 @@ class _FreeSpace:
         self.K = np.asarray(K, float)
         self.tol = tolerance_m
 
-    def see_through(self, T_cam_model: np.ndarray, model: ModelSample, n_points: int) -> float:
-        R, t = T_cam_model[:3, :3], T_cam_model[:3, 3]
+    def see_through(self, T_cam_model: np.ndarray, model: ModelSample, n_points: int) -> np.ndarray:
+        """(H,) for (H, 4, 4) poses: the fraction of the model's camera-facing points (of about
+        ``n_points``) that lie in front of a measured depth; 1 where none faces the camera inside
+        the image (implausible), 0 where none of them has a measured depth."""
         step = max(1, len(model.points) // n_points)
-        p = model.points[::step] @ R.T + t
-        n = model.normals[::step] @ R.T
-        facing = np.einsum("ij,ij->i", n, p) < 0  # normal towards the camera (at the origin)
-        p = p[facing & (p[:, 2] > 1e-3)]
-        if len(p) == 0:
-            return 1.0  # nothing of the model faces the camera in front of it: implausible
+        R, t = T_cam_model[:, :3, :3], T_cam_model[:, None, :3, 3]
+        Rt = np.transpose(R, (0, 2, 1))
+        p = model.points[::step] @ Rt + t
+        nrm = model.normals[::step] @ Rt
+        facing = ((nrm * p).sum(-1) < 0) & (p[..., 2] > 1e-3)  # normal towards the camera
         H, W = self.depth.shape
-        uv = geometry.project_points(self.K, p)
-        u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
-        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        if not inside.any():
-            return 1.0
-        z_obs = self.depth[v[inside], u[inside]]
-        z_model = p[inside, 2]
-        known = z_obs > 0
-        if not known.any():
-            return 0.0
-        return float(np.mean(z_obs[known] > z_model[known] + self.tol))
+        z = np.where(facing, p[..., 2], 1.0)
+        u = np.rint(self.K[0, 0] * p[..., 0] / z + self.K[0, 2])
+        v = np.rint(self.K[1, 1] * p[..., 1] / z + self.K[1, 2])
+        inside = facing & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        ui = np.where(inside, u, 0).astype(np.int64)
+        vi = np.where(inside, v, 0).astype(np.int64)
+        z_obs = self.depth[vi, ui]
+        known = inside & (z_obs > 0)
+        through = known & (z_obs > p[..., 2] + self.tol)
+        n_known = known.sum(1)
+        out = np.where(n_known > 0, through.sum(1) / np.maximum(n_known, 1), 0.0)
+        return np.where(inside.any(1), out, 1.0)
 
 
 def _pcd(points: np.ndarray):
@@ -421,6 +500,53 @@ def rotation_factors(model_axes: np.ndarray, distinct_axis: int | None, symmetri
     return np.stack(kept)
 
 
+def tilted(factors: np.ndarray, model_axes: np.ndarray, distinct_axis: int, tilt_rad: float) -> np.ndarray:
+    """Each factor tilted by +-tilt about the two model axes across the distinct one (4 per factor)."""
+    out = []
+    for C in factors:
+        for k in range(3):
+            if k != distinct_axis:
+                for sign in (1.0, -1.0):
+                    out.append(C @ _rotation_about(model_axes[:, k], sign * tilt_rad))
+    return np.stack(out)
+
+
+class NearestGrid:
+    """Nearest model point by voxel: every voxel of the model's box (plus a margin) stores the
+    model point nearest its centre and that distance, so a query is an index computation and two
+    lookups. The point found is within half a voxel diagonal of the nearest one, and so is the
+    distance: enough to rank hypotheses, which would otherwise spend most of their time in
+    KD-tree queries. A border of empty voxels (infinite distance) catches every point outside."""
+
+    def __init__(self, points: np.ndarray, voxel_m: float, margin_m: float):
+        from scipy.spatial import cKDTree
+
+        self.points = points
+        self.voxel = float(voxel_m)
+        self.origin = points.min(0) - margin_m - self.voxel  # one border voxel below
+        inner = np.maximum(np.ceil((points.max(0) + margin_m - points.min(0) + margin_m) / self.voxel), 1)
+        self.shape = inner.astype(np.int64) + 2  # and one above
+        axes = [self.origin[i] + (np.arange(self.shape[i]) + 0.5) * self.voxel for i in range(3)]
+        centres = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        dist, index = cKDTree(points).query(centres)
+        border = np.ones(tuple(self.shape), bool)
+        border[1:-1, 1:-1, 1:-1] = False
+        dist = dist.reshape(tuple(self.shape))
+        dist[border] = np.inf
+        self.dist = dist.reshape(-1).astype(np.float32)
+        self.index = index.astype(np.int32)
+        self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1], np.int64)
+        self.points32 = points.astype(np.float32)
+        self.normals32: np.ndarray | None = None  # set by build_model_sample
+
+    def query(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(distance, index) of a near model point per query point (N, 3); inf outside the grid."""
+        cell = np.floor((q - self.origin) * (1.0 / self.voxel)).astype(np.int64)
+        np.clip(cell, 0, self.shape - 1, out=cell)
+        flat = cell @ self.strides
+        return self.dist[flat], self.index[flat]
+
+
 def build_model_sample(part, settings: IcpSettings) -> ModelSample:
     """Sample a part's CAD surface (area-weighted, seeded) with face normals, PCA and a KD-tree."""
     import open3d as o3d
@@ -447,9 +573,14 @@ def build_model_sample(part, settings: IcpSettings) -> ModelSample:
     if np.all(np.isfinite(normals)) and len(normals):
         pcd.normals = o3d.utility.Vector3dVector(normals)
     syms = np.stack(syms)
+    margin = max(settings.coarse_distance * part.diameter_m, settings.min_distance_m)
+    grid = NearestGrid(points, max(part.diameter_m / settings.grid_cells, 5e-4), margin)
+    grid.normals32 = normals.astype(np.float32)
     factors = rotation_factors(axes, distinct, syms, cont, settings.yaw_steps)
+    if distinct is not None and settings.tilt_deg > 0:
+        factors = np.concatenate([factors, tilted(factors, axes, distinct, math.radians(settings.tilt_deg))])
     return ModelSample(points, normals, float(part.diameter_m), axes, var, distinct, syms, cont,
-                       cKDTree(points), pcd, factors)
+                       cKDTree(points), pcd, factors, grid)
 
 
 def gt_mask_points(sample) -> MaskPoints:

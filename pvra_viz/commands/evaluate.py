@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def _steps(text: str) -> list[int]:
@@ -35,7 +36,7 @@ def _positive(text: str) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("data", metavar="DATA", help="dataset folder (6DAPose or BOP layout)")
+    parser.add_argument("data", metavar="DATA", help="dataset folder (6DAPose or BOP layout), or 'demo' (the demo dataset)")
     parser.add_argument("--kit", default=None, metavar="SPEC",
                         help="assembly spec .json (needed for BOP unless the dataset has kit.json; "
                              "default for 6DAPose: the dataset's own kit)")
@@ -67,7 +68,12 @@ def run(args: argparse.Namespace) -> int:
     except OutputDirError as e:
         return fail(str(e))
     try:
-        dataset = open_dataset(args.data, kit=args.kit, split=args.split)
+        if args.data == "demo" and not Path("demo").exists():
+            from pvra_viz.datasets.demo_data import demo_dataset_path
+
+            dataset = open_dataset(demo_dataset_path(progress=not args.quiet), kit=args.kit, split=args.split)
+        else:
+            dataset = open_dataset(args.data, kit=args.kit, split=args.split)
     except DatasetError as e:
         return fail(str(e))
     for w in getattr(dataset, "warnings", []):

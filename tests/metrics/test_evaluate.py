@@ -192,3 +192,11 @@ def test_a_non_finite_pose_is_a_failure(tiny_6dapose):
     r = evaluate(tiny_6dapose, [_NanPredictor()], limit=2)
     assert [s.failure for s in r.scores] == ["the target pose is not a finite 4x4 matrix"] * 2
     assert r.overall()["nan"]["evaluated"] == 0 and r.overall()["nan"]["step_acc"]["0.15"]["with_failures"] == 0.0
+
+
+def test_demo_dataset_by_name(tmp_path, capsys, monkeypatch):
+    """``DATA = demo``: the demo dataset (generated into the test cache on first use)."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate", "demo", "--pred", "gt", "--out", str(tmp_path / "o"), "--quiet", "--limit", "2"]) == 0
+    assert "| Samples | 2 / 2 |" in capsys.readouterr().out
+    assert "demo-dataset" in json.loads((tmp_path / "o" / "report.json").read_text())["dataset"]

@@ -20,7 +20,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from pvra_viz.metrics.errors import SampleScore, score_sample
+from pvra_viz.metrics.errors import SampleScore, ground_truth_poses, score_sample
 from pvra_viz.metrics.summary import summarise
 
 CHUNK = 8  # samples per task given to a worker process (small: Stop answers quickly)
@@ -112,10 +112,11 @@ def score_key(dataset, methods, key: tuple[int, int]) -> tuple[list[SampleScore]
     step, index = key
     try:
         sample = dataset.sample(step, index)
-    except SampleError as e:
+        ground_truth_poses(sample)  # a sample without its target's or base's pose cannot be scored
+    except (SampleError, KeyError) as e:
         sample_id = dataset.global_id(step, index)
         st = dataset.kit.step(step)
-        error = str(e)
+        error = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
         return ([SampleScore(sample_id=sample_id, method=m.name, step=step, target=st.target, base=st.base,
                              failure=f"the sample could not be read: {error}", roles_failure="the sample could not be read",
                              readable=False) for m in methods], sample_id, error)

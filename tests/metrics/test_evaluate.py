@@ -200,3 +200,19 @@ def test_demo_dataset_by_name(tmp_path, capsys, monkeypatch):
     assert main(["evaluate", "demo", "--pred", "gt", "--out", str(tmp_path / "o"), "--quiet", "--limit", "2"]) == 0
     assert "| Samples | 2 / 2 |" in capsys.readouterr().out
     assert "demo-dataset" in json.loads((tmp_path / "o" / "report.json").read_text())["dataset"]
+
+
+def test_a_sample_without_the_base_pose_is_unreadable_not_a_failure(tiny_6dapose, monkeypatch):
+    ds = open_dataset(tiny_6dapose)
+    real = ds.sample
+
+    def without_base(step, index):
+        s = real(step, index)
+        if (step, index) == (2, 0):
+            del s.T_cam_part[s.base]
+        return s
+
+    monkeypatch.setattr(ds, "sample", without_base)
+    r = evaluate(ds, ["gt"], steps=[2])
+    assert list(r.unreadable) == ["stage_2/0"] and "the ground truth has no pose of" in r.unreadable["stage_2/0"]
+    assert r.overall()["gt"]["samples"] == 1 and r.overall()["gt"]["step_acc"]["0.15"]["with_failures"] == 1.0

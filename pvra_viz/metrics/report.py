@@ -69,13 +69,18 @@ def check_output_dir(out_dir: str | Path) -> Path:
     if out.exists() and not out.is_dir():
         raise OutputDirError(f"{out}: is a file, not a folder")
     if out.is_dir():
-        others = sorted(p.name for p in out.iterdir() if p.name not in OUTPUT_FILES and not p.name.startswith(".report"))
+        others = sorted(p.name for p in out.iterdir() if p.name not in OUTPUT_FILES and not _our_temporary(p.name))
         if others:
             shown = ", ".join(others[:5]) + (" ..." if len(others) > 5 else "")
             raise OutputDirError(f"{out}: holds files that are not a previous evaluate output ({shown}); "
                                  "choose a new or empty folder (evaluate replaces only its own report.md, "
                                  "report.json, samples.csv and curves.png)")
     return out
+
+
+def _our_temporary(name: str) -> bool:
+    """A temporary file an interrupted atomic write of ours left (``.<output file>.<random>.tmp``)."""
+    return name.endswith(".tmp") and any(name.startswith(f".{f}.") for f in OUTPUT_FILES)
 
 
 def write_report(result: EvaluationResult, out_dir: str | Path) -> dict[str, Path]:

@@ -387,3 +387,27 @@ def test_bad_checkpoints_are_refused_with_a_notification(app_factory, open_page,
     page.get_by_role("button", name="Next").click()
     wait_until(lambda: panel.shown.sample is not None and panel.shown.index == 1, what="the next sample")
     page.get_by_text("No method loaded").first.wait_for(timeout=5000)
+
+
+def test_a_slow_method_runs_in_the_background_and_next_finds_it_prefetched(app_factory, open_page, small_dataset,
+                                                                            annotations):
+    slow = PerturbedPredictor("slow", annotations_root=annotations, delay_s=1.5)
+    app = app_factory(data=small_dataset, annotations_root=annotations)
+    app.methods.add(slow, "test")
+    page, session, panel = _open(app, open_page)
+    panel.go(2, 0)
+    # The panel says it is running, and stays responsive: the slider moves while the method works.
+    page.get_by_text("Running slow on").first.wait_for(timeout=10000)
+    page.get_by_role("button", name="Next").click(no_wait_after=True)
+    wait_until(lambda: panel.shown.sample is not None and panel.shown.index == 1, timeout_s=5, what="Next while running")
+    wait_until(lambda: "slow" in panel.predictions.results, timeout_s=30, what="the slow prediction")
+    # The neighbours were prefetched: their predictions exist before Next is pressed, and Next draws at once.
+    neighbour = panel.dataset.global_id(2, 2)
+    wait_until(lambda: neighbour in slow.calls and app.methods.cached(panel.dataset, neighbour, app.methods.get("slow")),
+               timeout_s=30, what="the prefetched prediction of the next sample")
+    calls = len(slow.calls)
+    page.get_by_role("button", name="Next").click(no_wait_after=True)
+    wait_until(lambda: panel.shown.sample is not None and panel.shown.index == 2, timeout_s=5, what="Next")
+    assert "slow" in panel.predictions.results  # drawn with the sample, not after
+    assert (0, "target") in panel.predictions.layers.boxes
+    assert neighbour not in slow.calls[calls:]  # not run again

@@ -11,6 +11,7 @@ draws them, so the GUI never waits for a network.
 
 from __future__ import annotations
 
+import time
 from concurrent.futures import Future
 
 import numpy as np
@@ -38,6 +39,7 @@ class PredictionPanel:
         self.sample = None
         self.results: dict[str, Scored] = {}            # method -> its prediction on the shown sample
         self.running: set[str] = set()
+        self.drawn_at: dict[str, float] = {}            # method -> perf_counter() when its boxes were sent
         self.disabled: dict[str, set[int]] = {"target": set(), "assembled": set()}
         self._refit_cache: dict[tuple, tuple] = {}
         self.rows: dict[str, dict] = {}                 # method -> its GUI row
@@ -153,6 +155,7 @@ class PredictionPanel:
             self.sample = sample
             self.results = {}
             self.running = set()
+            self.drawn_at = {}
             methods = self.registry.methods()
             if sample is None or self.dp.dataset is None:
                 for method in methods:
@@ -252,6 +255,7 @@ class PredictionPanel:
         self.layers.set_prediction(method.slot, part, prediction.T_cam_target, prediction.T_cam_assembled)
         self.layers.set_visible(method.slot, "boxes", bool(row["boxes"].value))
         self.layers.set_visible(method.slot, "cad", bool(row["cad"].value))
+        self.drawn_at[method.name] = time.perf_counter()
 
     def _after_results(self) -> None:
         self._write_status()

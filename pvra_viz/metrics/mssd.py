@@ -68,19 +68,36 @@ def hull_points(vertices: np.ndarray) -> np.ndarray:
         return v
 
 
-def make_geometry(vertices: np.ndarray, symmetries_discrete=(), symmetries_continuous=(), use_hull: bool = True) -> MssdGeometry:
+def make_geometry(vertices: np.ndarray, symmetries_discrete=(), symmetries_continuous=(), use_hull: bool = True,
+                  merge_redundant: bool = True) -> MssdGeometry:
     """MssdGeometry of raw vertices and BOP-style symmetries (4x4 matrices in metres, and objects
-    with ``axis`` and ``offset_m``; as bop_toolkit, only the first continuous symmetry counts)."""
+    with ``axis`` and ``offset_m``; as bop_toolkit, only the first continuous symmetry counts).
+
+    With a continuous symmetry, two discrete ones D, D' that differ by a rotation about its axis
+    (``D' D^-1`` fixes the axis line, e.g. a gear's 12-fold symmetry under a declared continuous
+    one) give the same set ``{C(theta) D}``: ``merge_redundant`` keeps one of them (exact, and
+    K times less work)."""
     vertices = np.asarray(vertices, dtype=float)
     points = hull_points(vertices) if use_hull else vertices
-    discrete = np.stack([np.eye(4)] + [np.asarray(S, dtype=float) for S in symmetries_discrete])
     axis = offset = None
     for sym in symmetries_continuous:
         axis = np.asarray(sym.axis, dtype=float)
         axis = axis / np.linalg.norm(axis)
         offset = np.asarray(sym.offset_m, dtype=float)
         break  # BOP: one continuous axis (two would be every rotation)
-    return MssdGeometry(points, discrete, axis, offset, len(vertices))
+    discrete = [np.eye(4)]
+    for S in symmetries_discrete:
+        S = np.asarray(S, dtype=float)
+        if axis is None or not merge_redundant or not any(_about_axis(S @ np.linalg.inv(D), axis, offset) for D in discrete):
+            discrete.append(S)
+    return MssdGeometry(points, np.stack(discrete), axis, offset, len(vertices))
+
+
+def _about_axis(E: np.ndarray, axis: np.ndarray, offset: np.ndarray, tol: float = 1e-9) -> bool:
+    """True when the rigid transform E is a rotation about the line through ``offset`` along ``axis``
+    (it leaves two points of the line where they are)."""
+    line = np.stack([offset, offset + axis])
+    return bool(np.abs(line @ E[:3, :3].T + E[:3, 3] - line).max() <= tol)
 
 
 def part_geometry(part) -> MssdGeometry:

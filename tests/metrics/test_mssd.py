@@ -89,15 +89,31 @@ def test_continuous_and_mixed_on_the_real_nema17_meshes(nema17_spec):
 
 
 def test_mixed_on_the_demo_kit():
-    """The demo parts' discrete symmetries with a continuous axis added (z through the origin)."""
+    """The demo parts' discrete symmetries, a continuous axis (z through the origin) and a flip
+    (180 degrees about x): the n-fold ones merge into the axis, the flip stays (mixed)."""
     kit = demo_kit()
     rng = np.random.default_rng(1)
+    z = ContinuousSymmetry(np.array([0.0, 0.0, 1.0]), np.zeros(3))
+    flip = geometry.rotation_about_axis([1.0, 0.0, 0.0], math.pi)
     for name in ("housing", "cover"):
         part = kit.parts[name]
-        geom = make_geometry(part.mesh.vertices, part.symmetries_discrete,
-                             [ContinuousSymmetry(np.array([0.0, 0.0, 1.0]), np.zeros(3))])
-        assert len(geom.discrete) == 4
+        geom = make_geometry(part.mesh.vertices, part.symmetries_discrete + [flip], [z])
+        assert len(geom.discrete) == 2
         _check_against_grid(geom, rng, 1)
+
+
+def test_discrete_symmetries_within_the_axis_merge_exactly():
+    """A gear's 12-fold symmetry under a declared continuous axis adds nothing: merged or not, the
+    same value (and 12 times less work)."""
+    part = demo_kit().parts["sun_gear"]
+    z = ContinuousSymmetry(np.array([0.0, 0.0, 1.0]), np.zeros(3))
+    merged = make_geometry(part.mesh.vertices, part.symmetries_discrete, [z])
+    every = make_geometry(part.mesh.vertices, part.symmetries_discrete, [z], merge_redundant=False)
+    assert len(merged.discrete) == 1 and len(every.discrete) == 12
+    rng = np.random.default_rng(6)
+    for _ in range(5):
+        T_est, T_gt = _random_pose_pair(rng)
+        assert mssd_mm(merged, T_est, T_gt) == pytest.approx(mssd_mm(every, T_est, T_gt), abs=1e-9)
 
 
 def test_discrete_only_equals_the_enumeration_on_the_demo_kit():

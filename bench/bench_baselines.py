@@ -7,7 +7,8 @@ Figures (goal from issue 11: at most 150 ms per sample on 2 cores with 2,000-poi
   640x480 frames (6 per step, all 4 steps): ground-truth masks back-projected, target and base
   each registered (PCA hypotheses, ranking ICP, coarse-to-fine refinement, scoring) and the
   assembled pose derived; the samples are read beforehand. Median over samples of the median of
-  ``--repeats`` runs per sample, model caches warm; also the 90th percentile over samples.
+  ``--repeats`` runs per sample, model caches warm; also the 90th percentile over samples and the
+  process CPU time (all threads), which moves less than wall time when other work shares the cores.
 - icp_pca_per_part: the same split by part (registration of one part, median over all parts).
 - icp_pca_model_sample: the one-time cost of a part's model sample (2,000 surface points with
   normals, PCA, hypotheses, KD-tree), median over the 5 demo parts.
@@ -47,21 +48,23 @@ def main() -> None:
     for s in samples[:: max(1, len(samples) // 4)]:  # warm: every part's model sample built once
         predictor.predict(s)
 
-    per_sample, per_part, failures = [], [], 0
+    per_sample, per_sample_cpu, per_part, failures = [], [], [], 0
     for s in samples:
-        times = []
+        times, cpu = [], []
         for _ in range(args.repeats):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             pred = predictor.predict(s)
             times.append((time.perf_counter() - t) * 1000.0)
+            cpu.append((time.process_time() - c) * 1000.0)
         per_sample.append(float(np.median(times)))
+        per_sample_cpu.append(float(np.median(cpu)))
         failures += pred.failure is not None
         per_part += [pred.info[role]["total_s"] * 1000.0 for role in ("target", "base") if "total_s" in pred.info.get(role, {})]
     load = round(os.getloadavg()[0], 2)
     size = f"{samples[0].width}x{samples[0].height}"
     emit("icp_pca_per_sample", float(np.median(per_sample)), "ms", goal_ms=GOAL_MS, samples=len(samples),
          p90_ms=round(float(np.percentile(per_sample, 90)), 1), frames=size, model_points=settings.model_points,
-         masks="gt", failures=failures, load_avg=load)
+         masks="gt", failures=failures, cpu_ms=round(float(np.median(per_sample_cpu)), 1), load_avg=load)
     emit("icp_pca_per_part", float(np.median(per_part)), "ms", parts=len(per_part), load_avg=load)
 
     build = []

@@ -281,8 +281,10 @@ class IcpPcaPredictor:
 
         centroid, axes_obs, _ = principal_axes(fine)
         rotations = hypotheses(axes_obs, model, s)
-        T_cam_model = np.stack([geometry.make_T(R, centroid - R @ _facing_centroid(model, R, centroid))
-                                for R in rotations])
+        T_cam_model = np.zeros((len(rotations), 4, 4))
+        T_cam_model[:, :3, :3] = rotations
+        T_cam_model[:, :3, 3] = centroid - np.einsum("hij,hj->hi", rotations, _facing_centroids(model, rotations, centroid))
+        T_cam_model[:, 3, 3] = 1.0
         # Ranking: a few ICP iterations of every hypothesis at once (vectorised; one open3d call
         # per hypothesis would cost more in call overhead than in arithmetic), then the score.
         # Successive halving: after each round only the better half goes on iterating.
@@ -451,23 +453,26 @@ def _pcd(points: np.ndarray):
     return pcd
 
 
-def _facing_centroid(model: ModelSample, R: np.ndarray, centroid_cam: np.ndarray) -> np.ndarray:
-    """Centroid (part frame) of the model points whose normals face a camera looking along the
-    mask centroid's ray, under rotation R: where the visible surface's centroid lies."""
+def _facing_centroids(model: ModelSample, rotations: np.ndarray, centroid_cam: np.ndarray) -> np.ndarray:
+    """(H, 3) centroids (part frame) of the model points whose normals face a camera looking along
+    the mask centroid's ray, under each rotation (H, 3, 3): where the visible surface's centroid
+    lies (all the points where none faces it)."""
     view = centroid_cam / max(np.linalg.norm(centroid_cam), 1e-9)
-    facing = model.normals @ (R.T @ view) < 0
-    pts = model.points[facing] if facing.any() else model.points
-    return pts.mean(0)
+    view_model = np.einsum("hji,j->hi", rotations, view)  # R^T view, per hypothesis
+    facing = (model.normals @ view_model.T < 0).astype(np.float64)  # (M, H)
+    count = facing.sum(0)
+    sums = facing.T @ model.points
+    return np.where(count[:, None] > 0, sums / np.maximum(count, 1)[:, None], model.points.mean(0))
 
 
-def hypotheses(axes_obs: np.ndarray, model: ModelSample, settings: IcpSettings | None = None) -> list[np.ndarray]:
-    """Rotations R (camera from part) mapping the model's principal axes onto the observed ones
+def hypotheses(axes_obs: np.ndarray, model: ModelSample, settings: IcpSettings | None = None) -> np.ndarray:
+    """(H, 3, 3) rotations R (camera from part) mapping the model's principal axes onto the observed ones
     with every sign and order (proper rotations only); for a model with two similar extents also
     rotations about its distinct axis. See :func:`rotation_factors` for the ones left out."""
     A = np.array(axes_obs, float)
     if np.linalg.det(A) < 0:
         A[:, 2] = -A[:, 2]  # an eigenvector's sign is arbitrary; the factors try both anyway
-    return [A @ C for C in model.factors]
+    return A @ model.factors
 
 
 def rotation_factors(model_axes: np.ndarray, distinct_axis: int | None, symmetries: np.ndarray,

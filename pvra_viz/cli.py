@@ -17,6 +17,8 @@ COMMANDS = {
     "synth": "synth",
     "check-data": "check_data",
     "keypoints": "keypoints",
+    "train": "train",
+    "predict": "predict",
     "evaluate": "evaluate",
     "figure": "figure",
 }
@@ -26,6 +28,8 @@ _HELP = {
     "synth": "Generate a synthetic progressive-assembly RGB-D dataset (6DAPose or BOP layout).",
     "check-data": "Check a dataset's ground truth: reprojection error against the CAD models, counts.",
     "keypoints": "Pick keypoints on every part of a kit by farthest point sampling and export them.",
+    "train": "Train the PVRA network (one device, or torchrun for several) and write checkpoints.",
+    "predict": "Run a checkpoint or a plugin on a dataset and write prediction records.",
     "evaluate": "Score methods (prediction files, BOP CSV, gt) with the paper's metrics: Table 2, curves, per-sample table.",
     "figure": "Write the qualitative figure: chosen samples x methods, predicted boxes solid, ground truth dashed.",
 }

@@ -31,7 +31,7 @@ from pathlib import Path
 from pvra_viz.io import UnsafePathError, check_name
 from pvra_viz.predictors import Prediction, Predictor, failed
 
-CHECKPOINT_SUFFIXES = (".pth", ".pt", ".ckpt")
+CHECKPOINT_SUFFIXES = (".pth", ".pt", ".ckpt", ".pth.tar")  # PVN3D writes <name>.pth.tar
 _PLUGIN_RE = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_]\w*$")
 BUILTINS = ("gt", "pvra", "icp-gt", "icp-<method>")
 
@@ -202,7 +202,7 @@ def resolve_method(spec: str, dataset=None, *, kit=None) -> Method:
     path = Path(value).expanduser()
     if path.suffix.lower() == ".csv":
         return BopCsvMethod(name, path, dataset, spec=spec)
-    if path.suffix.lower() in CHECKPOINT_SUFFIXES:
+    if path.name.lower().endswith(CHECKPOINT_SUFFIXES):
         return _checkpoint_method(name, path, dataset, kit, spec)
     if _PLUGIN_RE.match(value) and not path.exists():
         return _plugin_method(name, value, dataset, kit, spec)
@@ -260,22 +260,52 @@ class MethodNotAvailable(MethodError):
 
 
 def _checkpoint_method(name: str, path: Path, dataset, kit, spec: str) -> Method:
-    """LEAD (issue 9): ``NAME=ckpt.pth`` -> ``pvra_viz.predictors.pvra.PvraPredictor``.
-    Return ``PredictorMethod(name, predictor, spec=spec, kind="checkpoint", source=str(path))``."""
-    raise MethodNotAvailable(f"--pred {spec!r}: PVRA checkpoints need pvra_viz.predictors.pvra (issue 9), "
-                             "which this install does not provide yet")
+    """``NAME=ckpt.pth.tar``: a PVRA checkpoint (:class:`pvra_viz.predictors.pvra.PvraPredictor`),
+    loaded with ``weights_only=True``; refused when it was trained on another kit."""
+    from pvra_viz.models.checkpoint import CheckpointError
+    from pvra_viz.predictors.pvra import PvraPredictor
+
+    try:
+        predictor = PvraPredictor(path, name=name)
+        if kit is not None:
+            predictor.check_kit(kit)
+    except CheckpointError as e:
+        raise MethodError(f"--pred {spec!r}: {e}") from None
+    return PredictorMethod(name, predictor, spec=spec, kind="checkpoint", source=str(path))
 
 
 def _demo_checkpoint_method(name: str, dataset, kit, spec: str) -> Method:
-    """LEAD (issue 9): the name ``pvra`` alone = the demo checkpoint (``_checkpoint_method`` on it)."""
-    raise MethodNotAvailable(f"--pred {spec!r}: the built-in 'pvra' (the demo checkpoint) comes with issue 9 "
-                             "and is not available in this install yet; give a checkpoint as NAME=FILE.pth")
+    """The name ``pvra`` alone: the demo checkpoint shipped with the package."""
+    from pvra_viz.predictors.pvra import demo_checkpoint_path
+
+    path = demo_checkpoint_path()
+    if not path.is_file():
+        raise MethodNotAvailable(f"--pred {spec!r}: the demo checkpoint {path} is missing from this install")
+    return _checkpoint_method(name, path, dataset, kit, spec)
 
 
 def _plugin_method(name: str, target: str, dataset, kit, spec: str) -> Method:
-    """LEAD: ``NAME=package.module:factory`` -> the factory's Predictor (``kind="plugin"``)."""
-    raise MethodNotAvailable(f"--pred {spec!r}: plugin Predictors (package.module:factory) are not available "
-                             "in this install yet")
+    """``NAME=package.module:factory``: ``factory()`` must return a Predictor (an object with
+    ``name`` and ``predict(sample) -> Prediction``). Importing runs the user's code: it is a
+    module the user names, like a Python import."""
+    import importlib
+
+    module_name, _, attr = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as e:  # ImportError, or the plugin's own error at import
+        raise MethodError(f"--pred {spec!r}: cannot import {module_name!r}: {type(e).__name__}: {e}") from None
+    factory = getattr(module, attr, None)
+    if not callable(factory):
+        raise MethodError(f"--pred {spec!r}: {module_name!r} has no callable {attr!r}")
+    try:
+        predictor = factory()
+    except Exception as e:
+        raise MethodError(f"--pred {spec!r}: {target}() failed: {type(e).__name__}: {e}") from None
+    if not isinstance(predictor, Predictor):
+        raise MethodError(f"--pred {spec!r}: {target}() returned {type(predictor).__name__}, which is not a "
+                          "Predictor (it needs a 'name' and a 'predict(sample)' method)")
+    return PredictorMethod(name, predictor, spec=spec, kind="plugin", source=target)
 
 
 def _icp_method(name: str, masks: str, dataset, kit, spec: str, masks_value: str | None = None) -> Method:

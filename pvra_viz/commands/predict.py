@@ -1,0 +1,82 @@
+"""Run a method (a PVRA checkpoint, a plugin, or any --pred method) on a dataset and write its
+prediction records, so a model trained on a GPU machine can be scored and browsed elsewhere.
+
+    pvra-viz predict --checkpoint runs/x/best.pth.tar --data DIR --out preds.jsonl
+    pvra-viz predict --model mypkg.module:factory --data DIR --out preds.jsonl
+
+The records file is JSON lines plus a side .npz of per-point arrays (see README, "Prediction
+records"); `pvra-viz evaluate DIR --pred NAME=preds.jsonl` scores it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    src = parser.add_mutually_exclusive_group()
+    src.add_argument("--checkpoint", metavar="FILE", help="a PVRA checkpoint (.pth.tar); default: the demo checkpoint")
+    src.add_argument("--model", metavar="package.module:factory", help="a plugin Predictor")
+    src.add_argument("--pred", metavar="NAME[=VALUE]", help="any method evaluate accepts (e.g. icp-gt)")
+    parser.add_argument("--name", default=None, help="method name written in the records (default: pvra / the plugin's)")
+    parser.add_argument("--data", required=True, help="dataset folder (6DAPose or BOP layout)")
+    parser.add_argument("--kit", default=None, help="assembly spec (default: the dataset's own kit)")
+    parser.add_argument("--split", default=None, help="BOP split folder")
+    parser.add_argument("--steps", default=None, help="comma-separated steps (default: all)")
+    parser.add_argument("--limit", type=int, default=None, metavar="N", help="N samples spread over the dataset")
+    parser.add_argument("--votes", action="store_true", help="also store per-point votes and inliers (large)")
+    parser.add_argument("--out", required=True, help="records file to write (.jsonl; its .npz goes beside it)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing records file")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from pvra_viz.datasets import DatasetError, SampleError, open_dataset
+    from pvra_viz.metrics.evaluate import select_keys
+    from pvra_viz.predictors import failed
+    from pvra_viz.predictors.methods import MethodError, resolve_method
+    from pvra_viz.predictors.records import DEFAULT_ARRAYS, RecordWriter
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        print(f"pvra-viz predict: {out} exists (pass --overwrite to replace it)", file=sys.stderr)
+        return 2
+    try:
+        dataset = open_dataset(args.data, kit=args.kit, split=args.split)
+        steps = [int(s) for s in args.steps.split(",")] if args.steps else None
+    except (DatasetError, ValueError) as e:
+        print(f"pvra-viz predict: {e}", file=sys.stderr)
+        return 2
+    if args.model:
+        spec = f"{args.name or 'plugin'}={args.model}"
+    elif args.pred:
+        spec = args.pred
+    else:
+        spec = f"{args.name or 'pvra'}={args.checkpoint}" if args.checkpoint else "pvra"
+    try:
+        method = resolve_method(spec, dataset)
+    except MethodError as e:
+        print(f"pvra-viz predict: {e}", file=sys.stderr)
+        return 2
+    arrays = DEFAULT_ARRAYS + (("xyz", "votes_target_cam", "votes_assembled_cam", "voters_target",
+                                "voters_assembled", "inliers_target", "inliers_assembled") if args.votes else ())
+    keys = select_keys(dataset, steps, args.limit)
+    n_fail = 0
+    with RecordWriter(out, arrays=arrays) as writer:
+        for step, index in tqdm(keys, desc=f"predict {method.name}", disable=args.quiet, file=sys.stderr):
+            try:
+                sample = dataset.sample(step, index)
+            except SampleError as e:
+                print(f"skipping {dataset.global_id(step, index)}: {e}", file=sys.stderr)
+                continue
+            pred = method.prediction(sample)
+            n_fail += pred.failure is not None
+            writer.add(pred)
+    method.close()
+    print(f"wrote {len(keys)} predictions of {method.name!r} ({n_fail} without a pose) to {out}")
+    return 0

@@ -1,0 +1,76 @@
+"""Train the PVRA network on a dataset (6DAPose or BOP layout) and write checkpoints.
+
+Writes into --out: log.jsonl (one line per epoch: losses, validation SSA / Step Acc@0.15d /
+SLA-AUC, times), last.pth.tar and best.pth.tar (best validation SLA-AUC, failures counted as
+misses). On several GPUs (or CPU processes, gloo):
+    torchrun --nproc_per_node G -m pvra_viz.cli train --data DIR ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="training dataset folder")
+    parser.add_argument("--val", default=None, help="validation dataset folder (scored every epoch)")
+    parser.add_argument("--kit", default=None, help="assembly spec (default: the dataset's own kit)")
+    parser.add_argument("--annotations", default="annotations",
+                        help="keypoint folder: <DIR>/<kit>/<part>/farthest_<K>.txt (default: ./annotations)")
+    parser.add_argument("--preset", default="small", choices=["small", "paper"], help="network size (default small)")
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--batch", type=int, default=8, help="views per batch and process")
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="runs/pvra", help="run folder (default runs/pvra)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pth.tar")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    parser.add_argument("--limit", type=int, default=None, metavar="N", help="train on N views of the dataset")
+    parser.add_argument("--val-limit", type=int, default=100, metavar="N", help="validate on N views (default 100)")
+    parser.add_argument("--max-minutes", type=float, default=None, help="stop after the epoch that passes this time")
+    parser.add_argument("--cnn-weights", default=None, metavar="FILE",
+                        help="local state dict of pretrained RGB-stream weights (torchvision ResNet names)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads per process (default: cores / processes)")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a model config field, e.g. --set n_points=4096 (repeatable)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _overrides(items: list[str]) -> dict:
+    import json
+
+    from pvra_viz.models.config import ModelConfig
+
+    fields = ModelConfig.__dataclass_fields__
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(fields)}")
+        try:
+            v = json.loads(value)
+        except json.JSONDecodeError:
+            v = value
+        out[key] = tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from pvra_viz.datasets import DatasetError
+    from pvra_viz.models.checkpoint import CheckpointError
+    from pvra_viz.models.targets import KeypointsMissingError
+    from pvra_viz.models.train import TrainOptions, train
+
+    try:
+        opts = TrainOptions(data=args.data, val=args.val, kit=args.kit, annotations=args.annotations,
+                            preset=args.preset, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
+                            out=args.out, resume=args.resume, device=args.device, limit=args.limit,
+                            val_limit=args.val_limit, max_minutes=args.max_minutes, cnn_weights=args.cnn_weights,
+                            threads=args.threads, overrides=_overrides(args.set), quiet=args.quiet)
+        out = train(opts)
+    except (DatasetError, KeypointsMissingError, CheckpointError, ValueError) as e:
+        print(f"pvra-viz train: {e}", file=sys.stderr)
+        return 2
+    print(f"checkpoints in {out}: best.pth.tar, last.pth.tar; log {out / 'log.jsonl'}")
+    return 0

@@ -1,0 +1,118 @@
+"""Training examples from any dataset reader (6DAPose, BOP, generated) and the kit's keypoints.
+
+Each view's candidates (:func:`preprocess.candidates`: plane removal, normals, the resized image)
+are computed once and cached in memory; every epoch then draws its own N points and
+augmentation from them: colour jitter (per-channel gain and offset, the same on the points and
+the image), point jitter (Gaussian, 1 mm) and random point dropout (up to 20 % of the points
+replaced by copies of others, as PointNet++ trains).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pvra_viz.datasets.sample import Dataset, SampleError, role_lut
+from pvra_viz.models import preprocess
+from pvra_viz.models.config import ModelConfig
+from pvra_viz.models.targets import KitKeypoints, keypoint_targets
+
+
+@dataclass
+class View:
+    cands: preprocess.Candidates
+    role: np.ndarray        # (M,) uint8 ground-truth role of each candidate
+    kp_target: np.ndarray   # (K, 3) canonical keypoints at the current pose, camera frame
+    kp_assembled: np.ndarray
+    diameter_m: float
+    step: int
+    sample_id: str
+
+
+def make_view(sample, cfg: ModelConfig, keypoints: KitKeypoints, seed: int = 0) -> View:
+    kit = sample.kit
+    c = preprocess.candidates(sample.rgb, sample.depth_m, sample.K, cfg, seed=seed)
+    role = role_lut(kit, sample.step)[sample.labels.reshape(-1)[c.pixel]]
+    T_t = sample.T_cam_part[sample.target]
+    T_a = sample.T_cam_part[sample.base] @ kit.T_base_target(sample.target)
+    kp_t, kp_a = keypoint_targets(kit, keypoints, sample.target, T_t, T_a)
+    return View(c, role, kp_t, kp_a, kit.parts[sample.target].diameter_m, sample.step, sample.id)
+
+
+class TrainingViews(torch.utils.data.Dataset):
+    """``dataset`` views as training examples (dicts of tensors); ``augment`` off for validation."""
+
+    def __init__(self, dataset: Dataset, cfg: ModelConfig, keypoints: KitKeypoints, augment: bool = True,
+                 seed: int = 0, limit: int | None = None):
+        self.dataset, self.cfg, self.keypoints = dataset, cfg, keypoints
+        self.augment, self.seed, self.epoch = augment, seed, 0
+        keys = list(dataset.keys())
+        if limit is not None and limit < len(keys):
+            pick = np.random.default_rng(seed).choice(len(keys), limit, replace=False)
+            keys = [keys[i] for i in sorted(pick)]
+        self.keys = keys
+        self._cache: dict[int, View | None] = {}
+        self.skipped: list[str] = []
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def view(self, i: int) -> View | None:
+        if i not in self._cache:
+            step, index = self.keys[i]
+            try:
+                self._cache[i] = make_view(self.dataset.sample(step, index), self.cfg, self.keypoints, seed=i)
+            except SampleError as e:  # one bad sample never stops training
+                self._cache[i] = None
+                self.skipped.append(str(e))
+                print(f"skipping a sample: {e}", file=sys.stderr)
+        return self._cache[i]
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor] | None:
+        v = self.view(i)
+        if v is None:
+            return None
+        rng = np.random.default_rng((self.seed, self.epoch if self.augment else 0, i))
+        return example(v, self.cfg, rng, self.augment)
+
+
+def example(v: View, cfg: ModelConfig, rng: np.random.Generator, augment: bool) -> dict[str, torch.Tensor]:
+    c = v.cands
+    idx = preprocess.draw(c, cfg.n_points, rng)
+    if augment and rng.random() < 0.5:  # point dropout: some points replaced by copies of others
+        n_drop = int(rng.uniform(0, 0.2) * len(idx))
+        drop = rng.choice(len(idx), n_drop, replace=False)
+        idx = idx.copy()
+        idx[drop] = idx[rng.choice(np.setdiff1d(np.arange(len(idx)), drop), n_drop)]
+    rgb_points, image, xyz = None, None, c.xyz[idx]
+    if augment:
+        gain = rng.uniform(0.75, 1.25, 3) * rng.uniform(0.8, 1.2)
+        shift = rng.uniform(-20, 20, 3)
+        def jitter(a):
+            return np.clip(a.astype(np.float32) * gain + shift, 0, 255).astype(np.uint8)
+        rgb_points, image = jitter(c.rgb[idx]), jitter(c.image)
+        xyz = xyz + rng.normal(0, 0.001, xyz.shape).astype(np.float32)
+    x = preprocess.net_input(c, idx, v.step, cfg.image_scale, rgb_points, image, xyz)
+    role = v.role[idx]
+    d = np.float32(v.diameter_m)
+    kpof = (x.xyz[:, None, :] - v.kp_target[None].astype(np.float32)) / d
+    akpof = (x.xyz[:, None, :] - v.kp_assembled[None].astype(np.float32)) / d
+    return {
+        "xyz": torch.from_numpy(x.xyz), "features": torch.from_numpy(x.features), "uv": torch.from_numpy(x.uv),
+        "image": torch.from_numpy(x.image), "step": torch.tensor(v.step, dtype=torch.long),
+        "role": torch.from_numpy(role.astype(np.int64)), "kpof": torch.from_numpy(kpof.astype(np.float32)),
+        "akpof": torch.from_numpy(akpof.astype(np.float32)),
+    }
+
+
+def collate(items: list) -> dict[str, torch.Tensor] | None:
+    items = [it for it in items if it is not None]
+    if not items:
+        return None
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}

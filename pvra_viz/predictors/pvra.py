@@ -1,0 +1,150 @@
+"""The PVRA network as a Predictor: one sample -> preprocessing -> network -> voting -> two poses.
+
+Per sample: the points the network sees (``models.preprocess``), its per-point roles and
+probabilities, the votes of the target-labelled points for the K keypoints at the target's
+current pose (KpOF) and of the base-labelled points for the keypoints at its assembled pose
+(AKpOF), the modes found by mean-shift, and each pose by a least-squares fit of the model
+keypoints (stored in the checkpoint) to the modes. Too few points of a role, or voting that
+finds fewer than 3 keypoints, is a failure with its reason.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pvra_viz.predictors import Prediction, failed
+from pvra_viz.predictors.voting import pose_from_votes
+from pvra_viz.roles import ROLE_BASE, ROLE_TARGET
+
+DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "demo" / "pvra_demo_small.pth.tar"
+
+
+def demo_checkpoint_path() -> Path:
+    """The checkpoint shipped with the package (trained on the demo kit; see README)."""
+    return DEMO_CHECKPOINT
+
+
+def decode(out: dict, xyz: np.ndarray, pixel: np.ndarray, sample, kit_keypoints, cfg, method: str) -> Prediction:
+    """The network's outputs for one view (numpy: ``seg`` (N, 3) logits, ``kpof``/``akpof``
+    (N, K, 3) normalised offsets) -> a Prediction with votes, modes, inliers and poses."""
+    logits = out["seg"].astype(np.float64)
+    prob = np.exp(logits - logits.max(axis=1, keepdims=True))
+    prob /= prob.sum(axis=1, keepdims=True)
+    role = prob.argmax(axis=1).astype(np.uint8)
+    kit = sample.kit
+    d = kit.parts[sample.target].diameter_m
+    model_kp = kit_keypoints.points[sample.target]
+    bandwidth = cfg.bandwidth_fraction * d
+    pred = Prediction(sample_id=sample.id, method=method, T_cam_target=None, T_cam_assembled=None, pixel=pixel,
+                      role=role, role_prob=prob.astype(np.float32), xyz=xyz)
+    reasons = []
+    for role_id, head, what in ((ROLE_TARGET, "kpof", "target"), (ROLE_BASE, "akpof", "base")):
+        voters = np.flatnonzero(role == role_id)
+        if voters.size < cfg.min_role_points:
+            reasons.append(f"too few {what} points ({voters.size} < {cfg.min_role_points})")
+            continue
+        votes = xyz[voters, None, :].astype(np.float64) - out[head][voters].astype(np.float64) * d
+        T, res = pose_from_votes(model_kp, votes, bandwidth)
+        if what == "target":
+            pred.votes_target_cam, pred.voters_target, pred.inliers_target = votes, voters, res.inliers
+            pred.keypoints_target_cam, pred.T_cam_target = res.keypoints, T
+        else:
+            pred.votes_assembled_cam, pred.voters_assembled, pred.inliers_assembled = votes, voters, res.inliers
+            pred.keypoints_assembled_cam, pred.T_cam_assembled = res.keypoints, T
+        if T is None:
+            reasons.append(f"{what} voting found {int(res.converged.sum())} of {len(model_kp)} keypoints (< 3)")
+    pred.info["bandwidth_m"] = bandwidth
+    if reasons:
+        pred.failure = "; ".join(reasons)
+    return pred
+
+
+class PvraPredictor:
+    """A trained PVRA checkpoint as a :class:`~pvra_viz.predictors.Predictor`."""
+
+    def __init__(self, checkpoint, name: str = "pvra", device: str = "cpu", seed: int = 0):
+        import torch
+
+        from pvra_viz.models.checkpoint import Checkpoint, load_checkpoint, load_state_checked
+        from pvra_viz.models.config import ModelConfig
+        from pvra_viz.models.network import PvraNet
+        from pvra_viz.models.targets import KitKeypoints
+
+        ck = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint, map_location=device)
+        where = str(ck.path or "checkpoint")
+        self.checkpoint = ck
+        self.name = name
+        self.device = torch.device(device)
+        try:
+            self.cfg = ModelConfig.from_dict(ck.config["model"])
+        except (TypeError, ValueError) as e:
+            from pvra_viz.models.checkpoint import CheckpointError
+
+            raise CheckpointError(f"{where}: config 'model' is not a model config: {e}") from e
+        self.keypoints = KitKeypoints.from_config(ck.config["keypoints"])
+        self.kit_config = ck.config["kit"]
+        self.net = PvraNet(self.cfg)
+        load_state_checked(self.net, ck.model_state, where)
+        self.net.to(self.device).eval()
+        self.seed = seed
+        self._checked_kits: dict[int, str | None] = {}
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, name: str = "pvra", device: str = "cpu") -> "PvraPredictor":
+        return cls(path, name=name, device=device)
+
+    def _kit_problem(self, kit) -> str | None:
+        from pvra_viz.models.checkpoint import CheckpointError, check_kit
+
+        key = id(kit)
+        if key not in self._checked_kits:
+            try:
+                check_kit(self.checkpoint.config, kit, str(self.checkpoint.path or "checkpoint"))
+                self._checked_kits[key] = None
+            except CheckpointError as e:
+                self._checked_kits[key] = str(e)
+        return self._checked_kits[key]
+
+    def check_kit(self, kit) -> None:
+        """CheckpointError if this checkpoint was not trained on ``kit``."""
+        from pvra_viz.models.checkpoint import check_kit
+
+        check_kit(self.checkpoint.config, kit, str(self.checkpoint.path or "checkpoint"))
+
+    def run_network(self, inputs: list) -> list[dict]:
+        """The network on a batch of :class:`~pvra_viz.models.preprocess.NetInput` -> per view
+        numpy outputs."""
+        import torch
+
+        with torch.inference_mode():
+            t = {k: torch.from_numpy(np.stack([getattr(x, k) for x in inputs])).to(self.device)
+                 for k in ("xyz", "features", "uv", "image")}
+            step = torch.tensor([x.step for x in inputs], dtype=torch.long, device=self.device)
+            out = self.net(t["xyz"], t["features"], t["uv"], t["image"], step)
+            return [{k: v[i].float().cpu().numpy() for k, v in out.items()} for i in range(len(inputs))]
+
+    def predict(self, sample) -> Prediction:
+        from pvra_viz.models import preprocess
+
+        t0 = time.perf_counter()
+        problem = self._kit_problem(sample.kit)
+        if problem:
+            return failed(sample, self.name, problem)
+        if sample.target not in self.keypoints.points:
+            return failed(sample, self.name, f"the checkpoint has no keypoints for {sample.target!r}")
+        c = preprocess.candidates(sample.rgb, sample.depth_m, sample.K, self.cfg, seed=self.seed)
+        if len(c) == 0:
+            return failed(sample, self.name, "no depth in the image")
+        idx = preprocess.draw(c, self.cfg.n_points, np.random.default_rng(self.seed))
+        x = preprocess.net_input(c, idx, sample.step, self.cfg.image_scale)
+        t1 = time.perf_counter()
+        out = self.run_network([x])[0]
+        t2 = time.perf_counter()
+        pred = decode(out, x.xyz, x.pixel, sample, self.keypoints, self.cfg, self.name)
+        t3 = time.perf_counter()
+        pred.time_s = t3 - t0
+        pred.info.update(preprocess_s=t1 - t0, network_s=t2 - t1, voting_s=t3 - t2, n_off_plane=c.n_off)
+        return pred

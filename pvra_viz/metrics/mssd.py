@@ -32,6 +32,7 @@ exactly; real parts have 10-50 times fewer hull vertices than vertices.
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from dataclasses import dataclass
@@ -155,7 +156,8 @@ def _mssd_squared(geom: MssdGeometry, delta: np.ndarray) -> float:
     aq = q @ a  # (K, N)
     A = np.einsum("ni,ni->n", pp, pp)[None] + np.einsum("kni,kni->kn", q, q) - 2.0 * ap[None] * aq
     B = -2.0 * (np.einsum("ni,kni->kn", pp, q) - ap[None] * aq)
-    C = -2.0 * np.einsum("ni,kni->kn", pp, np.cross(a, q))
+    a_cross = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])  # a x v = a_cross @ v
+    C = -2.0 * np.einsum("ni,kni->kn", pp, q @ a_cross.T)
     k, theta = _envelope_minimum(A, B, C)
     # The reported value is measured directly at the angle found (no cancellation in A + B cos + C sin).
     c, s = math.cos(theta), math.sin(theta)
@@ -225,6 +227,11 @@ def _solve_interval(A, B, C, lo: float, hi: float, active: list[int], best: floa
     return theta, value
 
 
+@functools.lru_cache(maxsize=64)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.triu_indices(n, 1)
+
+
 def _minimax_small(A, B, C, lo: float, hi: float) -> tuple[float, float]:
     """Exact min over [lo, hi] of max_s A_s + B_s cos + C_s sin, for a few s (closed form).
 
@@ -232,7 +239,7 @@ def _minimax_small(A, B, C, lo: float, hi: float) -> tuple[float, float]:
     minimum of one member, or where two members cross: every such angle is a candidate."""
     cands = [np.array([lo, hi]), np.arctan2(C, B) + math.pi]
     if len(A) > 1:
-        i, j = np.triu_indices(len(A), 1)
+        i, j = _pairs(len(A))
         alpha, beta, gamma = A[i] - A[j], B[i] - B[j], C[i] - C[j]
         rho = np.hypot(beta, gamma)
         ok = (rho > 0) & (np.abs(alpha) <= rho)

@@ -101,12 +101,16 @@ def main() -> None:
                         return
                     time.sleep(0.01)
 
+            hook_ms: list[float] = []
+
             def next_switches() -> list[float]:
                 panel.show(*keys[0])
                 out = []
+                hook_ms.clear()
                 for key in keys[1:]:
                     settle()
                     out.append(panel.show(*key)["total"])
+                    hook_ms.append(panel.predictions.last_shown_ms)
                 return out
 
             gt_only = next_switches()
@@ -139,9 +143,11 @@ def main() -> None:
     line("dataset_view_next_ground_truth_total_ms", gt_only, note="no method loaded: the reference")
     line("dataset_view_next_cached_predictions_total_ms", cached, method=which,
          ratio_to_ground_truth=round(statistics.median(cached) / statistics.median(gt_only), 3), goal_ratio=1.0)
+    line("dataset_view_next_cached_predictions_hook_ms", hook_ms, method=which,
+         note="of which drawing the cached predictions (boxes, CAD, caption, inspector)")
     line("dataset_view_new_sample_until_boxes_ms", until_boxes, method=which, goal_ms=150)
-    line("dataset_view_new_sample_predict_and_score_ms", run_ms, method=which,
-         note="of which predict() + metrics on the worker thread")
+    line("dataset_view_new_sample_predict_ms", run_ms, method=which,
+         note="of which predict() on the worker thread (scored after the boxes are sent)")
     print(json.dumps({"name": "bench_predictions_wall_s", "value": round(time.perf_counter() - started, 1), "unit": "s"}))
 
 

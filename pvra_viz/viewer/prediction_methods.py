@@ -19,13 +19,13 @@ import time
 import traceback
 from collections import OrderedDict
 from concurrent.futures import Future
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 from pvra_viz.predictors import Prediction, Predictor, failed
 
-CACHE_KEEP = 256          # predictions kept (a prediction with its votes is ~1 MB at N = 12288)
+CACHE_KEEP = 64           # predictions kept (one with its votes is a few MB at N = 12288)
 PRIORITY_SHOWN = 0        # the sample a tab shows runs before any prefetch
 PRIORITY_PREFETCH = 1
 
@@ -44,12 +44,43 @@ class LoadedMethod:
 
 @dataclass
 class Scored:
-    """A prediction with its per-sample scores (``pvra_viz.metrics``), or why they are missing."""
+    """A prediction with its per-sample scores (``pvra_viz.metrics.SampleScore``), or why they
+    are missing. The worker hands the prediction over first (its boxes are drawn at once) and
+    scores it right after: ``when_scored`` callbacks run then."""
 
     prediction: Prediction
     scores: object | None = None
     score_error: str | None = None
     run_ms: float = 0.0
+    sample: object | None = None  # kept only until scored
+    _scored: threading.Event = field(default_factory=threading.Event)
+    _callbacks: list = field(default_factory=list)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def is_scored(self) -> bool:
+        return self._scored.is_set()
+
+    def complete(self) -> None:
+        """Score the prediction (on the worker thread), then tell whoever waits."""
+        if self.sample is not None and not self._scored.is_set():
+            try:
+                self.scores = score(self.sample, self.prediction)
+            except Exception as e:  # metrics failing on a bad pose: the boxes are still worth drawing
+                self.score_error = f"{type(e).__name__}: {e}"
+        self.sample = None
+        with self._lock:
+            self._scored.set()
+            callbacks, self._callbacks = self._callbacks, []
+        for callback in callbacks:
+            callback()
+
+    def when_scored(self, callback: Callable[[], None]) -> None:
+        with self._lock:
+            if not self._scored.is_set():
+                self._callbacks.append(callback)
+                return
+        callback()
 
 
 def load_method(kind: str, value: str, dataset=None, kit=None) -> Predictor:
@@ -122,7 +153,8 @@ def score(sample, prediction: Prediction):
 
 
 def run_predictor(predictor: Predictor, name: str, sample) -> Scored:
-    """predict() and score(), never raising: a predictor that raises is a failure with its reason."""
+    """predict(), never raising: a predictor that raises is a failure with its reason. The result
+    is scored by ``Scored.complete`` (the runner calls it once the prediction is handed over)."""
     t0 = time.perf_counter()
     try:
         prediction = predictor.predict(sample)
@@ -133,12 +165,7 @@ def run_predictor(predictor: Predictor, name: str, sample) -> Scored:
         prediction = failed(sample, name, f"predict() raised {type(e).__name__}: {e}")
     run_ms = (time.perf_counter() - t0) * 1e3
     prediction.method = name  # the name the app shows (two checkpoints may call themselves the same)
-    scored = Scored(prediction, run_ms=run_ms)
-    try:
-        scored.scores = score(sample, prediction)
-    except Exception as e:  # metrics unavailable or a bad pose: the boxes are still worth drawing
-        scored.score_error = f"{type(e).__name__}: {e}"
-    return scored
+    return Scored(prediction, run_ms=run_ms, sample=sample)
 
 
 class PredictionRunner:
@@ -188,9 +215,17 @@ class PredictionRunner:
             if not future.set_running_or_notify_cancel():
                 continue
             try:
-                future.set_result(job())
+                result = job()
             except Exception as e:  # run_predictor never raises; this is a bug, reported on the future
                 future.set_exception(e)
+                continue
+            future.set_result(result)  # the boxes are drawn now ...
+            complete = getattr(result, "complete", None)
+            if callable(complete):
+                try:
+                    complete()  # ... the caption once it is scored
+                except Exception:
+                    traceback.print_exc()
 
     def forget(self, match: Callable[[tuple], bool]) -> None:
         with self._lock:

@@ -40,6 +40,7 @@ class PredictionPanel:
         self.results: dict[str, Scored] = {}            # method -> its prediction on the shown sample
         self.running: set[str] = set()
         self.drawn_at: dict[str, float] = {}            # method -> perf_counter() when its boxes were sent
+        self.last_shown_ms = 0.0                        # what sample_shown took (bench)
         self.disabled: dict[str, set[int]] = {"target": set(), "assembled": set()}
         self._refit_cache: dict[tuple, tuple] = {}
         self.rows: dict[str, dict] = {}                 # method -> its GUI row
@@ -148,30 +149,36 @@ class PredictionPanel:
     def sample_shown(self, sample, keep_refit: bool = False) -> None:
         """A new sample is shown (None: it failed to load). Cached predictions are drawn now, the
         others when the worker has them."""
+        t0 = time.perf_counter()
         with self._lock:
-            if sample is not self.sample or not keep_refit:
-                self.disabled = {"target": set(), "assembled": set()}
-                self._refit_cache = {}
-            self.sample = sample
-            self.results = {}
-            self.running = set()
-            self.drawn_at = {}
-            methods = self.registry.methods()
-            if sample is None or self.dp.dataset is None:
-                for method in methods:
-                    self.layers.clear(method.slot)
-                self._after_results()
-                return
+            self._sample_shown(sample, keep_refit)
+        self.last_shown_ms = (time.perf_counter() - t0) * 1e3
+
+    def _sample_shown(self, sample, keep_refit: bool) -> None:
+        if sample is not self.sample or not keep_refit:
+            self.disabled = {"target": set(), "assembled": set()}
+            self._refit_cache = {}
+        self.sample = sample
+        self.results = {}
+        self.running = set()
+        self.drawn_at = {}
+        methods = self.registry.methods()
+        if sample is None or self.dp.dataset is None:
             for method in methods:
-                future = self.registry.prediction(self.dp.dataset, sample, method)
-                if future.done():
-                    self.results[method.name] = future.result()
-                    self._draw_method(method)
-                else:
-                    self.running.add(method.name)
-                    self.layers.clear(method.slot)
-                    future.add_done_callback(lambda f, m=method, s=sample: self._arrived(m, s, f))
+                self.layers.clear(method.slot)
             self._after_results()
+            return
+        for method in methods:
+            future = self.registry.prediction(self.dp.dataset, sample, method)
+            if future.done():
+                self.results[method.name] = future.result()
+                self._draw_method(method)
+                self._caption_when_scored(method, sample)
+            else:
+                self.running.add(method.name)
+                self.layers.clear(method.slot)
+                future.add_done_callback(lambda f, m=method, s=sample: self._arrived(m, s, f))
+        self._after_results()
 
     def prefetch(self, keys: list[tuple[int, int]]) -> None:
         """Run the methods on the samples Next / Previous would show, once the sample prefetcher has them."""
@@ -220,9 +227,22 @@ class PredictionPanel:
             self.results[method.name] = future.result()
             self.running.discard(method.name)
             self._draw_method(method)
+            self._caption_when_scored(method, sample)
             if method is self.inspected() and self.draws_points(self.dp.colour_by.value):
                 self.draw_points(self.dp.colour_by.value)
             self._after_results()
+
+    def _caption_when_scored(self, method: LoadedMethod, sample) -> None:
+        scored = self.results[method.name]
+        if scored.is_scored:
+            return
+
+        def scored_now() -> None:
+            with self._lock:
+                if sample is self.sample and self.results.get(method.name) is scored:
+                    self._write_caption()
+
+        scored.when_scored(scored_now)
 
     def shown_prediction(self, method: LoadedMethod):
         """(prediction, scores, score error) of a method on the shown sample, refitted when the
@@ -282,6 +302,9 @@ class PredictionPanel:
                 continue
             prediction, scores, error = self.shown_prediction(method)
             if prediction is None:
+                continue
+            if not self.results[method.name].is_scored:
+                lines.append(f"**{method.name}**: scoring...")
                 continue
             lines.append(caption_line(method.name, prediction, scores, error))
         method = self.inspected()

@@ -20,6 +20,7 @@ COMMANDS = {
     "train": "train",
     "predict": "predict",
     "evaluate": "evaluate",
+    "export-bop": "export_bop",
     "figure": "figure",
 }
 
@@ -31,6 +32,7 @@ _HELP = {
     "train": "Train the PVRA network (one device, or torchrun for several) and write checkpoints.",
     "predict": "Run a checkpoint or a plugin on a dataset and write prediction records.",
     "evaluate": "Score methods (prediction files, BOP CSV, gt) with the paper's metrics: Table 2, curves, per-sample table.",
+    "export-bop": "Export a method's predictions (records, gt, ...) to a BOP results CSV.",
     "figure": "Write the qualitative figure: chosen samples x methods, predicted boxes solid, ground truth dashed.",
 }
 

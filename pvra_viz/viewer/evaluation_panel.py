@@ -89,7 +89,7 @@ class EvaluationPanel:
         self.folder = gui.add_folder("Evaluation")
         with self.folder:
             self.dataset_info = gui.add_markdown("")
-            with gui.add_folder("Methods to evaluate"):
+            with gui.add_folder("Methods to evaluate") as self.methods_folder:
                 self.gt_box = gui.add_checkbox(GT_LABEL, initial_value=False,
                                                hint="scores the dataset's own poses: every error 0 (a test of the pipeline)")
                 self.method_boxes: dict[str, object] = {}
@@ -118,6 +118,8 @@ class EvaluationPanel:
             session.on_disconnect.append(lambda: self._forget_listener(registry))
         session.on_disconnect.append(self._stop.set)
         self._methods_changed()
+        if not self.method_boxes:
+            self.gt_box.value = True  # nothing loaded yet: the oracle, so Run does something checkable
 
     def _forget_listener(self, registry) -> None:
         try:
@@ -176,11 +178,9 @@ class EvaluationPanel:
                 self.method_boxes.pop(name).remove()
             for name in names:
                 if name not in self.method_boxes:
-                    with self.folder:
+                    with self.methods_folder:
                         self.method_boxes[name] = self.session.client.gui.add_checkbox(
                             name, initial_value=True, order=self.gt_box.order - 0.5, hint="a method loaded in the app")
-            if not names and not self.gt_box.value and not self.more.value.strip():
-                self.gt_box.value = True  # nothing loaded: the oracle, so Run does something checkable
 
     def chosen_methods(self) -> list:
         """Method objects and --pred specs, in the order the report will list them."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import subprocess
 import sys
 import threading
@@ -20,7 +21,18 @@ from pvra_viz import roles
 from tests.browser.helpers import hue_mask, input_for, render, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
-T_MS = 20000
+T_MS = 30000
+PAGE_TIMEOUT_MS = 60000  # a click waits for the page's next frames; software WebGL on 2 busy cores can take seconds
+
+
+@pytest.fixture
+def open_page(open_page):
+    """The harness's open_page, with room for a loaded machine."""
+    def open_(app, *args, **kwargs):
+        page, session = open_page(app, *args, **kwargs)
+        page.set_default_timeout(PAGE_TIMEOUT_MS)
+        return page, session
+    return open_
 
 
 @pytest.fixture(scope="module")
@@ -134,8 +146,9 @@ def test_progress_and_stop(app_factory, open_page, scored, tmp_path):
     input_for(page, "Output folder").fill(str(tmp_path / "stopped"))
     wait_until(lambda: panel.out_text.value.endswith("stopped") and not panel.gt_box.value, what="inputs")
     page.get_by_role("button", name="Run evaluation").click()
-    page.get_by_text("Scored 2 / 12").wait_for(timeout=T_MS)
-    assert panel.progress.visible and 0 < panel.progress.value < 100
+    page.get_by_text(re.compile(r"Scored \d+ / 12 samples")).wait_for(timeout=T_MS)  # the progress line, in the page
+    wait_until(lambda: panel.progress.value >= 100 * 2 / 12, what="two samples scored")
+    assert panel.progress.visible and panel.progress.value < 100
     page.get_by_role("button", name="Stop").click()
     page.get_by_text("Done (stopped early").wait_for(timeout=T_MS)
     report = json.loads((tmp_path / "stopped" / "report.json").read_text())

@@ -135,7 +135,9 @@ class RecordWriter:
         self._lines = os.fdopen(fd, "w", encoding="utf-8")
         fd, self._tmp_npz = tempfile.mkstemp(prefix=f".{self.npz_path.name}.", suffix=".tmp", dir=self.path.parent)
         os.close(fd)
-        self._zip = zipfile.ZipFile(self._tmp_npz, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1)
+        # Stored, not deflated: probabilities and points hardly compress, and deflating even the
+        # pixel indices costs more time per record than the rest of the write.
+        self._zip = zipfile.ZipFile(self._tmp_npz, "w", compression=zipfile.ZIP_STORED)
         self._count = 0
         self._n_arrays = 0
         self._ids: set[str] = set()
@@ -286,6 +288,7 @@ class RecordFile:
         self.path = Path(path)
         self._records: dict[str, tuple[Prediction, dict | None, int]] = {}
         self._npz: dict[str, np.lib.npyio.NpzFile] = {}
+        self._keys: dict[str, dict[str, list[str]]] = {}
         try:
             text = self.path.read_text(encoding="utf-8")
         except FileNotFoundError:
@@ -318,9 +321,8 @@ class RecordFile:
             check_name(ref["file"], "arrays file")
         except UnsafePathError as e:
             raise RecordError(f"{where}: field 'arrays.file': {e}") from None
-        npz = self._open_npz(ref["file"], where)
-        prefix = ref["prefix"] + "."
-        if not any(name.startswith(prefix) for name in npz.files):
+        self._open_npz(ref["file"], where)
+        if ref["prefix"] not in self._keys[ref["file"]]:
             raise RecordError(f"{where}: {self.path.parent / ref['file']} holds no arrays '{ref['prefix']}.*'")
 
     def _open_npz(self, name: str, where: str):
@@ -334,6 +336,11 @@ class RecordFile:
             except (OSError, ValueError, zipfile.BadZipFile) as e:
                 raise RecordError(f"{where}: cannot read its arrays file {path}: {e}") from None
             self._npz[name] = npz
+            keys: dict[str, list[str]] = {}  # prefix -> its array keys, once (not a scan per record)
+            for key in npz.files:
+                prefix, _, _ = key.partition(".")
+                keys.setdefault(prefix, []).append(key)
+            self._keys[name] = keys
         return npz
 
     @property
@@ -359,7 +366,7 @@ class RecordFile:
         where = f"{self.path}: line {lineno}"
         npz = self._open_npz(ref["file"], where)
         prefix = ref["prefix"] + "."
-        for key in npz.files:
+        for key in self._keys[ref["file"]].get(ref["prefix"], []):
             if key.startswith(prefix):
                 name = key[len(prefix):]
                 if name not in ARRAY_FIELDS:
@@ -380,6 +387,7 @@ class RecordFile:
         for npz in self._npz.values():
             npz.close()
         self._npz.clear()
+        self._keys.clear()
 
 
 def _check_shapes(p: Prediction, where: str) -> None:

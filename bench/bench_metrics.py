@@ -18,6 +18,9 @@ Figures (goals from issue 8; a benchmark, not a timed test):
   datasets benchmark's figure). Goal: <= 10 s on this 2-core machine.
 - evaluate_demo_gt_per_sample: ``evaluate(demo dataset, ["gt"])``, samples read from disk
   (640x480), per sample: what a real run costs, I/O included.
+- records_write_1724 / records_read_1724: a prediction-records file of 1,724 samples with
+  12,288 labelled points each (pixel, role, role_prob, keypoints): write it, then open it and read
+  every record with its arrays.
 """
 
 from __future__ import annotations
@@ -170,6 +173,32 @@ def bench_demo_gt() -> None:
          note="640x480 samples read from disk, the gt oracle, scoring; jobs=1")
 
 
+def bench_records(n: int = 1724) -> None:
+    from pvra_viz.predictors import Prediction
+    from pvra_viz.predictors.records import RecordFile, write_records
+
+    rng = np.random.default_rng(5)
+    preds = [Prediction(sample_id=f"stage_1/{i}", method="m", T_cam_target=np.eye(4), T_cam_assembled=np.eye(4),
+                        pixel=np.sort(rng.choice(640 * 480, 12288, replace=False)),
+                        role=rng.integers(0, 3, 12288).astype(np.uint8), role_prob=rng.random((12288, 3)).astype(np.float32),
+                        keypoints_target_cam=rng.random((8, 3)).astype(np.float32),
+                        keypoints_assembled_cam=rng.random((8, 3)).astype(np.float32), time_s=0.1) for i in range(n)]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "preds.jsonl"
+        t0 = time.perf_counter()
+        write_records(path, preds)
+        t_write = time.perf_counter() - t0
+        size_mb = (path.stat().st_size + path.with_suffix(".npz").stat().st_size) / 1e6
+        t0 = time.perf_counter()
+        f = RecordFile(path)
+        for sid in f.ids:
+            f.get(sid)
+        f.close()
+        t_read = time.perf_counter() - t0
+    emit("records_write_1724", t_write, "s", samples=n, points=12288, size_mb=round(size_mb, 1))
+    emit("records_read_1724", t_read, "s", samples=n, note="open (every line checked) + every record with its arrays")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
@@ -189,6 +218,7 @@ def main(argv=None) -> int:
     bench_mssd_10k("cylinder", trimesh.creation.cylinder(radius=0.02, height=0.03, sections=5000), args.repeats)
     bench_real_parts(kit, args.repeats)
     bench_evaluation(kit, args.samples)
+    bench_records(args.samples)
     bench_demo_gt()
     return 0
 

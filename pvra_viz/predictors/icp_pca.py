@@ -63,7 +63,7 @@ class IcpSettings:
     similar_extent: float = 0.8  # principal variances within this ratio count as similar
     tilt_deg: float = 25.0  # a model with a distinct axis also gets each hypothesis tilted by +-this
     # about the two other axes: the distinct axis of a partial view's PCA is often this far off
-    coarse_distance: float = 0.15  # ICP correspondence distance of the ranking stage, x d
+    coarse_distance: tuple[float, ...] = (0.15,)  # ranking correspondence distance per round (the last repeats), x d
     coarse_rounds: tuple[int, ...] = (6, 6, 8)  # ranking ICP iterations per round; half the hypotheses go on after each
     grid_cells: int = 40  # the ranking's nearest-point lookup: voxels of d / grid_cells
     schedule: tuple[float, ...] = (0.08, 0.03, 0.012)  # refinement correspondence distances, x d
@@ -80,8 +80,9 @@ class IcpSettings:
             raise ValueError(f"min_points must be >= 3 (a pose needs 3 points), got {self.min_points}")
         if self.model_points < 10 or self.coarse_points < 3 or self.fine_points < self.coarse_points:
             raise ValueError("model_points >= 10, coarse_points >= 3 and fine_points >= coarse_points are required")
-        if self.keep < 1 or self.yaw_steps < 1 or not self.schedule:
-            raise ValueError("keep >= 1, yaw_steps >= 1 and a non-empty schedule are required")
+        if self.keep < 1 or self.yaw_steps < 1 or not self.schedule or not self.coarse_rounds or not self.coarse_distance:
+            raise ValueError("keep >= 1, yaw_steps >= 1 and non-empty schedule, coarse_rounds and coarse_distance "
+                             "are required")
 
 
 @dataclass
@@ -293,8 +294,8 @@ class IcpPcaPredictor:
             if r:
                 order = np.argsort(scores, kind="stable")
                 T_model_cam = T_model_cam[order[: max(s.keep, (len(order) + 1) // 2)]]
-            T_model_cam = batched_icp(coarse, model, T_model_cam, max(s.coarse_distance * d, s.min_distance_m),
-                                      iterations)
+            level = s.coarse_distance[min(r, len(s.coarse_distance) - 1)]
+            T_model_cam = batched_icp(coarse, model, T_model_cam, max(level * d, s.min_distance_m), iterations)
             scores = batched_scores(_invert_batch(T_model_cam), coarse, model, free_space, s, exact=False)
         T_cam_model = _invert_batch(T_model_cam)
         ranked = [(float(scores[i]), T_cam_model[i]) for i in np.argsort(scores, kind="stable")]
@@ -578,7 +579,7 @@ def build_model_sample(part, settings: IcpSettings) -> ModelSample:
     if np.all(np.isfinite(normals)) and len(normals):
         pcd.normals = o3d.utility.Vector3dVector(normals)
     syms = np.stack(syms)
-    margin = max(settings.coarse_distance * part.diameter_m, settings.min_distance_m)
+    margin = max(max(settings.coarse_distance) * part.diameter_m, settings.min_distance_m)
     grid = NearestGrid(points, max(part.diameter_m / settings.grid_cells, 5e-4), margin)
     grid.normals32 = normals.astype(np.float32)
     factors = rotation_factors(axes, distinct, syms, cont, settings.yaw_steps)

@@ -184,3 +184,35 @@ def test_bad_settings_and_masks_are_clear_errors():
         IcpSettings(min_points=2)
     with pytest.raises(ValueError, match="masks must be 'gt' or a predictor"):
         IcpPcaPredictor("labels")
+
+
+def test_hypotheses_cover_the_pca_ambiguities_once_per_symmetry():
+    import trimesh
+
+    from pvra_viz.kits.demo import demo_kit
+    from pvra_viz.kits.spec import ContinuousSymmetry, Part
+    from pvra_viz.predictors.icp_pca import build_model_sample, hypotheses
+    from tests.predictors.conftest import asymmetric_kit
+
+    settings = IcpSettings()
+    rng = np.random.default_rng(0)
+    A = geometry.rotation_about_axis(rng.normal(size=3), 1.0)[:3, :3]  # some observed principal axes
+    # An asymmetric part: the 24 proper signed permutations of the principal axes, no tilts.
+    ell = build_model_sample(asymmetric_kit().parts["ell"], settings)
+    R = hypotheses(A, ell)
+    assert ell.distinct_axis is None and len(R) == 24
+    assert np.allclose(np.linalg.det(R), 1.0) and np.allclose(R @ np.transpose(R, (0, 2, 1)), np.eye(3), atol=1e-9)
+    # A cylinder with its continuous symmetry: only where its axis goes matters (6 ways), each
+    # also tilted 4 ways.
+    cyl = trimesh.creation.cylinder(radius=0.01, height=0.05, sections=64)
+    model = build_model_sample(Part("rod", cyl, symmetries_continuous=[ContinuousSymmetry(np.array([0.0, 0, 1]), np.zeros(3))]),
+                               settings)
+    assert model.distinct_axis is not None and len(hypotheses(A, model)) == 6 * 5
+    # The demo housing (4-fold about Z): no two hypotheses equal up to a symmetry.
+    housing = demo_kit().parts["housing"]
+    model = build_model_sample(housing, settings)
+    R = hypotheses(A, model)
+    for i in range(len(R)):
+        for j in range(i):
+            angles = [np.degrees(np.arccos(np.clip((np.trace(R[i].T @ R[j] @ S) - 1) / 2, -1, 1))) for S in model.symmetries]
+            assert min(angles) > 1.0

@@ -59,7 +59,8 @@ def main() -> None:
         per_sample.append(float(np.median(times)))
         per_sample_cpu.append(float(np.median(cpu)))
         failures += pred.failure is not None
-        per_part += [pred.info[role]["total_s"] * 1000.0 for role in ("target", "base") if "total_s" in pred.info.get(role, {})]
+        per_part += [pred.info[role]["total_s"] * 1000.0 for role in ("target", "base")
+                     if "total_s" in pred.info.get(role, {})]
     load = round(os.getloadavg()[0], 2)
     size = f"{samples[0].width}x{samples[0].height}"
     emit("icp_pca_per_sample", float(np.median(per_sample)), "ms", goal_ms=GOAL_MS, samples=len(samples),

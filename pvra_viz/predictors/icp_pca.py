@@ -20,11 +20,14 @@ Why the details below (the plain recipe fails often on these parts):
   and its principal axes are those of a partial surface. The translation is initialised from the
   centroid of the model points that face the camera under each rotation hypothesis, and every
   sign / axis-order ambiguity of PCA is tried (24 proper rotations; for a model with two similar
-  principal extents, e.g. a round part, also rotations about its distinct axis), less the
-  hypotheses that a declared symmetry of the part makes equal.
+  principal extents, e.g. a round part, also rotations about its distinct axis and copies tilted
+  by ``tilt_deg``), less the hypotheses that a declared symmetry of the part makes equal.
 - ICP runs scene -> model (every observed point has a counterpart on the model, while most model
   points are unseen), point-to-plane on the model's exact face normals, with a Tukey kernel
-  against mask bleed and flying pixels, coarse to fine in the correspondence distance.
+  against mask bleed and flying pixels, coarse to fine in the correspondence distance: every
+  hypothesis first in a vectorised ranking ICP (numpy, a voxel grid for the nearest model point,
+  the worse half dropped after each round), then the best ``keep`` with open3d's
+  ``registration_icp``, the winner last on all its registered points.
 - Hypotheses are scored robustly: the truncated distance of the observed points to the model plus
   the fraction of the model's camera-facing points that the depth image sees *through* (free
   space in front of the measured surface). Occluded model points (behind the measured surface)
@@ -58,7 +61,7 @@ class IcpSettings:
     model_points: int = 2000  # surface samples per CAD model (cached per part)
     coarse_points: int = 300  # observed points used to rank the hypotheses
     fine_points: int = 1000  # observed points used to refine the best ones
-    keep: int = 3  # hypotheses refined at full resolution
+    keep: int = 3  # hypotheses refined with open3d after the ranking
     yaw_steps: int = 8  # rotations tried about the distinct axis of a model with two similar extents
     similar_extent: float = 0.8  # principal variances within this ratio count as similar
     tilt_deg: float = 25.0  # a model with a distinct axis also gets each hypothesis tilted by +-this
@@ -80,7 +83,7 @@ class IcpSettings:
             raise ValueError(f"min_points must be >= 3 (a pose needs 3 points), got {self.min_points}")
         if self.model_points < 10 or self.coarse_points < 3 or self.fine_points < self.coarse_points:
             raise ValueError("model_points >= 10, coarse_points >= 3 and fine_points >= coarse_points are required")
-        if self.keep < 1 or self.yaw_steps < 1 or not self.schedule or not self.coarse_rounds or not self.coarse_distance:
+        if self.keep < 1 or self.yaw_steps < 1 or not (self.schedule and self.coarse_rounds and self.coarse_distance):
             raise ValueError("keep >= 1, yaw_steps >= 1 and non-empty schedule, coarse_rounds and coarse_distance "
                              "are required")
 
@@ -284,7 +287,8 @@ class IcpPcaPredictor:
         rotations = hypotheses(axes_obs, model, s)
         T_cam_model = np.zeros((len(rotations), 4, 4))
         T_cam_model[:, :3, :3] = rotations
-        T_cam_model[:, :3, 3] = centroid - np.einsum("hij,hj->hi", rotations, _facing_centroids(model, rotations, centroid))
+        facing = _facing_centroids(model, rotations, centroid)
+        T_cam_model[:, :3, 3] = centroid - np.einsum("hij,hj->hi", rotations, facing)
         T_cam_model[:, 3, 3] = 1.0
         # Ranking: a few ICP iterations of every hypothesis at once (vectorised; one open3d call
         # per hypothesis would cost more in call overhead than in arithmetic), then the score.
@@ -340,7 +344,8 @@ class IcpPcaPredictor:
                 T_model_cam = np.asarray(result.transformation)
         return geometry.invert_T(T_model_cam)
 
-    def score(self, T_cam_model: np.ndarray, observed: np.ndarray, model: ModelSample, free_space: "_FreeSpace") -> float:
+    def score(self, T_cam_model: np.ndarray, observed: np.ndarray, model: ModelSample,
+              free_space: "_FreeSpace") -> float:
         """Lower is better (see :func:`batched_scores`)."""
         return float(batched_scores(T_cam_model[None], observed, model, free_space, self.settings)[0])
 

@@ -18,7 +18,8 @@ def max_vertex_error_mm(part, T_est: np.ndarray, T_gt: np.ndarray) -> float:
     """Largest distance between a model vertex at the estimated and at the true pose (mm): the
     MSSD of a part without symmetries."""
     v = np.asarray(part.mesh.vertices)
-    return float(np.linalg.norm(geometry.transform_points(T_est, v) - geometry.transform_points(T_gt, v), axis=1).max() * 1000)
+    gap = geometry.transform_points(T_est, v) - geometry.transform_points(T_gt, v)
+    return float(np.linalg.norm(gap, axis=1).max() * 1000)
 
 
 def without_poses(sample):
@@ -205,8 +206,8 @@ def test_hypotheses_cover_the_pca_ambiguities_once_per_symmetry():
     # A cylinder with its continuous symmetry: only where its axis goes matters (6 ways), each
     # also tilted 4 ways.
     cyl = trimesh.creation.cylinder(radius=0.01, height=0.05, sections=64)
-    model = build_model_sample(Part("rod", cyl, symmetries_continuous=[ContinuousSymmetry(np.array([0.0, 0, 1]), np.zeros(3))]),
-                               settings)
+    about_z = ContinuousSymmetry(np.array([0.0, 0, 1]), np.zeros(3))
+    model = build_model_sample(Part("rod", cyl, symmetries_continuous=[about_z]), settings)
     assert model.distinct_axis is not None and len(hypotheses(A, model)) == 6 * 5
     # The demo housing (4-fold about Z): no two hypotheses equal up to a symmetry.
     housing = demo_kit().parts["housing"]
@@ -214,5 +215,6 @@ def test_hypotheses_cover_the_pca_ambiguities_once_per_symmetry():
     R = hypotheses(A, model)
     for i in range(len(R)):
         for j in range(i):
-            angles = [np.degrees(np.arccos(np.clip((np.trace(R[i].T @ R[j] @ S) - 1) / 2, -1, 1))) for S in model.symmetries]
+            angles = [np.degrees(np.arccos(np.clip((np.trace(R[i].T @ R[j] @ S) - 1) / 2, -1, 1)))
+                      for S in model.symmetries]
             assert min(angles) > 1.0

@@ -124,7 +124,7 @@ def score_key(dataset, methods, key: tuple[int, int]) -> tuple[list[SampleScore]
         prediction = m.prediction(sample)
         try:
             out.append(score_sample(sample, prediction))
-        except Exception as e:  # a prediction the metrics cannot use (e.g. a non-finite pose) is its failure
+        except Exception as e:  # a prediction the metrics cannot use (e.g. a singular matrix) is its failure
             out.append(SampleScore(sample_id=sample.id, method=m.name, step=sample.step, target=sample.target,
                                    base=sample.base, time_s=prediction.time_s,
                                    failure=f"cannot be scored: {type(e).__name__}: {e}",
@@ -162,23 +162,27 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
         dataset=str(dataset.root), layout=dataset.layout, split=getattr(dataset, "split", None), kit=dataset.kit.name,
         steps=sorted({k[0] for k in keys}), limit=limit,
         methods=[MethodInfo(m.name, m.spec, m.kind, m.source) for m in method_objs], scores=[], n_samples=len(keys))
-    if jobs > 1 and len(keys) > CHUNK:
-        missing = [m.name for m in method_objs if not m.spec]
-        if missing:
-            raise ValueError(f"jobs > 1 rebuilds each method in a worker process from its --pred spec; "
-                             f"{', '.join(missing)} has none (run it with jobs=1)")
-        _run_parallel(dataset, [m.spec for m in method_objs], keys, jobs, result, progress, stop)
-    else:
-        for done, key in enumerate(keys, start=1):
-            if _stop_requested(stop):
-                result.stopped = True
-                break
-            scores, bad_id, error = score_key(dataset, method_objs, key)
-            result.scores.extend(scores)
-            if bad_id is not None:
-                result.unreadable[bad_id] = error
-            if progress is not None:
-                progress(done, len(keys))
+    try:
+        if jobs > 1 and len(keys) > CHUNK:
+            missing = [m.name for m in method_objs if not m.spec]
+            if missing:
+                raise ValueError(f"jobs > 1 rebuilds each method in a worker process from its --pred spec; "
+                                 f"{', '.join(missing)} has none (run it with jobs=1)")
+            _run_parallel(dataset, [m.spec for m in method_objs], keys, jobs, result, progress, stop)
+        else:
+            for done, key in enumerate(keys, start=1):
+                if _stop_requested(stop):
+                    result.stopped = True
+                    break
+                scores, bad_id, error = score_key(dataset, method_objs, key)
+                result.scores.extend(scores)
+                if bad_id is not None:
+                    result.unreadable[bad_id] = error
+                if progress is not None:
+                    progress(done, len(keys))
+    finally:
+        for m in resolved:  # the methods evaluate resolved itself (files it opened)
+            m.close()
     result.elapsed_s = time.perf_counter() - t0
     return result
 

@@ -248,6 +248,10 @@ def report_markdown(result: EvaluationResult, overall: dict, per_step: dict) -> 
         n = sum(fails.values())
         lines.append(f"- **{m}**: {n} sample(s) without a step error" + (":" if n else ""))
         lines += [f"  - {count} x {reason}" for reason, count in list(fails.items())[:10]]
+        roles = summ["roles_failures"]
+        if summ["evaluated_roles"] and roles:  # a method with roles that lacks them somewhere
+            lines.append(f"  - roles not scored on {sum(roles.values())} sample(s): "
+                         + "; ".join(f"{count} x {reason}" for reason, count in list(roles.items())[:5]))
     for t, summaries in per_step.items():
         lines += ["", f"## Step {t}", ""] + format_table(summaries)
     lines += ["", "![step accuracy against threshold](curves.png)", ""]

@@ -58,6 +58,7 @@ class _Session:
         self.client = server
         self.app = type("App", (), {"evaluation_dir": None})()
         self.panels = {}
+        self.on_disconnect = []
         self.view = type("View", (), {"value": "Failures"})()
 
     def notify(self, *a, **k) -> None:

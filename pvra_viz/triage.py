@@ -272,6 +272,7 @@ class TriageNotes:
         self._lock = threading.RLock()
         self._stamp: tuple | None = None
         self._notes: dict[str, SampleNotes] = {}
+        self.listeners: list = []  # called with the sample id after each saved edit (every tab redraws)
         self.load()
 
     def _file_stamp(self) -> tuple | None:
@@ -345,7 +346,13 @@ class TriageNotes:
                     "samples": {sid: {"tags": n.tags, "note": n.note} for sid, n in sorted(self._notes.items())}}
             atomic_write_text(self.path, json.dumps(data, indent=1) + "\n")
             self._stamp = self._file_stamp()
-            return SampleNotes(list(entry.tags), entry.note)
+            saved = SampleNotes(list(entry.tags), entry.note)
+        for listener in list(self.listeners):
+            try:
+                listener(sample_id)
+            except Exception:  # one closed tab must not stop the others hearing
+                pass
+        return saved
 
     def add_tag(self, sample_id: str, tag: str) -> SampleNotes:
         with self._lock:

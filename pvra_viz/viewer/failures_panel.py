@@ -95,7 +95,7 @@ class FailuresPanel:
         self.page = 0
         self.selected: Row | None = None
         self.notes: triage.TriageNotes | None = None
-        self._note_loaded: str = ""         # the selected sample's note as it was when shown here
+        self._loaded = triage.SampleNotes()  # the selected sample's tags and note as last shown here
         self._conflict_pending = False
         gui = session.client.gui
         self.root_frame = session.client.scene.add_frame(self.root, show_axes=False)
@@ -132,6 +132,43 @@ class FailuresPanel:
                 self.reopen_button = gui.add_button("Show in Dataset view", disabled=True)
         self._wire()
         self.opened_once = False
+        session.on_disconnect.append(self._close)
+
+    def _close(self) -> None:
+        if self.notes is not None and self._notes_changed in self.notes.listeners:
+            self.notes.listeners.remove(self._notes_changed)
+
+    def _notes_changed(self, sample_id: str) -> None:
+        """Called by the notes of the open evaluation after any tab's save. Handed to a thread: the
+        saving tab holds its own lock, and two tabs saving at once must not wait on each other."""
+        threading.Thread(target=self._apply_notes_change, args=(sample_id,), name="pvra-triage-sync",
+                         daemon=True).start()
+
+    def _apply_notes_change(self, sample_id: str) -> None:
+        """Relabel the rows; the selected sample's fields follow too, unless this tab's user has
+        edited them (then Save says so)."""
+        with self._lock:
+            if self.notes is None:
+                return
+            self._refresh_method_choices()
+            self._draw_page(self.notes.tags())
+            if self.selected is not None and self.selected.sample_id == sample_id:
+                stored = self.notes.get(sample_id)
+                self._set_fields(stored, tags=self.tags_text.value == ", ".join(self._loaded.tags),
+                                 note=self.note_text.value == self._loaded.note)
+
+    def _set_fields(self, entry: triage.SampleNotes, tags: bool, note: bool) -> None:
+        """Show ``entry``'s tags and/or note in the fields and remember them as what was shown."""
+        self._syncing = True
+        try:
+            if tags:
+                self.tags_text.value = ", ".join(entry.tags)
+                self._loaded.tags = list(entry.tags)
+            if note:
+                self.note_text.value = entry.note
+                self._loaded.note = entry.note
+        finally:
+            self._syncing = False
 
     # -- wiring --------------------------------------------------------------------------------
     def _wire(self) -> None:
@@ -177,6 +214,9 @@ class FailuresPanel:
             self.eval_info.content = f"**Cannot open** `{folder}`: {e}"
             return False
         with self._lock:
+            if self.notes is not None and self._notes_changed in self.notes.listeners:
+                self.notes.listeners.remove(self._notes_changed)
+            notes.listeners.append(self._notes_changed)
             self.folder_path, self.rows, self.notes = folder.resolve(), rows, notes
             self.info = read_evaluation_info(folder)
             self.selected = None
@@ -329,13 +369,7 @@ class FailuresPanel:
                 self._syncing = False
             return
         entry = self.notes.get(row.sample_id) if self.notes else triage.SampleNotes()
-        self._note_loaded = entry.note
-        self._syncing = True
-        try:
-            self.tags_text.value = ", ".join(entry.tags)
-            self.note_text.value = entry.note
-        finally:
-            self._syncing = False
+        self._set_fields(entry, tags=True, note=True)
         self.details.content = self._details_markdown(row)
 
     def _details_markdown(self, row: Row) -> str:
@@ -433,28 +467,33 @@ class FailuresPanel:
             except (OSError, ValueError) as e:
                 self.session.notify("Cannot save the tag", str(e), error=True)
                 return
-            self._syncing = True
-            try:
-                self.tags_text.value = ", ".join(entry.tags)
-            finally:
-                self._syncing = False
+            self._set_fields(entry, tags=True, note=False)  # a toggle is an edit of the tags: it wins
             self._refresh_method_choices()
             self._draw_page(self.notes.tags())
 
     def save_notes(self, tags_text: str, note: str) -> bool:
-        """Save the selected sample's tags and note. If someone else changed its note since it was
-        shown here, the first Save says so and shows theirs; a second Save replaces it."""
+        """Save the selected sample's tags and note. If another tab or program changed them since
+        they were shown here (while this tab's user edited them too), the first Save says so and
+        shows theirs; a second Save replaces them."""
         with self._lock:
             row = self.selected
             if row is None or self.notes is None:
                 return False
-            tags = [t for t in (x.strip() for x in tags_text.split(",")) if t]
+            try:
+                tags = list(dict.fromkeys(triage.clean_tag(t) for t in tags_text.split(",") if t.strip()))
+            except ValueError as e:
+                self.session.notify("Cannot save", str(e), error=True)
+                return False
             stored = self.notes.get(row.sample_id)
-            if stored.note != self._note_loaded and stored.note != note and not self._conflict_pending:
+            theirs_note = stored.note != self._loaded.note and stored.note != note
+            theirs_tags = stored.tags != self._loaded.tags and stored.tags != tags
+            if (theirs_note or theirs_tags) and not self._conflict_pending:
                 self._conflict_pending = True
-                self.session.notify("Note changed elsewhere",
-                                    f"Another tab or program changed the note of {row.sample_id} to: "
-                                    f"{stored.note!r}. Save again to replace it with yours.", error=True)
+                what = " and ".join(x for x, changed in (("note", theirs_note), ("tags", theirs_tags)) if changed)
+                self.session.notify(f"{what.capitalize()} changed elsewhere",
+                                    f"Another tab or program changed the {what} of {row.sample_id} to: note "
+                                    f"{stored.note!r}, tags {', '.join(stored.tags) or '(none)'}. "
+                                    "Save again to replace them with yours.", error=True)
                 return False
             try:
                 entry = self.notes.set(row.sample_id, tags=tags, note=note)
@@ -462,12 +501,7 @@ class FailuresPanel:
                 self.session.notify("Cannot save", str(e), error=True)
                 return False
             self._conflict_pending = False
-            self._note_loaded = entry.note
-            self._syncing = True
-            try:
-                self.tags_text.value = ", ".join(entry.tags)
-            finally:
-                self._syncing = False
+            self._set_fields(entry, tags=True, note=True)
             self._refresh_method_choices()
             self._draw_page(self.notes.tags())
         self.session.notify("Saved", f"{row.sample_id}: tags and note saved to {self.notes.path}")

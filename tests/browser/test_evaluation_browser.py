@@ -218,6 +218,48 @@ def test_failures_worst_first_opens_the_sample_and_tags_survive_a_restart(app_fa
     wait_until(lambda: panel2.note_text.value == "motor hides half the gear", what="the note, reloaded")
 
 
+def _note_box(page):
+    return page.locator("xpath=//label[normalize-space(text())='Note']/ancestor::div[.//textarea][1]//textarea").first
+
+
+def test_two_tabs_see_each_others_tags_and_a_note_is_not_silently_overwritten(app_factory, open_page, scored, tmp_path):
+    import shutil
+
+    folder = tmp_path / "eval"
+    shutil.copytree(scored["cli"], folder)
+    (folder / "triage.json").unlink(missing_ok=True)
+    app = app_factory(data=scored["data"])
+    (page1, s1), (page2, s2) = open_page(app), open_page(app)
+    p1, p2 = _open_failures(page1, s1, folder), _open_failures(page2, s2, folder)
+    worst = _worst(folder, "pert")
+    p1.click_row(0)  # both tabs select the worst sample (the click itself is tested above)
+    p2.click_row(0)
+    _pick(page1, "View", "Failures")
+    _pick(page2, "View", "Failures")
+    # A tag in tab 2 shows in tab 1's list.
+    page2.get_by_role("button", name="bad label", exact=True).click()
+    page1.get_by_role("button", name=f"1. {worst} (").filter(has_text="[bad label]").wait_for()
+    # Both tabs write a note at once: tab 2 saves first; tab 1's Save is refused once, saying so.
+    _note_box(page1).fill("from tab 1")
+    wait_until(lambda: p1.note_text.value == "from tab 1", what="tab 1's note")
+    _note_box(page2).fill("from tab 2")
+    wait_until(lambda: p2.note_text.value == "from tab 2", what="tab 2's note")
+    page2.get_by_role("button", name="Save tags and note").click()
+    wait_until(lambda: p2.notes.get(worst).note == "from tab 2", what="tab 2's save")
+    page1.get_by_role("button", name="Save tags and note").click()
+    page1.get_by_text("Note changed elsewhere").wait_for()
+    saved = json.loads((folder / "triage.json").read_text())["samples"][worst]
+    assert saved["note"] == "from tab 2" and saved["tags"] == ["bad label"]
+    assert p1.tags_text.value == "bad label"  # tab 1 had not touched the tags: they followed tab 2's
+    # Saving again is the user's choice: now tab 1's note replaces it.
+    page1.get_by_role("button", name="Save tags and note").click()
+    wait_until(lambda: json.loads((folder / "triage.json").read_text())["samples"][worst]["note"] == "from tab 1",
+               what="tab 1's second save")
+    assert json.loads((folder / "triage.json").read_text())["samples"][worst]["tags"] == ["bad label"]
+    # A note nobody else touched follows the other tab's save (tab 2 had not edited it since).
+    wait_until(lambda: p2.note_text.value == "from tab 1", what="tab 2's field to follow")
+
+
 def test_failures_filters_compare_and_export(app_factory, open_page, scored):
     cli = scored["cli"]
     rows = [r for r in _rows(cli / "samples.csv") if r["method"] == "pert"]

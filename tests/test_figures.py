@@ -160,3 +160,9 @@ def test_figure_command_with_the_oracle_and_a_bop_csv(small, tmp_path):
                           "--samples", "stage_2/0", "--out", str(tmp_path / "x.png")], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "unknown method 'nope'" in bad.stderr and not (tmp_path / "x.png").exists()
+    for checkpoint, said in ((tmp_path / "weights.bin", "expected a checkpoint file"),
+                             (tmp_path / "missing.pth.tar", "missing.pth.tar")):
+        bad = subprocess.run([sys.executable, "-m", "pvra_viz.cli", "figure", str(small), "--checkpoint", str(checkpoint),
+                              "--samples", "stage_2/0", "--out", str(tmp_path / "x.png")], cwd=ROOT,
+                             capture_output=True, text=True, timeout=120)
+        assert bad.returncode == 2 and said in bad.stderr and not (tmp_path / "x.png").exists()

@@ -28,11 +28,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def method_specs(args: argparse.Namespace) -> list[str]:
     """The methods in row order, as ``--pred`` specs; the demo checkpoint when none is given. A
-    checkpoint's row is named after its file (``runs/best.pth`` -> ``best``)."""
+    checkpoint's row is named after its file (``runs/best.pth.tar`` -> ``best``). ValueError for a
+    --checkpoint that is not a checkpoint file name."""
     import re
     from pathlib import Path
 
-    specs = [f"{re.sub(r'[^A-Za-z0-9._-]+', '_', Path(c).stem).lstrip('.') or 'checkpoint'}={c}" for c in args.checkpoint]
+    from pvra_viz.predictors.methods import CHECKPOINT_SUFFIXES
+
+    specs = []
+    for c in args.checkpoint:
+        if not Path(c).name.lower().endswith(CHECKPOINT_SUFFIXES):
+            raise ValueError(f"--checkpoint {c}: expected a checkpoint file ({', '.join(CHECKPOINT_SUFFIXES)})")
+        name = re.sub(r"[^A-Za-z0-9._-]+", "_", Path(c).name.split(".")[0]).strip("._-") or "checkpoint"
+        specs.append(f"{name}={c}")
     return specs + list(args.pred) or ["pvra"]
 
 
@@ -72,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         methods = resolve_methods(method_specs(args), dataset)
-    except MethodError as e:  # names the spec, the file and the line
+    except (MethodError, ValueError) as e:  # names the spec, the file and the line
         print(f"pvra-viz figure: {e}", file=sys.stderr)
         return 2
     image, tiles = qualitative_figure(samples, methods, tile_width=args.tile_width)

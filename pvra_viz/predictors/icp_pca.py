@@ -578,7 +578,16 @@ def build_model_sample(part, settings: IcpSettings) -> ModelSample:
     syms = [np.eye(3)] + [np.asarray(S, float)[:3, :3] for S in part.symmetries_discrete]
     cont = part.symmetries_continuous[0].axis if part.symmetries_continuous else None
     if cont is not None:
+        # A declared axis of revolution is the distinct axis, whatever the sampled variances say
+        # (a flat or a set-screw makes them unequal): it becomes a principal axis exactly.
         cont = np.asarray(cont, float) / np.linalg.norm(cont)
+        distinct = int(np.argmax(np.abs(axes.T @ cont)))
+        others = [k for k in range(3) if k != distinct]
+        axes = axes.copy()
+        axes[:, distinct] = cont
+        u = axes[:, others[0]] - (axes[:, others[0]] @ cont) * cont
+        axes[:, others[0]] = u / np.linalg.norm(u)
+        axes[:, others[1]] = np.cross(axes[:, (others[1] + 1) % 3], axes[:, (others[1] + 2) % 3])
     pcd = o3d.geometry.PointCloud()
     pcd.points = o3d.utility.Vector3dVector(points)
     if np.all(np.isfinite(normals)) and len(normals):

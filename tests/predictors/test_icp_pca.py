@@ -209,6 +209,12 @@ def test_hypotheses_cover_the_pca_ambiguities_once_per_symmetry():
     about_z = ContinuousSymmetry(np.array([0.0, 0, 1]), np.zeros(3))
     model = build_model_sample(Part("rod", cyl, symmetries_continuous=[about_z]), settings)
     assert model.distinct_axis is not None and len(hypotheses(A, model)) == 6 * 5
+    # A declared axis of revolution is the distinct axis even where the sampled extents differ
+    # (the real sun gear's flat): here a box declared round about Z.
+    box = build_model_sample(Part("boxy", trimesh.creation.box(extents=[0.03, 0.02, 0.01]),
+                                  symmetries_continuous=[about_z]), settings)
+    assert np.allclose(np.abs(box.axes[:, box.distinct_axis]), [0, 0, 1])
+    assert len(hypotheses(A, box)) == 6 * 5
     # The demo housing (4-fold about Z): no two hypotheses equal up to a symmetry.
     housing = demo_kit().parts["housing"]
     model = build_model_sample(housing, settings)

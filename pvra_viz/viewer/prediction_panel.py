@@ -80,6 +80,7 @@ class PredictionPanel:
         self.head.on_update(lambda _e: self._syncing or self._head_changed())
         self.keypoint.on_update(lambda _e: self._redraw_inspector())
         self.use_all.on_click(lambda _e: self.set_disabled(self._head_key(), set()))
+        self.dp.colour_by.on_update(lambda _e: self._write_legend())  # its confusion colours come and go
 
     def _close(self) -> None:
         for registered, item in ((self.registry.listeners, self._methods_changed), (self.registry.notifiers, self.session.notify)):

@@ -68,6 +68,7 @@ def _render_as_sample(session, sample):
 
 def _open(app, open_page):
     page, session = open_page(app)
+    page.set_default_timeout(60_000)  # a first software-rendered frame on a busy 2-core machine can take long
     _pick(page, "View", "Dataset")
     panel = session.panels["Dataset"]
     wait_until(lambda: panel.shown.sample is not None, timeout_s=60, what="the first sample")

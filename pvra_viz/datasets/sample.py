@@ -38,7 +38,7 @@ class PointCloud:
 
     xyz: np.ndarray  # (N, 3) float32, metres, optical camera frame
     rgb: np.ndarray  # (N, 3) uint8
-    normals: np.ndarray  # (N, 3) float32, unit, pointing towards the camera
+    normals: np.ndarray | None  # (N, 3) float32, unit, pointing towards the camera; None if not asked for
     role: np.ndarray  # (N,) uint8 ROLE_*
     part: np.ndarray  # (N,) int16 index into kit.order, -1 = background / table / distractor
     pixel: np.ndarray  # (N,) int64 flat pixel index v * W + u
@@ -102,14 +102,16 @@ class Sample:
         """(H, W) uint8 ROLE_* per pixel: the step's target, its base, or background."""
         return self._role_lut()[self.labels]
 
-    def point_cloud(self, n_points: int | None = None, seed: int = 0) -> PointCloud:
+    def point_cloud(self, n_points: int | None = None, seed: int = 0, normals: bool = True) -> PointCloud:
         """Back-project the pixels with a depth: all of them (``n_points=None``) or ``n_points`` drawn
         at random (seeded; with replacement only when fewer valid pixels exist, as PVN3D pads).
 
         Normals come from the depth image (central differences, one-sided at depth edges) and
-        point towards the camera. A frame with no valid depth gives an empty cloud.
+        point towards the camera (``normals=False``: None, for a display). A frame with no valid
+        depth gives an empty cloud.
         """
-        return cloud_geometry(self.depth_m, self.K, self.labels, self._role_lut(), n_points, seed).finish(self.rgb)
+        return cloud_geometry(self.depth_m, self.K, self.labels, self._role_lut(), n_points, seed,
+                              normals).finish(self.rgb)
 
 
 def role_lut(kit, step: int) -> np.ndarray:
@@ -128,20 +130,22 @@ class CloudGeometry:
 
     idx: np.ndarray
     xyz: np.ndarray
-    normals: np.ndarray
+    normals: np.ndarray | None
     role: np.ndarray
     part: np.ndarray
 
     def finish(self, rgb: np.ndarray) -> PointCloud:
         if self.idx.size == 0:
-            return PointCloud.empty()
+            e = PointCloud.empty()
+            return e if self.normals is not None else PointCloud(e.xyz, e.rgb, None, e.role, e.part, e.pixel)
         colours = np.take(rgb.reshape(-1, 3), self.idx, axis=0)
         return PointCloud(self.xyz, colours, self.normals, self.role, self.part, self.idx)
 
 
 def cloud_geometry(depth: np.ndarray, K: np.ndarray, labels: np.ndarray, lut: np.ndarray,
-                   n_points: int | None = None, seed: int = 0) -> CloudGeometry:
-    """Everything of :meth:`Sample.point_cloud` but the colours."""
+                   n_points: int | None = None, seed: int = 0, normals: bool = True) -> CloudGeometry:
+    """Everything of :meth:`Sample.point_cloud` but the colours. ``normals=False`` skips them
+    (``normals`` is then None): a display needs none, and they are a third of the work."""
     H, W = depth.shape
     z_img = np.ascontiguousarray(depth, dtype=np.float32)
     z_flat = z_img.reshape(-1)
@@ -157,16 +161,21 @@ def cloud_geometry(depth: np.ndarray, K: np.ndarray, labels: np.ndarray, lut: np
             idx = idx[np.sort(pick)]
     if idx.size == 0:
         e = PointCloud.empty()
-        return CloudGeometry(e.pixel, e.xyz, e.normals, e.role, e.part)
+        return CloudGeometry(e.pixel, e.xyz, e.normals if normals else None, e.role, e.part)
+    n = None
     if idx.size > (H * W) // 8 and float(K[0, 1]) == 0.0:
-        xyz, normals = _dense_cloud(z_img, K, idx)
+        if normals:
+            xyz, n = _dense_cloud(z_img, K, idx)
+        else:
+            xyz = _dense_xyz(z_img, K, idx)
     else:
         v, u = np.divmod(idx, W)
         z = z_flat[idx]
         xyz = backproject(K, u, v, z)
-        normals = depth_normals(z_img, K, u, v, z)
+        if normals:
+            n = depth_normals(z_img, K, u, v, z)
     lab = np.take(labels.reshape(-1), idx)
-    return CloudGeometry(idx.astype(np.int64, copy=False), xyz, normals, np.take(lut, lab), lab.astype(np.int16) - 1)
+    return CloudGeometry(idx.astype(np.int64, copy=False), xyz, n, np.take(lut, lab), lab.astype(np.int16) - 1)
 
 
 _RAY_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
@@ -290,6 +299,18 @@ def _dense_cloud(z: np.ndarray, K: np.ndarray, idx: np.ndarray, rel_jump: float 
     np.divide(np.float32(1), t, out=t)
     cv2.merge([np.multiply(nx, t, out=nx), np.multiply(ny, t, out=ny), np.multiply(nz, t, out=nz)], dst=n_img)
     return (np.take(xyz_img.reshape(-1, 3), idx, axis=0), np.take(n_img.reshape(-1, 3), idx, axis=0))
+
+
+def _dense_xyz(z: np.ndarray, K: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """The xyz of :func:`_dense_cloud` alone (the same float32 products, so the same values)."""
+    import cv2
+
+    H, W = z.shape
+    xi, yi = _ray_images(K, W, H)
+    x, y = _SCRATCH.get((H, W), "x y")
+    (xyz_img,) = _SCRATCH.get((H, W, 3), "xyz")
+    cv2.merge([np.multiply(xi.reshape(H, W), z, out=x), np.multiply(yi.reshape(H, W), z, out=y), z], dst=xyz_img)
+    return np.take(xyz_img.reshape(-1, 3), idx, axis=0)
 
 
 def xyz_image(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -421,17 +442,19 @@ class Dataset(ABC):
         return self._sample(step, index, None)[0]
 
     @abstractmethod
-    def _sample(self, step: int, index: int, cloud: tuple[int | None, int] | None) -> tuple[Sample, PointCloud | None]:
-        """Read one sample and, if ``cloud`` = (n_points, seed), its point cloud too."""
+    def _sample(self, step: int, index: int, cloud: tuple[int | None, int, bool] | None) -> tuple[Sample, PointCloud | None]:
+        """Read one sample and, if ``cloud`` = (n_points, seed, normals), its point cloud too
+        (``cloud_geometry(depth, K, labels, lut, *cloud)``)."""
 
     def __len__(self) -> int:
         return sum(self.count(s) for s in self.steps)
 
     def sample_with_cloud(self, step: int, index: int, n_points: int | None = None,
-                          seed: int = 0) -> tuple[Sample, PointCloud]:
+                          seed: int = 0, normals: bool = True) -> tuple[Sample, PointCloud]:
         """``sample(step, index)`` and its ``point_cloud(n_points, seed)`` in one call; readers
-        overlap the back-projection with the decoding of the RGB image (the same result, faster)."""
-        return self._sample(step, index, (n_points, seed))
+        overlap the back-projection with the decoding of the RGB image (the same result, faster).
+        ``normals=False``: the cloud's ``normals`` is None (a display path; the points are the same)."""
+        return self._sample(step, index, (n_points, seed, normals))
 
     def keys(self) -> Iterator[tuple[int, int]]:
         """Every (step, index), step by step."""

@@ -27,10 +27,16 @@ POINT_COUNT_CHOICES = {"all": None, "12288 (network input)": 12288, "4096": 4096
 LAYER_TOGGLES = {"Points": "points", "Target box": "target_box", "Assembly box": "assembly_box",
                  "CAD models": "cad", "Target ghost (assembled)": "ghost", "Keypoints": "keypoints", "Camera": "camera"}
 PANEL_IMAGE_WIDTH = 320
-PREFETCH_KEEP = 4  # samples kept loaded per tab: the current one and its neighbours
+PREFETCH_KEEP = 6  # samples kept loaded per tab (about 10 MB each): the current one, its neighbours, the last ones seen
 # The frustum's photo is drawn only while it takes less than this share of the view's height:
 # seen from the sample's camera (where the view opens) it would hide the whole scene.
 CAMERA_IMAGE_MAX_COVER = 0.3
+
+
+def load_for_display(dataset, step: int, index: int, n_points):
+    """A sample and its cloud as the view draws it: no normals (a display needs none; the points
+    are the same float32 values)."""
+    return dataset.sample_with_cloud(step, index, n_points=n_points, seed=0, normals=False)
 
 
 class SamplePrefetcher:
@@ -44,22 +50,37 @@ class SamplePrefetcher:
         self._lock = threading.Lock()
 
     def _load(self, dataset, step: int, index: int, n_points):
-        sample, cloud = dataset.sample_with_cloud(step, index, n_points=n_points, seed=0)
+        sample, cloud = load_for_display(dataset, step, index, n_points)
         return sample, cloud, self._sanity(sample)
 
     def get(self, dataset, step: int, index: int, n_points) -> tuple[object, object, Future]:
-        """(sample, cloud, sanity future) for a key: from the prefetched ones if there, else loaded
-        now, its sanity figures then computed in the background. Raises what the reader raises."""
+        """(sample, cloud, sanity future) for a key: from the loaded ones if there, else loaded
+        now, its sanity figures then computed in the background. Raises what the reader raises.
+        The sample stays loaded (Previous after Next decodes nothing again)."""
         key = (id(dataset), step, index, n_points)
         with self._lock:
-            future = self._futures.pop(key, None)
+            future = self._futures.get(key)
+            if future is not None:
+                self._futures.move_to_end(key)
         if future is not None and not future.cancelled():
             sample, cloud, sanity = future.result()
             done: Future = Future()
             done.set_result(sanity)
             return sample, cloud, done
-        sample, cloud = dataset.sample_with_cloud(step, index, n_points=n_points, seed=0)
-        return sample, cloud, self._pool.submit(self._sanity, sample)
+        sample, cloud = load_for_display(dataset, step, index, n_points)
+        sanity = self._pool.submit(self._sanity, sample)
+
+        def keep(f: Future) -> None:  # once its figures are there, like a prefetched one
+            if not f.cancelled() and f.exception() is None:
+                loaded: Future = Future()
+                loaded.set_result((sample, cloud, f.result()))
+                with self._lock:
+                    if key not in self._futures:
+                        self._futures[key] = loaded
+                        self._futures.move_to_end(key, last=False)  # the oldest: neighbours come after
+
+        sanity.add_done_callback(keep)
+        return sample, cloud, sanity
 
     def prefetch(self, dataset, keys: list[tuple[int, int]], n_points) -> None:
         with self._lock:
@@ -263,7 +284,10 @@ class DatasetPanel:
                 self.camera_to_sample()
 
     def show(self, step: int, index: int) -> dict:
-        """Load, back-project, colour and send one sample. Returns its timings (ms)."""
+        """Load, back-project, colour and send one sample. Returns its timings (ms).
+
+        The scene's messages go out as one batch (viser's atomic): the browser never draws half a
+        switch, and the event loop is woken once, not for each of the ~80 messages."""
         with self._lock:
             t0 = time.perf_counter()
             self.shown = Shown(step=step, index=index)
@@ -280,10 +304,11 @@ class DatasetPanel:
                 self.shown.sanity = sanity.result()
             else:  # a jump: the figures follow when ready, off the path of the switch
                 sanity.add_done_callback(lambda f, sample=sample: self._sanity_ready(sample, f))
-            self._draw_points(cloud)
-            t2 = time.perf_counter()
-            self._draw_ground_truth(sample)
-            t3 = time.perf_counter()
+            with self.session.client.atomic():
+                self._draw_points(cloud)
+                t2 = time.perf_counter()
+                self._draw_ground_truth(sample)
+                t3 = time.perf_counter()
             self._draw_images(sample)
             t4 = time.perf_counter()
             self._write_info(sample)
@@ -322,9 +347,9 @@ class DatasetPanel:
         """Send the points; ``cloud`` is the back-projection at the chosen count, if already made."""
         sample = self.shown.sample
         if cloud is None:
-            cloud = sample.point_cloud(n_points=self._n_points(), seed=0)
+            cloud = sample.point_cloud(n_points=self._n_points(), seed=0, normals=False)
         if len(cloud) > MAX_POINTS_SHOWN:  # more than a software-rendered browser draws smoothly
-            cloud = sample.point_cloud(n_points=MAX_POINTS_SHOWN, seed=0)
+            cloud = sample.point_cloud(n_points=MAX_POINTS_SHOWN, seed=0, normals=False)
         self.shown.cloud = cloud
         self.shown.colours = {}
         if self.predictions.draws_points(self.colour_by.value):  # a method's own labelled points
@@ -366,15 +391,9 @@ class DatasetPanel:
         shown_parts = {n: sample.T_cam_part[n] for n in (step.target, step.base, *step.assembled) if n in sample.T_cam_part}
         self.layers.set_cad(shown_parts, {step.target: roles.TARGET_RGB, step.base: roles.BASE_RGB})
         self.layers.set_ghost(target, T_cam_assembled)
-        keypoints = self.app.target_keypoints(kit, step.target)
-        if keypoints is None:
-            self.layers.set_keypoints(None, None, 0)
-        else:
-            from pvra_viz.geometry import transform_points
-
-            self.layers.set_keypoints(None if T_cam_target is None else transform_points(T_cam_target, keypoints),
-                                      None if T_cam_assembled is None else transform_points(T_cam_assembled, keypoints),
-                                      radius_m=target.diameter_m * 0.025)
+        keypoints = self.app.target_keypoints(kit, step.target)  # in the target's frame
+        self.layers.set_keypoints(keypoints, T_cam_target, T_cam_assembled,
+                                  radius_m=0.0 if keypoints is None else target.diameter_m * 0.025)
         for label, group in LAYER_TOGGLES.items():
             self.layers.set_visible(group, bool(self.toggles[label].value))
 

@@ -33,7 +33,8 @@ def _viser_frustum_volume_scale(fov_y: float, aspect: float) -> float:
 def point_colours(cloud, mode: str) -> np.ndarray:
     """(N, 3) uint8 colours of a PointCloud for a colouring mode."""
     if mode == "role":
-        out = (cloud.rgb.astype(np.float32) * BACKGROUND_DIM).astype(np.uint8)
+        # cv2 scales uint8 in one SIMD pass (rounding, where numpy's float round trip truncated).
+        out = cv2.convertScaleAbs(cloud.rgb, alpha=BACKGROUND_DIM).reshape(-1, 3)
         for role in (roles.ROLE_TARGET, roles.ROLE_BASE):
             out[cloud.role == role] = roles.ROLE_RGB[role]
         return out
@@ -50,7 +51,7 @@ def point_colours(cloud, mode: str) -> np.ndarray:
             return np.zeros((0, 3), np.uint8)
         lo, hi = np.percentile(z, [1, 99])
         scaled = np.clip((z - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
-        return cv2.applyColorMap(scaled[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1].copy()
+        return _TURBO_RGB[scaled]
     raise ValueError(f"unknown colouring {mode!r}; choose from {POINT_COLOURINGS}")
 
 
@@ -64,9 +65,12 @@ def depth_colour_image(depth_m: np.ndarray, width: int | None = None) -> np.ndar
     if valid.any():
         lo, hi = np.percentile(depth_m[valid], [1, 99])
         scaled = np.clip((depth_m - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
-        out = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)[..., ::-1].copy()
+        out = _TURBO_RGB[scaled]  # a table lookup: cv2.applyColorMap is 10x slower on a busy machine
         out[~valid] = 0
     return out
+
+
+_TURBO_RGB = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1].copy()
 
 
 class SampleLayers:
@@ -82,7 +86,9 @@ class SampleLayers:
         self.box_handles: dict[str, object] = {}
         self.meshes: dict[str, object] = {}
         self.ghosts: dict[str, object] = {}
-        self.keypoint_nodes: dict[tuple[str, int], tuple] = {}
+        self.keypoint_nodes: dict[tuple[str, int], tuple] = {}  # (pose, index) -> (sphere, label), in the pose's frame
+        self.keypoint_frames: dict[str, object] = {}  # pose -> the frame at that pose of the target
+        self._keypoints_shown: dict[str, tuple[np.ndarray, float]] = {}
         self.frustum = None
         self._frustum_shape = None
         self._camera_image = None
@@ -106,7 +112,7 @@ class SampleLayers:
     def set_cloud(self, xyz: np.ndarray, colours: np.ndarray, point_size_m: float) -> None:
         # float32: float16 would round sensor coordinates to ~0.1 mm steps at 0.5 m.
         name = f"{self.root}/points/cloud"
-        self.cloud_handle = self.scene.add_point_cloud(name, xyz.astype(np.float32), colours, precision="float32",
+        self.cloud_handle = self.scene.add_point_cloud(name, np.asarray(xyz, np.float32), colours, precision="float32",
                                                        point_size=point_size_m, point_shape="square", point_shading="flat")
 
     def set_colours(self, colours: np.ndarray) -> None:
@@ -155,33 +161,43 @@ class SampleLayers:
         draw.set_pose(ghost, T_cam_assembled)
         ghost.visible = True
 
-    def set_keypoints(self, kp_current_cam: np.ndarray | None, kp_assembled_cam: np.ndarray | None,
-                      radius_m: float) -> None:
-        """Keypoints of the target at its current pose (green) and assembled pose (red), numbered.
+    def set_keypoints(self, keypoints_part: np.ndarray | None, T_cam_current: np.ndarray | None,
+                      T_cam_assembled: np.ndarray | None, radius_m: float) -> None:
+        """The target's keypoints (its own frame) at its current pose (green) and assembled pose
+        (red), numbered; None hides a pose.
 
-        Nodes are made once per (pose, index) and moved afterwards: a new sample sends
-        positions, not spheres."""
-        wanted = set()
-        for tag, kps, colour in (("current", kp_current_cam, roles.TARGET_BOX_RGB),
-                                 ("assembled", kp_assembled_cam, roles.ASSEMBLY_BOX_RGB)):
-            for i, p in enumerate([] if kps is None else kps):
-                key = (tag, i)
-                wanted.add(key)
-                nodes = self.keypoint_nodes.get(key)
+        The spheres of each pose hang under one frame placed at that pose: a new sample moves two
+        frames (a few bytes); spheres are sent again only when the target's keypoints change."""
+        for tag, T_cam_pose, colour in (("current", T_cam_current, roles.TARGET_BOX_RGB),
+                                        ("assembled", T_cam_assembled, roles.ASSEMBLY_BOX_RGB)):
+            frame = self.keypoint_frames.get(tag)
+            if frame is None:
+                frame = self.keypoint_frames[tag] = self.scene.add_frame(f"{self.root}/keypoints/{tag}", show_axes=False)
+            if keypoints_part is None or T_cam_pose is None:
+                frame.visible = False
+                continue
+            draw.set_pose(frame, T_cam_pose)
+            frame.visible = True
+            shown = self._keypoints_shown.get(tag)
+            if shown is not None and shown[1] == radius_m and np.array_equal(shown[0], keypoints_part):
+                continue
+            self._keypoints_shown[tag] = (np.array(keypoints_part, copy=True), radius_m)
+            for i, p in enumerate(keypoints_part):
+                nodes = self.keypoint_nodes.get((tag, i))
                 if nodes is None:
                     sphere = self.scene.add_icosphere(f"{self.root}/keypoints/{tag}/{i}", radius=radius_m,
                                                       color=colour, position=p, subdivisions=1)
                     label = self.scene.add_label(f"{self.root}/keypoints/{tag}/{i}_label", str(i), position=p,
                                                  font_screen_scale=0.7)
-                    self.keypoint_nodes[key] = (sphere, label)
+                    self.keypoint_nodes[(tag, i)] = (sphere, label)
                 else:
                     if nodes[0].radius != radius_m:
                         nodes[0].radius = radius_m
                     nodes[0].position = nodes[1].position = p
                     nodes[0].visible = nodes[1].visible = True
-        for key, nodes in self.keypoint_nodes.items():
-            if key not in wanted:
-                nodes[0].visible = nodes[1].visible = False
+            for (t, i), nodes in self.keypoint_nodes.items():
+                if t == tag and i >= len(keypoints_part):
+                    nodes[0].visible = nodes[1].visible = False
 
     def set_camera(self, K: np.ndarray, width: int, height: int, rgb_small: np.ndarray) -> None:
         """The sample's camera as a frustum textured with its image, at the origin of the frame.

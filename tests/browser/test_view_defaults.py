@@ -11,11 +11,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pvra_viz import geometry, roles
 from tests.browser.helpers import hue_mask, project, render, wait_until
 
 H, W = 760, 1100  # the test page's size: what the browser shows
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _keep(img: np.ndarray, name: str) -> None:
@@ -57,7 +59,7 @@ def _pieces(mask: np.ndarray) -> int:
 def test_dataset_view_untouched_defaults(app_factory, open_page):
     """Switch View to Dataset and look: the role-coloured cloud inside its dashed boxes, not the
     camera frustum's photo (issue 12: the image at 0.06 m in front of the camera filled the view)."""
-    app = app_factory()
+    app = app_factory(annotations_root=ROOT / "annotations")  # the checkout's keypoints, as `python app.py` reads them (read only)
     page, session = open_page(app)
     page.get_by_label("View").click()
     page.get_by_role("option", name="Dataset", exact=True).click()
@@ -86,6 +88,18 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
     # the dimmed scene (the photo was bright), and the scene's own background is visible.
     photo_like = (img.astype(int).sum(2) > 3 * 200).mean()
     assert photo_like < 0.5, f"{photo_like:.0%} of the view is bright: the frustum's photo?"
+
+    # The target's keypoints (annotations/demo/) at both poses: numbered spheres in their frames.
+    kps = app.target_keypoints(kit, sample.target)
+    assert kps is not None and len(kps) == 8
+    for tag, T in (("current", T_cam_target), ("assembled", T_cam_assembled)):
+        frame = panel.layers.keypoint_frames[tag]
+        T_frame = geometry.make_T(Rotation.from_quat(np.roll(frame.wxyz, -1)).as_matrix(), frame.position)
+        for i, p in enumerate(kps):
+            sphere, _label = panel.layers.keypoint_nodes[(tag, i)]
+            assert sphere.visible and frame.visible
+            np.testing.assert_allclose(geometry.transform_points(T_frame, np.asarray(sphere.position)[None])[0],
+                                       geometry.transform_points(T, p[None])[0], atol=1e-6)
 
     # The dashed green target box and red assembly box, each where its corners project.
     # Lines are drawn unlit in their exact colour; the dimmed scene (a green-painted part) stays darker.

@@ -123,3 +123,19 @@ def test_roles_follow_the_step():
             np.testing.assert_array_equal(pc.part, labels.reshape(-1)[pc.pixel].astype(np.int16) - 1)
             np.testing.assert_array_equal(pc.rgb, rgb.reshape(-1, 3)[pc.pixel])
             assert pc.part.min() == -1 and pc.part.max() == len(kit.order) - 1
+
+
+@pytest.mark.parametrize("n_points", [None, 300])  # the whole-image path and the gathered one
+def test_a_cloud_without_normals_has_the_same_points(n_points):
+    """The viewer's display path skips the normals; the points, colours and labels stay bit-identical."""
+    n = np.array([0.3, -0.2, -1.0])
+    depth = plane_depth(n / np.linalg.norm(n), -0.5)
+    depth[5:9, 10:20] = 0  # some pixels without depth
+    rng = np.random.default_rng(1)
+    labels = rng.integers(0, 4, depth.shape).astype(np.uint8)
+    s = make_sample(depth, labels, rgb=rng.integers(0, 255, depth.shape + (3,)).astype(np.uint8))
+    full, bare = s.point_cloud(n_points, seed=3), s.point_cloud(n_points, seed=3, normals=False)
+    assert bare.normals is None and full.normals.shape == (len(full), 3)
+    assert bare.xyz.dtype == np.float32
+    for field in ("xyz", "rgb", "role", "part", "pixel"):
+        assert np.array_equal(getattr(full, field), getattr(bare, field)), field

@@ -1,0 +1,73 @@
+"""The Dataset view's loader: each sample's PNGs decoded once while it stays near the shown one,
+and the display path asks for no normals."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+
+from pvra_viz.viewer.dataset_panel import PREFETCH_KEEP, SamplePrefetcher
+
+
+class CountingDataset:
+    """Stands in for a reader: records every load (a load = decoding the sample's PNGs)."""
+
+    def __init__(self) -> None:
+        self.loads: Counter = Counter()
+        self.normals_asked: set = set()
+        self.lock = threading.Lock()
+
+    def sample_with_cloud(self, step, index, n_points=None, seed=0, normals=True):
+        with self.lock:
+            self.loads[(step, index)] += 1
+            self.normals_asked.add(normals)
+        return f"sample {step}/{index}", f"cloud {step}/{index}"
+
+
+def _settle(pf: SamplePrefetcher) -> None:
+    deadline = time.time() + 10
+    while time.time() < deadline:
+        with pf._lock:
+            if all(f.done() for f in pf._futures.values()):
+                return
+        time.sleep(0.01)
+
+
+def test_next_then_previous_decodes_each_sample_once():
+    ds = CountingDataset()
+    pf = SamplePrefetcher(sanity=lambda sample: {"sanity of": sample})
+    try:
+        shown = []
+        for index in (5, 6, 7, 6, 5, 6):  # Next, Next, Previous, Previous, Next
+            sample, cloud, sanity = pf.get(ds, 1, index, None)
+            shown.append((sample, cloud, sanity.result(timeout=10)))
+            _settle(pf)
+            pf.prefetch(ds, [(1, index + 1), (1, index - 1)], None)
+            _settle(pf)
+        assert shown[3] == ("sample 1/6", "cloud 1/6", {"sanity of": "sample 1/6"})
+        assert max(ds.loads.values()) == 1, ds.loads  # nothing read twice
+        assert set(ds.loads) == {(1, i) for i in range(4, 9)}
+        assert ds.normals_asked == {False}
+        with pf._lock:
+            assert len(pf._futures) <= PREFETCH_KEEP
+    finally:
+        pf.close()
+
+
+def test_a_jump_loads_now_and_is_kept_for_coming_back():
+    ds = CountingDataset()
+    pf = SamplePrefetcher(sanity=lambda sample: {})
+    try:
+        pf.get(ds, 2, 10, None)
+        _settle(pf)
+        pf.prefetch(ds, [(2, 11), (2, 9)], None)
+        _settle(pf)
+        pf.get(ds, 2, 11, None)  # Next: prefetched
+        _settle(pf)
+        pf.prefetch(ds, [(2, 12), (2, 10)], None)  # the jumped-to sample is still loaded
+        _settle(pf)
+        pf.get(ds, 2, 10, None)
+        assert ds.loads == Counter({(2, 10): 1, (2, 11): 1, (2, 9): 1, (2, 12): 1})
+    finally:
+        pf.close()

@@ -53,9 +53,9 @@ def parse_range(text: str) -> tuple[float | None, float | None]:
 def row_label(rank: int, row: Row, tags: list[str]) -> str:
     """The text of a row's button."""
     result = (f"no pose ({row.failure or 'no reason given'})" if row.e_step is None
-              else f"e_step {row.e_step:.3f} {'pass' if row.passed else 'fail'}")
+              else f"{row.e_step:.3f} {'pass' if row.passed else 'fail'}")
     tag_text = f" [{', '.join(tags)}]" if tags else ""
-    return f"{rank}. {row.sample_id} (step {row.step}, {row.target}): {result}{tag_text}"
+    return f"{rank}. {row.sample_id} (step {row.step}, {row.target}) {result}{tag_text}"
 
 
 def read_evaluation_info(folder: Path) -> dict:
@@ -378,12 +378,12 @@ class FailuresPanel:
 
         others = [r for r in self.rows if r.sample_id == row.sample_id and r.method != row.method]
         lines = [f"**`{row.sample_id}`** (step {row.step}, target `{row.target}`, base `{row.base}`), method **{row.method}**",
-                 "", "| | value |", "|---|---|",
+                 "", "| figure | value |", "|---|---|",
                  f"| T/A MSSD | {num(row.mssd_target_mm, '.2f')} / {num(row.mssd_assembly_mm, '.2f')} mm |",
                  f"| e_target / e_assembly | {num(row.e_target, '.4f')} / {num(row.e_assembly, '.4f')} |",
                  f"| e_step | {num(row.e_step, '.4f')} ({row.outcome}) |",
                  f"| IoU target / base | {num(row.iou_target, '.3f')} / {num(row.iou_base, '.3f')} |",
-                 f"| time | {num(None if row.time_s is None else row.time_s * 1e3, '.0f')} ms |"]
+                 f"| time | {'-' if row.time_s is None else format(row.time_s * 1e3, '.0f') + ' ms'} |"]
         if row.failure:
             lines.append(f"| failure | {row.failure} |")
         for o in others:

@@ -90,56 +90,67 @@ _REQUIRED = ("method", "sample_id", "step", "e_step")
 _TRUE = {"1", "true", "yes", "pass", "True"}
 
 
-def _float(text: str, where: str, column: str) -> float | None:
-    text = (text or "").strip()
-    if text == "" or text.lower() in ("nan", "none", "null"):
+def _float(text: str, where, column: str) -> float | None:
+    """A number cell; '' (and nan/none) = missing. ``where()`` names the line, built only on error."""
+    if not text or text in ("nan", "NaN", "none", "None", "null"):
         return None
     try:
         return float(text)
     except ValueError:
-        raise TriageError(f"{where}: column {column!r} must be a number, got {text!r}") from None
+        if text.strip() == "":
+            return None
+        raise TriageError(f"{where()}: column {column!r} must be a number, got {text!r}") from None
 
 
 def read_samples_csv(path: str | Path) -> list[Row]:
     """Every row of an evaluation's samples.csv. Raises TriageError naming the file and line."""
+    from pvra_viz.metrics.accuracy import HEADLINE_THRESHOLD
+
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise TriageError(f"{path}: cannot read the evaluation table ({e})") from None
-    reader = csv.DictReader(io.StringIO(text))
-    header = reader.fieldnames or []
-    column = {}
+    reader = csv.reader(io.StringIO(text))
+    header = next(reader, [])
+    column: dict[str, int] = {}
     for key, names in _COLUMNS.items():
         found = next((n for n in names if n in header), None)
         if found is not None:
-            column[key] = found
+            column[key] = header.index(found)
     missing = [k for k in _REQUIRED if k not in column]
     if missing:
         raise TriageError(f"{path}: line 1: no column {', '.join(repr(_COLUMNS[k][0]) for k in missing)} "
                           f"(the header is {', '.join(header) or 'empty'}); expected pvra-viz evaluate's samples.csv")
+    # Column positions (-1: the table has no such column; the cell reads as empty).
+    at = {key: column.get(key, -1) for key in _COLUMNS}
     rows = []
     for line_no, rec in enumerate(reader, start=2):
-        where = f"{path}: line {line_no}"
-        get = lambda key: (rec.get(column[key]) or "") if key in column else ""  # noqa: E731
+        if not rec:
+            continue
+        rec.append("")  # index -1 (a missing column) reads this empty cell
+        where = lambda: f"{path}: line {line_no}"  # noqa: E731
+        cell = lambda key: rec[at[key]] if at[key] < len(rec) else ""  # noqa: E731
         try:
-            step = int(get("step"))
+            step = int(cell("step"))
         except ValueError:
-            raise TriageError(f"{where}: column 'step' must be an integer, got {get('step')!r}") from None
-        sample_id = get("sample_id").strip()
+            raise TriageError(f"{where()}: column 'step' must be an integer, got {cell('step')!r}") from None
+        sample_id = cell("sample_id").strip()
         if not sample_id:
-            raise TriageError(f"{where}: empty sample id")
-        e_step = _float(get("e_step"), where, column["e_step"])
-        passed_text = get("passed").strip()
-        passed = (passed_text in _TRUE) if passed_text else (e_step is not None and e_step < 0.15)
+            raise TriageError(f"{where()}: empty sample id")
+        e_step = _float(cell("e_step"), where, "e_step")
+        passed_text = cell("passed").strip()
+        passed = (passed_text in _TRUE) if passed_text else (e_step is not None and e_step < HEADLINE_THRESHOLD)
         rows.append(Row(
-            method=get("method").strip(), sample_id=sample_id, step=step, target=get("target").strip(),
-            base=get("base").strip(), e_step=e_step, passed=bool(passed and e_step is not None),
-            e_target=_float(get("e_target"), where, "e_target"), e_assembly=_float(get("e_assembly"), where, "e_assembly"),
-            mssd_target_mm=_float(get("mssd_target_mm"), where, "mssd_target_mm"),
-            mssd_assembly_mm=_float(get("mssd_assembly_mm"), where, "mssd_assembly_mm"),
-            iou_target=_float(get("iou_target"), where, "iou_target"), iou_base=_float(get("iou_base"), where, "iou_base"),
-            time_s=_float(get("time_s"), where, "time_s"), failure=get("failure").strip()))
+            method=cell("method").strip(), sample_id=sample_id, step=step, target=cell("target").strip(),
+            base=cell("base").strip(), e_step=e_step, passed=bool(passed and e_step is not None),
+            e_target=_float(cell("e_target"), where, "e_target"),
+            e_assembly=_float(cell("e_assembly"), where, "e_assembly"),
+            mssd_target_mm=_float(cell("mssd_target_mm"), where, "mssd_target_mm"),
+            mssd_assembly_mm=_float(cell("mssd_assembly_mm"), where, "mssd_assembly_mm"),
+            iou_target=_float(cell("iou_target"), where, "iou_target"),
+            iou_base=_float(cell("iou_base"), where, "iou_base"),
+            time_s=_float(cell("time_s"), where, "time_s"), failure=cell("failure").strip()))
     return rows
 
 

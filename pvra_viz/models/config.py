@@ -27,6 +27,9 @@ class ModelConfig:
     image_features: int = 64        # per-point RGB embedding gathered at each point's pixel
     # --- point stream (PointNet++, kNN grouping)
     sa_npoints: tuple[int, ...] = (512, 128, 32)
+    # How each level picks its centres: "fps", or "random" (the first points of the randomly
+    # ordered input: uniform, and on 2 CPU cores several times cheaper than a 512-step FPS loop).
+    sa_sampling: tuple[str, ...] = ("random", "fps", "fps")
     sa_neighbours: tuple[int, ...] = (32, 32, 16)
     sa_mlps: tuple[tuple[int, ...], ...] = ((32, 32, 64), (64, 64, 128), (128, 128, 256))
     fp_mlps: tuple[tuple[int, ...], ...] = ((256, 256), (256, 128), (128, 128, 128))
@@ -73,7 +76,7 @@ PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(
         preset="paper", n_points=12288, image_scale=1.0, cnn_stem_kernel=7,
         cnn_channels=(64, 128, 256, 512), cnn_blocks=(3, 4, 6, 3), image_features=128,
-        sa_npoints=(2048, 1024, 512, 128), sa_neighbours=(32, 32, 32, 16),
+        sa_npoints=(2048, 1024, 512, 128), sa_neighbours=(32, 32, 32, 16), sa_sampling=("fps",) * 4,
         sa_mlps=((32, 32, 64), (64, 96, 128), (128, 196, 256), (256, 384, 512)),
         fp_mlps=((512, 512), (256, 256), (256, 128), (128, 128, 128)),
         fusion_width=512, global_width=1024, head_widths=(1024, 512, 128),

@@ -77,7 +77,7 @@ class PvraNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.rgb = ResNetStream(cfg)
-        self.points = PointNet2(6, cfg.sa_npoints, cfg.sa_neighbours, cfg.sa_mlps, cfg.fp_mlps)
+        self.points = PointNet2(6, cfg.sa_npoints, cfg.sa_neighbours, cfg.sa_mlps, cfg.fp_mlps, cfg.sa_sampling)
         fused_in = self.points.out_channels + cfg.image_features + cfg.n_steps
         self.local = mlp1d([fused_in, cfg.fusion_width, cfg.fusion_width])
         self.global_ = mlp1d([cfg.fusion_width, cfg.global_width])

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 
+@torch.no_grad()
 def farthest_point_sample(xyz: torch.Tensor, n: int) -> torch.Tensor:
     """(B, n) indices of ``n`` points of ``xyz`` (B, N, 3) chosen by farthest point sampling,
     starting from point 0 (the input order is already random, so this is a random start)."""
@@ -62,14 +63,21 @@ class SetAbstraction(nn.Module):
     """Sample ``npoint`` centres by FPS, group each centre's ``k`` nearest points (coordinates
     relative to the centre, with their features), a shared MLP, max over the group."""
 
-    def __init__(self, npoint: int, k: int, in_channels: int, widths: tuple[int, ...]):
+    def __init__(self, npoint: int, k: int, in_channels: int, widths: tuple[int, ...], sampling: str = "fps"):
         super().__init__()
-        self.npoint, self.k = npoint, k
+        self.npoint, self.k, self.sampling = npoint, k, sampling
         self.mlp = mlp2d([in_channels + 3, *widths])
 
     def forward(self, xyz: torch.Tensor, feats: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """xyz (B, N, 3), feats (B, C, N) -> centres (B, S, 3), features (B, C', S)."""
-        centres = gather(xyz, farthest_point_sample(xyz, self.npoint))
+        """xyz (B, N, 3), feats (B, C, N) -> centres (B, S, 3), features (B, C', S).
+
+        ``sampling="random"`` takes the first ``npoint`` points as centres: the caller gives the
+        points in random order, so they are a uniform sample, without FPS's sequential loop
+        (hundreds of small operations per level, the most expensive part on a CPU)."""
+        if self.sampling == "random":
+            centres = xyz[:, : min(self.npoint, xyz.shape[1])]
+        else:
+            centres = gather(xyz, farthest_point_sample(xyz, self.npoint))
         _, nb = knn(centres, xyz, self.k)                       # (B, S, k)
         grouped = gather(xyz, nb) - centres[:, :, None, :]      # (B, S, k, 3)
         if feats is not None:
@@ -100,13 +108,14 @@ class FeaturePropagation(nn.Module):
 class PointNet2(nn.Module):
     """The point stream: SA levels down, FP levels back to every input point."""
 
-    def __init__(self, in_channels: int, npoints, neighbours, sa_mlps, fp_mlps):
+    def __init__(self, in_channels: int, npoints, neighbours, sa_mlps, fp_mlps, sampling=None):
         super().__init__()
         self.sa = nn.ModuleList()
         channels = [in_channels]
         c = in_channels
-        for npoint, k, widths in zip(npoints, neighbours, sa_mlps):
-            self.sa.append(SetAbstraction(npoint, k, c, widths))
+        sampling = sampling or ["fps"] * len(npoints)
+        for npoint, k, widths, how in zip(npoints, neighbours, sa_mlps, sampling):
+            self.sa.append(SetAbstraction(npoint, k, c, widths, how))
             c = widths[-1]
             channels.append(c)
         self.fp = nn.ModuleList()

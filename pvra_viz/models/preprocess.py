@@ -93,18 +93,20 @@ def candidates(rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, cfg: ModelCo
 
 
 def draw(c: Candidates, n_points: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices into ``c`` of the N points the network sees: off-plane pixels without repetition,
-    padded with table pixels (then repeats, as PVN3D pads) when there are too few."""
+    """Indices into ``c`` of the N points the network sees, in random order: off-plane pixels
+    without repetition, padded with table pixels (then repeats, as PVN3D pads) when there are
+    too few."""
     if len(c) == 0:
         return np.zeros(0, np.int64)
     if c.n_off >= n_points:
-        return np.sort(rng.choice(c.n_off, n_points, replace=False))
+        return rng.choice(c.n_off, n_points, replace=False)
     rest = len(c) - c.n_off
     if c.n_off + rest >= n_points:
         pad = c.n_off + rng.choice(rest, n_points - c.n_off, replace=False)
     else:
         pad = rng.choice(len(c), n_points - c.n_off, replace=True)
-    return np.sort(np.concatenate([np.arange(c.n_off), pad]))
+    # In random order: the network's first level takes the first points as a uniform sample.
+    return rng.permutation(np.concatenate([np.arange(c.n_off), pad]))
 
 
 @dataclass

@@ -93,12 +93,17 @@ def main() -> None:
                     with pf._lock:
                         pf._futures.clear()
 
+            stalled: list = []
+
             def switch_times(order, settle_s: float, jump: bool):
                 out = []
                 for s, i in order:
                     # A person clicks once the browser has drawn the last sample; without the wait the
                     # software-rendering browser competes for the same 2 cores and the figure measures it.
-                    session.client.get_render(120, 160, timeout=120)
+                    try:
+                        session.client.get_render(120, 160, timeout=120)
+                    except TimeoutError:  # a machine so busy that no frame came: switch anyway, say so
+                        stalled.append((s, i))
                     time.sleep(settle_s)
                     idle_worker(forget=jump)
                     cpu0 = time.thread_time()
@@ -148,7 +153,7 @@ def main() -> None:
         print(json.dumps(points_needed))
     print(json.dumps({"name": "bench_viewer_wall_s", "value": round(time.perf_counter() - started, 1), "unit": "s",
                       "switches": len(drawn_next) + len(drawn_jump) + len(server_next) + len(server_jump),
-                      "load_average_1min": os.getloadavg()[0]}))
+                      "load_average_1min": os.getloadavg()[0], "frames_timed_out": len(stalled)}))
 
 
 def _points_needed(session, panel) -> dict:

@@ -120,8 +120,15 @@ def score_key(dataset, methods, key: tuple[int, int]) -> tuple[list[SampleScore]
                              failure=f"the sample could not be read: {error}", roles_failure="the sample could not be read",
                              readable=False) for m in methods], sample_id, error)
     out = []
+    done: dict = {}  # this sample's predictions by method name
     for m in methods:
-        prediction = m.prediction(sample)
+        masks_from = getattr(m, "masks_from", None)
+        if masks_from in done and hasattr(m, "prediction_with_masks"):
+            # icp-X beside X: reuse X's roles instead of running X (a network) a second time.
+            prediction = m.prediction_with_masks(sample, done[masks_from])
+        else:
+            prediction = m.prediction(sample)
+        done[m.name] = prediction
         try:
             out.append(score_sample(sample, prediction))
         except Exception as e:  # a prediction the metrics cannot use (e.g. a singular matrix) is its failure

@@ -1,0 +1,99 @@
+"""Benchmark of the PVRA network (issue 9): one JSON line per figure.
+
+    .venv/bin/python bench/bench_model.py [--repeats N] [--checkpoint FILE]
+
+Figures, on the demo dataset's noisy 640x480 frames (6 per step), the demo checkpoint
+(``small`` preset), torch threads = the machine's cores:
+- pvra_infer_total: ``PvraPredictor.predict(sample)`` with every preprocessing step included (table
+  plane, candidates, normals, image resize, sampling), the network and the voting; the sample is
+  read beforehand. Median over samples of the median of --repeats runs. Goal: <= 100 ms.
+- pvra_infer_preprocess / pvra_infer_network / pvra_infer_voting: the same split by stage.
+- pvra_target_points_median: the target's point count among the N the network sees (ground-truth
+  labels at the sampled pixels), median over the samples (how well plane removal concentrates the
+  points on the parts).
+- pvra_train_views_per_s: training throughput (forward, loss, backward, AdamW step) on batches of
+  8 views of the same preset, the views' candidates cached as the trainer caches them.
+The load average is printed with each figure: other work on the 2 cores shows there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._common import emit  # noqa: E402
+
+
+def main() -> None:
+    import torch
+
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.datasets.demo_data import demo_dataset_path
+    from pvra_viz.models.data import TrainingViews, collate
+    from pvra_viz.models.loss import pvra_loss
+    from pvra_viz.models.network import PvraNet
+    from pvra_viz.models.targets import KitKeypoints
+    from pvra_viz.predictors.pvra import PvraPredictor, demo_checkpoint_path
+    from pvra_viz.roles import ROLE_TARGET
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--checkpoint", default=str(demo_checkpoint_path()))
+    parser.add_argument("--train-batches", type=int, default=6)
+    args = parser.parse_args()
+    torch.set_num_threads(os.cpu_count() or 1)
+
+    dataset = open_dataset(demo_dataset_path())
+    samples = [dataset.sample(s, i) for s, i in dataset.keys()]
+    predictor = PvraPredictor(args.checkpoint)
+    stages = {"total": [], "preprocess": [], "network": [], "voting": []}
+    target_points = []
+    for sample in samples:
+        runs = []
+        for _ in range(args.repeats + 1):
+            pred = predictor.predict(sample)
+            runs.append((pred.time_s, pred.info["preprocess_s"], pred.info["network_s"], pred.info["voting_s"]))
+        runs = np.array(runs[1:]) * 1000.0  # the first run warms caches
+        for key, col in zip(stages, np.median(runs, axis=0)):
+            stages[key].append(col)
+        gt_role = sample.roles().reshape(-1)[pred.pixel]
+        target_points.append(int((gt_role == ROLE_TARGET).sum()))
+    load = os.getloadavg()[0]
+    for key, values in stages.items():
+        extra = {"goal_ms": 100} if key == "total" else {}
+        emit(f"pvra_infer_{key}", float(np.median(values)), "ms", samples=len(samples), load=round(load, 1), **extra)
+    emit("pvra_target_points_median", float(np.median(target_points)), "points", n_points=predictor.cfg.n_points,
+         samples=len(samples))
+
+    cfg = predictor.cfg
+    keypoints = KitKeypoints.from_config(predictor.checkpoint.config["keypoints"])
+    views = TrainingViews(dataset, cfg, keypoints, augment=True, seed=0)
+    for i in range(len(views)):
+        views.view(i)  # cache, as the trainer does in its first epoch
+    net = PvraNet(cfg)
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+    rng = np.random.default_rng(0)
+    times = []
+    for b in range(args.train_batches + 1):
+        t = time.perf_counter()
+        batch = collate([views[int(i)] for i in rng.choice(len(views), 8, replace=False)])
+        out = net(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
+        loss = pvra_loss(out, batch)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if b:
+            times.append(time.perf_counter() - t)
+    emit("pvra_train_views_per_s", 8 / float(np.median(times)), "views/s", batch=8, preset=cfg.preset,
+         load=round(os.getloadavg()[0], 1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,127 @@
+"""Training on tiny data: the loss goes down, a tiny model overfits four samples until its roles
+match, the command writes its log and checkpoints, and torchrun with gloo runs it on 2 processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from pvra_viz.models.data import TrainingViews, collate
+from pvra_viz.models.loss import pvra_loss
+from pvra_viz.models.network import PvraNet
+from tests.models.conftest import ANNOTATIONS, tiny_config, tiny_set_args
+
+
+def _batch(views, idx):
+    return collate([views[i] for i in idx])
+
+
+def test_a_few_gradient_steps_lower_the_loss(demo_small_dataset, demo_keypoints):
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    views = TrainingViews(demo_small_dataset, cfg, demo_keypoints, augment=False)
+    net = PvraNet(cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    batch = _batch(views, range(4))
+    losses = []
+    for _ in range(8):
+        out = net(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
+        loss = pvra_loss(out, batch)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_a_tiny_model_overfits_four_samples_until_its_roles_match(demo_small_dataset, demo_keypoints):
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    views = TrainingViews(demo_small_dataset, cfg, demo_keypoints, augment=False)
+    net = PvraNet(cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=5e-3)
+    batch = _batch(views, [0, 2, 4, 6])  # one view of each step
+    match = 0.0
+    for step in range(400):
+        net.train()
+        out = net(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
+        loss = pvra_loss(out, batch)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 25 == 24:
+            net.eval()
+            with torch.no_grad():
+                out = net(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
+            pred = out["seg"].argmax(-1)
+            match = float((pred == batch["role"]).float().mean())
+            # every role that is there is found, not only the dominant background
+            found = all(bool(((pred == r) & (batch["role"] == r)).any()) for r in (1, 2))
+            if match > 0.99 and found:
+                break
+    assert match > 0.99 and found, f"roles match on {match:.3f} of the points after {step + 1} steps"
+
+
+def test_train_command_writes_log_and_checkpoints_that_load(demo_small, tmp_path):
+    from pvra_viz.cli import main
+    from pvra_viz.models.checkpoint import load_checkpoint
+
+    out = tmp_path / "run"
+    rc = main(["train", "--data", str(demo_small), "--val", str(demo_small), "--annotations", str(ANNOTATIONS),
+               "--epochs", "2", "--batch", "4", "--out", str(out), "--val-limit", "2", "--quiet", *tiny_set_args()])
+    assert rc == 0
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2]
+    assert {"train_loss", "val_ssa", "val_acc_0.15", "val_sla_auc"} <= set(log[0])
+    ck = load_checkpoint(out / "last.pth.tar")
+    assert ck.epoch == 1 and ck.config["model"]["n_points"] == 256
+    assert ck.config["kit"]["order"] == ["Nema17", "sun_gear", "housing", "carrier", "cover"]
+    assert set(ck.config["keypoints"]["points"]) == set(ck.config["kit"]["order"])
+    assert ck.config["training"]["data_summary"]["samples"] == {"1": 2, "2": 2, "3": 2, "4": 2}
+    assert (out / "best.pth.tar").is_file()
+
+
+def test_train_is_deterministic_on_cpu_with_a_seed(demo_small, tmp_path):
+    from pvra_viz.cli import main
+    from pvra_viz.models.checkpoint import load_checkpoint
+
+    states = []
+    for name in ("a", "b"):
+        assert main(["train", "--data", str(demo_small), "--annotations", str(ANNOTATIONS), "--epochs", "1",
+                     "--batch", "4", "--limit", "4", "--seed", "3", "--out", str(tmp_path / name), "--quiet",
+                     *tiny_set_args()]) == 0
+        states.append(load_checkpoint(tmp_path / name / "last.pth.tar").model_state)
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+
+
+def test_missing_keypoints_say_how_to_make_them(demo_small, tmp_path, capsys):
+    from pvra_viz.cli import main
+
+    rc = main(["train", "--data", str(demo_small), "--annotations", str(tmp_path / "none"), "--epochs", "1",
+               "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no 8 keypoints for part 'Nema17'" in err and "pvra-viz keypoints" in err
+
+
+def test_torchrun_with_gloo_on_two_cpu_processes_writes_one_checkpoint_that_loads(demo_small, tmp_path):
+    from pvra_viz.models.checkpoint import load_checkpoint
+    from pvra_viz.predictors.pvra import PvraPredictor
+
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "0",
+           "-m", "pvra_viz.cli", "train", "--data", str(demo_small), "--annotations", str(ANNOTATIONS),
+           "--epochs", "1", "--batch", "2", "--limit", "8", "--out", str(out), "--quiet", *tiny_set_args()]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert sorted(p.name for p in out.iterdir()) == ["best.pth.tar", "last.pth.tar", "log.jsonl"]
+    assert len((out / "log.jsonl").read_text().splitlines()) == 1  # rank 0 alone logs
+    ck = load_checkpoint(out / "last.pth.tar")
+    assert ck.config["training"]["world_size"] == 2
+    PvraPredictor(ck)  # the DDP-trained weights load into a plain network

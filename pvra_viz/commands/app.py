@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a plugin: factory() returns a pvra_viz.predictors.Predictor (repeatable)")
     parser.add_argument("--predictions", action="append", default=[], metavar="NAME=FILE",
                         help="predictions from a file: prediction records, or a BOP results CSV (.csv) (repeatable)")
+    parser.add_argument("--evaluation", default=None, metavar="DIR",
+                        help="a pvra-viz evaluate output folder for the Failures view to open")
 
 
 def _prepare_dataset(app, path: str, methods: list[tuple[str, str]] | None = None) -> None:
@@ -101,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
     except PortBusyError as e:
         print(f"pvra-viz: {e}", file=sys.stderr)
         return 2
+    if args.evaluation:
+        app.evaluation_dir = args.evaluation  # the Failures view opens it on first use
     print(f"pvra-viz: kit '{kit.name}' ({len(kit.parts)} parts, {kit.n_steps} steps)")
     threading.Thread(target=_prepare_dataset, args=(app, args.data or "demo", method_options(args)), daemon=True).start()
     print(f"pvra-viz: open {app.url} in a browser (Ctrl-C to stop)", flush=True)

@@ -57,6 +57,7 @@ def decode(out: dict, xyz: np.ndarray, pixel: np.ndarray, sample, kit_keypoints,
         if T is None:
             reasons.append(f"{what} voting found {int(res.converged.sum())} of {len(model_kp)} keypoints (< 3)")
     pred.info["bandwidth_m"] = bandwidth
+    pred.info["model_keypoints_m"] = model_kp.tolist()  # what the viewer's refit must fit (the checkpoint's)
     if reasons:
         pred.failure = "; ".join(reasons)
     return pred

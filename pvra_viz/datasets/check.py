@@ -187,9 +187,10 @@ def _r(x: float | None, nd: int = 4) -> float | None:
     return None if x is None else round(float(x), nd)
 
 
-def pick_keys(dataset, limit: int | None) -> list[tuple[int, int]]:
-    """Every (step, index), or ``limit`` of them spread evenly over the dataset (every step represented)."""
-    keys = list(dataset.keys())
+def pick_keys(dataset, limit: int | None, keys: list[tuple[int, int]] | None = None) -> list[tuple[int, int]]:
+    """Every (step, index) (of ``keys``, default the dataset's), or ``limit`` of them spread evenly
+    (every step represented)."""
+    keys = list(dataset.keys()) if keys is None else list(keys)
     if limit is None or limit >= len(keys):
         return keys
     if limit <= 0:

@@ -17,7 +17,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-import numpy as np
 
 from pvra_viz.metrics.errors import SampleScore, ground_truth_poses, score_sample
 from pvra_viz.metrics.summary import summarise
@@ -94,13 +93,9 @@ def select_keys(dataset, steps: Sequence[int] | None = None, limit: int | None =
         if unknown:
             raise ValueError(f"{dataset.location}: no step {', '.join(map(str, unknown))} "
                              f"(the dataset has steps {', '.join(map(str, dataset.steps))})")
-    keys = [k for k in dataset.keys() if steps is None or k[0] in set(steps)]
-    if limit is None or limit >= len(keys):
-        return keys
-    if limit <= 0:
-        return []
-    pos = np.unique(np.linspace(0, len(keys) - 1, limit).round().astype(int))
-    return [keys[i] for i in pos]
+    from pvra_viz.datasets.check import pick_keys
+
+    return pick_keys(dataset, limit, [k for k in dataset.keys() if steps is None or k[0] in set(steps)])
 
 
 def score_key(dataset, methods, key: tuple[int, int]) -> tuple[list[SampleScore], str | None, str | None]:

@@ -105,7 +105,7 @@ def test_click_on_mesh_moves_keypoint_undo_restores_export_writes(app_factory, o
     page.get_by_text("unsaved changes").wait_for(timeout=T_MS)  # the panel marks unsaved changes
 
     # Export (the button) writes the files; farthest.txt holds the clicked point.
-    page.get_by_role("button", name="Export").click()
+    page.get_by_role("button", name="Export", exact=True).click()
     folder = root / "demo" / PART
     _wait(lambda: (folder / "keypoints.json").is_file(), what="keypoints.json on disk")
     kp = np.loadtxt(folder / "farthest.txt")
@@ -119,7 +119,7 @@ def test_click_on_mesh_moves_keypoint_undo_restores_export_writes(app_factory, o
     page.get_by_role("button", name="Undo").click()
     _wait(lambda: store.get(kit, PART).state.keypoints[0].position == kp0.position, what="undo")
     page.get_by_text("unsaved changes").wait_for(timeout=T_MS)  # ...and comes back with the undo
-    page.get_by_role("button", name="Export").click()
+    page.get_by_role("button", name="Export", exact=True).click()
     _wait(lambda: np.array_equal(np.loadtxt(folder / "farthest.txt")[0], kp0.position), what="the re-export")
     page.get_by_text("Keypoints exported").first.wait_for(timeout=T_MS)  # and the user is told
 

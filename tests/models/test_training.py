@@ -114,11 +114,11 @@ def test_torchrun_with_gloo_on_two_cpu_processes_writes_one_checkpoint_that_load
     from pvra_viz.predictors.pvra import PvraPredictor
 
     out = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "0",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", "pvra_viz.cli", "train", "--data", str(demo_small), "--annotations", str(ANNOTATIONS),
            "--epochs", "1", "--batch", "2", "--limit", "8", "--out", str(out), "--quiet", *tiny_set_args()]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert sorted(p.name for p in out.iterdir()) == ["best.pth.tar", "last.pth.tar", "log.jsonl"]
     assert len((out / "log.jsonl").read_text().splitlines()) == 1  # rank 0 alone logs

@@ -57,4 +57,9 @@ def test_icp_methods_run_in_worker_processes(asym_dataset_path, tmp_path, capsys
     keep = ("sample_id", "mssd_target_mm", "mssd_assembly_mm", "failure")
     serial = [{k: r[k] for k in keep} for r in _rows(one / "samples.csv")]
     parallel = [{k: r[k] for k in keep} for r in _rows(two / "samples.csv")]
-    assert serial == parallel  # deterministic, and rebuilt from its spec in each worker
+    # Deterministic, and rebuilt from its spec in each worker: the same poses to 1e-9 mm (worker
+    # processes may sum in another order, e.g. other BLAS thread counts, at the 1e-13 mm level).
+    assert [(r["sample_id"], r["failure"]) for r in serial] == [(r["sample_id"], r["failure"]) for r in parallel]
+    for a, b in zip(serial, parallel):
+        for k in ("mssd_target_mm", "mssd_assembly_mm"):
+            assert (a[k] == b[k] == "") or abs(float(a[k]) - float(b[k])) < 1e-9, (a, b)

@@ -36,23 +36,7 @@ sys.path.insert(0, str(ROOT))
 def _checkpoint(tmp: Path) -> tuple[Path, str]:
     from pvra_viz.predictors.pvra import demo_checkpoint_path
 
-    path = demo_checkpoint_path()
-    if path.is_file():
-        return path, "demo checkpoint"
-    from pvra_viz.kits.demo import demo_kit
-    from pvra_viz.models.checkpoint import save_checkpoint
-    from pvra_viz.models.config import ModelConfig
-    from pvra_viz.models.network import PvraNet
-    from pvra_viz.models.targets import load_kit_keypoints
-
-    kit = demo_kit()
-    cfg = ModelConfig.from_preset("small")
-    config = {"model": cfg.to_dict(), "kit": {"name": kit.name, "order": list(kit.order)},
-              "keypoints": load_kit_keypoints(kit, ROOT / "annotations").to_config(),
-              "offset_normalisation": cfg.offset_normalisation}
-    out = save_checkpoint(tmp / "untrained_small.pth.tar", epoch=0, it=0, best_prec=0.0,
-                          model_state=PvraNet(cfg).state_dict(), optimizer_state=None, config=config)
-    return out, "untrained small-preset checkpoint (the demo checkpoint is not built yet)"
+    return demo_checkpoint_path(), "demo checkpoint"
 
 
 def main() -> None:

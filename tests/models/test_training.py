@@ -36,7 +36,7 @@ def test_a_few_gradient_steps_lower_the_loss(demo_small_dataset, demo_keypoints)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
     assert losses[-1] < 0.8 * losses[0], losses
 
 

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -93,3 +95,13 @@ def open_page(browser):
     yield open_
     for context in contexts:
         context.close()
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory) -> Path:
+    """The demo kit at 320x240, 3 views per step (seed 3), generated once for the browser tests."""
+    out = tmp_path_factory.mktemp("data") / "demo_small"
+    subprocess.run([sys.executable, "-m", "pvra_viz.cli", "synth", "--kit", "demo", "--out", str(out),
+                    "--views-per-step", "3", "--width", "320", "--height", "240", "--seed", "3"],
+                   cwd=Path(__file__).resolve().parents[2], check=True, capture_output=True, timeout=300)
+    return out

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,15 +13,6 @@ from tests.browser.helpers import hue_mask, input_for, project, render, set_slid
 ROOT = Path(__file__).resolve().parents[2]
 W, H = 320, 240
 CAMERA = (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))  # the sample camera: the origin of the view's frame
-
-
-@pytest.fixture(scope="module")
-def small_dataset(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("data") / "demo_small"
-    subprocess.run([sys.executable, "-m", "pvra_viz.cli", "synth", "--kit", "demo", "--out", str(out),
-                    "--views-per-step", "3", "--width", str(W), "--height", str(H), "--seed", "3"],
-                   cwd=ROOT, check=True, capture_output=True, timeout=300)
-    return out
 
 
 def _points(img, rgb):

@@ -8,8 +8,6 @@ with synthetic votes through the real voting code, so every drawn thing has a kn
 from __future__ import annotations
 
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,15 +21,6 @@ from tests.viewer.perturbed_predictor import BAD_KEYPOINT, DELTA_TARGET, Perturb
 ROOT = Path(__file__).resolve().parents[2]
 W, H = 320, 240          # the dataset's images
 RW, RH, FOV = 640, 480, 0.7  # renders: a camera close to the target, so box edges are long lines
-
-
-@pytest.fixture(scope="module")
-def small_dataset(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("data") / "demo_small"
-    subprocess.run([sys.executable, "-m", "pvra_viz.cli", "synth", "--kit", "demo", "--out", str(out),
-                    "--views-per-step", "3", "--width", str(W), "--height", str(H), "--seed", "3"],
-                   cwd=ROOT, check=True, capture_output=True, timeout=300)
-    return out
 
 
 @pytest.fixture

@@ -8,8 +8,9 @@ missing pose is a miss at every threshold), its failure reason shown instead of 
 
 Tags and notes are about a sample, whichever method looked at it ("bad label" is a fact of the
 sample; "symmetry flip" tells what a method did there, and the note can say which). They live in
-``triage.json`` beside the evaluation output, written atomically, merged with what another tab or
-process wrote since (never overwriting another sample's edit).
+``triage.json`` beside the evaluation output, written atomically under a file lock
+(``triage.json.lock``), merged with what another tab or process wrote (never overwriting another
+sample's edit).
 """
 
 from __future__ import annotations
@@ -340,15 +341,30 @@ class TriageNotes:
 
     def set(self, sample_id: str, tags: Sequence[str] | None = None, note: str | None = None) -> SampleNotes:
         """Replace a sample's tags and/or note and save. Returns what is stored."""
-        from pvra_viz.io import atomic_write_text
-
         if note is not None and len(note) > MAX_NOTE_CHARS:
             raise ValueError(f"a note is at most {MAX_NOTE_CHARS} characters (this one has {len(note)})")
         clean = None if tags is None else list(dict.fromkeys(clean_tag(t) for t in tags))
-        with self._lock:
-            self._refresh()
-            current = self._notes.get(sample_id, SampleNotes())
-            entry = SampleNotes(current.tags if clean is None else clean, current.note if note is None else note)
+        return self._edit(sample_id, lambda current: SampleNotes(current.tags if clean is None else clean,
+                                                                 current.note if note is None else note))
+
+    def add_tag(self, sample_id: str, tag: str) -> SampleNotes:
+        t = clean_tag(tag)
+        return self._edit(sample_id, lambda current: SampleNotes(list(dict.fromkeys([*current.tags, t])), current.note))
+
+    def remove_tag(self, sample_id: str, tag: str) -> SampleNotes:
+        t = clean_tag(tag)
+        return self._edit(sample_id, lambda current: SampleNotes([x for x in current.tags if x != t], current.note))
+
+    def _edit(self, sample_id: str, change) -> SampleNotes:
+        """Read the file, apply ``change`` (stored SampleNotes -> new) to one sample, write it back,
+        all under the file's lock: another process editing another sample at the same moment
+        waits for this write and then merges with it, so neither edit is lost. The file is re-read
+        every time (a modification-time stamp can miss a write made within the same clock tick)."""
+        from pvra_viz.io import atomic_write_text, file_lock
+
+        with self._lock, file_lock(self.path):
+            self.load()
+            entry = change(self._notes.get(sample_id, SampleNotes()))
             if entry.tags or entry.note:
                 self._notes[sample_id] = entry
             else:
@@ -358,21 +374,13 @@ class TriageNotes:
             atomic_write_text(self.path, json.dumps(data, indent=1) + "\n")
             self._stamp = self._file_stamp()
             saved = SampleNotes(list(entry.tags), entry.note)
+        # Outside the locks: a listener (a tab redrawing) may take its own lock.
         for listener in list(self.listeners):
             try:
                 listener(sample_id)
             except Exception:  # one closed tab must not stop the others hearing
                 pass
         return saved
-
-    def add_tag(self, sample_id: str, tag: str) -> SampleNotes:
-        with self._lock:
-            return self.set(sample_id, tags=[*self.get(sample_id).tags, tag])
-
-    def remove_tag(self, sample_id: str, tag: str) -> SampleNotes:
-        with self._lock:
-            t = clean_tag(tag)
-            return self.set(sample_id, tags=[x for x in self.get(sample_id).tags if x != t])
 
 
 _NOTES: "weakref.WeakKeyDictionary[object, dict[str, TriageNotes]]" = weakref.WeakKeyDictionary()

@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import csv
 import json
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -115,3 +119,44 @@ def test_tags_and_notes_survive_a_new_process_and_keep_other_writers_edits(tmp_p
     (tmp_path / "triage.json").write_text("[1, 2]")
     with pytest.raises(TriageError, match="triage.json: expected"):
         triage.TriageNotes(tmp_path)
+
+
+_EDITOR = r"""
+import sys, time
+from pathlib import Path
+from pvra_viz import triage
+folder, who, n = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+notes = triage.TriageNotes(folder)
+(folder / f"ready_{who}").write_text("")
+while not (folder / "go").exists():  # both start editing together
+    time.sleep(0.001)
+for i in range(n):
+    notes.add_tag(f"{who}/{i}", "occluded")
+    notes.add_tag("shared/0", f"tag {who} {i}")
+"""
+
+
+def test_two_processes_tagging_one_evaluation_lose_no_edit(tmp_path):
+    """Two app processes on one evaluation folder, each tagging its own samples (and one shared
+    sample) as fast as it can: every edit of both is in triage.json afterwards."""
+    n = 60
+    checkout = Path(__file__).resolve().parents[1]  # the package under test, not another install
+    procs = [subprocess.Popen([sys.executable, "-c", _EDITOR, str(tmp_path), who, str(n)], cwd=checkout)
+             for who in ("a", "b")]
+    try:
+        while not all((tmp_path / f"ready_{w}").exists() for w in ("a", "b")):
+            assert all(p.poll() is None for p in procs), "an editor process died before starting"
+            time.sleep(0.01)
+        (tmp_path / "go").write_text("")
+        for p in procs:
+            assert p.wait(timeout=240) == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    stored = triage.TriageNotes(tmp_path).tags()
+    for who in ("a", "b"):
+        missing = [i for i in range(n) if stored.get(f"{who}/{i}") != ["occluded"]]
+        assert not missing, f"process {who}'s tags of samples {missing} were lost"
+    assert sorted(stored["shared/0"]) == sorted(f"tag {w} {i}" for w in ("a", "b") for i in range(n))
+    assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".pvra-tmp")]

@@ -7,12 +7,11 @@ import fcntl
 import os
 import re
 import tempfile
-import time
 from pathlib import Path
 from typing import ContextManager, Iterator
 
 # Names that become folders or files (kit, part, sample names) keep to this alphabet.
-_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")  # used with fullmatch: "$" would let "name\n" through
 
 
 class UnsafePathError(ValueError):
@@ -22,9 +21,10 @@ class UnsafePathError(ValueError):
 # Temporary files of atomic writes end with this, so a crashed writer's leftovers are recognisable
 # (and nothing of the user's, such as "notes.tmp", is ever taken for one).
 TEMP_SUFFIX = ".pvra-tmp"
-# A temporary file younger than this is never removed by the clean-up, even if unlocked: the writer
-# locks it right after creating it, and this covers that instant.
-STALE_TEMP_AGE_S = 60.0
+# Read once at import: reading it later means setting it for a moment, which races with other
+# threads creating files (one could get a world-writable file).
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
@@ -36,20 +36,22 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temp_files(path.parent)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent)
+    fd, tmp = _locked_temp_file(path)
     try:
-        # Held until the fd closes (or the process dies): tells the clean-up this file is in use.
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         # mkstemp makes 0600 files; give the result the mode a plain open() would (umask applied),
         # or keep the mode of the file it replaces.
         try:
             mode = path.stat().st_mode & 0o777
         except FileNotFoundError:
-            umask = os.umask(0)
-            os.umask(umask)
-            mode = 0o666 & ~umask
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "wb") as f:
+            mode = 0o666 & ~_UMASK
+        f = os.fdopen(fd, "wb")
+    except BaseException:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    try:
+        with f:
+            os.fchmod(f.fileno(), mode)
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -68,6 +70,22 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def _locked_temp_file(path: Path) -> tuple[int, str]:
+    """A new temporary file beside ``path``, locked (the lock is held until the fd closes, or the
+    process dies: it tells the clean-up that the file is in use)."""
+    while True:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent)
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        # Between mkstemp and flock another writer's clean-up may have taken the file for a dead
+        # writer's and removed it: then make another.
+        try:
+            if os.stat(tmp).st_ino == os.fstat(fd).st_ino:
+                return fd, tmp
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+
+
 def _fsync_dir(folder: Path) -> None:
     dir_fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
     try:
@@ -76,24 +94,23 @@ def _fsync_dir(folder: Path) -> None:
         os.close(dir_fd)
 
 
-def remove_stale_temp_files(folder: str | Path, min_age_s: float = STALE_TEMP_AGE_S) -> list[Path]:
-    """Remove temporary files of atomic writes whose writer is gone (killed mid-write).
+def remove_stale_temp_files(folder: str | Path) -> list[Path]:
+    """Remove the temporary files of atomic writes whose writer is gone (killed mid-write).
 
-    A file is stale when it is older than ``min_age_s`` and no process holds its lock (a live
-    writer holds it for the whole write; the kernel drops it when the writer dies). Returns what
-    was removed. Never raises: a clean-up problem must not fail the write that triggered it.
+    A live writer holds its temporary file's lock for the whole write and the kernel drops it when
+    the writer dies, so a temporary file that can be locked is a dead writer's. Returns what was
+    removed. Never raises: a clean-up problem must not fail the write that triggered it.
     """
     removed: list[Path] = []
     try:
         entries = list(os.scandir(folder))
     except OSError:
         return removed
-    now = time.time()
     for entry in entries:
         if not (entry.name.startswith(".") and entry.name.endswith(TEMP_SUFFIX)):
             continue
         try:
-            if not entry.is_file(follow_symlinks=False) or now - entry.stat().st_mtime < min_age_s:
+            if not entry.is_file(follow_symlinks=False):
                 continue
             fd = os.open(entry.path, os.O_RDONLY)
         except OSError:
@@ -139,7 +156,7 @@ def file_lock(path: str | Path) -> ContextManager[None]:
 
 def check_name(name: str, what: str = "name") -> str:
     """Return ``name`` if it is a plain file-name component, else raise UnsafePathError."""
-    if not isinstance(name, str) or not _SAFE_NAME.match(name) or name in (".", ".."):
+    if not isinstance(name, str) or not _SAFE_NAME.fullmatch(name) or name in (".", ".."):
         raise UnsafePathError(
             f"{what} {name!r} cannot be used as a folder name: use letters, digits, '.', '_' or '-' "
             "(no '/', no leading '.')"

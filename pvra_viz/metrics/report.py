@@ -24,9 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pvra_viz import manifest
 from pvra_viz.io import atomic_write_bytes, atomic_write_text
 from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, HEADLINE_THRESHOLD, accuracy_curve
-from pvra_viz.metrics.errors import SampleScore
+from pvra_viz.metrics.errors import DECOMPOSITION_FIELDS, ROLE_FIELDS, WHATIF_FIELDS, SampleScore
 from pvra_viz.metrics.evaluate import EvaluationResult, MethodInfo
 from pvra_viz.metrics.summary import AUC_ROWS
 
@@ -35,8 +36,9 @@ REPORT_VERSION = 1
 OUTPUT_FILES = ("report.md", "report.json", "samples.csv", "curves.png")
 SAMPLES_COLUMNS = ("sample_id", "method", "step", "target", "base", "mssd_target_mm", "mssd_assembly_mm",
                    "e_target", "e_assembly", "e_step", "pass", "iou_target", "iou_base", "ssa", "time_s",
-                   "failure", "roles_failure", "readable", "diameter_mm")
+                   "failure", "roles_failure", "readable", "diameter_mm") + DECOMPOSITION_FIELDS + WHATIF_FIELDS + ROLE_FIELDS
 FIRST_AUC = "bop"
+MANIFEST_COMMAND = "evaluation"  # the manifest .pvra-viz-evaluation.json
 
 DEFINITIONS = {
     "mssd": "BOP's MSSD: min over the part's declared symmetries (discrete, and continuous ones exactly, not "
@@ -55,8 +57,8 @@ DEFINITIONS = {
 }
 
 
-class OutputDirError(ValueError):
-    """An output folder evaluate will not write into; the message says why."""
+# An output folder evaluate will not write into (the message says why); see pvra_viz/manifest.py.
+OutputDirError = manifest.OutputDirError
 
 
 # ---------------------------------------------------------------------------------------------
@@ -64,23 +66,9 @@ class OutputDirError(ValueError):
 
 
 def check_output_dir(out_dir: str | Path) -> Path:
-    """The folder, if evaluate may write into it: new, empty, or a previous evaluation's output."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise OutputDirError(f"{out}: is a file, not a folder")
-    if out.is_dir():
-        others = sorted(p.name for p in out.iterdir() if p.name not in OUTPUT_FILES and not _our_temporary(p.name))
-        if others:
-            shown = ", ".join(others[:5]) + (" ..." if len(others) > 5 else "")
-            raise OutputDirError(f"{out}: holds files that are not a previous evaluate output ({shown}); "
-                                 "choose a new or empty folder (evaluate replaces only its own report.md, "
-                                 "report.json, samples.csv and curves.png)")
-    return out
-
-
-def _our_temporary(name: str) -> bool:
-    """A temporary file an interrupted atomic write of ours left (``.<output file>.<random>.tmp``)."""
-    return name.endswith(".tmp") and any(name.startswith(f".{f}.") for f in OUTPUT_FILES)
+    """The folder, if evaluate may write into it: new, empty, or a previous evaluation's output
+    (it holds evaluate's manifest and only the files that lists, unchanged); see pvra_viz/manifest.py."""
+    return manifest.check_replaceable(out_dir, MANIFEST_COMMAND, "pvra-viz evaluate")
 
 
 def write_report(result: EvaluationResult, out_dir: str | Path) -> dict[str, Path]:
@@ -93,6 +81,7 @@ def write_report(result: EvaluationResult, out_dir: str | Path) -> dict[str, Pat
     atomic_write_text(paths["report.json"], json.dumps(report_json(result, overall, per_step), indent=1, allow_nan=False) + "\n")
     atomic_write_text(paths["report.md"], report_markdown(result, overall, per_step))
     atomic_write_bytes(paths["curves.png"], curves_png(result))
+    manifest.record_folder(out, MANIFEST_COMMAND)  # lists what is in the folder now: every file written above
     return paths
 
 
@@ -125,7 +114,8 @@ def read_samples_csv(path: str | Path) -> list[SampleScore]:
     """The scores of a samples.csv written by :func:`write_report`; ValueError naming file and line."""
     path = Path(path)
     floats = {"mssd_target_mm", "mssd_assembly_mm", "e_target", "e_assembly", "e_step", "iou_target", "iou_base",
-              "ssa", "time_s", "diameter_mm"}
+              "ssa", "time_s", "diameter_mm", *DECOMPOSITION_FIELDS, *WHATIF_FIELDS}
+    ints = set(ROLE_FIELDS)
     with open(path, newline="", encoding="utf-8") as f:
         reader = csv.DictReader(f)
         missing = [c for c in ("sample_id", "method", "step", "e_step") if c not in (reader.fieldnames or [])]
@@ -134,7 +124,8 @@ def read_samples_csv(path: str | Path) -> list[SampleScore]:
         out = []
         for lineno, row in enumerate(reader, start=2):
             try:
-                d = {k: (float(v) if v else None) if k in floats else (v or None) for k, v in row.items() if k in SAMPLES_COLUMNS}
+                d = {k: (float(v) if v else None) if k in floats else (int(v) if v else None) if k in ints else (v or None)
+                     for k, v in row.items() if k in SAMPLES_COLUMNS}
                 d["step"] = int(row["step"])
                 d["readable"] = row.get("readable", "1") != "0"
                 d.pop("pass", None)

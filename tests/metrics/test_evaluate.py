@@ -35,7 +35,7 @@ def test_gt_scores_every_error_zero_and_every_accuracy_one(layout, tiny_6dapose,
     assert main(["evaluate", str(data), "--pred", "gt", "--out", str(out), "--quiet"]) == 0
     printed = capsys.readouterr().out
     assert "| Samples | 8 / 8 |" in printed and "| Step Acc@0.15d (headline) | 1.000 (1.000) |" in printed
-    assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUT_FILES)
+    assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUT_FILES + (".pvra-viz-evaluation.json",))
     rows = _rows(out / "samples.csv")
     assert len(rows) == 8 and {r["method"] for r in rows} == {"gt"}
     for r in rows:
@@ -142,7 +142,7 @@ def test_output_folder_is_protected(tiny_6dapose, tmp_path, capsys):
     (out / "notes.txt").write_text("my notes")
     assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "holds files that are not a previous evaluate output (notes.txt)" in err
+    assert "not a folder pvra-viz evaluate wrote" in err and "notes.txt" in err
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"] and (out / "notes.txt").read_text() == "my notes"
     # a previous evaluate output is replaced
     again = tmp_path / "again"
@@ -217,3 +217,44 @@ def test_a_sample_without_the_base_pose_is_unreadable_not_a_failure(tiny_6dapose
     r = evaluate(ds, ["gt"], steps=[2])
     assert list(r.unreadable) == ["stage_2/0"] and "the ground truth has no pose of" in r.unreadable["stage_2/0"]
     assert r.overall()["gt"]["samples"] == 1 and r.overall()["gt"]["step_acc"]["0.15"]["with_failures"] == 1.0
+
+
+def _snapshot(folder):
+    """Every file under a folder: its bytes and mtime (what must not change)."""
+    return {str(p.relative_to(folder)): (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_folder_holding_only_the_users_report_md_is_not_replaced(tiny_6dapose, tmp_path, capsys):
+    """Decided by evaluate's manifest, not by file names: a user's own report.md is left alone."""
+    out = tmp_path / "paper"
+    out.mkdir()
+    (out / "report.md").write_text("# my own report, weeks of writing\n")
+    (out / "curves.png").write_bytes(b"my figure")
+    before = _snapshot(out)
+    assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert str(out) in err and ".pvra-viz-evaluation.json" in err and "Nothing was changed" in err
+    assert _snapshot(out) == before and sorted(p.name for p in out.iterdir()) == ["curves.png", "report.md"]
+
+
+def test_a_previous_evaluation_the_user_added_to_or_edited_is_not_replaced(tiny_6dapose, tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(out), "--quiet", "--limit", "2"]) == 0
+    listed = json.loads((out / ".pvra-viz-evaluation.json").read_text())["files"]
+    assert set(listed) == {p.name for p in out.iterdir() if not p.name.startswith(".")}  # what was written
+    assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(out), "--quiet", "--limit", "3"]) == 0
+    assert len(_rows(out / "samples.csv")) == 3  # our own output is replaced
+    capsys.readouterr()
+    (out / "figures").mkdir()
+    (out / "figures" / "mine.svg").write_text("<svg/>")
+    before = _snapshot(out)
+    assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(out), "--quiet"]) == 2
+    assert "did not write: figures/mine.svg" in capsys.readouterr().err
+    assert _snapshot(out) == before
+    shutil.rmtree(out / "figures")
+    with open(out / "report.md", "a") as f:
+        f.write("\nMy discussion of these numbers.\n")  # an edit of a file evaluate wrote
+    before = _snapshot(out)
+    assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(out), "--quiet"]) == 2
+    assert "changed since pvra-viz evaluate wrote them: report.md" in capsys.readouterr().err
+    assert _snapshot(out) == before

@@ -29,7 +29,11 @@ _TEMPORARY = re.compile(r"\..+\.[^.]+\.tmp\Z")  # what an interrupted atomic wri
 
 
 class OutputDirError(ValueError):
-    """A folder a command will not write into; the message names it and says why."""
+    """A folder a command will not write into; the message names it and says why (``why``: the reason alone)."""
+
+    def __init__(self, message: str, why: str | None = None):
+        super().__init__(message)
+        self.why = why or message
 
 
 def manifest_name(command: str) -> str:
@@ -103,24 +107,28 @@ def check_replaceable(folder: str | Path, command: str, what: str | None = None)
     if not folder.is_dir() or not any(folder.iterdir()):
         return folder
     files, empty, others = _entries(folder, skip=name)
-    refuse = f"{folder}: not a folder {what} wrote ({{why}}); choose a new or empty folder. Nothing was changed."
+    def refuse(why: str) -> OutputDirError:
+        return OutputDirError(f"{folder}: not a previous output of {what}: the folder {why}; choose a new or "
+                              "empty folder. Nothing was changed.", why)
+
     try:
         doc = json.loads((folder / name).read_text(encoding="utf-8"))
         listed = doc["files"]
         if doc.get("format") != MANIFEST_FORMAT or doc.get("command") != command or not isinstance(listed, dict):
             raise ValueError("not this command's manifest")
     except FileNotFoundError:
-        raise OutputDirError(refuse.format(why=f"it has no {name} and holds {_shown(files + empty + others)}")) from None
+        raise refuse(f"has no {name} listing what {what} wrote, so it holds files {what} did not write: "
+                     f"{_shown(files + empty + others)}") from None
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise OutputDirError(refuse.format(why=f"its {name} cannot be read: {e}")) from None
+        raise refuse(f"has a {name} that cannot be read: {e}") from None
     known_empty = set(doc.get("empty_folders") or [])
     foreign = others + [d for d in empty if d not in known_empty] + [f for f in files if f not in listed
                         and not (_TEMPORARY.fullmatch(Path(f).name) and _temporary_of(f) in listed)]
     if foreign:
-        raise OutputDirError(refuse.format(why=f"it also holds files {what} did not write: {_shown(foreign)}"))
+        raise refuse(f"also holds files {what} did not write: {_shown(foreign)}")
     changed = [f for f in files if f in listed and not _unchanged(folder / f, listed[f])]
     if changed:
-        raise OutputDirError(refuse.format(why=f"files changed since {what} wrote them: {_shown(changed)}"))
+        raise refuse(f"has files changed since {what} wrote them: {_shown(changed)}")
     return folder
 
 

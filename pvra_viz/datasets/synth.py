@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import shutil
 import tempfile
 from dataclasses import asdict, dataclass, field, replace
@@ -438,16 +437,15 @@ class OutputExistsError(FileExistsError):
     pass
 
 
-# What the generator writes at the top of a dataset, in either layout (the BOP split folder is
-# read from the old dataset's pvra_synth.json). Anything else in the folder is the user's.
-_GENERATED_TOP_LEVEL = {SYNTH_INFO_FILE, "kit.json", "model_meshes", "model_pointcloud", "gt_assembly_poses.json",
-                        "models_info.json", "models", "camera.json"}
-_STAGE_FOLDER = re.compile(r"stage_\d+")
+MANIFEST_COMMAND = "synth"  # the manifest .pvra-viz-synth.json lists every file of a generated dataset
 
 
 def check_replaceable(out: Path) -> None:
     """Raise OutputExistsError unless ``--overwrite`` may replace ``out``: a missing or empty folder,
-    or one this generator wrote (it holds pvra_synth.json) and nothing else. Reads only."""
+    or a dataset this generator wrote (pvra_synth.json and the manifest, every file in the tree
+    listed in it and unchanged, so a user's file in stage_N/ counts as much as one at the top). Reads only."""
+    from pvra_viz import manifest
+
     if not out.exists():
         return
     if not out.is_dir():
@@ -458,21 +456,13 @@ def check_replaceable(out: Path) -> None:
     refuse = (f"{out}: refusing to overwrite: --overwrite only replaces an empty folder or a dataset that "
               f"pvra-viz synth wrote, and this folder {{why}}. Nothing was changed; choose another --out, "
               f"or move the folder's content away yourself.")
-    info = out / SYNTH_INFO_FILE
-    try:
-        summary = json.loads(info.read_text())
-        split = str(summary["config"]["split"])
-        if not isinstance(summary.get("generator_version"), int):
-            raise ValueError("no generator_version")
-    except FileNotFoundError:
+    if SYNTH_INFO_FILE not in entries:
         raise OutputExistsError(refuse.format(why=f"has no {SYNTH_INFO_FILE} (it holds "
-                                                  f"{', '.join(entries[:3])}{', ...' if len(entries) > 3 else ''})")) from None
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise OutputExistsError(refuse.format(why=f"has a {SYNTH_INFO_FILE} that the generator did not write ({e})")) from None
-    foreign = [n for n in entries if n not in _GENERATED_TOP_LEVEL and n != split and not _STAGE_FOLDER.fullmatch(n)]
-    if foreign:
-        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-        raise OutputExistsError(refuse.format(why=f"also holds files the generator did not write: {shown}"))
+                                                  f"{', '.join(entries[:3])}{', ...' if len(entries) > 3 else ''})"))
+    try:
+        manifest.check_replaceable(out, MANIFEST_COMMAND, "the generator")
+    except manifest.OutputDirError as e:
+        raise OutputExistsError(refuse.format(why=e.why)) from None
 
 
 def generate(kit: Kit, out: str | Path, config: SynthConfig, progress: bool = True, overwrite: bool = False) -> dict:
@@ -492,6 +482,9 @@ def generate(kit: Kit, out: str | Path, config: SynthConfig, progress: bool = Tr
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         summary = generate_into(kit, tmp, config, progress, staged=True)
+        from pvra_viz import manifest
+
+        manifest.record_folder(tmp, MANIFEST_COMMAND)  # what a later --overwrite may replace, and only that
         if out.is_dir():
             check_replaceable(out)  # again: generating takes a while, and someone may have written there meanwhile
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))

@@ -150,3 +150,26 @@ def test_datasets_import_neither_viser_nor_the_viewer():
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_synth_overwrite_keeps_a_user_file_inside_a_stage_folder(tmp_path):
+    """Every file of the tree is checked against synth's manifest, not only the top-level names."""
+    data = tmp_path / "data"
+    rc, o, e = call(synth, ["--out", str(data), "--seed", "1", *SMALL])
+    assert rc == 0, e
+    listed = json.loads((data / ".pvra-viz-synth.json").read_text())["files"]
+    assert "pvra_synth.json" in listed and any(name.startswith("stage_1/") for name in listed)
+    stage = sorted(p for p in data.iterdir() if p.name.startswith("stage_"))[0]
+    (stage / "my_labels.txt").write_text("hand-made labels")
+    before = tree(data)
+    rc, o, e = call(synth, ["--out", str(data), "--seed", "2", "--overwrite", *SMALL])
+    assert rc == 2 and "Traceback" not in e
+    assert f"did not write: {stage.name}/my_labels.txt" in e and "Nothing was changed" in e
+    assert tree(data) == before
+    (stage / "my_labels.txt").unlink()
+    rgb = next(p for p in sorted(stage.rglob("*.png")))
+    rgb.write_bytes(rgb.read_bytes() + b"x")  # a generated file the user edited counts as theirs
+    before = tree(data)
+    rc, o, e = call(synth, ["--out", str(data), "--seed", "2", "--overwrite", *SMALL])
+    assert rc == 2 and "changed since the generator wrote them" in e and rgb.name in e
+    assert tree(data) == before

@@ -142,7 +142,7 @@ def test_output_folder_is_protected(tiny_6dapose, tmp_path, capsys):
     (out / "notes.txt").write_text("my notes")
     assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "not a folder pvra-viz evaluate wrote" in err and "notes.txt" in err
+    assert "not a previous output of pvra-viz evaluate" in err and "notes.txt" in err
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"] and (out / "notes.txt").read_text() == "my notes"
     # a previous evaluate output is replaced
     again = tmp_path / "again"

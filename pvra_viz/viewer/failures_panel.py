@@ -4,78 +4,37 @@ it failed, tag what is wrong and hand a list of sample ids on.
 The rows are an evaluation's ``samples.csv`` (``pvra-viz evaluate`` or the Evaluation view);
 filtering and ranking are :mod:`pvra_viz.triage` (no viser there). viser has no table widget, so
 the current page is a column of buttons, one per row, whose label is the row (rank, sample id,
-step, e_step, pass / fail or the failure reason): one click opens that sample in the Dataset view
-with the method's predictions, nothing needs selecting first, and the buttons are reused (a filter
-change relabels them, it does not rebuild the GUI). The clicked row's numbers, its tags and its
-note stay below the list. Tags and notes are saved in ``triage.json`` beside ``samples.csv``.
+step, e_step, pass / fail or the failure reason): one click shows that sample in this view's own
+3D area (:mod:`pvra_viz.viewer.failures_scene`: the Dataset view's layers, the method's boxes
+beside the ground truth), *Next failure* / *Previous failure* walk the filtered list without
+leaving the view, and *Show in Dataset view* opens it there. The buttons are reused (a filter
+change relabels them, it does not rebuild the GUI). The clicked row's numbers (with the pose
+error split along the insertion axis), its tags and its note stay below the list. Tags and notes
+are saved in ``triage.json`` beside ``samples.csv``. :meth:`FailuresPanel.filter_to` shows exactly
+a given set of (method, sample) rows (the Evaluation view's plots and tables open their samples so).
 """
 
 from __future__ import annotations
 
-import json
 import re
 import threading
 from pathlib import Path
+from typing import Sequence
 
 from pvra_viz import triage
 from pvra_viz.triage import Filter, Row, TriageError
+from pvra_viz.viewer.failures_scene import FailuresScene
+from pvra_viz.viewer.failures_text import (DECOMPOSITION_COLUMNS, column_value, details_markdown, evaluation_dataset,
+                                           parse_range, read_evaluation_info, row_label, same_dataset)
 
 PAGE_ROWS = 12
 ANY = "any"
 ALL = "all"
 OFF = "off"
 QUICK_TAGS = triage.SUGGESTED_TAGS[:3]  # occluded, symmetry flip, bad label
-_RANGE = re.compile(r"^\s*([0-9.eE+-]*)\s*(?:-|to|\.\.)\s*([0-9.eE+-]*)\s*$")
+NO_SELECTION = "Click a row to show its sample here (or *Next failure*)."
 
-
-def parse_range(text: str) -> tuple[float | None, float | None]:
-    """'0.15-0.5' -> (0.15, 0.5); '0.15-' -> (0.15, None); '-0.1' -> (None, 0.1); '' -> (None, None);
-    '>0.2' / '<0.1' work too. ValueError with the expected form otherwise."""
-    t = text.strip()
-    if not t:
-        return None, None
-    try:
-        if t[0] in "<>":
-            v = float(t[1:].lstrip("="))
-            return (v, None) if t[0] == ">" else (None, v)
-        m = _RANGE.match(t)
-        if m is None:
-            raise ValueError
-        lo = float(m.group(1)) if m.group(1) else None
-        hi = float(m.group(2)) if m.group(2) else None
-    except ValueError:
-        raise ValueError(f"e_step range {text!r}: write MIN-MAX (0.15-0.5), MIN- (0.15-), -MAX or >MIN") from None
-    if lo is not None and hi is not None and lo > hi:
-        raise ValueError(f"e_step range {text!r}: the minimum is above the maximum")
-    return lo, hi
-
-
-def row_label(rank: int, row: Row, tags: list[str]) -> str:
-    """The text of a row's button."""
-    result = (f"no pose ({row.failure or 'no reason given'})" if row.e_step is None
-              else f"{row.e_step:.3f} {'pass' if row.passed else 'fail'}")
-    tag_text = f" [{', '.join(tags)}]" if tags else ""
-    return f"{rank}. {row.sample_id} (step {row.step}, {row.target}) {result}{tag_text}"
-
-
-def read_evaluation_info(folder: Path) -> dict:
-    """What report.json says about the run (dataset path, methods), {} if it says nothing."""
-    try:
-        data = json.loads((folder / "report.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
-def evaluation_dataset(info: dict) -> str | None:
-    """The dataset folder an evaluation ran on, if report.json names it."""
-    for key in ("dataset", "data", "dataset_path"):
-        value = info.get(key)
-        if isinstance(value, dict):
-            value = value.get("path") or value.get("root")
-        if isinstance(value, str) and value:
-            return value
-    return None
+__all__ = ["FailuresPanel", "parse_range", "row_label", "read_evaluation_info", "evaluation_dataset"]
 
 
 class FailuresPanel:
@@ -97,6 +56,7 @@ class FailuresPanel:
         self.notes: triage.TriageNotes | None = None
         self._loaded = triage.SampleNotes()  # the selected sample's tags and note as last shown here
         self._conflict_pending = False
+        self.only: tuple[frozenset[tuple[str, str]], str] | None = None  # filter_to's rows and why
         gui = session.client.gui
         self.root_frame = session.client.scene.add_frame(self.root, show_axes=False)
         self.folder = gui.add_folder("Failures")
@@ -106,6 +66,8 @@ class FailuresPanel:
             self.open_button = gui.add_button("Open evaluation")
             self.eval_info = gui.add_markdown("No evaluation open: run one in the *Evaluation* view, or type an "
                                               "evaluate output folder and *Open evaluation*.")
+            self.auto_status = gui.add_markdown("", visible=False)
+            self.auto_stop = gui.add_button("Stop the background evaluation", color="red", visible=False)
             self.method = gui.add_dropdown("Method", ["-"], initial_value="-")
             self.compare = gui.add_dropdown("Compare", [OFF], initial_value=OFF,
                                             hint="list the samples where one method passes and the other fails")
@@ -117,22 +79,35 @@ class FailuresPanel:
                 self.e_range = gui.add_text("Error range", initial_value="",
                                             hint="a range of e_step: MIN-MAX, e.g. 0.15-0.5; 0.15- for at least 0.15; empty = all")
                 self.tag_filter = gui.add_dropdown("Tagged", [ANY], initial_value=ANY)
+                self.range_column = gui.add_dropdown("Column", [OFF], initial_value=OFF,
+                                                     hint="a pose-error column of samples.csv to filter by")
+                self.column_range = gui.add_text("Column range", initial_value="",
+                                                 hint="MIN-MAX of the chosen column, e.g. 10- for a twist over 10 degrees")
+            self.only_info = gui.add_markdown("", visible=False)
+            self.clear_only = gui.add_button("Show all rows again", visible=False)
             self.summary = gui.add_markdown("")
             self.row_buttons = [gui.add_button(f"row {i + 1}", visible=False) for i in range(PAGE_ROWS)]
             self.prev_page = gui.add_button("Previous page", visible=False)
             self.next_page = gui.add_button("Next page", visible=False)
             self.export_button = gui.add_button("Export CSV of these sample ids", disabled=True)
             with gui.add_folder("Selected sample"):
-                self.details = gui.add_markdown("Click a row to open its sample in the Dataset view.")
+                self.prev_failure = gui.add_button("Previous failure", disabled=True)
+                self.next_failure = gui.add_button("Next failure", disabled=True)
+                self.scene_status = gui.add_markdown("")
+                self.details = gui.add_markdown(NO_SELECTION)
                 self.quick_tags = gui.add_button_group("Toggle tag", list(QUICK_TAGS), visible=False)
                 self.tags_text = gui.add_text("Tags", initial_value="", disabled=True,
                                               hint="comma-separated, e.g. occluded, bad label")
                 self.note_text = gui.add_text("Note", initial_value="", multiline=True, disabled=True)
                 self.save_button = gui.add_button("Save tags and note", disabled=True)
                 self.reopen_button = gui.add_button("Show in Dataset view", disabled=True)
+        self.scene = FailuresScene(session, self.root, on_drawn=self._scene_drawn)
         self._wire()
         self.opened_once = False
         session.on_disconnect.append(self._close)
+        from pvra_viz.viewer.auto_evaluate import follow_auto_evaluation
+
+        follow_auto_evaluation(self)  # the start-up evaluation's progress, then its rows
 
     def _close(self) -> None:
         if self.notes is not None and self._notes_changed in self.notes.listeners:
@@ -174,7 +149,7 @@ class FailuresPanel:
     def _wire(self) -> None:
         self.open_button.on_click(lambda _e: self.open_folder(self.path.value))
         for control in (self.method, self.compare, self.step, self.outcome, self.failure, self.target, self.e_range,
-                        self.tag_filter):
+                        self.tag_filter, self.range_column, self.column_range):
             control.on_update(lambda _e: self._filters_changed())
         for i, button in enumerate(self.row_buttons):
             button.on_click(lambda _e, i=i: self.click_row(self.page * PAGE_ROWS + i))
@@ -184,11 +159,15 @@ class FailuresPanel:
         self.quick_tags.on_click(lambda _e: self.toggle_tag(self.quick_tags.value))
         self.save_button.on_click(lambda _e: self.save_notes(self.tags_text.value, self.note_text.value))
         self.reopen_button.on_click(lambda _e: self.selected is not None and self.open_in_dataset_view(self.selected))
+        self.next_failure.on_click(lambda _e: self.step_failure(+1))
+        self.prev_failure.on_click(lambda _e: self.step_failure(-1))
+        self.clear_only.on_click(lambda _e: self.clear_filter_to())
 
     # -- panel protocol -------------------------------------------------------------------------
     def set_active(self, active: bool) -> None:
         self.folder.visible = active
         self.root_frame.visible = active
+        self.scene.set_active(active)
         if active and not self.opened_once:
             self.opened_once = True
             if self.folder_path is None and self.path.value.strip():
@@ -220,6 +199,8 @@ class FailuresPanel:
             self.folder_path, self.rows, self.notes = folder.resolve(), rows, notes
             self.info = read_evaluation_info(folder)
             self.selected = None
+            self._set_only(None)
+            self.scene.clear()
             methods = triage.methods_of(rows) or ["-"]
             self._syncing = True
             try:
@@ -233,6 +214,10 @@ class FailuresPanel:
                 self.target.options = [ANY, *sorted({r.target for r in rows if r.target})]
                 self.target.value = ANY
                 self.e_range.value = ""
+                present = [c for c in DECOMPOSITION_COLUMNS if any(column_value(r, c) is not None for r in rows)]
+                self.range_column.options = [OFF, *present]
+                self.range_column.value = OFF
+                self.column_range.value = ""
             finally:
                 self._syncing = False
             dataset = evaluation_dataset(self.info)
@@ -243,6 +228,11 @@ class FailuresPanel:
             self._refresh_method_choices()
             self.refresh()
             self._show_selected(None)
+            first = self._failure_index(+1)
+            if first is None and self.shown:
+                first = 0
+        if first is not None:  # the view opens on its worst row, drawn in its 3D area
+            self.click_row(first)
         return True
 
     def _refresh_method_choices(self) -> None:
@@ -294,12 +284,23 @@ class FailuresPanel:
                 return
             tags = self.notes.tags() if self.notes else {}
             compare = self.compare.value
-            if compare != OFF:
+            if self.only is not None:  # filter_to: exactly these rows, whatever the controls say
+                keys = self.only[0]
+                rows = triage.rank(r for r in self.rows if (r.method, r.sample_id) in keys)
+            elif compare != OFF:
                 rows = self._disagreeing_rows(f, compare, tags)
             else:
                 rows = triage.filter_rows(self.rows, f, tags)
+            if self.only is None and self.range_column.value != OFF:
+                try:
+                    lo, hi = parse_range(self.column_range.value, what=self.range_column.value)
+                except ValueError as e:
+                    self.summary.content = f"**{e}**"
+                    return
+                rows = triage.in_column_range(rows, self.range_column.value, lo, hi)
             self.shown = rows
             self._draw_page(tags)
+            self._update_walk_buttons()
 
     def _disagreeing_rows(self, f: Filter, compare: str, tags) -> list[Row]:
         """The rows of the failing method where ``compare`` ('A passes, B fails') holds, filtered by
@@ -338,6 +339,8 @@ class FailuresPanel:
         self.export_button.disabled = n == 0
         scope = f"method **{self.method.value}**" if self.compare.value == OFF else f"**{self.compare.value}**"
         total = sum(1 for r in self.rows if r.method == self.method.value)
+        if self.only is not None:
+            scope, total = f"the chosen rows ({self.only[1]})", len(self.only[0])
         order = "worst first (no pose, then e_step from high to low)"
         self.summary.content = (f"{n} of {total} samples of {scope}, {order}"
                                 + (f"; page {self.page + 1} of {n_pages}" if n_pages > 1 else "")
@@ -345,13 +348,86 @@ class FailuresPanel:
 
     # -- a row ----------------------------------------------------------------------------------
     def click_row(self, k: int) -> None:
-        """Select row k of the filtered list and open its sample in the Dataset view."""
+        """Select row k of the filtered list and show its sample in this view's 3D area."""
         with self._lock:
             if not 0 <= k < len(self.shown):
                 return
             row = self.shown[k]
             self._show_selected(row)
-        self.open_in_dataset_view(row)
+            self.page = k // PAGE_ROWS
+            self._draw_page(self.notes.tags() if self.notes else {})
+            self._update_walk_buttons()
+        self.show_in_scene(row)
+
+    def show_in_scene(self, row: Row):
+        """Draw the row's sample here (on the scene's worker); None when there is no dataset."""
+        dataset = self._dataset()
+        if dataset is None:
+            return None
+        self.scene_status.content = f"Loading `{row.sample_id}`..."
+        return self.scene.show(row, dataset)
+
+    def _scene_drawn(self, text: str) -> None:
+        self.scene_status.content = text
+
+    def _dataset(self):
+        """The evaluation's dataset (report.json's), shared with the Dataset view when it is the same."""
+        wanted = evaluation_dataset(self.info)
+        dataset_panel = self.session.panels.get("Dataset")
+        open_ds = getattr(dataset_panel, "dataset", None)
+        if open_ds is not None and (wanted is None or same_dataset(open_ds, wanted)):
+            return open_ds
+        for ds in list(getattr(self.app, "_datasets", {}).values()):  # the start-up thread's demo reader
+            if wanted is not None and same_dataset(ds, wanted):
+                return ds
+        try:
+            return self.app.dataset(wanted or (dataset_panel.path.value if dataset_panel else "demo"))
+        except Exception as e:  # DatasetError and friends name the folder
+            self.scene_status.content = f"**Cannot open the evaluation's dataset**: {e}"
+            return None
+
+    def _failure_index(self, direction: int) -> int | None:
+        """The index in the filtered list of the next (+1) or previous (-1) failing row from the selection."""
+        current = next((i for i, r in enumerate(self.shown) if r is self.selected), None)
+        if current is None:
+            candidates = range(len(self.shown)) if direction > 0 else range(len(self.shown) - 1, -1, -1)
+        else:
+            candidates = range(current + 1, len(self.shown)) if direction > 0 else range(current - 1, -1, -1)
+        return next((i for i in candidates if not self.shown[i].passed), None)
+
+    def step_failure(self, direction: int) -> None:
+        """Select the next / previous failure of the filtered list (and show it here)."""
+        with self._lock:
+            k = self._failure_index(direction)
+        if k is not None:
+            self.click_row(k)
+
+    def _update_walk_buttons(self) -> None:
+        self.next_failure.disabled = self._failure_index(+1) is None
+        self.prev_failure.disabled = self._failure_index(-1) is None
+
+    # -- a given set of rows ------------------------------------------------------------------
+    def filter_to(self, keys: Sequence[tuple[str, str]], label: str) -> None:
+        """Show exactly the rows ``keys`` ((method, sample_id) pairs), worst first, saying ``label``
+        (why these), with a button to go back to the filters; switch this tab to the Failures view."""
+        with self._lock:
+            self._set_only((frozenset((str(m), str(s)) for m, s in keys), label))
+            self.page = 0
+            self.refresh()
+        if self.session.view.value != self.title:
+            self.session.view.value = self.title
+
+    def clear_filter_to(self) -> None:
+        with self._lock:
+            self._set_only(None)
+            self.page = 0
+            self.refresh()
+
+    def _set_only(self, only) -> None:
+        self.only = only
+        self.only_info.visible = self.clear_only.visible = only is not None
+        if only is not None:
+            self.only_info.content = f"**Showing {len(only[0])} chosen rows**: {only[1]}  \n(the filters above are set aside)"
 
     def _show_selected(self, row: Row | None) -> None:
         self.selected = row
@@ -361,7 +437,7 @@ class FailuresPanel:
         for control in (self.tags_text, self.note_text, self.save_button, self.reopen_button):
             control.disabled = not enabled
         if row is None:
-            self.details.content = "Click a row to open its sample in the Dataset view."
+            self.details.content = NO_SELECTION
             self._syncing = True
             try:
                 self.tags_text.value = self.note_text.value = ""
@@ -370,25 +446,7 @@ class FailuresPanel:
             return
         entry = self.notes.get(row.sample_id) if self.notes else triage.SampleNotes()
         self._set_fields(entry, tags=True, note=True)
-        self.details.content = self._details_markdown(row)
-
-    def _details_markdown(self, row: Row) -> str:
-        def num(v, fmt):
-            return "-" if v is None else format(v, fmt)
-
-        others = [r for r in self.rows if r.sample_id == row.sample_id and r.method != row.method]
-        lines = [f"**`{row.sample_id}`** (step {row.step}, target `{row.target}`, base `{row.base}`), method **{row.method}**",
-                 "", "| figure | value |", "|---|---|",
-                 f"| T/A MSSD | {num(row.mssd_target_mm, '.2f')} / {num(row.mssd_assembly_mm, '.2f')} mm |",
-                 f"| e_target / e_assembly | {num(row.e_target, '.4f')} / {num(row.e_assembly, '.4f')} |",
-                 f"| e_step | {num(row.e_step, '.4f')} ({row.outcome}) |",
-                 f"| IoU target / base | {num(row.iou_target, '.3f')} / {num(row.iou_base, '.3f')} |",
-                 f"| time | {'-' if row.time_s is None else format(row.time_s * 1e3, '.0f') + ' ms'} |"]
-        if row.failure:
-            lines.append(f"| failure | {row.failure} |")
-        for o in others:
-            lines.append(f"| {o.method}: e_step | {num(o.e_step, '.4f')} ({o.outcome}{', ' + o.failure if o.failure else ''}) |")
-        return "\n".join(lines)
+        self.details.content = details_markdown(row, self.rows)
 
     def open_in_dataset_view(self, row: Row) -> None:
         """Switch this tab to the Dataset view on the row's sample, with the row's method shown.
@@ -401,7 +459,7 @@ class FailuresPanel:
             return
         wanted = evaluation_dataset(self.info)
         open_ds = dataset_panel.dataset
-        if wanted and (open_ds is None or not _same_dataset(open_ds, wanted)):
+        if wanted and (open_ds is None or not same_dataset(open_ds, wanted)):
             dataset_panel.path.value = wanted
             dataset_panel.opened_once = True  # it is opened here, not again on activation
             if not dataset_panel.open(wanted):
@@ -519,10 +577,3 @@ class FailuresPanel:
             return
         name, data = self.export_csv()
         client.send_file_download(name, data, save_immediately=True)
-
-
-def _same_dataset(dataset, path: str) -> bool:
-    try:
-        return Path(path).expanduser().resolve() == Path(dataset.root).resolve()
-    except OSError:
-        return False

@@ -1,0 +1,163 @@
+"""The Failures view's own 3D area: the selected row's sample drawn with the Dataset view's layers
+(role-coloured points, dashed ground-truth boxes, the target and base CAD) and the row's method's
+solid boxes beside them, its caption (e_step, pass / fail) as a label by its target box, as the
+paper's figure writes it under each tile. The camera frames the step's target and base.
+
+A row is loaded and drawn on this tab's own worker thread (one: a later click overtakes an earlier
+one, which is then dropped), so a click answers at once; the method's prediction comes from the
+app's method registry (cached, shared with the Dataset view) and is drawn when it arrives.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Callable
+
+import numpy as np
+
+from pvra_viz import roles
+from pvra_viz.viewer import framing
+from pvra_viz.viewer.failures_text import scene_caption
+from pvra_viz.viewer.prediction_layers import PredictionLayers
+from pvra_viz.viewer.sample_layers import SampleLayers, box_corners_cam, point_colours
+
+POINT_SIZE_M = 0.0012
+PREDICTION_WAIT_S = 120.0   # a CPU network on a busy machine; a hung predictor only leaves the boxes out
+LABEL_OFFSET_M = 0.01
+
+
+def view_aspect(camera, default: float) -> float:
+    """The browser canvas's width / height, or ``default`` before the browser has said it."""
+    try:
+        return float(camera.aspect) or default
+    except (AssertionError, ZeroDivisionError, AttributeError):
+        return default
+
+
+class FailuresScene:
+    """Scene nodes under ``{root}/sample`` of one tab. ``on_drawn(text)`` reports each state."""
+
+    def __init__(self, session, root: str, on_drawn: Callable[[str], None] | None = None) -> None:
+        self.session = session
+        self.app = session.app
+        scene = session.client.scene
+        self.root = f"{root}/sample"
+        self.frame = scene.add_frame(self.root, show_axes=False)
+        self.layers = SampleLayers(scene, self.root)
+        self.predictions = PredictionLayers(scene, self.root)
+        for group in ("keypoints", "camera"):
+            self.layers.set_visible(group, False)  # the list and the boxes say it; no photo frustum here
+        self.label = None
+        self.on_drawn = on_drawn or (lambda _text: None)
+        self._wanted: object | None = None  # the row asked for last
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pvra-failures-scene")
+        self._state_lock = threading.Lock()  # guards only the few fields below, never held while waiting
+        self.row = None          # the row drawn
+        self.sample = None
+        self.framing: framing.Framing | None = None
+        self.active = False
+        session.on_disconnect.append(lambda: self._pool.shutdown(wait=False, cancel_futures=True))
+
+    def show(self, row, dataset) -> Future:
+        """Draw ``row``'s sample of ``dataset`` (on the worker); the Future ends once drawn."""
+        with self._state_lock:
+            self._wanted = row
+        return self._pool.submit(self._draw, row, dataset)
+
+    def clear(self) -> None:
+        with self._state_lock:
+            self._wanted = None
+            self.row = self.sample = None
+        self.frame.visible = False
+
+    def set_active(self, active: bool) -> None:
+        """The view is shown (or hidden); shown, the camera goes to the drawn sample's framing."""
+        self.active = active
+        if active and self.framing is not None:
+            self.frame_camera()
+
+    def frame_camera(self) -> None:
+        if self.framing is not None:
+            framing.apply_to_camera(self.session.client.camera, self.framing)
+
+    # -- on the worker ---------------------------------------------------------------------------
+    def _stale(self, row) -> bool:
+        with self._state_lock:
+            return self._wanted is not row
+
+    def _draw(self, row, dataset) -> None:
+        if self._stale(row):
+            return
+        try:
+            step, index = dataset.locate(row.sample_id)
+            sample, cloud = dataset.sample_with_cloud(step, index, n_points=None, seed=0, normals=False)
+        except Exception as e:  # a missing or broken sample is said in the panel, the view goes on
+            self.frame.visible = False
+            self.on_drawn(f"**Cannot show `{row.sample_id}`**: {e}")
+            return
+        if self._stale(row):
+            return
+        kit = sample.kit
+        st = kit.step(sample.step)
+        target = kit.parts[st.target]
+        T_cam_target = sample.T_cam_part.get(st.target)
+        T_cam_base = sample.T_cam_part.get(st.base)
+        T_cam_assembled = T_cam_base @ kit.T_base_target(st.target) if T_cam_base is not None else None
+        boxes = [box_corners_cam(kit.parts[n], sample.T_cam_part[n]) for n in (st.target, st.base) if n in sample.T_cam_part]
+        h, w = sample.depth_m.shape
+        fov_y = float(2 * np.arctan2(h / 2, sample.K[1, 1]))
+        aspect = view_aspect(self.session.client.camera, w / h)
+        framed = framing.frame_points(np.concatenate(boxes), fov_y, aspect) if boxes else None
+        method = self.app.methods.get(row.method) if hasattr(self.app, "methods") else None
+        with self.session.client.atomic():
+            self.layers.set_kit(kit)
+            self.layers.set_cloud(cloud.xyz, point_colours(cloud, "role"), POINT_SIZE_M)
+            self.layers.set_boxes("gt", None if T_cam_target is None else box_corners_cam(target, T_cam_target),
+                                  None if T_cam_assembled is None else box_corners_cam(target, T_cam_assembled),
+                                  dashed=True)
+            shown = {n: sample.T_cam_part[n] for n in (st.target, st.base, *st.assembled) if n in sample.T_cam_part}
+            self.layers.set_cad(shown, {st.target: roles.TARGET_RGB, st.base: roles.BASE_RGB})
+            self.layers.set_ghost(target, T_cam_assembled)
+            for slot in list(self.predictions.method_frames):
+                self.predictions.clear(slot)
+            self._set_label(row, None if T_cam_target is None else box_corners_cam(target, T_cam_target))
+            self.frame.visible = True
+        with self._state_lock:
+            self.row, self.sample, self.framing = row, sample, framed
+        if self.active:
+            self.frame_camera()
+        if method is None:
+            self.on_drawn(f"`{row.sample_id}`: ground truth only (method **{row.method}** is not loaded in the app)")
+            return
+        self.on_drawn(f"`{row.sample_id}`: running **{row.method}**...")
+        try:
+            scored = self.app.methods.prediction(dataset, sample, method).result(timeout=PREDICTION_WAIT_S)
+        except Exception as e:  # a timeout or a failed run: the ground truth stays drawn
+            self.on_drawn(f"`{row.sample_id}`: **{row.method}** gave no prediction ({type(e).__name__}: {e})")
+            return
+        if self._stale(row):
+            return
+        prediction = scored.prediction
+        with self.session.client.atomic():
+            self.predictions.set_prediction(0, target, prediction.T_cam_target, prediction.T_cam_assembled)
+            if prediction.T_cam_target is not None:
+                self._set_label(row, box_corners_cam(target, prediction.T_cam_target))
+        self.on_drawn(f"`{row.sample_id}`: **{row.method}** (solid boxes) beside the ground truth (dashed)")
+
+    def _set_label(self, row, corners: np.ndarray | None) -> None:
+        """The caption just above the box (image up is -y), at its centre."""
+        if corners is None:
+            if self.label is not None:
+                self.label.visible = False
+            return
+        position = corners.mean(axis=0)
+        position[1] = corners[:, 1].min() - LABEL_OFFSET_M
+        text = scene_caption(row)
+        if self.label is None:
+            self.label = self.session.client.scene.add_label(f"{self.root}/caption", text, position=position,
+                                                             font_screen_scale=1.2)
+        else:
+            self.label.text = text
+            self.label.position = position
+            self.label.visible = True

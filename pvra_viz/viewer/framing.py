@@ -1,0 +1,90 @@
+"""A camera pose that frames a set of 3D boxes (no viser here: plain geometry, unit-tested).
+
+The Dataset and Failures views draw a sample in its optical camera frame (x right, y down, z
+forward). The sample's own camera sees the whole table, so the parts under study are a few
+dozen pixels wide; :func:`frame_points` keeps the sample camera's viewing direction (from the
+origin towards the parts) and its up vector, and moves the camera along that ray until every
+box corner projects inside the view with a margin. The result is ``T_world_camera`` in the same
+OpenCV convention (camera z forward, y down), ``world`` being the sample's camera frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+DEFAULT_MARGIN = 0.15    # each side of the view keeps this share of its half-extent free
+MIN_DISTANCE_M = 0.02    # never closer to the boxes' centre than this (a zero-size set of points)
+
+
+@dataclass(frozen=True)
+class Framing:
+    T_world_camera: np.ndarray   # (4, 4), OpenCV camera axes (z forward, y down)
+    look_at: np.ndarray          # (3,) the framed centre, on the camera's z axis
+    fov_y: float                 # radians, the vertical field of view it was computed for
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.T_world_camera[:3, 3]
+
+    @property
+    def up(self) -> np.ndarray:
+        """The world direction that is up on screen (minus the camera's y)."""
+        return -self.T_world_camera[:3, 1]
+
+
+def frame_points(points_world: np.ndarray, fov_y: float, aspect: float, margin: float = DEFAULT_MARGIN,
+                 view_from: np.ndarray | None = None, up_hint: np.ndarray = np.array([0.0, -1.0, 0.0])) -> Framing:
+    """The pose of a pinhole camera (vertical field of view ``fov_y``, width / height ``aspect``)
+    that sees every point inside its image with ``margin`` to spare, looking from ``view_from``
+    (default: the world origin, i.e. the sample's camera) towards the points' bounding-box centre.
+
+    The distance is the smallest that fits: for a point at offset o from the centre, with the
+    camera at ``centre - t * d``, its depth is ``o.d + t`` and it fits when
+    ``|o.r| <= tan_x * (o.d + t)`` and ``|o.u| <= tan_y * (o.d + t)``: ``t`` is the largest of those
+    bounds, solved in closed form."""
+    pts = np.asarray(points_world, float).reshape(-1, 3)
+    if len(pts) == 0 or not np.isfinite(pts).all():
+        raise ValueError("frame_points needs at least one finite 3D point")
+    if not 0 < fov_y < np.pi or aspect <= 0 or not 0 <= margin < 1:
+        raise ValueError(f"fov_y {fov_y} (0..pi), aspect {aspect} (> 0) and margin {margin} (0..1) out of range")
+    centre = (pts.min(axis=0) + pts.max(axis=0)) / 2
+    origin = np.zeros(3) if view_from is None else np.asarray(view_from, float)
+    d = centre - origin
+    if np.linalg.norm(d) < 1e-9:
+        d = np.array([0.0, 0.0, 1.0])
+    d /= np.linalg.norm(d)
+    down = -np.asarray(up_hint, float)
+    down = down - d * (down @ d)
+    if np.linalg.norm(down) < 1e-9:  # looking straight along the up hint: any perpendicular will do
+        down = np.cross(d, [1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.cross(d, [0.0, 1.0, 0.0])
+    down /= np.linalg.norm(down)
+    right = np.cross(down, d)  # x = y cross z for a right-handed (x right, y down, z forward) frame
+    tan_y = np.tan(fov_y / 2) * (1 - margin)
+    tan_x = np.tan(fov_y / 2) * aspect * (1 - margin)
+    o = pts - centre
+    t = float(np.max(np.maximum(np.abs(o @ right) / tan_x, np.abs(o @ down) / tan_y) - o @ d))
+    t = max(t, MIN_DISTANCE_M)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, down, d, centre - t * d
+    return Framing(T, centre, float(fov_y))
+
+
+def project(framing: Framing, points_world: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(N, 2) pixel coordinates of world points in a ``width`` x ``height`` image of the framed
+    camera (square pixels, principal point at the centre): how a test checks a framing."""
+    pts = np.asarray(points_world, float).reshape(-1, 3)
+    T_camera_world = np.linalg.inv(framing.T_world_camera)
+    cam = pts @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]
+    f = (height / 2) / np.tan(framing.fov_y / 2)
+    return np.stack([width / 2 + f * cam[:, 0] / cam[:, 2], height / 2 + f * cam[:, 1] / cam[:, 2]], axis=1)
+
+
+def apply_to_camera(camera, framing: Framing) -> None:
+    """Move a viser camera handle (anything with fov, up_direction, position, look_at) to a framing.
+    viser's position setter drags look_at along with it: position first, then look_at."""
+    camera.fov = framing.fov_y
+    camera.up_direction = tuple(float(v) for v in framing.up)
+    camera.position = tuple(float(v) for v in framing.position)
+    camera.look_at = tuple(float(v) for v in framing.look_at)

@@ -1,0 +1,60 @@
+"""The framing maths of the Dataset and Failures views: every box corner inside the image, with
+the margin, from the sample camera's direction, and as close as that allows."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pvra_viz.kits.demo import demo_kit
+from pvra_viz.viewer.framing import frame_points, project
+
+
+def _boxes_of_a_step(distance_m: float, offset=(0.08, -0.05)):
+    kit = demo_kit()
+    step = kit.step(1)
+    T = np.eye(4)
+    T[:3, 3] = (offset[0], offset[1], distance_m)
+    corners = []
+    for name in (step.target, step.base):
+        c = kit.parts[name].bbox_corners
+        corners.append(c @ T[:3, :3].T + T[:3, 3])
+    return np.concatenate(corners)
+
+
+@pytest.mark.parametrize("aspect", [4 / 3, 0.6, 2.2])
+def test_boxes_project_inside_the_image_with_the_margin_and_fill_it(aspect):
+    corners = _boxes_of_a_step(0.5)
+    fov_y, margin, height = np.deg2rad(45), 0.15, 600
+    width = round(height * aspect)
+    f = frame_points(corners, fov_y, aspect, margin=margin)
+    uv = project(f, corners, width, height)
+    half = np.array([width / 2, height / 2])
+    extent = np.abs(uv - half) / half          # 0 at the centre, 1 at the border
+    assert (extent <= 1 - margin + 1e-9).all()  # inside, with the margin to spare
+    assert extent.max() > 1 - margin - 1e-6     # and no farther than needed: one side touches the margin
+    # In front of the camera, nearer than the sample's camera.
+    cam = (corners - f.position) @ f.T_world_camera[:3, :3]
+    assert (cam[:, 2] > 0).all()
+    assert np.linalg.norm(f.position - f.look_at) < np.linalg.norm(f.look_at)
+
+
+def test_looks_from_the_sample_cameras_direction_with_its_up():
+    corners = _boxes_of_a_step(0.45, offset=(0.1, 0.07))
+    f = frame_points(corners, np.deg2rad(50), 1.5)
+    centre = (corners.min(0) + corners.max(0)) / 2
+    direction = centre / np.linalg.norm(centre)
+    assert np.allclose(f.T_world_camera[:3, 2], direction)  # on the ray from the sample camera to the parts
+    assert np.allclose(np.cross(f.position, direction), 0, atol=1e-12)
+    assert f.up @ np.array([0.0, -1.0, 0.0]) > 0.95         # up on screen stays the image's up (-y)
+    R = f.T_world_camera[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+
+
+def test_a_single_point_and_bad_input():
+    f = frame_points(np.array([[0.0, 0.0, 0.4]]), 0.8, 1.0)
+    assert np.allclose(f.look_at, (0, 0, 0.4)) and np.linalg.norm(f.position - f.look_at) > 0
+    with pytest.raises(ValueError, match="at least one finite"):
+        frame_points(np.zeros((0, 3)), 0.8, 1.0)
+    with pytest.raises(ValueError, match="out of range"):
+        frame_points(np.ones((2, 3)), 0.8, 1.0, margin=1.5)

@@ -57,6 +57,35 @@ class Row:
     iou_base: float | None = None
     time_s: float | None = None
     failure: str = ""             # empty when the method gave a pose
+    # The pose errors along the target's insertion axis (pvra_viz.metrics.decompose; None: no pose,
+    # or a twist about a continuous symmetry), the what-if e_steps and the role confusion counts:
+    # samples.csv's columns of the same names (EXTRA_COLUMNS).
+    target_depth_mm: float | None = None
+    target_lateral_mm: float | None = None
+    target_tilt_deg: float | None = None
+    target_twist_deg: float | None = None
+    assembly_depth_mm: float | None = None
+    assembly_lateral_mm: float | None = None
+    assembly_tilt_deg: float | None = None
+    assembly_twist_deg: float | None = None
+    e_step_without_target_translation: float | None = None
+    e_step_without_target_tilt: float | None = None
+    e_step_without_target_twist: float | None = None
+    e_step_without_assembly_translation: float | None = None
+    e_step_without_assembly_tilt: float | None = None
+    e_step_without_assembly_twist: float | None = None
+    e_step_without_both_translation: float | None = None
+    e_step_without_both_tilt: float | None = None
+    e_step_without_both_twist: float | None = None
+    roles_target_as_target: float | None = None
+    roles_target_as_base: float | None = None
+    roles_target_as_background: float | None = None
+    roles_base_as_target: float | None = None
+    roles_base_as_base: float | None = None
+    roles_base_as_background: float | None = None
+    roles_background_as_target: float | None = None
+    roles_background_as_base: float | None = None
+    roles_background_as_background: float | None = None
 
     @property
     def rank_key(self) -> float:
@@ -88,6 +117,11 @@ _COLUMNS = {
     "failure": ("failure", "failure_reason", "reason"),
 }
 _REQUIRED = ("method", "sample_id", "step", "e_step")
+# Numeric columns read as they are named (metrics.errors' decomposition, what-if and role counts).
+EXTRA_COLUMNS = ("target_depth_mm", "target_lateral_mm", "target_tilt_deg", "target_twist_deg", "assembly_depth_mm",
+                 "assembly_lateral_mm", "assembly_tilt_deg", "assembly_twist_deg",
+                 *(f"e_step_without_{s}_{c}" for s in ("target", "assembly", "both") for c in ("translation", "tilt", "twist")),
+                 *(f"roles_{t}_as_{p}" for t in ("target", "base", "background") for p in ("target", "base", "background")))
 _TRUE = {"1", "true", "yes", "pass", "True"}
 
 
@@ -151,7 +185,9 @@ def read_samples_csv(path: str | Path) -> list[Row]:
             mssd_assembly_mm=_float(cell("mssd_assembly_mm"), where, "mssd_assembly_mm"),
             iou_target=_float(cell("iou_target"), where, "iou_target"),
             iou_base=_float(cell("iou_base"), where, "iou_base"),
-            time_s=_float(cell("time_s"), where, "time_s"), failure=cell("failure").strip()))
+            time_s=_float(cell("time_s"), where, "time_s"), failure=cell("failure").strip(),
+            **{c: _float(rec[header.index(c)] if c in header and header.index(c) < len(rec) - 1 else "", where, c)
+               for c in EXTRA_COLUMNS}))
     return rows
 
 
@@ -200,6 +236,21 @@ def filter_rows(rows: Sequence[Row], f: Filter, tags: dict[str, Sequence[str]] |
             continue
         out.append(r)
     return rank(out)
+
+
+def in_column_range(rows: Sequence[Row], column: str, lo: float | None, hi: float | None) -> list[Row]:
+    """The rows whose numeric ``column`` (a samples.csv name, e.g. target_twist_deg) lies in
+    [lo, hi] (None = open), in their order; an empty cell (no pose, not observable) is outside
+    any range that is set."""
+    if lo is None and hi is None:
+        return list(rows)
+    out = []
+    for r in rows:
+        v = getattr(r, column, None)
+        if v is None or (lo is not None and v < lo) or (hi is not None and v > hi):
+            continue
+        out.append(r)
+    return out
 
 
 def rank(rows: Iterable[Row]) -> list[Row]:

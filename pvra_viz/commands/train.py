@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,7 +25,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="runs/pvra", help="run folder (default runs/pvra)")
-    parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pth.tar")
+    again = parser.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue from OUT/last.pth.tar")
+    again.add_argument("--overwrite", action="store_true",
+                       help="OUT holds a previous run: start afresh, removing its log.jsonl, last.pth.tar and "
+                            "best.pth.tar (other files are kept); without it such a folder is refused")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--limit", type=int, default=None, metavar="N", help="train on N views of the dataset")
     parser.add_argument("--val-limit", type=int, default=100, metavar="N", help="validate on N views (default 100)")
@@ -56,11 +61,70 @@ def _overrides(items: list[str]) -> dict:
     return out
 
 
+# What the trainer writes into --out (pvra_viz/models/train.py); a previous run is these files.
+RUN_FILES = ("log.jsonl", "last.pth.tar", "best.pth.tar")
+
+
+class RunFolderError(ValueError):
+    """A --out the trainer must not write into as asked; the message says why and what to pass."""
+
+
+def check_run_folder(out: Path, resume: bool, overwrite: bool) -> list[Path]:
+    """The previous run's files that training into ``out`` would replace or append to (those
+    ``--overwrite`` removes); RunFolderError if that was not asked for. Reads only."""
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"{out}: is a file, not a run folder")
+    old = [out / name for name in RUN_FILES if (out / name).exists()]
+    if resume:
+        if old and not (out / "last.pth.tar").is_file():
+            raise RunFolderError(f"{out}: --resume, but there is no last.pth.tar to resume from (the folder holds "
+                                 f"{', '.join(p.name for p in old)}); nothing was changed")
+        return []
+    if old and not overwrite:
+        raise RunFolderError(f"{out}: holds a previous run ({', '.join(p.name for p in old)}): pass --resume to "
+                             f"continue it, --overwrite to replace it, or choose another --out; nothing was changed")
+    return old
+
+
+def _is_main_process() -> bool:
+    import os
+
+    return os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 touches the run folder
+
+
 def run(args: argparse.Namespace) -> int:
+    import os
+    import shutil
+    import tempfile
+
     from pvra_viz.datasets import DatasetError
     from pvra_viz.models.checkpoint import CheckpointError
     from pvra_viz.models.targets import KeypointsMissingError
     from pvra_viz.models.train import TrainOptions, train
+
+    out_dir = Path(args.out)
+    try:
+        old = check_run_folder(out_dir, args.resume, getattr(args, "overwrite", False))
+    except RunFolderError as e:
+        print(f"pvra-viz train: {e}", file=sys.stderr)
+        return 2
+    # --overwrite: the old run's files go aside (not deleted) until training has written its own,
+    # so a run that fails at the start (a typo in --data) gives them back.
+    aside = None
+    if old and _is_main_process():
+        aside = Path(tempfile.mkdtemp(prefix=".previous-run-", dir=out_dir))
+        for p in old:
+            os.rename(p, aside / p.name)
+
+    def restore_or_drop() -> None:
+        if aside is None:
+            return
+        if any((out_dir / name).exists() for name in RUN_FILES):  # the new run has begun: the old one is replaced
+            shutil.rmtree(aside, ignore_errors=True)
+            return
+        for p in aside.iterdir():
+            os.rename(p, out_dir / p.name)
+        aside.rmdir()
 
     try:
         opts = TrainOptions(data=args.data, val=args.val, kit=args.kit, annotations=args.annotations,
@@ -72,5 +136,7 @@ def run(args: argparse.Namespace) -> int:
     except (DatasetError, KeypointsMissingError, CheckpointError, ValueError) as e:
         print(f"pvra-viz train: {e}", file=sys.stderr)
         return 2
+    finally:
+        restore_or_drop()
     print(f"checkpoints in {out}: best.pth.tar, last.pth.tar; log {out / 'log.jsonl'}")
     return 0

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"pvra-viz evaluate: warning: {w}", file=sys.stderr)
     try:
         keys = select_keys(dataset, args.steps, args.limit)
-        methods = resolve_methods(args.pred, dataset)
+        methods = resolve_methods(args.pred, dataset, allow_plugins=True)  # the user typed it
     except (MethodError, ValueError) as e:
         return fail(str(e))
     if not keys:

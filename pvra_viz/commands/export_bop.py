@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             dataset = open_dataset(args.data, kit=args.kit, split=args.split)
         keys = select_keys(dataset, args.steps, args.limit)
-        method = resolve_method(args.pred, dataset)
+        method = resolve_method(args.pred, dataset, allow_plugins=True)  # the user typed it
     except (DatasetError, MethodError, ValueError) as e:
         return fail(str(e))
     predictions, skipped = [], 0

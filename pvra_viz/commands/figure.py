@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     from pvra_viz.predictors.methods import MethodError, resolve_methods
 
     try:
-        methods = resolve_methods(method_specs(args), dataset)
+        methods = resolve_methods(method_specs(args), dataset, allow_plugins=True)  # the user typed it
     except (MethodError, ValueError) as e:  # names the spec, the file and the line
         print(f"pvra-viz figure: {e}", file=sys.stderr)
         return 2

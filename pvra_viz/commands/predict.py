@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         spec = f"{args.name or 'pvra'}={args.checkpoint}" if args.checkpoint else "pvra"
     try:
-        method = resolve_method(spec, dataset)
+        method = resolve_method(spec, dataset, allow_plugins=True)  # the user typed it
     except MethodError as e:
         print(f"pvra-viz predict: {e}", file=sys.stderr)
         return 2

@@ -201,7 +201,9 @@ def _worker_init(root: str, kit, split: str | None, specs: list[str]) -> None:
 
     dataset = open_dataset(root, kit=kit, split=split)
     _WORKER["dataset"] = dataset
-    _WORKER["methods"] = resolve_methods(specs, dataset)
+    # Every spec here was resolved in the parent first, under its caller's permission (a plugin
+    # only from a command line), so a worker may import what the parent did.
+    _WORKER["methods"] = resolve_methods(specs, dataset, allow_plugins=True)
 
 
 def _worker_run(keys: list[tuple[int, int]]) -> list[tuple[tuple[int, int], list[SampleScore], str | None, str | None]]:

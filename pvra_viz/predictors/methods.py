@@ -40,6 +40,10 @@ class MethodError(ValueError):
     """A ``--pred`` spec that cannot be resolved; the message names the spec (and file, line)."""
 
 
+class PluginsRefused(MethodError):
+    """A ``package.module:factory`` spec where the caller did not allow importing code."""
+
+
 class Method:
     """A named method: ``prediction(sample) -> Prediction``, never raising.
 
@@ -186,12 +190,15 @@ def parse_spec(spec: str) -> tuple[str, str | None]:
     return name, (value if sep else None)
 
 
-def resolve_method(spec: str, dataset=None, *, kit=None) -> Method:
+def resolve_method(spec: str, dataset=None, *, kit=None, allow_plugins: bool = False) -> Method:
     """The Method a ``--pred`` spec names (see the module docstring for the grammar).
 
     ``dataset``: when given, prediction files are checked against it (every record and row must be
     one of its samples, every obj_id one of its kit's parts) and built-ins may use its kit; ``kit``
-    is used where no dataset is given. Raises MethodError naming the spec, file and line.
+    is used where no dataset is given. ``allow_plugins``: a ``package.module:factory`` imports and
+    runs code, so it is refused (PluginsRefused) unless the caller is a command line the user
+    typed; text from a browser or a report.json never passes True.
+    Raises MethodError naming the spec, file and line.
     """
     name, value = parse_spec(spec)
     kit = kit if kit is not None else getattr(dataset, "kit", None)
@@ -205,6 +212,10 @@ def resolve_method(spec: str, dataset=None, *, kit=None) -> Method:
     if path.name.lower().endswith(CHECKPOINT_SUFFIXES):
         return _checkpoint_method(name, path, dataset, kit, spec)
     if _PLUGIN_RE.match(value) and not path.exists():
+        if not allow_plugins:
+            raise PluginsRefused(f"--pred {spec!r}: {value} names code to import (a plugin), which is "
+                                 "loaded only from the command line: pvra-viz app --model package.module:factory, "
+                                 "or --pred NAME=package.module:factory of evaluate / predict")
         return _plugin_method(name, value, dataset, kit, spec)
     if path.is_dir():
         raise MethodError(f"--pred {spec!r}: {path} is a folder; expected a prediction records file (.jsonl) "
@@ -212,14 +223,14 @@ def resolve_method(spec: str, dataset=None, *, kit=None) -> Method:
     return RecordsMethod(name, path, dataset, spec=spec)
 
 
-def resolve_methods(specs: list[str], dataset=None, *, kit=None) -> list[Method]:
+def resolve_methods(specs: list[str], dataset=None, *, kit=None, allow_plugins: bool = False) -> list[Method]:
     """Every spec resolved; MethodError for two methods of one name. ``icp-X`` takes the masks
-    of the ``--pred X=VALUE`` given beside it."""
+    of the ``--pred X=VALUE`` given beside it. ``allow_plugins``: see :func:`resolve_method`."""
     from pvra_viz.predictors.icp_pca import link_mask_specs
 
     methods: list[Method] = []
     for spec in link_mask_specs(list(specs)):
-        m = resolve_method(spec, dataset, kit=kit)
+        m = resolve_method(spec, dataset, kit=kit, allow_plugins=allow_plugins)
         if any(other.name == m.name for other in methods):
             raise MethodError(f"--pred {spec!r}: a second method named {m.name!r} (each --pred needs its own NAME)")
         methods.append(m)

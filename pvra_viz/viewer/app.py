@@ -63,8 +63,14 @@ class ViewerApp:
     """The running app. ``kit`` is the current kit; replace it with :meth:`open_kit`."""
 
     def __init__(self, kit: Kit, *, host: str = "127.0.0.1", port: int = 8080, data: str | Path | None = None,
-                 annotations_root: str | Path = "annotations") -> None:
+                 annotations_root: str | Path = "annotations", token: str | None = None,
+                 evaluations_root: str | Path | None = None, evaluation_dir: str | Path | None = None) -> None:
+        """``token``: required of every request (generated when ``host`` is not loopback and none
+        is given). ``evaluations_root``: where the Evaluation view writes (default: the user
+        cache's evaluations/). ``evaluation_dir``: a folder the Failures view opens first (from
+        the command line, so its tags may be saved there)."""
         from pvra_viz.keypoints.store import KeypointStore
+        from pvra_viz.viewer.security import RequestGuard, WriteRoots, check_token, is_loopback, new_token
 
         self.lock = threading.RLock()
         self.kit = kit
@@ -78,8 +84,19 @@ class ViewerApp:
         from pvra_viz.viewer.prediction_methods import MethodRegistry
 
         self.methods = MethodRegistry()  # loaded checkpoints / plugins / prediction files, shared by every tab
+        self.evaluations_root = Path(evaluations_root) if evaluations_root is not None else user_cache_dir() / "evaluations"
+        self.evaluation_dir = evaluation_dir
+        # What a browser may make the app write into: nothing else (typed paths are checked).
+        self.write_roots = WriteRoots([self.annotations_root, self.evaluations_root]
+                                      + ([evaluation_dir] if evaluation_dir else []))
+        if token is None and not is_loopback(host):
+            token = new_token()  # beyond this machine nobody gets in without the printed URL
+        self.token = check_token(token) if token is not None else None
+        self.guard = RequestGuard(host, self.token)
         check_port_free(host, port)
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        from pvra_viz.viewer.security import start_guarded_server
+
+        self.server = start_guarded_server(self.guard, host=host, port=port, verbose=False)
         if port != 0 and self.server.get_port() != port:
             real = self.server.get_port()
             self.server.stop()
@@ -98,6 +115,11 @@ class ViewerApp:
         if self.host in ("0.0.0.0", "::"):
             host = "localhost"
         return f"http://{host}:{self.port}"
+
+    @property
+    def open_url(self) -> str:
+        """The URL to print: with the token when the app needs one (like Jupyter's)."""
+        return self.url + (f"/?token={self.token}" if self.token else "")
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         session = ClientSession(self, client)

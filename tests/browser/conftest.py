@@ -56,16 +56,18 @@ def browser():
 
 
 @pytest.fixture
-def app_factory(tmp_path):
+def app_factory(tmp_path, tmp_path_factory):
     from pvra_viz.kits.spec import load_kit
     from pvra_viz.viewer.app import ViewerApp
 
     apps = []
 
-    def make(kit=None, data=None, annotations_root: Path | None = None):
+    def make(kit=None, data=None, annotations_root: Path | None = None, **options):
         kit = load_kit(kit) if kit is None or isinstance(kit, (str, Path)) else kit
-        app = ViewerApp(kit, host="127.0.0.1", port=0, data=data,
-                        annotations_root=annotations_root or (tmp_path / "annotations"))
+        # The tests' evaluation folders live under pytest's temporary root: the app may write there.
+        options.setdefault("evaluations_root", tmp_path_factory.getbasetemp())
+        app = ViewerApp(kit, host=options.pop("host", "127.0.0.1"), port=0, data=data,
+                        annotations_root=annotations_root or (tmp_path / "annotations"), **options)
         apps.append(app)
         return app
 

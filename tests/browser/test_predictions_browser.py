@@ -242,9 +242,8 @@ def test_two_methods_at_once_each_with_its_toggles(app_factory, open_page, small
     app = app_factory(data=small_dataset, annotations_root=annotations)
     app.methods.add(PerturbedPredictor("first", annotations_root=annotations), "test")
     page, session, panel = _open(app, open_page)
-    # The second one comes from the page, as a plugin (package.module:factory).
-    input_for(page, "Method").fill("tests.viewer.perturbed_predictor:make_shifted")
-    page.get_by_role("button", name="Load method").click()
+    # The second one as --model loads it (a page cannot name code to import: test_security_browser).
+    app.methods.load("model", "tests.viewer.perturbed_predictor:make_shifted", allow_plugins=True)
     page.get_by_text("make_shifted: boxes").wait_for(timeout=20000)
     sample = _show(panel, 3, _visible_sample(panel, 3), "make_shifted")
     wait_until(lambda: "first" in panel.predictions.results, what="the first method")

@@ -20,7 +20,7 @@ def test_the_readme_plugin_example_runs_through_pred(tmp_path, demo_small_datase
     assert m, "README has no plugin example block"
     (tmp_path / m.group(1)).write_text(m.group(2))
     monkeypatch.syspath_prepend(str(tmp_path))
-    method = resolve_method(f"mine={Path(m.group(1)).stem}:factory", demo_small_dataset)
+    method = resolve_method(f"mine={Path(m.group(1)).stem}:factory", demo_small_dataset, allow_plugins=True)
     assert method.kind == "plugin"
     sample = demo_small_dataset.sample(1, 0)
     pred = method.prediction(sample)
@@ -39,6 +39,6 @@ def test_a_plugin_that_is_not_a_predictor_is_refused(tmp_path, monkeypatch):
     from pvra_viz.predictors.methods import MethodError
 
     with pytest.raises(MethodError, match="returned int, which is not a Predictor"):
-        resolve_method("x=not_a_predictor:factory")
+        resolve_method("x=not_a_predictor:factory", allow_plugins=True)
     with pytest.raises(MethodError, match="cannot import 'no_such_module_here'"):
-        resolve_method("x=no_such_module_here:factory")
+        resolve_method("x=no_such_module_here:factory", allow_plugins=True)

@@ -74,8 +74,8 @@ def test_method_specs_from_what_a_user_types(tmp_path):
     with pytest.raises(MethodLoadError, match="nothing.pth"):
         load_method("checkpoint", str(tmp_path / "nothing.pth"))
     with pytest.raises(MethodLoadError, match="no_such_module"):
-        load_method("model", "no_such_module:make")
-    p = load_method("model", "tests.viewer.perturbed_predictor:make")
+        load_method("model", "no_such_module:make", allow_plugins=True)
+    p = load_method("model", "tests.viewer.perturbed_predictor:make", allow_plugins=True)
     assert p.name == "make" and callable(p.predict)
 
 

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pvra_viz.viewer.evaluation_analysis import EvaluationAnalysis
+
 ALL = "all"
 GT_LABEL = "gt (ground-truth oracle)"
 CURVE_POINTS = 101                 # thresholds 0 .. 0.50 d
@@ -99,7 +101,8 @@ class EvaluationPanel:
             self.limit = gui.add_number("Sample limit", initial_value=0, min=0, step=1,
                                         hint="0 = every sample; N = N samples spread over the steps")
             self.out_text = gui.add_text("Output folder", initial_value="",
-                                         hint="empty = a new folder under the user cache (evaluations/)")
+                                         hint="empty = a new folder in the evaluations folder (user cache or --evaluations); "
+                                              "a relative path is inside it; nothing outside it is written")
             self.run_button = gui.add_button("Run evaluation")
             self.stop_button = gui.add_button("Stop", disabled=True, color="red")
             self.progress = gui.add_progress_bar(0.0, visible=False)
@@ -111,6 +114,7 @@ class EvaluationPanel:
                                                   hint="open this evaluation in the Failures view")
             self.plot = None
             self.report = gui.add_markdown("")
+            self.analysis = EvaluationAnalysis(session)  # histogram, tables, comparison: hidden until a result
         self._wire()
         registry = getattr(self.app, "methods", None)
         if registry is not None and hasattr(registry, "listeners"):
@@ -220,10 +224,15 @@ class EvaluationPanel:
                 self.session.notify("Cannot evaluate", "choose at least one method (tick gt, load one in the "
                                     "Dataset view, or type a --pred spec)", error=True)
                 return False
-            out = Path(self.out_text.value.strip()).expanduser() if self.out_text.value.strip() else default_output_dir(dataset.root)
+            from pvra_viz.viewer.security import WriteRefused
+
+            root, typed = self.app.evaluations_root, self.out_text.value.strip()
+            out = default_output_dir(dataset.root)
+            out = (root / Path(typed).expanduser()) if typed else (out if out.parent == root else root / out.name)
             try:
+                out = self.app.write_roots.check(out, "Output folder")  # a browser writes only where the app was told
                 check_output_dir(out)
-            except OutputDirError as e:
+            except (OutputDirError, WriteRefused) as e:
                 self.session.notify("Cannot evaluate", str(e), error=True)
                 return False
             steps = None if self.steps.value == ALL else [int(self.steps.value)]
@@ -306,6 +315,7 @@ class EvaluationPanel:
             self.report.content = report_for_panel(result)
             self._draw_curves(result)
             self.failures_button.disabled = False
+            self.analysis.show(self.out_dir)
         self.open_failures(switch=False)
 
     def _draw_curves(self, result) -> None:

@@ -83,25 +83,38 @@ class Scored:
         callback()
 
 
-def load_method(kind: str, value: str, dataset=None, kit=None) -> Predictor:
+def load_method(kind: str, value: str, dataset=None, kit=None, *, allow_plugins: bool = False) -> Predictor:
     """A Predictor from a command-line or GUI spec. ``kind``: 'checkpoint' (a file), 'model'
     ('package.module:factory'), 'predictions' ('NAME=FILE', or a built-in NAME such as ``gt``) or
     'auto' (what the text looks like). Prediction files are checked against ``dataset``.
+    ``allow_plugins``: only the command line (``--model``) passes True; without it a
+    module:factory (in any kind, also inside NAME=...) is refused and nothing is imported, so
+    what a browser types or a report.json names never runs code.
     Raises MethodLoadError naming ``value`` and the reason; nothing of a refused file is run."""
-    from pvra_viz.predictors.methods import resolve_method
+    from pvra_viz.predictors.methods import PluginsRefused, resolve_method
 
     value = value.strip()
     if not value:
-        raise MethodLoadError("no method given: type a checkpoint file, package.module:factory or NAME=FILE")
+        raise MethodLoadError("no method given: type a checkpoint file, a prediction file (NAME=FILE) or a built-in name")
     if kind == "auto":
         kind = guess_kind(value)
+    if kind == "model" and not allow_plugins:
+        raise MethodLoadError(plugin_refusal(value))
     spec = method_spec(kind, value)
     try:
-        method = resolve_method(spec, dataset, kit=kit)
+        method = resolve_method(spec, dataset, kit=kit, allow_plugins=allow_plugins)
+    except PluginsRefused:
+        raise MethodLoadError(plugin_refusal(value)) from None
     except Exception as e:  # MethodError (bad file, refused pickle, other kit), a plugin's own error
         text = str(e)
         raise MethodLoadError(text if value in text else f"{value}: {text}") from e
     return _checked(method, value)
+
+
+def plugin_refusal(value: str) -> str:
+    return (f"{value}: a plugin (package.module:factory) is loaded only from the command line: start the app "
+            "with --model package.module:factory. Here: a checkpoint file, a prediction file (NAME=FILE) or a "
+            "built-in name (gt, pvra, icp-gt).")
 
 
 def guess_kind(value: str) -> str:
@@ -273,9 +286,10 @@ class MethodRegistry:
         self._changed()
         return method
 
-    def load(self, kind: str, value: str, dataset=None, kit=None) -> LoadedMethod:
-        """Load and add; raises MethodLoadError (the registry is unchanged then)."""
-        return self.add(load_method(kind, value, dataset=dataset, kit=kit), value)
+    def load(self, kind: str, value: str, dataset=None, kit=None, *, allow_plugins: bool = False) -> LoadedMethod:
+        """Load and add; raises MethodLoadError (the registry is unchanged then). ``allow_plugins``:
+        see :func:`load_method` (only the command line passes True)."""
+        return self.add(load_method(kind, value, dataset=dataset, kit=kit, allow_plugins=allow_plugins), value)
 
     def remove(self, name: str) -> None:
         with self._lock:

@@ -40,11 +40,13 @@ def run(args: argparse.Namespace) -> int:
     from pvra_viz.metrics.evaluate import select_keys
     from pvra_viz.predictors import failed
     from pvra_viz.predictors.methods import MethodError, resolve_method
-    from pvra_viz.predictors.records import DEFAULT_ARRAYS, RecordWriter
+    from pvra_viz.predictors.records import DEFAULT_ARRAYS, RecordError, RecordWriter, check_records_target
 
     out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        print(f"pvra-viz predict: {out} exists (pass --overwrite to replace it)", file=sys.stderr)
+    try:
+        check_records_target(out, args.overwrite)  # the .jsonl and the .npz beside it
+    except RecordError as e:
+        print(f"pvra-viz predict: {e}", file=sys.stderr)
         return 2
     try:
         dataset = open_dataset(args.data, kit=args.kit, split=args.split)
@@ -77,6 +79,13 @@ def run(args: argparse.Namespace) -> int:
             pred = method.prediction(sample)
             n_fail += pred.failure is not None
             writer.add(pred)
+        try:
+            check_records_target(out, args.overwrite)  # again: predicting takes a while, someone may have written there
+        except RecordError as e:
+            writer.abort()
+            method.close()
+            print(f"pvra-viz predict: {e}; the predictions were not written", file=sys.stderr)
+            return 2
     method.close()
     print(f"wrote {len(keys)} predictions of {method.name!r} ({n_fail} without a pose) to {out}")
     return 0

@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import tempfile
 import zipfile
 from dataclasses import fields
@@ -209,6 +210,72 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+_OUR_NPZ_KEY = re.compile(r"r\d{6}\.[a-z_]+\.npy\Z")
+
+
+def _is_records_file(path: Path) -> bool:
+    """Its first record says it is a pvra-viz prediction record."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                if line.strip():
+                    record = json.loads(line)
+                    return isinstance(record, dict) and record.get("format") == RECORD_FORMAT
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        pass
+    return False
+
+
+def _references(path: Path, npz_name: str) -> bool:
+    """Some record of ``path`` keeps its arrays in ``npz_name``."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                ref = json.loads(line).get("arrays") if line.strip() else None
+                if isinstance(ref, dict) and ref.get("file") == npz_name:
+                    return True
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        pass
+    return False
+
+
+def _is_our_npz(path: Path) -> bool:
+    """A zip whose every member is one a RecordWriter writes (r000000.<field>.npy)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
+    return bool(names) and all(_OUR_NPZ_KEY.match(n) for n in names)
+
+
+def check_records_target(path: str | Path, overwrite: bool = False) -> None:
+    """RecordError unless a records file may be written at ``path`` and its arrays beside it
+    (:func:`side_npz_path`) without replacing anything of the user's: both new, or, with
+    ``overwrite``, a prediction records file and the arrays file it (or a writer) made. Reads only."""
+    path = Path(path)
+    npz = side_npz_path(path)
+    hint = "; nothing was changed (choose another --out, or move it away)"
+    for p in (path, npz):
+        if p.exists() and not p.is_file():
+            raise RecordError(f"{p}: exists and is not a file{hint}")
+    if path.exists():
+        if not overwrite:
+            raise RecordError(f"{path}: exists (pass --overwrite to replace it)")
+        if not _is_records_file(path):
+            raise RecordError(f"{path}: is not a pvra-viz prediction records file, and --overwrite replaces only "
+                              f"one{hint}")
+    if npz.exists():
+        ours = (path.exists() and _references(path, npz.name)) or _is_our_npz(npz)
+        if not overwrite:
+            raise RecordError(f"{npz}: exists (the arrays file written beside {path.name}; pass --overwrite to "
+                              "replace it)" if ours else f"{npz}: exists, and the arrays of {path.name} would replace "
+                              f"it{hint}")
+        if not ours:
+            raise RecordError(f"{npz}: exists and is not the arrays file of a prediction records file, yet "
+                              f"{path.name}'s arrays would replace it{hint}")
 
 
 def write_records(path: str | Path, predictions: Iterable[Prediction], arrays: Sequence[str] = DEFAULT_ARRAYS) -> Path:

@@ -159,6 +159,7 @@ def read_samples_csv(path: str | Path) -> list[Row]:
                           f"(the header is {', '.join(header) or 'empty'}); expected pvra-viz evaluate's samples.csv")
     # Column positions (-1: the table has no such column; the cell reads as empty).
     at = {key: column.get(key, -1) for key in _COLUMNS}
+    extra_at = {c: header.index(c) for c in EXTRA_COLUMNS if c in header}
     rows = []
     for line_no, rec in enumerate(reader, start=2):
         if not rec:
@@ -186,8 +187,7 @@ def read_samples_csv(path: str | Path) -> list[Row]:
             iou_target=_float(cell("iou_target"), where, "iou_target"),
             iou_base=_float(cell("iou_base"), where, "iou_base"),
             time_s=_float(cell("time_s"), where, "time_s"), failure=cell("failure").strip(),
-            **{c: _float(rec[header.index(c)] if c in header and header.index(c) < len(rec) - 1 else "", where, c)
-               for c in EXTRA_COLUMNS}))
+            **{c: _float(rec[i] if i < len(rec) else "", where, c) for c, i in extra_at.items()}))
     return rows
 
 

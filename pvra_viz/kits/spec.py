@@ -33,6 +33,12 @@ from pvra_viz import geometry
 UNITS_TO_M = {"m": 1.0, "mm": 1e-3}
 
 
+def _rotation_vector(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_rotvec()
+
+
 class KitError(ValueError):
     """A kit that cannot be loaded; the message names the file and the field."""
 
@@ -56,6 +62,23 @@ class Part:
     mesh_path: Path | None = None
     symmetries_continuous: list[ContinuousSymmetry] = field(default_factory=list)
     symmetries_discrete: list[np.ndarray] = field(default_factory=list)  # 4x4, metres
+    insertion_axis_declared: np.ndarray | None = None  # the spec's 'insertion_axis' (unit, part frame), if any
+
+    @cached_property
+    def insertion_axis(self) -> np.ndarray:
+        """Unit direction (part frame) along which the part is inserted onto its base: the spec's
+        ``insertion_axis``; else the axis of its continuous symmetry, else of its first discrete
+        rotation symmetry, else the part's z. Errors are split along it (metrics.decompose)."""
+        if self.insertion_axis_declared is not None:
+            return np.asarray(self.insertion_axis_declared, dtype=float)
+        for sym in self.symmetries_continuous:
+            return np.asarray(sym.axis, dtype=float) / np.linalg.norm(sym.axis)
+        for S in self.symmetries_discrete:
+            rotvec = _rotation_vector(np.asarray(S, dtype=float)[:3, :3])
+            if np.linalg.norm(rotvec) > 1e-9:
+                axis = rotvec / np.linalg.norm(rotvec)
+                return axis if axis[int(np.argmax(np.abs(axis)))] > 0 else -axis  # sign: largest component positive
+        return np.array([0.0, 0.0, 1.0])
 
     @cached_property
     def diameter_m(self) -> float:
@@ -292,7 +315,14 @@ def load_spec(spec_path: str | Path) -> Kit:
                 raise KitError(f"{sw}: last row must be 0 0 0 1")
             T[:3, 3] /= 1000.0
             disc.append(T)
-        parts[pname] = Part(pname, mesh, obj_id=obj_id, mesh_path=mesh_path, symmetries_continuous=cont, symmetries_discrete=disc)
+        insertion = None
+        if "insertion_axis" in p:
+            insertion = _floats(p["insertion_axis"], 3, f"{where} field 'insertion_axis' (a direction in the part's frame)")
+            if np.linalg.norm(insertion) < 1e-9:
+                raise KitError(f"{where} field 'insertion_axis': must not be zero (a direction in the part's frame)")
+            insertion = insertion / np.linalg.norm(insertion)
+        parts[pname] = Part(pname, mesh, obj_id=obj_id, mesh_path=mesh_path, symmetries_continuous=cont,
+                            symmetries_discrete=disc, insertion_axis_declared=insertion)
 
     order = _field(spec, "order", f, list)
     assembled = spec.get("assembled", {})
@@ -415,6 +445,8 @@ def kit_to_spec(kit: Kit, mesh_names: dict[str, str] | None = None) -> dict:
             entry["obj_id"] = p.obj_id
         entry["symmetries_continuous"] = [{"axis": s.axis.tolist(), "offset": (s.offset_m * 1000).tolist()} for s in p.symmetries_continuous]
         entry["symmetries_discrete"] = [_discrete_to_bop(S) for S in p.symmetries_discrete]
+        if p.insertion_axis_declared is not None:
+            entry["insertion_axis"] = np.asarray(p.insertion_axis_declared, dtype=float).tolist()
         parts.append(entry)
     assembled = {}
     for pname in kit.order[1:]:

@@ -7,6 +7,13 @@ errors normalised by the target's diameter, and the role IoUs.
 - ``e_step = (e_target + e_assembly) / 2``; the sample passes when ``e_step < 0.15``
 - d = the target's diameter; both MSSDs use the target's mesh and declared symmetries.
 
+Each pose error is also split along the target's insertion axis (:mod:`~pvra_viz.metrics.decompose`):
+``target_depth_mm, target_lateral_mm, target_tilt_deg, target_twist_deg`` and the same with
+``assembly_``; and the what-if errors ``e_step_without_<scope>_<component>`` are e_step with one
+component (translation, tilt, twist) corrected to the ground truth's in the target pose, the
+assembled pose, or both (scope ``target``, ``assembly``, ``both``). ``roles_<truth>_as_<pred>``
+count the labelled points of each ground-truth role by the role the method gave them.
+
 A missing pose (or roles) leaves its errors None: that sample is "not evaluated" for those
 metrics, and ``failure`` / ``roles_failure`` say why.
 """
@@ -18,8 +25,18 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from pvra_viz.metrics.accuracy import HEADLINE_THRESHOLD
+from pvra_viz.metrics.decompose import COMPONENTS, corrected_pose, decompose_pose_error, twist_observable
 from pvra_viz.metrics.mssd import mssd_m
 from pvra_viz.metrics.segmentation import role_ious, ssa
+from pvra_viz.roles import ROLE_NAMES
+
+POSES = ("target", "assembly")  # the two poses of a step; prefixes of the decomposition columns
+DECOMPOSITION_FIELDS = tuple(f"{pose}_{name}" for pose in POSES
+                             for name in ("depth_mm", "lateral_mm", "tilt_deg", "twist_deg"))
+WHATIF_SCOPES = ("target", "assembly", "both")
+WHATIF_FIELDS = tuple(f"e_step_without_{scope}_{c}" for scope in WHATIF_SCOPES for c in COMPONENTS)
+ROLE_ORDER = ("target", "base", "background")
+ROLE_FIELDS = tuple(f"roles_{t}_as_{p}" for t in ROLE_ORDER for p in ROLE_ORDER)
 
 
 @dataclass
@@ -44,6 +61,42 @@ class SampleScore:
     failure: str | None = None        # why a pose is missing (the method's reason)
     roles_failure: str | None = None  # why the roles could not be scored
     readable: bool = True             # False: the sample itself could not be read (not the method's fault)
+    # The pose errors split along the target's insertion axis (metrics.decompose), mm and degrees.
+    target_depth_mm: float | None = None
+    target_lateral_mm: float | None = None
+    target_tilt_deg: float | None = None
+    target_twist_deg: float | None = None      # None also for a continuous symmetry about the axis
+    assembly_depth_mm: float | None = None
+    assembly_lateral_mm: float | None = None
+    assembly_tilt_deg: float | None = None
+    assembly_twist_deg: float | None = None
+    # What-if: e_step with one component corrected in the target pose, the assembled pose, or both.
+    e_step_without_target_translation: float | None = None
+    e_step_without_target_tilt: float | None = None
+    e_step_without_target_twist: float | None = None
+    e_step_without_assembly_translation: float | None = None
+    e_step_without_assembly_tilt: float | None = None
+    e_step_without_assembly_twist: float | None = None
+    e_step_without_both_translation: float | None = None
+    e_step_without_both_tilt: float | None = None
+    e_step_without_both_twist: float | None = None
+    # Role confusion: labelled points of ground-truth role <truth> given role <pred> (None: no roles).
+    roles_target_as_target: int | None = None
+    roles_target_as_base: int | None = None
+    roles_target_as_background: int | None = None
+    roles_base_as_target: int | None = None
+    roles_base_as_base: int | None = None
+    roles_base_as_background: int | None = None
+    roles_background_as_target: int | None = None
+    roles_background_as_base: int | None = None
+    roles_background_as_background: int | None = None
+
+    def role_confusion(self) -> np.ndarray | None:
+        """(3, 3) counts, rows = ground truth, columns = prediction, in ROLE_ORDER; None without roles."""
+        values = [getattr(self, f) for f in ROLE_FIELDS]
+        if any(v is None for v in values):
+            return None
+        return np.asarray(values, dtype=np.int64).reshape(3, 3)
 
     @property
     def passed(self) -> bool:
@@ -84,28 +137,59 @@ def score_sample(sample, prediction) -> SampleScore:
            if T is not None and (np.shape(T) != (4, 4) or not np.all(np.isfinite(T)))]
     if bad:  # a method's NaN pose is its failure, not a crash or a NaN in the tables
         s.failure = f"the {' and '.join(bad)} pose is not a finite 4x4 matrix"
-        s.iou_target, s.iou_base, s.roles_failure = _roles(sample, prediction)
+        s.iou_target, s.iou_base, s.roles_failure = _roles(sample, prediction, s)
         s.ssa = ssa(s.iou_target, s.iou_base)
         return s
-    if prediction.T_cam_target is not None:
-        s.mssd_target_mm = mssd_m(part, prediction.T_cam_target, T_gt_target) * 1000.0
-        s.e_target = s.mssd_target_mm / 1000.0 / d_m
-    if prediction.T_cam_assembled is not None:
-        s.mssd_assembly_mm = mssd_m(part, prediction.T_cam_assembled, T_gt_assembled) * 1000.0
-        s.e_assembly = s.mssd_assembly_mm / 1000.0 / d_m
+    without: dict[str, dict[str, float]] = {}  # pose -> component -> e with it corrected
+    for pose, T_est, T_gt in (("target", prediction.T_cam_target, T_gt_target),
+                              ("assembly", prediction.T_cam_assembled, T_gt_assembled)):
+        if T_est is None:
+            continue
+        mssd = mssd_m(part, T_est, T_gt)
+        setattr(s, f"mssd_{pose}_mm", mssd * 1000.0)
+        setattr(s, f"e_{pose}", mssd / d_m)
+        parts = decompose_pose_error(T_gt, T_est, part)
+        for name in ("depth_mm", "lateral_mm", "tilt_deg", "twist_deg"):
+            setattr(s, f"{pose}_{name}", getattr(parts, name))
+        without[pose] = _without(part, T_gt, T_est, mssd / d_m)
     if s.e_target is not None and s.e_assembly is not None:
         s.e_step = (s.e_target + s.e_assembly) / 2.0
+        for c in COMPONENTS:
+            e_t, e_a = without["target"][c], without["assembly"][c]
+            setattr(s, f"e_step_without_target_{c}", (e_t + s.e_assembly) / 2.0)
+            setattr(s, f"e_step_without_assembly_{c}", (s.e_target + e_a) / 2.0)
+            setattr(s, f"e_step_without_both_{c}", (e_t + e_a) / 2.0)
     else:
         missing = [name for name, e in (("target", s.e_target), ("assembled", s.e_assembly)) if e is None]
         s.failure = prediction.failure or f"no {' and no '.join(missing)} pose"
-    s.iou_target, s.iou_base, s.roles_failure = _roles(sample, prediction)
+    s.iou_target, s.iou_base, s.roles_failure = _roles(sample, prediction, s)
     s.ssa = ssa(s.iou_target, s.iou_base)
     if s.ssa is None and s.roles_failure is None:
         s.roles_failure = "neither target nor base among the labelled points (ground truth and prediction)"
     return s
 
 
-def _roles(sample, prediction) -> tuple[float | None, float | None, str | None]:
+def _without(part, T_gt: np.ndarray, T_est: np.ndarray, e: float) -> dict[str, float]:
+    """e (MSSD / d) of the estimate with each component corrected to the ground truth's."""
+    d_m = part.diameter_m
+    out = {}
+    for c in COMPONENTS:
+        if c == "twist" and not twist_observable(part):
+            out[c] = e  # a twist about a continuous symmetry's axis is a symmetry: MSSD cannot see it
+        else:
+            out[c] = mssd_m(part, corrected_pose(T_gt, T_est, part, c), T_gt) / d_m
+    return out
+
+
+def _set_confusion(score: SampleScore, pred_role: np.ndarray, true_role: np.ndarray) -> None:
+    by_name = {name: code for code, name in ROLE_NAMES.items()}
+    for t in ROLE_ORDER:
+        is_t = true_role == by_name[t]
+        for p in ROLE_ORDER:
+            setattr(score, f"roles_{t}_as_{p}", int(np.count_nonzero(is_t & (pred_role == by_name[p]))))
+
+
+def _roles(sample, prediction, score: SampleScore | None = None) -> tuple[float | None, float | None, str | None]:
     if prediction.role is None or prediction.pixel is None:
         return None, None, prediction.failure or "no roles"
     pixel = np.asarray(prediction.pixel).reshape(-1)
@@ -118,5 +202,7 @@ def _roles(sample, prediction) -> tuple[float | None, float | None, str | None]:
     if pixel.size == 0:
         return None, None, "no labelled points"
     true_role = sample.roles().reshape(-1)[pixel]
+    if score is not None:
+        _set_confusion(score, role, true_role)
     iou_t, iou_b = role_ious(role, true_role)
     return iou_t, iou_b, None

@@ -5,6 +5,9 @@ paper reports them, beside the number of samples), and ``with_failures``, over e
 sample with each failure counted as a miss (error = infinity), so a method cannot look better by
 failing on the hard samples. Samples that could not be read at all are nobody's failure and
 count in neither.
+
+Each ``value`` has its 95 % bootstrap interval ``ci95`` beside it (``with_failures_ci95``,
+``ssa_ci95``; :mod:`~pvra_viz.metrics.intervals`).
 """
 
 from __future__ import annotations
@@ -34,8 +37,9 @@ def _pair(fn, evaluated: np.ndarray, with_failures: np.ndarray) -> dict:
             "with_failures": fn(with_failures) if with_failures.size else None}
 
 
-def summarise(scores: list[SampleScore]) -> dict:
-    """Table 2's figures (JSON-ready) of one method's scores; unreadable samples are left out."""
+def summarise(scores: list[SampleScore], intervals: bool = True) -> dict:
+    """Table 2's figures (JSON-ready) of one method's scores; unreadable samples are left out.
+    ``intervals``: add the bootstrap intervals (``ci95`` beside each ``value``)."""
     scores = [s for s in scores if s.readable]
     out: dict = {"samples": len(scores)}
     step_eval, step_all = _errors(scores, "e_step")
@@ -56,4 +60,8 @@ def summarise(scores: list[SampleScore]) -> dict:
     out["time_s_mean"] = float(np.mean(times)) if times else None
     out["failures"] = dict(Counter(s.failure for s in scores if s.e_step is None).most_common())
     out["roles_failures"] = dict(Counter(s.roles_failure for s in scores if s.ssa is None).most_common())
+    if intervals:
+        from pvra_viz.metrics.intervals import add_intervals
+
+        add_intervals(out, scores)
     return out

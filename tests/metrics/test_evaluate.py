@@ -46,8 +46,11 @@ def test_gt_scores_every_error_zero_and_every_accuracy_one(layout, tiny_6dapose,
     assert gt["samples"] == gt["evaluated"] == 8 and gt["ssa"] == 1.0
     for key in ("target_auc", "assembly_auc", "sla_auc"):
         for definition in ("bop", "integral"):
-            assert gt[key][definition] == {"value": 1.0, "with_failures": 1.0}
-    assert all(v == {"value": 1.0, "with_failures": 1.0} for v in gt["step_acc"].values())
+            assert gt[key][definition] == {"value": 1.0, "with_failures": 1.0, "ci95": [1.0, 1.0],
+                                           "with_failures_ci95": [1.0, 1.0]}
+    assert all(v == {"value": 1.0, "with_failures": 1.0, "ci95": [1.0, 1.0], "with_failures_ci95": [1.0, 1.0]}
+               for v in gt["step_acc"].values())
+    assert gt["ssa_ci95"] == [1.0, 1.0]
     assert report["auc_shown_first"] == "bop" and set(report["per_step"]) == {"1", "2", "3", "4"}
     md = (out / "report.md").read_text()
     assert "## Step 4" in md and "a role absent from both ground truth and prediction is left out" in md
@@ -171,7 +174,7 @@ def test_an_unreadable_sample_counts_for_no_method(tiny_6dapose, tmp_path):
     assert list(r.unreadable) == ["stage_3/0"] and "depth" in r.unreadable["stage_3/0"]
     summary = r.overall()["gt"]
     assert summary["samples"] == 7 and summary["evaluated"] == 7
-    assert summary["step_acc"]["0.15"] == {"value": 1.0, "with_failures": 1.0}
+    assert summary["step_acc"]["0.15"]["value"] == summary["step_acc"]["0.15"]["with_failures"] == 1.0
     write_report(r, tmp_path / "out")
     md = (tmp_path / "out" / "report.md").read_text()
     assert "1 sample(s) could not be read and count for no method" in md and "`stage_3/0`" in md

@@ -1,0 +1,181 @@
+"""How certain Table 2's figures are: 95 % bootstrap intervals over samples, and the paired
+comparison of two methods on the same samples.
+
+Every figure of Table 2 is a mean of a per-sample quantity over a set of samples (an accuracy: of
+``e < k``; BOP's AUC: of the fraction of its 10 thresholds above ``e``; the integral AUC: of
+``max(T - e, 0) / T``; SSA: of the sample's SSA). The bootstrap draws the samples ``n_resamples``
+times with replacement (seeded: the same resamples, so the same intervals, on every run), computes
+the figure on each draw and takes the 2.5 and 97.5 percentiles (percentile interval). All figures
+of a method are computed at once as ``counts @ values`` (counts: how often each sample was drawn),
+so the bootstrap costs a few matrix products.
+
+A resample is drawn for ``n`` samples from the seed alone, so two methods scored on the same samples
+(samples.csv keeps dataset order) share their resamples, and a paired comparison draws the same
+samples for both.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Sequence
+
+import numpy as np
+
+from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, BOP_AUC_THRESHOLDS, HEADLINE_THRESHOLD
+
+N_RESAMPLES = 2000
+SEED = 20_170_017
+CONFIDENCE = 0.95
+
+
+@functools.lru_cache(maxsize=32)
+def resample_counts(n: int, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> np.ndarray:
+    """(n_resamples, n) float counts: how often each of n samples is drawn in each resample."""
+    rng = np.random.default_rng([seed, n])
+    idx = rng.integers(0, n, size=(n_resamples, n))
+    flat = (idx + (np.arange(n_resamples) * n)[:, None]).ravel()
+    counts = np.bincount(flat, minlength=n_resamples * n).reshape(n_resamples, n).astype(float)
+    counts.setflags(write=False)
+    return counts
+
+
+def bootstrap_ci(values, mask=None, n_resamples: int = N_RESAMPLES, seed: int = SEED,
+                 confidence: float = CONFIDENCE) -> np.ndarray:
+    """Percentile bootstrap interval of the mean of ``values`` over the samples where ``mask`` is
+    True (default all): ``values`` (n,) or (n, F) for F figures at once; returns (2,) or (F, 2),
+    NaN where no sample (or no resample) has a value."""
+    x = np.asarray(values, dtype=float)
+    one = x.ndim == 1
+    x = x[:, None] if one else x
+    m = np.ones_like(x, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(x.shape)
+    n = x.shape[0]
+    if n == 0:
+        out = np.full((x.shape[1], 2), np.nan)
+        return out[0] if one else out
+    counts = resample_counts(n, n_resamples, seed)
+    w = m.astype(float)
+    sums = counts @ np.where(m, x, 0.0)
+    dens = counts @ w
+    with np.errstate(invalid="ignore", divide="ignore"):
+        stats = sums / dens  # NaN where a resample drew no sample with a value
+    lo, hi = (1.0 - confidence) / 2.0 * 100.0, (1.0 + confidence) / 2.0 * 100.0
+    out = np.full((x.shape[1], 2), np.nan)
+    ok = ~np.all(np.isnan(stats), axis=0)
+    if ok.any():
+        out[ok] = np.nanpercentile(stats[:, ok], [lo, hi], axis=0).T
+    return out[0] if one else out
+
+
+def _interval(row) -> list[float] | None:
+    return None if np.isnan(row).any() else [float(row[0]), float(row[1])]
+
+
+def per_sample_figures(e: np.ndarray) -> dict[str, np.ndarray]:
+    """The per-sample quantity whose mean is each figure, for errors ``e`` (inf = a miss)."""
+    out = {f"acc_{k:.2f}": (e < k).astype(float) for k in ACC_THRESHOLDS}
+    out["auc_bop"] = (e[:, None] < np.asarray(BOP_AUC_THRESHOLDS)[None, :]).mean(axis=1)
+    out["auc_integral"] = 1.0 - np.minimum(e, AUC_MAX) / AUC_MAX
+    return out
+
+
+def summary_intervals(scores: Sequence, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> dict:
+    """The ci95 of every figure :func:`pvra_viz.metrics.summary.summarise` gives, in its layout:
+    ``{"ssa": [lo, hi], "<auc key>": {"bop"|"integral": {"value": ci, "with_failures": ci}},
+    "step_acc": {"0.15": {"value": ci, "with_failures": ci}}}`` (None where there is no figure)."""
+    from pvra_viz.metrics.summary import AUC_ROWS
+
+    scores = [s for s in scores if getattr(s, "readable", True)]
+    columns, masks, where = [], [], []  # one column per (figure, value|with_failures)
+
+    def add(x: np.ndarray, mask: np.ndarray, key: tuple) -> None:
+        columns.append(np.where(mask, x, 0.0))
+        masks.append(mask)
+        where.append(key)
+
+    for attr, path in [(attr, key) for key, _, attr in AUC_ROWS] + [("e_step", "step_acc")]:
+        raw = np.array([np.nan if getattr(s, attr) is None else getattr(s, attr) for s in scores], dtype=float)
+        has = ~np.isnan(raw)
+        e = np.where(has, raw, np.inf)
+        figs = per_sample_figures(e)
+        names = [f"acc_{k:.2f}" for k in ACC_THRESHOLDS] if path == "step_acc" else ["auc_bop", "auc_integral"]
+        for name in names:
+            sub = name[4:]  # "0.15" of acc_0.15, "bop" of auc_bop: summarise's keys
+            add(figs[name], has, (path, sub, "value"))
+            add(figs[name], np.ones_like(has), (path, sub, "with_failures"))
+    ssa = np.array([np.nan if getattr(s, "ssa", None) is None else s.ssa for s in scores], dtype=float)
+    add(np.nan_to_num(ssa), ~np.isnan(ssa), ("ssa",))
+    if not scores:
+        rows = np.full((len(columns), 2), np.nan)
+    else:
+        rows = bootstrap_ci(np.stack(columns, axis=1), np.stack(masks, axis=1), n_resamples, seed)
+    out: dict = {}
+    for key, row in zip(where, rows):
+        if key == ("ssa",):
+            out["ssa"] = _interval(row)
+        else:
+            out.setdefault(key[0], {}).setdefault(key[1], {})[key[2]] = _interval(row)
+    return out
+
+
+def add_intervals(summary: dict, scores: Sequence, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> dict:
+    """``summary`` (summarise's dict) with ``ci95`` beside each ``value`` and ``with_failures_ci95``
+    beside each ``with_failures``, and ``ssa_ci95`` beside ``ssa``; in place, returned."""
+    ci = summary_intervals(scores, n_resamples, seed)
+    summary["ssa_ci95"] = ci.get("ssa")
+    for key, figures in ci.items():
+        if key == "ssa":
+            continue
+        for sub, pair in figures.items():
+            target = summary[key][sub]
+            target["ci95"] = pair["value"]
+            target["with_failures_ci95"] = pair["with_failures"]
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------
+# Two methods on the same samples
+
+
+def _by_id(scores: Sequence) -> dict[str, object]:
+    return {s.sample_id: s for s in scores if getattr(s, "readable", True)}
+
+
+def paired_comparison(scores_a: Sequence, scores_b: Sequence, name_a: str | None = None, name_b: str | None = None,
+                      n_resamples: int = N_RESAMPLES, seed: int = SEED) -> dict:
+    """B against A on the samples both scored (objects with ``sample_id`` and ``e_step``, e.g.
+    SampleScore or triage's Row; a missing e_step is a miss, as ``with_failures``).
+
+    Returns ``{"a", "b", "samples", "step_acc_0.15": {"a", "b", "difference", "ci95"},
+    "sla_auc": {...}, "fixed_by_b": [ids], "broken_by_b": [ids]}``: difference = B - A with its
+    paired-bootstrap interval (both methods on the same resampled samples); fixed by B = failing
+    (e_step >= 0.15 or none) in A and passing in B, broken by B = the reverse. SLA-AUC is BOP's."""
+    a, b = _by_id(scores_a), _by_id(scores_b)
+    common = [sid for sid in a if sid in b]
+    name_a = name_a or next((getattr(s, "method", None) for s in scores_a), None) or "A"
+    name_b = name_b or next((getattr(s, "method", None) for s in scores_b), None) or "B"
+
+    def errors(d) -> np.ndarray:
+        return np.array([np.inf if d[sid].e_step is None else d[sid].e_step for sid in common], dtype=float)
+
+    e_a, e_b = errors(a), errors(b)
+    fa, fb = per_sample_figures(e_a), per_sample_figures(e_b)
+    out: dict = {"a": name_a, "b": name_b, "samples": len(common)}
+    for key, fig in ((f"step_acc_{HEADLINE_THRESHOLD:.2f}", f"acc_{HEADLINE_THRESHOLD:.2f}"), ("sla_auc", "auc_bop")):
+        if not common:
+            out[key] = {"a": None, "b": None, "difference": None, "ci95": None}
+            continue
+        va, vb = fa[fig], fb[fig]
+        out[key] = {"a": float(va.mean()), "b": float(vb.mean()), "difference": float((vb - va).mean()),
+                    "ci95": _interval(bootstrap_ci(vb - va, None, n_resamples, seed))}
+    pass_a, pass_b = e_a < HEADLINE_THRESHOLD, e_b < HEADLINE_THRESHOLD
+    out["fixed_by_b"] = [sid for sid, pa, pb in zip(common, pass_a, pass_b) if not pa and pb]
+    out["broken_by_b"] = [sid for sid, pa, pb in zip(common, pass_a, pass_b) if pa and not pb]
+    return out
+
+
+def pairwise_comparisons(scores_by_method: dict[str, Sequence], n_resamples: int = N_RESAMPLES,
+                         seed: int = SEED) -> list[dict]:
+    """:func:`paired_comparison` of every pair of methods (B = the later one)."""
+    names = list(scores_by_method)
+    return [paired_comparison(scores_by_method[x], scores_by_method[y], x, y, n_resamples, seed)
+            for i, x in enumerate(names) for y in names[i + 1:]]

@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from pvra_viz.datasets import DatasetError, open_dataset
     from pvra_viz.metrics.evaluate import EvaluationError, evaluate, select_keys
     from pvra_viz.metrics.report import OutputDirError, check_output_dir, format_table, write_report
+    from pvra_viz.metrics.report_html import worst_tiles
     from pvra_viz.predictors.methods import MethodError, resolve_methods
 
     def fail(message: str) -> int:
@@ -101,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         result = evaluate(dataset, methods, steps=args.steps, limit=args.limit, jobs=args.jobs, progress=progress)
+        tiles = worst_tiles(result, dataset, methods)  # report.html's images, drawn while the methods are open
     except KeyboardInterrupt:
         return fail("interrupted; nothing written")
     except EvaluationError as e:
@@ -111,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         for m in methods:
             m.close()
     try:
-        paths = write_report(result, args.out)
+        paths = write_report(result, args.out, tiles=tiles)
     except (OutputDirError, OSError) as e:
         return fail(str(e))
     for line in format_table(result.overall()):

@@ -179,3 +179,27 @@ def pairwise_comparisons(scores_by_method: dict[str, Sequence], n_resamples: int
     names = list(scores_by_method)
     return [paired_comparison(scores_by_method[x], scores_by_method[y], x, y, n_resamples, seed)
             for i, x in enumerate(names) for y in names[i + 1:]]
+
+
+def comparison_markdown(pairs: Sequence[dict], max_ids: int = 10) -> list[str]:
+    """The paired comparisons as markdown lines (a table, then the fixed / broken samples)."""
+
+    def cell(d: dict) -> str:
+        if d["difference"] is None:
+            return "-"
+        ci = d["ci95"]
+        return f"{d['a']:.3f} -> {d['b']:.3f}: {d['difference']:+.3f}" + (f" [{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "")
+
+    acc = f"step_acc_{HEADLINE_THRESHOLD:.2f}"
+    lines = ["| A -> B | samples | Step Acc@0.15d: B - A [95 %] | SLA-AUC: B - A [95 %] | fixed by B | broken by B |",
+             "|---|---|---|---|---|---|"]
+    for p in pairs:
+        lines.append(f"| {p['a']} -> {p['b']} | {p['samples']} | {cell(p[acc])} | {cell(p['sla_auc'])} | "
+                     f"{len(p['fixed_by_b'])} | {len(p['broken_by_b'])} |")
+    for p in pairs:
+        for key, label in (("fixed_by_b", "fixed"), ("broken_by_b", "broken")):
+            ids = p[key]
+            if ids:
+                more = f" and {len(ids) - max_ids} more" if len(ids) > max_ids else ""
+                lines.append(f"- {label} by {p['b']} (against {p['a']}): " + ", ".join(f"`{i}`" for i in ids[:max_ids]) + more)
+    return lines

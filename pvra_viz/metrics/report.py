@@ -8,6 +8,11 @@ Into the output folder:
   definitions used, Table 2's figures overall and per step, the unreadable samples.
 - ``report.md``: the paper's Table 2 layout (one column per method) overall and per step.
 - ``curves.png``: step accuracy against the threshold (0 to 0.50 d) per method.
+- ``report.html``: all of it in one self-contained page (:mod:`~pvra_viz.metrics.report_html`).
+
+Every figure of Table 2 carries its 95 % bootstrap interval (``ci95`` beside ``value``); report.json
+and report.md also hold the what-if table (:mod:`~pvra_viz.metrics.whatif`) and the paired
+comparison of every two methods (:mod:`~pvra_viz.metrics.intervals`).
 
 A folder is written only if it is empty, new, or holds a previous evaluation's files and nothing
 else (then they are replaced); every file is written atomically.
@@ -29,11 +34,13 @@ from pvra_viz.io import atomic_write_bytes, atomic_write_text
 from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, HEADLINE_THRESHOLD, accuracy_curve
 from pvra_viz.metrics.errors import DECOMPOSITION_FIELDS, ROLE_FIELDS, WHATIF_FIELDS, SampleScore
 from pvra_viz.metrics.evaluate import EvaluationResult, MethodInfo
+from pvra_viz.metrics.intervals import comparison_markdown, pairwise_comparisons
 from pvra_viz.metrics.summary import AUC_ROWS
+from pvra_viz.metrics.whatif import whatif_markdown, whatif_table
 
 REPORT_FORMAT = "pvra-viz-evaluation"
 REPORT_VERSION = 1
-OUTPUT_FILES = ("report.md", "report.json", "samples.csv", "curves.png")
+OUTPUT_FILES = ("report.md", "report.json", "samples.csv", "curves.png", "report.html")
 SAMPLES_COLUMNS = ("sample_id", "method", "step", "target", "base", "mssd_target_mm", "mssd_assembly_mm",
                    "e_target", "e_assembly", "e_step", "pass", "iou_target", "iou_base", "ssa", "time_s",
                    "failure", "roles_failure", "readable", "diameter_mm") + DECOMPOSITION_FIELDS + WHATIF_FIELDS + ROLE_FIELDS
@@ -54,6 +61,18 @@ DEFINITIONS = {
            "absent from both ground truth and prediction is left out of that sample's mean",
     "samples": "samples the method gave both poses for, of the readable samples",
     "with_failures": "the same figure over every readable sample, each failure counted as a miss",
+    "ci95": "95 % percentile bootstrap interval of the figure beside it: the samples drawn with replacement "
+            "2000 times (seeded: the same every run), the figure computed on each draw",
+    "insertion_axis": "the target's insertion axis (kit spec 'insertion_axis', part frame; default its symmetry axis, "
+                      "else z); pose errors inv(T_gt) @ T_est are split along it about the part's centre",
+    "depth_mm": "signed translation of the part's centre along the insertion axis", "lateral_mm": "translation across it",
+    "tilt_deg": "angle between the insertion axis and its estimated direction",
+    "twist_deg": "rotation about the axis (swing-twist split), the smallest under the discrete symmetries; "
+                 "empty for a continuous symmetry about the axis",
+    "whatif": "Step Acc@0.15d and SLA-AUC (BOP) over the evaluated samples with one component (translation, tilt, "
+              "twist) of the estimate replaced by the ground truth's in the target pose, the assembled pose or both",
+    "comparisons": "B - A on the samples both scored (failures as misses), paired-bootstrap ci95; fixed_by_b: "
+                   "failing in A and passing in B, broken_by_b: the reverse",
 }
 
 
@@ -71,8 +90,10 @@ def check_output_dir(out_dir: str | Path) -> Path:
     return manifest.check_replaceable(out_dir, MANIFEST_COMMAND, "pvra-viz evaluate")
 
 
-def write_report(result: EvaluationResult, out_dir: str | Path) -> dict[str, Path]:
-    """Write samples.csv, report.json, report.md and curves.png; returns their paths by name."""
+def write_report(result: EvaluationResult, out_dir: str | Path, tiles: dict | None = None) -> dict[str, Path]:
+    """Write samples.csv, report.json, report.md, curves.png and report.html; returns their paths by
+    name. ``tiles``: the worst samples' images for report.html (:func:`report_html.worst_tiles`)."""
+    from pvra_viz.metrics.report_html import report_html
     out = check_output_dir(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     overall, per_step = result.overall(), result.per_step()
@@ -80,7 +101,9 @@ def write_report(result: EvaluationResult, out_dir: str | Path) -> dict[str, Pat
     atomic_write_text(paths["samples.csv"], samples_csv_text(result.scores))
     atomic_write_text(paths["report.json"], json.dumps(report_json(result, overall, per_step), indent=1, allow_nan=False) + "\n")
     atomic_write_text(paths["report.md"], report_markdown(result, overall, per_step))
-    atomic_write_bytes(paths["curves.png"], curves_png(result))
+    curves = curves_png(result)
+    atomic_write_bytes(paths["curves.png"], curves)
+    atomic_write_text(paths["report.html"], report_html(result, overall, per_step, curves, tiles))
     manifest.record_folder(out, MANIFEST_COMMAND)  # lists what is in the folder now: every file written above
     return paths
 
@@ -152,7 +175,14 @@ def report_json(result: EvaluationResult, overall: dict | None = None, per_step:
         "auc_shown_first": FIRST_AUC, "definitions": DEFINITIONS,
         "overall": overall, "per_step": {str(t): v for t, v in per_step.items()},
         "unreadable": result.unreadable,
+        "whatif": whatif_table(result),
+        "comparisons": comparisons(result),
     }
+
+
+def comparisons(result: EvaluationResult) -> list[dict]:
+    """The paired comparison of every two methods of the evaluation."""
+    return pairwise_comparisons({m: result.scores_of(m) for m in result.method_names})
 
 
 def load_evaluation(out_dir: str | Path) -> EvaluationResult:
@@ -185,21 +215,26 @@ def _f(x) -> str:
     return "-" if x is None else f"{x:.3f}"
 
 
+def _fci(x, ci) -> str:
+    """``0.893 [0.856, 0.925]``: a figure with its 95 % interval (the figure alone without one)."""
+    return _f(x) if x is None or not ci else f"{x:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
+
+
 def table_rows(summaries: dict[str, dict]) -> list[tuple[str, list[str]]]:
     """(label, one cell per method) for Table 2's rows."""
     names = list(summaries)
     rows = [("Samples", [f"{summaries[m]['evaluated']} / {summaries[m]['samples']}" for m in names]),
-            ("SSA", [_f(summaries[m]["ssa"]) for m in names])]
+            ("SSA", [_fci(summaries[m]["ssa"], summaries[m].get("ssa_ci95")) for m in names])]
     for key, label, _ in AUC_ROWS:
         cells = []
         for m in names:
             a = summaries[m][key]
-            cells.append(f"{_f(a['bop']['value'])} ({_f(a['bop']['with_failures'])}); "
+            cells.append(f"{_fci(a['bop']['value'], a['bop'].get('ci95'))} ({_f(a['bop']['with_failures'])}); "
                          f"∫ {_f(a['integral']['value'])} ({_f(a['integral']['with_failures'])})")
         rows.append((label, cells))
     for k in ACC_THRESHOLDS:
         label = f"Step Acc@{k:.2f}d" + (" (headline)" if k == HEADLINE_THRESHOLD else "")
-        rows.append((label, [f"{_f(summaries[m]['step_acc'][f'{k:.2f}']['value'])} "
+        rows.append((label, [f"{_fci(summaries[m]['step_acc'][f'{k:.2f}']['value'], summaries[m]['step_acc'][f'{k:.2f}'].get('ci95'))} "
                              f"({_f(summaries[m]['step_acc'][f'{k:.2f}']['with_failures'])})" for m in names]))
     return rows
 
@@ -216,7 +251,8 @@ TABLE_LEGEND = (
     "in brackets with every failure counted as a miss. AUC over 0 to 0.50 d: first BOP's definition (the mean "
     "of the accuracies at 0.05, 0.10, ..., 0.50), then ∫ the exact integral, mean(max(0.5 - e, 0) / 0.5). "
     "SSA = (IoU_target + IoU_base) / 2 over the points each method labelled; a role absent from both ground "
-    "truth and prediction is left out of that sample's mean (a method without roles shows -)."
+    "truth and prediction is left out of that sample's mean (a method without roles shows -). "
+    "In square brackets: the 95 % bootstrap interval over samples (2000 seeded resamples)."
 )
 
 
@@ -245,6 +281,13 @@ def report_markdown(result: EvaluationResult, overall: dict, per_step: dict) -> 
                          + "; ".join(f"{count} x {reason}" for reason, count in list(roles.items())[:5]))
     for t, summaries in per_step.items():
         lines += ["", f"## Step {t}", ""] + format_table(summaries)
+    lines += ["", "## What-if: each error component removed", "",
+              "Step Acc@0.15d / SLA-AUC (BOP) over the evaluated samples, as measured and with one component of "
+              "the estimate replaced by the ground truth's (in the target pose, the assembled pose, or both).", ""]
+    lines += whatif_markdown(whatif_table(result))
+    pairs = comparisons(result)
+    if pairs:
+        lines += ["## Paired comparisons", ""] + comparison_markdown(pairs) + [""]
     lines += ["", "![step accuracy against threshold](curves.png)", ""]
     return "\n".join(lines)
 

@@ -34,7 +34,7 @@ def test_gt_scores_every_error_zero_and_every_accuracy_one(layout, tiny_6dapose,
     out = tmp_path / "eval"
     assert main(["evaluate", str(data), "--pred", "gt", "--out", str(out), "--quiet"]) == 0
     printed = capsys.readouterr().out
-    assert "| Samples | 8 / 8 |" in printed and "| Step Acc@0.15d (headline) | 1.000 (1.000) |" in printed
+    assert "| Samples | 8 / 8 |" in printed and "| Step Acc@0.15d (headline) | 1.000 [1.000, 1.000] (1.000) |" in printed
     assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUT_FILES + (".pvra-viz-evaluation.json",))
     rows = _rows(out / "samples.csv")
     assert len(rows) == 8 and {r["method"] for r in rows} == {"gt"}
@@ -93,6 +93,15 @@ def test_perturbed_bop_csv_gives_the_perturbations(tiny_6dapose, tmp_path, capsy
         assert float(r["mssd_assembly_mm"]) == pytest.approx(base_mm, abs=1e-6)
         assert float(r["e_step"]) == pytest.approx((target_mm + base_mm) / 2 / d_mm, rel=1e-6)
         assert r["pass"] == ("1" if (target_mm + base_mm) / 2 / d_mm < 0.15 else "0")
+        # a pure shift: split into depth and lateral (their lengths add up), no tilt
+        for pose, mm in (("target", target_mm), ("assembly", base_mm)):
+            assert np.hypot(float(r[f"{pose}_depth_mm"]), float(r[f"{pose}_lateral_mm"])) == pytest.approx(mm, abs=1e-6)
+            assert float(r[f"{pose}_tilt_deg"]) == pytest.approx(0.0, abs=1e-6)
+        # removing the translation leaves no error at all: the what-if e_step is 0 for both poses
+        assert float(r["e_step_without_both_translation"]) == pytest.approx(0.0, abs=1e-9)
+        assert float(r["e_step_without_target_translation"]) == pytest.approx(base_mm / 2 / d_mm, rel=1e-6)
+        assert float(r["e_step_without_both_tilt"]) == pytest.approx(float(r["e_step"]), rel=1e-9)
+        assert r["roles_target_as_target"] == ""  # a BOP CSV has no roles: the confusion counts are empty
         assert r["ssa"] == "" and r["roles_failure"] == "no roles" and float(r["time_s"]) == 0.05
     missing = rows[skip]
     assert missing["e_step"] == "" and missing["pass"] == "0"
@@ -104,7 +113,7 @@ def test_perturbed_bop_csv_gives_the_perturbations(tiny_6dapose, tmp_path, capsy
     assert acc["value"] == pytest.approx(np.mean(np.array(e_steps) < 0.05))
     assert acc["with_failures"] == pytest.approx(np.sum(np.array(e_steps) < 0.05) / 8)
     assert fp["failures"] == {missing["failure"]: 1}
-    assert "| SSA | 1.000 | - |" in (out / "report.md").read_text()
+    assert "| SSA | 1.000 [1.000, 1.000] | - |" in (out / "report.md").read_text()
 
 
 def test_api_progress_stop_jobs_and_reload(tiny_6dapose, tmp_path, monkeypatch):

@@ -20,12 +20,13 @@ from pvra_viz.io import UnsafePathError
 from pvra_viz.keypoints import files
 from pvra_viz.keypoints.annotation import KeypointAnnotation, ManualOverwriteError, initial_annotation
 from pvra_viz.keypoints.fps import DEFAULT_K, DEFAULT_N_SAMPLES, DEFAULT_SEED, SOURCES, FPSSettings
+from pvra_viz.keypoints.limits import K_MAX, K_MIN, KeypointCountError, check_k
 from pvra_viz.kits.spec import KitError, load_kit
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kit", default="demo", help="'demo' (built in), a kit spec .json or a 6DAPose folder (default: demo)")
-    parser.add_argument("--k", type=int, default=DEFAULT_K, help=f"keypoints per part (default: {DEFAULT_K})")
+    parser.add_argument("--k", type=int, default=DEFAULT_K, help=f"keypoints per part, {K_MIN} to {K_MAX} (default: {DEFAULT_K})")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"random seed of the surface sample and of the first keypoint (default: {DEFAULT_SEED})")
     parser.add_argument("--source", choices=SOURCES, default="surface",
                         help="sample FPS from a uniform surface sample or from the mesh vertices, as upstream PVN3D (default: surface)")
@@ -46,8 +47,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"pvra-viz keypoints: {e}", file=sys.stderr)
         return 2
-    if args.k < 1:
-        print(f"pvra-viz keypoints: --k must be at least 1, got {args.k}", file=sys.stderr)
+    try:
+        check_k(args.k, "--k")
+    except KeypointCountError as e:
+        print(f"pvra-viz keypoints: {e}", file=sys.stderr)
         return 2
     try:
         kit = load_kit(args.kit)
@@ -81,8 +84,11 @@ def run(args: argparse.Namespace) -> int:
             print(f"{name}: not written: the existing keypoints cannot be read: {e}; pass --force to replace them", file=sys.stderr)
             failed += 1
             continue
-        paths = files.write_export(out, kit.name, part, ann.state, units, ann.surface)
+        left: list[str] = []
+        paths = files.write_export(out, kit.name, part, ann.state, units, ann.surface, notes=left)
         print(f"{name}: {ann.state.k} keypoints -> {folder} ({', '.join(p.name for p in paths)})")
+        for note in left:
+            print(f"  note: {note}")
         for check in ann.checks():
             print(f"  {check.severity}: {check.message}")
         if (folder / files.DRAFT_NAME).is_file():

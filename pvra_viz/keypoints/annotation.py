@@ -24,6 +24,7 @@ import numpy as np
 
 from pvra_viz.keypoints import checks as checks_mod
 from pvra_viz.keypoints.fps import DEFAULT_K, FPSSettings, sample_keypoints
+from pvra_viz.keypoints.limits import K_MAX, KeypointCountError, check_k
 from pvra_viz.keypoints.surface import MeshSurface, SurfacePoint
 from pvra_viz.kits.spec import Part
 
@@ -32,6 +33,8 @@ ORIGIN_MANUAL = "manual"
 ORIGIN_IMPORTED = "imported"  # from a plain PVN3D folder: provenance unknown
 ORIGINS = (ORIGIN_FPS, ORIGIN_MANUAL, ORIGIN_IMPORTED)
 MAX_UNDO = 1000
+DRAFT_FORMAT = "pvra-viz-keypoints-draft"
+DRAFT_VERSION = 1
 
 
 class KeypointEditError(ValueError):
@@ -72,14 +75,21 @@ class Keypoint:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Keypoint":
+        """ValueError (never another exception) for anything to_dict would not have written."""
+        if not isinstance(d, dict):
+            raise ValueError(f"a keypoint must be an object {{uid, position, origin, fixed, face, barycentric}}, got {d!r}"[:200])
         origin = d.get("origin", ORIGIN_FPS)
         if origin not in ORIGINS:
             raise ValueError(f"unknown keypoint origin {origin!r} (expected one of {', '.join(ORIGINS)})")
-        pos = tuple(float(x) for x in d["position"])
-        if len(pos) != 3 or not all(math.isfinite(x) for x in pos):
-            raise ValueError(f"keypoint position must be 3 finite numbers, got {d['position']!r}")
-        bary = d.get("barycentric")
-        return cls(int(d["uid"]), pos, origin, bool(d.get("fixed", False)), int(d.get("face", -1)),
+        pos, bary, uid, face = d.get("position"), d.get("barycentric"), d.get("uid"), d.get("face", -1)
+        if not _numbers(pos, 3):
+            raise ValueError(f"keypoint position must be 3 finite numbers, got {pos!r}"[:200])
+        if bary is not None and not _numbers(bary, 3):
+            raise ValueError(f"keypoint barycentric must be 3 finite numbers or null, got {bary!r}"[:200])
+        for name, v in (("uid", uid), ("face", face)):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ValueError(f"keypoint {name} must be a whole number, got {v!r}"[:200])
+        return cls(uid, tuple(float(x) for x in pos), origin, bool(d.get("fixed", False)), face,
                    None if bary is None else tuple(float(x) for x in bary))
 
 
@@ -109,7 +119,25 @@ class KeypointSet:
 
     @classmethod
     def from_dict(cls, d: dict) -> "KeypointSet":
-        return cls(tuple(Keypoint.from_dict(k) for k in d.get("keypoints", [])), FPSSettings.from_dict(d.get("settings", {})))
+        """ValueError naming the field for anything to_dict would not have written (K out of bounds too)."""
+        if not isinstance(d, dict):
+            raise ValueError(f"must be an object {{settings, keypoints}}, got {d!r}"[:200])
+        kps = d.get("keypoints", [])
+        if not isinstance(kps, list):
+            raise ValueError(f"field 'keypoints' must be a list, got {kps!r}"[:200])
+        if len(kps) > K_MAX:
+            raise KeypointCountError(f"{len(kps)} keypoints is out of bounds: pvra-viz allows 1 to {K_MAX} per part")
+        out = []
+        for i, k in enumerate(kps):
+            try:
+                out.append(Keypoint.from_dict(k))
+            except ValueError as e:
+                raise ValueError(f"field 'keypoints[{i}]': {e}") from None
+        try:
+            settings = FPSSettings.from_dict(d.get("settings", {}))
+        except ValueError as e:
+            raise ValueError(f"field 'settings': {e}") from None
+        return cls(tuple(out), settings)
 
 
 def _on_surface(uid: int, sp: SurfacePoint, origin: str, fixed: bool) -> Keypoint:
@@ -265,6 +293,9 @@ class KeypointAnnotation:
         Without a position it goes where FPS would put the next one (the surface point farthest
         from all the others); with one, at the surface point nearest to it (a manual keypoint).
         """
+        if self.state.k >= K_MAX:
+            raise KeypointEditError(f"part '{self.part_name}' has {self.state.k} keypoints, the most pvra-viz allows "
+                                    f"({K_MAX}): delete one first")
         uid = self._uid()
         if position is None:
             s = sample_keypoints(self.part.mesh, 1, self.state.settings, fixed_points=self.state.points if self.state.k else None)
@@ -302,9 +333,11 @@ class KeypointAnnotation:
         if mode not in ("all", "unfixed"):
             raise KeypointEditError(f"FPS mode must be 'all' or 'unfixed', got {mode!r}")
         settings = settings or self.state.settings
-        k = self.state.k if k is None else int(k)
-        if k < 1:
-            raise KeypointEditError(f"K must be at least 1, got {k}")
+        k = self.state.k if k is None else k
+        try:
+            k = check_k(k, "FPS")
+        except KeypointCountError as e:
+            raise KeypointEditError(str(e)) from None
         old = self.state.keypoints
         keep = [False] * len(old) if mode == "all" else [kp.fixed for kp in old]
         if sum(keep) > k:
@@ -342,6 +375,10 @@ class KeypointAnnotation:
 
     def load(self, state: KeypointSet, label: str = "import", saved: bool = True) -> bool:
         """Replace the keypoints (an import); undoable. ``saved``: they match files on disk."""
+        try:
+            check_k(state.k, f"keypoints for part '{self.part_name}'")
+        except KeypointCountError as e:
+            raise KeypointEditError(str(e)) from None
         fresh = KeypointSet(tuple(replace(kp, uid=self._uid()) for kp in state.keypoints), state.settings)
         changed = self._commit(label, fresh)
         if saved:
@@ -351,9 +388,11 @@ class KeypointAnnotation:
 
     # -- persistence (the draft) ------------------------------------------------------------
 
-    def to_draft(self) -> dict:
+    def to_draft(self, generation: int = 0) -> dict:
+        """The draft file's content; ``generation`` counts the writes of this draft file, so that a
+        writer can tell that another process wrote it since it last read it (KeypointStore)."""
         return {
-            "format": "pvra-viz-keypoints-draft", "version": 1,
+            "format": DRAFT_FORMAT, "version": DRAFT_VERSION, "generation": int(generation),
             "kit": self.kit_name, "part": self.part_name, "mesh_sha256": self.made_on_sha256,
             "state": self.state.to_dict(),
             "saved": None if self.saved is None else self.saved.to_dict(),
@@ -363,16 +402,59 @@ class KeypointAnnotation:
 
     @classmethod
     def from_draft(cls, d: dict, kit_name: str, part: Part) -> "KeypointAnnotation":
-        if d.get("format") != "pvra-viz-keypoints-draft":
-            raise ValueError("not a pvra-viz keypoint draft (field 'format')")
+        """ValueError naming the field (never another exception) for a draft to_draft did not write."""
+        if not isinstance(d, dict):
+            raise ValueError(f"a draft must be an object {{format, version, state, ...}}, got {type(d).__name__} {d!r}"[:200])
+        if d.get("format") != DRAFT_FORMAT:
+            raise ValueError(f"not a pvra-viz keypoint draft (field 'format' must be {DRAFT_FORMAT!r})")
+        version = d.get("version")
+        if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= DRAFT_VERSION:
+            raise ValueError(f"field 'version' must be {DRAFT_VERSION} (the draft format), got {version!r}"[:200])
+        draft_generation(d)
         if d.get("part") not in (None, part.name):
-            raise ValueError(f"the draft is for part {d.get('part')!r}, not {part.name!r}")
+            raise ValueError(f"the draft is for part {d.get('part')!r}, not {part.name!r} (field 'part')")
+        sha = d.get("mesh_sha256")
+        if sha is not None and not isinstance(sha, str):
+            raise ValueError(f"field 'mesh_sha256' must be a string or null, got {sha!r}"[:200])
+
+        def state(value, where: str) -> KeypointSet:
+            try:
+                return KeypointSet.from_dict(value)
+            except ValueError as e:
+                raise type(e)(f"field '{where}': {e}") from None
+
+        def history(name: str) -> list[tuple[str, KeypointSet]]:
+            entries = d.get(name, [])
+            if not isinstance(entries, list):
+                raise ValueError(f"field '{name}' must be a list, got {entries!r}"[:200])
+            out = []
+            for i, e in enumerate(entries):
+                if not isinstance(e, dict) or not isinstance(e.get("label"), str):
+                    raise ValueError(f"field '{name}[{i}]' must be an object {{label, state}}, got {e!r}"[:200])
+                out.append((e["label"], state(e.get("state"), f"{name}[{i}].state")))
+            return out
+
+        if "state" not in d:
+            raise ValueError("field 'state' is missing")
+        current = state(d["state"], "state")
+        if current.k == 0 and not d.get("undo"):
+            raise ValueError("field 'state' holds no keypoints")
         saved = d.get("saved")
-        return cls(kit_name, part, KeypointSet.from_dict(d["state"]),
-                   undo=[(e["label"], KeypointSet.from_dict(e["state"])) for e in d.get("undo", [])],
-                   redo=[(e["label"], KeypointSet.from_dict(e["state"])) for e in d.get("redo", [])],
-                   saved=None if saved is None else KeypointSet.from_dict(saved),
-                   made_on_sha256=d.get("mesh_sha256"))
+        return cls(kit_name, part, current, undo=history("undo"), redo=history("redo"),
+                   saved=None if saved is None else state(saved, "saved"), made_on_sha256=sha)
+
+
+def draft_generation(d: dict) -> int:
+    """The draft's write count (0 for drafts written before it was recorded); ValueError if malformed."""
+    generation = d.get("generation", 0) if isinstance(d, dict) else None
+    if isinstance(generation, bool) or not isinstance(generation, int) or generation < 0:
+        raise ValueError(f"field 'generation' must be a whole number, 0 or more, got {generation!r}"[:200])
+    return generation
+
+
+def _numbers(value, n: int) -> bool:
+    return (isinstance(value, (list, tuple)) and len(value) == n
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in value))
 
 
 def _finite3(position) -> np.ndarray:

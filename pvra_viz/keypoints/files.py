@@ -29,9 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pvra_viz.io import atomic_write_bytes, check_name, safe_join
+from pvra_viz.io import UnsafePathError, atomic_write_bytes, check_name, safe_join
 from pvra_viz.keypoints.annotation import (ORIGIN_FPS, ORIGIN_IMPORTED, ORIGINS, Keypoint, KeypointSet)
 from pvra_viz.keypoints.fps import FPSSettings
+from pvra_viz.keypoints.limits import K_MAX, KeypointCountError, check_k
 from pvra_viz.keypoints.surface import MeshSurface
 from pvra_viz.kits.spec import Kit, Part
 
@@ -128,16 +129,62 @@ def export_files(kit_name: str, part: Part, state: KeypointSet, mesh_units: str 
 
 
 def write_export(root: str | Path, kit_name: str, part: Part, state: KeypointSet, mesh_units: str = "m",
-                 surface: MeshSurface | None = None) -> list[Path]:
-    """Write the files into ``<root>/<kit>/<part>/``, each atomically; returns the paths written."""
+                 surface: MeshSurface | None = None, notes: list[str] | None = None) -> list[Path]:
+    """Write the files into ``<root>/<kit>/<part>/``, each atomically; returns the paths written.
+
+    The folder then holds one consistent set: a file the previous export wrote (keypoints.json
+    records it with its sha256) that this one does not (``farthest.txt`` after K went from 8 to
+    12) is removed first, unless it was changed since; any other file is the user's and stays.
+    What was left, and why, is appended to ``notes``.
+    """
     folder = annotation_dir(root, kit_name, part.name)
     files = export_files(kit_name, part, state, mesh_units, surface)
+    # Removed before the new files are written: a crash in between leaves the old keypoints.json,
+    # which still holds every old keypoint, rather than a new one next to a file it does not list.
+    for path in _previous_export_files(folder, set(files), notes if notes is not None else []):
+        path.unlink(missing_ok=True)
     paths = []
     for name, data in files.items():
         path = safe_join(folder, name)
         atomic_write_bytes(path, data)
         paths.append(path)
     return paths
+
+
+def _previous_export_files(folder: Path, keep: set[str], notes: list[str]) -> list[Path]:
+    """Files of the previous export (recorded in its keypoints.json, unchanged since) not in ``keep``."""
+    json_path = folder / JSON_NAME
+    try:
+        recorded = json.loads(json_path.read_text(encoding="utf-8")).get("files")
+    except (OSError, ValueError, AttributeError):
+        recorded = None  # no previous export (or not one this reader understands): remove nothing
+    recorded = recorded if isinstance(recorded, dict) else {}
+    out = []
+    for name, sha in sorted(recorded.items()):
+        if name in keep or not isinstance(name, str) or not (_FARTHEST.match(name) or name == "farthest.txt"
+                                                              or name in ("corners.txt", "center.txt", "radius.txt")):
+            continue
+        try:
+            path = safe_join(folder, name)
+            unchanged = hashlib.sha256(path.read_bytes()).hexdigest() == sha
+        except FileNotFoundError:
+            continue
+        except (OSError, UnsafePathError):
+            unchanged = False
+        if unchanged:
+            out.append(path)
+        else:
+            notes.append(f"{folder / name}: left as it is (changed since the previous export wrote it); "
+                         f"this export's K = {_k_of(keep)} is in {JSON_NAME}")
+    for name in sorted(set(_farthest_files(p.name for p in folder.glob("farthest*.txt")).values()) - keep - set(recorded)):
+        notes.append(f"{folder / name}: not written by an export, left as it is; this export's keypoints "
+                     f"are in {', '.join(n for n in sorted(keep) if n.startswith('farthest'))}")
+    return out
+
+
+def _k_of(names: set[str]) -> str:
+    ks = [m.group(1) for n in names if (m := _FARTHEST.match(n))]
+    return ks[0] if ks else "?"
 
 
 def zip_bytes(exports: list[tuple[str, str, dict[str, bytes]]]) -> bytes:
@@ -161,19 +208,110 @@ class Imported:
     """Keypoints read back from a folder, and what the reader noticed."""
 
     state: KeypointSet
-    meta: dict | None  # keypoints.json, if there was one
+    meta: dict | None  # keypoints.json, if there was one (checked by check_meta)
     source: Path  # the farthest file read (or keypoints.json)
     warnings: list[str] = field(default_factory=list)
 
+    @property
+    def mesh_sha256(self) -> str | None:
+        """The sha256 of the mesh the keypoints were made on, as keypoints.json records it."""
+        return ((self.meta or {}).get("mesh") or {}).get("sha256")
+
+
+MAX_KEYPOINT_FILE_BYTES = 1024 * 1024  # 256 rows of 'x y z' are about 20 kB
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and bool(np.isfinite(x))
+
+
+def _check_xyz(value, what: str) -> None:
+    if not (isinstance(value, list) and len(value) == 3 and all(_is_number(x) for x in value)):
+        raise ValueError(f"{what} must be 3 finite numbers [x, y, z], got {value!r}"[:300])
+
+
+def check_meta(meta, json_path: Path) -> dict:
+    """``meta`` (a parsed keypoints.json) if every field the reader uses has the right type, else
+    KeypointFileError naming the file, the field and what was expected."""
+    def bad(field_name: str, expected: str, got=None) -> KeypointFileError:
+        shown = "" if got is None else f", got {got!r}"[:200]
+        return KeypointFileError(f"{json_path}: field '{field_name}' must be {expected}{shown}")
+
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise KeypointFileError(f"{json_path}: not a pvra-viz keypoints file (field 'format' must be {FORMAT!r})")
+    version = meta.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise bad("version", f"a whole number (the format version, 1 to {FORMAT_VERSION})", version)
+    if version > FORMAT_VERSION:
+        raise KeypointFileError(f"{json_path}: format version {version} is newer than this reader ({FORMAT_VERSION})")
+    if "k" not in meta:
+        raise KeypointFileError(f"{json_path}: field 'k' is missing (the number of keypoints, 1 to {K_MAX})")
+    try:
+        k = check_k(meta["k"], f"{json_path}: field 'k'")
+    except KeypointCountError as e:
+        raise KeypointFileError(str(e)) from None
+    for name in ("kit", "part"):
+        if meta.get(name) is not None and not isinstance(meta[name], str):
+            raise bad(name, "a name (a string)", meta[name])
+    if "mesh" in meta:
+        mesh = meta["mesh"]
+        if not isinstance(mesh, dict):
+            raise bad("mesh", "an object {file, sha256, units}", mesh)
+        for name in ("file", "sha256", "units"):
+            if mesh.get(name) is not None and not isinstance(mesh[name], str):
+                raise bad(f"mesh.{name}", "a string or null", mesh[name])
+    if "files" in meta:
+        recorded = meta["files"]
+        if not isinstance(recorded, dict) or not all(isinstance(v, str) for v in recorded.values()):
+            raise bad("files", "an object {file name: sha256}", recorded)
+    kps = meta.get("keypoints")
+    if not isinstance(kps, list):
+        raise bad("keypoints", "a list of keypoints {index, xyz_m, origin, fixed, surface}", kps)
+    if len(kps) != k:
+        raise KeypointFileError(f"{json_path}: field 'keypoints' holds {len(kps)} keypoints, field 'k' says {k}")
+    for i, kp in enumerate(kps):
+        where = f"keypoints[{i}]"
+        if not isinstance(kp, dict):
+            raise bad(where, "an object {index, xyz_m, origin, fixed, surface}", kp)
+        try:
+            _check_xyz(kp.get("xyz_m"), "it")
+        except ValueError as e:
+            raise KeypointFileError(f"{json_path}: field '{where}.xyz_m': {e}") from None
+        if kp.get("origin") is not None and not isinstance(kp["origin"], str):
+            raise bad(f"{where}.origin", f"one of {', '.join(ORIGINS)}", kp["origin"])
+        if kp.get("fixed") is not None and not isinstance(kp["fixed"], bool):
+            raise bad(f"{where}.fixed", "true or false", kp["fixed"])
+        loc = kp.get("surface")
+        if loc is not None:
+            if not isinstance(loc, dict):
+                raise bad(f"{where}.surface", "an object {face, barycentric, distance_m} or null", loc)
+            if "face" in loc:
+                face, bary = loc["face"], loc.get("barycentric")
+                if isinstance(face, bool) or not isinstance(face, int) or face < 0:
+                    raise bad(f"{where}.surface.face", "a face index (a whole number, 0 or more)", face)
+                try:
+                    _check_xyz(bary, "it")
+                except ValueError as e:
+                    raise KeypointFileError(f"{json_path}: field '{where}.surface.barycentric': {e}") from None
+    return meta
+
 
 def parse_points(data: bytes, where: str | Path) -> np.ndarray:
-    """One ``x y z`` line per keypoint (PVN3D's numpy.loadtxt format); ``where`` names the file in errors."""
+    """One ``x y z`` line per keypoint (PVN3D's numpy.loadtxt format); ``where`` names the file in errors.
+
+    At most K_MAX rows: a longer file is refused before it is parsed (the live checks are K x K)."""
+    lines = data.count(b"\n")
+    if len(data) > MAX_KEYPOINT_FILE_BYTES or lines > 4 * K_MAX:
+        raise KeypointFileError(f"{where}: too large for a keypoint file ({len(data)} bytes, {lines} lines): "
+                                f"at most {K_MAX} keypoints per part")
     try:
         a = np.loadtxt(_io.BytesIO(data), dtype=np.float64, ndmin=2)
     except (OSError, ValueError) as e:
         raise KeypointFileError(f"{where}: cannot read keypoints (one 'x y z' line per keypoint): {e}") from e
     if a.shape[1] != 3 or len(a) == 0:
         raise KeypointFileError(f"{where}: expected lines of 3 numbers (x y z), got an array of shape {a.shape}")
+    if len(a) > K_MAX:
+        raise KeypointFileError(f"{where}: {len(a)} keypoints is out of bounds: pvra-viz allows 1 to {K_MAX} per part")
     if not np.all(np.isfinite(a)):
         raise KeypointFileError(f"{where}: contains NaN or infinite coordinates")
     return a
@@ -212,7 +350,16 @@ def read_export(folder: str | Path, part: Part | None = None, k: int | None = No
     if not folder.is_dir():
         raise KeypointFileError(f"{folder}: no such folder")
     names = [p.name for p in folder.iterdir() if p.is_file()]
-    return read_export_files(folder, names, lambda name: (folder / name).read_bytes(), part, k)
+
+    def read(name: str) -> bytes:
+        with open(folder / name, "rb") as f:  # never more than a keypoint file can be
+            data = f.read(MAX_KEYPOINT_FILE_BYTES + 1)
+        if len(data) > MAX_KEYPOINT_FILE_BYTES:
+            raise KeypointFileError(f"{folder / name}: larger than {MAX_KEYPOINT_FILE_BYTES // 1024} KiB: "
+                                    f"not a keypoint file (at most {K_MAX} keypoints per part)")
+        return data
+
+    return read_export_files(folder, names, read, part, k)
 
 
 def read_export_bytes(where: str | Path, files: dict[str, bytes], part: Part | None = None,
@@ -232,15 +379,12 @@ def read_export_files(folder: Path, names: list[str], read, part: Part | None = 
             meta = json.loads(read(JSON_NAME).decode("utf-8"))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise KeypointFileError(f"{json_path}: not valid JSON: {e}") from e
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise KeypointFileError(f"{json_path}: not a pvra-viz keypoints file (field 'format' must be {FORMAT!r})")
-        if int(meta.get("version", 0)) > FORMAT_VERSION:
-            raise KeypointFileError(f"{json_path}: format version {meta.get('version')} is newer than this reader ({FORMAT_VERSION})")
+        meta = check_meta(meta, json_path)
 
     files = _farthest_files(present)
     if k is None:
         if meta is not None:
-            k = int(meta["k"])
+            k = meta["k"]
         elif files:
             k = 8 if 8 in files else min(files)
             if len(files) > 1:
@@ -273,7 +417,7 @@ def read_export_files(folder: Path, names: list[str], read, part: Part | None = 
             warnings.append(f"{folder}: {farthest_names(k)[-1]} is missing; keypoints read from {JSON_NAME}")
             pts = json_pts
         else:
-            recorded = meta.get("files", {}).get(source.name)
+            recorded = (meta.get("files") or {}).get(source.name)
             actual = hashlib.sha256(source_bytes).hexdigest()
             if len(json_pts) != len(pts) or not np.array_equal(json_pts, pts) or (recorded and recorded != actual):
                 warnings.append(f"{source}: differs from {JSON_NAME} (edited by hand, or an export was interrupted); "
@@ -292,7 +436,7 @@ def read_export_files(folder: Path, names: list[str], read, part: Part | None = 
     if meta is not None:
         try:
             settings = FPSSettings.from_dict(meta.get("method") or {})
-        except ValueError as e:
+        except (ValueError, TypeError) as e:
             warnings.append(f"{json_path}: field 'method': {e}; using the defaults")
     surface = MeshSurface(part.mesh) if part is not None else None
     kps = []

@@ -51,6 +51,16 @@ class FPSSettings:
 
     @classmethod
     def from_dict(cls, d: dict) -> "FPSSettings":
+        """ValueError (never another exception) for anything that is not settings to_dict wrote."""
+        if not isinstance(d, dict):
+            raise ValueError(f"expected an object {{source, n_samples, seed, init_center}}, got {d!r}"[:200])
+        try:
+            return cls._from_dict(d)
+        except TypeError as e:
+            raise ValueError(f"malformed FPS settings {d!r}: {e}"[:300]) from None
+
+    @classmethod
+    def _from_dict(cls, d: dict) -> "FPSSettings":
         return cls(source=d.get("source", "surface"), n_samples=int(d.get("n_samples") or DEFAULT_N_SAMPLES),
                    seed=int(d.get("seed", DEFAULT_SEED)), init_center=bool(d.get("init_center", False)))
 

@@ -23,7 +23,9 @@ from pvra_viz.io import UnsafePathError, check_name
 from pvra_viz.keypoints.files import DRAFT_NAME, JSON_NAME, KeypointFileError
 from pvra_viz.kits.spec import Kit
 
-MAX_UPLOAD_BYTES = 16 * 1024 * 1024  # the zip itself; a whole kit's keypoints are a few kB
+# The zip itself. A whole kit's export is a few kB (K = 256 for 20 parts: about 1 MB unpacked);
+# the app refuses a larger upload while it arrives (pvra_viz.viewer.upload_limit).
+MAX_UPLOAD_BYTES = 4 * 1024 * 1024
 MAX_ENTRIES = 2000
 MAX_ENTRY_BYTES = 2 * 1024 * 1024  # one file, uncompressed
 MAX_TOTAL_BYTES = 32 * 1024 * 1024  # every file, uncompressed
@@ -51,6 +53,13 @@ class Upload:
     notes: list[str] = field(default_factory=list)  # skipped entries and parts
 
 
+def too_large(zip_name: str, size_bytes: int) -> str:
+    """The message for an upload over MAX_UPLOAD_BYTES (said the same whether refused while it
+    arrived or after)."""
+    return (f"{zip_name}: {size_bytes / 1e6:.1f} MB is too large for keypoint files "
+            f"(at most {MAX_UPLOAD_BYTES // (1024 * 1024)} MiB); nothing was loaded")
+
+
 def _entry_parts(zip_name: str, info: zipfile.ZipInfo) -> list[str]:
     name = info.filename
     if "\\" in name or name.startswith("/") or re.match(r"^[A-Za-z]:", name):
@@ -70,8 +79,7 @@ def read_upload(zip_name: str, data: bytes, kit: Kit, selected_part: str | None)
     ``selected_part``, the part open in the editor).
     """
     if len(data) > MAX_UPLOAD_BYTES:
-        raise UploadError(f"{zip_name}: {len(data) / 1e6:.1f} MB is too large for keypoint files "
-                          f"(at most {MAX_UPLOAD_BYTES // (1024 * 1024)} MiB)")
+        raise UploadError(too_large(zip_name, len(data)))
     try:
         zf = zipfile.ZipFile(io.BytesIO(data))
     except (zipfile.BadZipFile, ValueError) as e:

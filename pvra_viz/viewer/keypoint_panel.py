@@ -26,9 +26,11 @@ from pvra_viz.keypoints.annotation import KeypointEditError, ManualOverwriteErro
 from pvra_viz.keypoints.files import KeypointFileError
 from pvra_viz.keypoints.fps import SOURCES, FPSSettings
 from pvra_viz.keypoints.store import UnsavedEditsError
-from pvra_viz.keypoints.upload import read_upload
+from pvra_viz.keypoints.limits import K_MAX, K_MIN
+from pvra_viz.keypoints.upload import MAX_UPLOAD_BYTES, UploadError, read_upload, too_large
 from pvra_viz.kits.spec import KitError
 from pvra_viz.viewer.keypoint_scene import KeypointScene
+from pvra_viz.viewer.upload_limit import limit_upload_size
 
 EDIT_ERRORS = (KeypointEditError, KitError, UnsafePathError, KeypointFileError, OSError, ValueError)
 
@@ -78,7 +80,7 @@ class KeypointPanel:
             self.table = gui.add_markdown("")
             self.checks_md = gui.add_markdown("")
             with gui.add_folder("Farthest point sampling"):
-                self.k = gui.add_number("K", initial_value=8, min=1, max=64, step=1)
+                self.k = gui.add_number("K", initial_value=8, min=K_MIN, max=K_MAX, step=1)
                 self.source = gui.add_dropdown("Source", SOURCES, initial_value="surface",
                                                hint="uniform surface sample, or mesh vertices (upstream PVN3D)")
                 self.n_samples = gui.add_number("Surface samples", initial_value=30000, min=100, max=1_000_000, step=1000)
@@ -97,7 +99,11 @@ class KeypointPanel:
                 self.upload = gui.add_upload_button(
                     "Upload zip", mime_type=".zip,application/zip",
                     hint="keypoint folders from your computer: a zip as Download writes it (<kit>/<part>/), "
-                         "of <part>/ folders, or of one part's files; loaded unsaved, Export writes them")
+                         f"of <part>/ folders, or of one part's files (at most {MAX_UPLOAD_BYTES // 2**20} MiB); "
+                         "loaded unsaved, Export writes them")
+                # Refused while it arrives: viser would otherwise hold the whole file before on_upload.
+                limit_upload_size(self.client, self.upload, MAX_UPLOAD_BYTES,
+                                  lambda name, size: self._error("Cannot upload", UploadError(too_large(name, size))))
                 self.export_all_button = gui.add_button("Export (all parts)")
         self.root_frame = self.client.scene.add_frame(self.root, show_axes=False, visible=False)
         self._connect_callbacks()
@@ -457,6 +463,12 @@ class KeypointPanel:
 
     def refresh(self) -> None:
         """Redraw this tab from the store's current state (idempotent; cheap for K ~ 8)."""
+        part_name = self.part_name
+        if self._active and part_name is not None:
+            try:  # another app instance on the same folder may have edited the part (a stat when not)
+                self.store.sync(self.kit, part_name)
+            except EDIT_ERRORS as e:
+                print(f"[pvra-viz] keypoint draft check failed: {e}", file=sys.stderr, flush=True)
         with self._lock:
             if not self._active or self.part_name is None:
                 return

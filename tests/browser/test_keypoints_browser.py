@@ -226,7 +226,8 @@ def test_upload_the_downloaded_zip_asks_before_replacing_unsaved_edits(app_facto
     # Loaded into the editor, not exported: only the autosaved drafts were written, inside annotations/.
     changed = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")
                      if p.is_file() and before.get(p) != p.stat().st_mtime_ns)
-    assert changed and all(c.startswith("annotations/demo/") and c.endswith("/keypoints.draft.json") for c in changed)
+    assert changed and all(c.startswith("annotations/demo/") and c.endswith(("/keypoints.draft.json", "/keypoints.draft.json.lock"))
+                           for c in changed)
     page.get_by_role("button", name="Export (all parts)").click()
     page.get_by_text("Keypoints exported").wait_for(timeout=T_MS)
     with zipfile.ZipFile(io.BytesIO(data)) as zf:

@@ -100,7 +100,7 @@ def test_unfixed_fps_grows_and_shrinks_around_fixed_keypoints(ann):
     assert ann.state.k == 4 and kept in ann.state.keypoints
     ann.rerun_fps("unfixed", k=10)
     assert ann.state.k == 10 and kept in ann.state.keypoints
-    with pytest.raises(KeypointEditError, match="K must be at least 1"):
+    with pytest.raises(KeypointEditError, match="K = 0 is out of bounds"):
         ann.rerun_fps("unfixed", k=0)
 
 

@@ -155,7 +155,7 @@ def test_names_cannot_write_outside_the_annotations_folder(demo, tmp_path, kit_n
 
 
 _CRASH = r"""
-import os, sys
+import os, stat, sys
 sys.path.insert(0, {root!r})
 from pvra_viz.keypoints import files
 from pvra_viz.keypoints.annotation import initial_annotation
@@ -166,6 +166,8 @@ state = initial_annotation("demo", part, 8, FPSSettings(seed=99)).state
 calls = [0]
 real_fsync = os.fsync
 def dying_fsync(fd):
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        return real_fsync(fd)  # the folder's fsync after a rename: count only the files' writes
     calls[0] += 1
     if calls[0] == {crash_at}:
         os.write(fd, b"garbage")  # half a line more, then the process dies before the rename

@@ -121,4 +121,4 @@ def test_a_broken_draft_is_kept_aside_and_reported(demo, tmp_path):
     assert store.get(demo, "cover").state.k == 8
     notes = store.notes("demo", "cover")
     assert any("could not be read" in n for n in notes)
-    assert list(folder.glob("keypoints.draft.broken-*.json"))
+    assert list(folder.glob("keypoints.draft.unreadable-*.json"))

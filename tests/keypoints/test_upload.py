@@ -61,7 +61,8 @@ def test_the_downloaded_zip_comes_back_exactly_and_only_drafts_are_written(demo,
     assert store.get(demo, "housing").state.keypoints[0].origin == "manual"
     # Nothing but the autosaved drafts, each inside annotations/<kit>/<part>/.
     written = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file() and "laptop" not in p.parts)
-    assert written == sorted(f"server/annotations/demo/{n}/keypoints.draft.json" for n in demo.parts)
+    assert written == sorted(f"server/annotations/demo/{n}/keypoints.draft.json{lock}" for n in demo.parts
+                             for lock in ("", ".lock"))  # the draft and its fcntl lock file
     # Undo gives back what the editor held before.
     before = KeypointStore(tmp_path / "fresh").get(demo, "housing").state.points
     store.undo(demo, "housing")

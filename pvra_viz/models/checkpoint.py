@@ -86,8 +86,40 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
     for key in ("model", "kit", "keypoints"):
         if key not in config:
             raise CheckpointError(f"{path}: config has no {key!r}")
+    _check_field_types(data, path)
     return Checkpoint(path, int(data["epoch"]), int(data["it"]), float(data["best_prec"]), data["model_state"],
                       data.get("optimizer_state"), config)
+
+
+def _check_field_types(data: dict, path: Path) -> None:
+    """CheckpointError naming the file and field for a value of the wrong type (a traceback later otherwise)."""
+    def bad(field: str, expected: str, value) -> CheckpointError:
+        return CheckpointError(f"{path}: field '{field}' must be {expected}, got {value!r}"[:300])
+
+    def count(v) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    for key in ("epoch", "it"):
+        if not count(data[key]):
+            raise bad(key, "a non-negative integer", data[key])
+    if isinstance(data["best_prec"], bool) or not isinstance(data["best_prec"], (int, float)):
+        raise bad("best_prec", "a number", data["best_prec"])
+    if not isinstance(data["model_state"], dict):
+        raise bad("model_state", "a dict of tensors", type(data["model_state"]).__name__)
+    if data.get("optimizer_state") is not None and not isinstance(data["optimizer_state"], dict):
+        raise bad("optimizer_state", "a dict or None", type(data["optimizer_state"]).__name__)
+    config = data["config"]
+    kit = config["kit"]
+    if not isinstance(kit, dict):
+        raise bad("config.kit", "an object with 'name' and 'order'", kit)
+    if not isinstance(kit.get("name"), str):
+        raise bad("config.kit.name", "a string", kit.get("name"))
+    order = kit.get("order")
+    if not isinstance(order, list) or not all(isinstance(n, str) for n in order):
+        raise bad("config.kit.order", "a list of part names", order)
+    for key in ("model", "keypoints"):
+        if not isinstance(config[key], dict):
+            raise bad(f"config.{key}", "an object", config[key])
 
 
 def load_state_checked(model, state: dict, where: str) -> None:

@@ -63,9 +63,29 @@ class ModelConfig:
         unknown = sorted(set(d) - set(known))
         if unknown:
             raise ValueError(f"unknown model config fields: {', '.join(unknown)}")
+        for k, v in d.items():  # a checkpoint is a file: say which field is wrong, not a traceback later
+            default = known[k].default
+            if not _same_kind(v, default):
+                raise ValueError(f"field '{k}' must be like {list(default) if isinstance(default, tuple) else default!r} "
+                                 f"({type(default).__name__}), got {v!r}"[:300])
         def tup(v):
             return tuple(tup(x) for x in v) if isinstance(v, (list, tuple)) else v
         return cls(**{k: tup(v) for k, v in d.items()})
+
+
+def _same_kind(value, default) -> bool:
+    """``value`` (from a file) has the type of the field's ``default`` (numbers, strings, nested lists)."""
+    if isinstance(default, bool):
+        return isinstance(value, bool)
+    if isinstance(default, int):
+        return isinstance(value, int) and not isinstance(value, bool)
+    if isinstance(default, float):
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if isinstance(default, str):
+        return isinstance(value, str)
+    if isinstance(default, tuple):
+        return isinstance(value, (list, tuple)) and (not default or all(_same_kind(x, default[0]) for x in value))
+    return True
 
 
 PRESETS: dict[str, ModelConfig] = {

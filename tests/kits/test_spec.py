@@ -164,3 +164,44 @@ def test_wrong_kit_path_says_what_it_expected(tmp_path):
         load_kit(tmp_path)
     with pytest.raises(KitError, match="no such file"):
         load_kit(tmp_path / "nope.json")
+
+
+# ---------------------------------------------------------------------------------------------
+# insertion_axis (issue 17): optional per part, part frame, defaults to the symmetry axis, else z
+
+
+def test_insertion_axis_declared_defaults_and_round_trip(tmp_path):
+    import math
+
+    from pvra_viz.kits.spec import Part
+
+    spec = nema17_spec_dict()
+    spec["parts"][4]["insertion_axis"] = [0, 0, -2]  # the cover goes on from above: normalised, sign kept
+    spec["parts"][2]["symmetries_continuous"] = []  # the housing: no symmetry at all -> z
+    spec["parts"][3]["symmetries_continuous"] = [{"axis": [0, 1, 0], "offset": [0, 0, 0]}]  # carrier: its axis
+    kit = load_kit(_write(tmp_path, spec))
+    np.testing.assert_allclose(kit.parts["cover"].insertion_axis, [0, 0, -1])
+    np.testing.assert_allclose(kit.parts["housing"].insertion_axis, [0, 0, 1])
+    np.testing.assert_allclose(kit.parts["carrier"].insertion_axis, [0, 1, 0])
+    np.testing.assert_allclose(kit.parts["sun_gear"].insertion_axis, [0, 0, 1])  # its continuous Z symmetry
+    # A part with only a discrete rotation symmetry: the rotation's axis (a 3-fold about x here).
+    c, s = math.cos(2 * math.pi / 3), math.sin(2 * math.pi / 3)
+    S = np.eye(4)
+    S[1:3, 1:3] = [[c, -s], [s, c]]
+    part = Part("p", kit.parts["carrier"].mesh, symmetries_discrete=[S])
+    np.testing.assert_allclose(part.insertion_axis, [1, 0, 0], atol=1e-12)
+    # Written back by write_kit and read again: the declared axis survives, the defaults stay defaults.
+    again = load_kit(write_kit(kit, tmp_path / "written"))
+    np.testing.assert_allclose(again.parts["cover"].insertion_axis, [0, 0, -1])
+    assert again.parts["housing"].insertion_axis_declared is None
+
+
+@pytest.mark.parametrize("value, expected", [
+    ([0, 0], "expected 3 finite numbers"),
+    ([0, "up", 1], "expected 3 finite numbers"),
+    ([0, float("nan"), 1], "expected 3 finite numbers"),
+    ([0, 0, 0], "must not be zero"),
+])
+def test_bad_insertion_axis_names_file_part_and_field(tmp_path, value, expected):
+    msg = assert_bad_kit(tmp_path, lambda s: s["parts"][3].update(insertion_axis=value), expected)
+    assert "parts[3] ('carrier')" in msg and "field 'insertion_axis'" in msg

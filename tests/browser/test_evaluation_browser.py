@@ -344,3 +344,110 @@ def test_views_untouched_defaults(app_factory, open_page, scored):
     assert (panel.method.value, panel.compare.value, panel.step.value, panel.outcome.value, panel.e_range.value) == \
         ("pert", "off", "all", "all", "")
     assert len(panel.shown) == 12 and sum(b.visible for b in panel.row_buttons) == 12
+
+
+def _expected_bin(rows: list[dict], method: str, sample_id: str) -> list[str]:
+    """The ids of ``method`` in the 0.025 d wide e_step bin of ``sample_id`` (errors of 0.5 d and
+    more share one bin), computed here from samples.csv, not by the app's code."""
+    def bin_of(e: float) -> int:
+        return min(int(e // 0.025), 20)
+    mine = [r for r in rows if r["method"] == method and r["e_step"]]
+    b = bin_of(float(next(r for r in mine if r["sample_id"] == sample_id)["e_step"]))
+    return sorted(r["sample_id"] for r in mine if bin_of(float(r["e_step"])) == b)
+
+
+def _listed_ids(page, panel, n: int) -> list[str]:
+    """The sample ids the Failures view's row buttons show in the browser (n rows expected)."""
+    wait_until(lambda: len(panel.shown) == n, timeout_s=30, what=f"{n} rows in the Failures list")
+    ids = []
+    for k in range(1, n + 1):
+        button = page.get_by_role("button", name=re.compile(rf"^{k}\. \S+ \(step "))
+        button.wait_for(timeout=T_MS)
+        ids.append(re.match(rf"^{k}\. (\S+) ", button.inner_text().strip()).group(1))
+    assert not page.get_by_role("button", name=re.compile(rf"^{n + 1}\. ")).is_visible()
+    return sorted(ids)
+
+
+def _pert_evaluation(scored: dict, out: Path, offsets_mm) -> Path:
+    """`pvra-viz evaluate` of pert poses shifted by other amounts (a second checkpoint, as it were)."""
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.predictors.bop_csv import write_bop_csv
+
+    ds = open_dataset(scored["data"])
+    preds = []
+    for k, (step, index) in enumerate(ds.keys()):
+        s = ds.sample(step, index)
+        T = s.T_cam_part[s.target].copy()
+        T[:3, 3] += np.array([1.0, 0.0, 0.0]) * offsets_mm[k] * 1e-3
+        T_base = s.T_cam_part[s.base]
+        preds.append(Prediction(s.id, "pert", T, T_base @ s.kit.T_base_target(s.target), T_cam_base=T_base))
+    csv_path = write_bop_csv(out.parent / f"{out.name}.csv", preds, ds)
+    r = subprocess.run([sys.executable, "-m", "pvra_viz.cli", "evaluate", str(scored["data"]), "--pred", "gt",
+                        "--pred", f"pert={csv_path}", "--out", str(out), "--quiet"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_analysis_bins_cells_and_comparison_open_exactly_their_samples(app_factory, open_page, scored, tmp_path):
+    cli = scored["cli"]
+    rows = _rows(cli / "samples.csv")
+    app = app_factory(data=scored["data"])
+    page, session = open_page(app)
+    _pick(page, "View", "Evaluation")
+    panel = session.panels["Evaluation"]
+    analysis = panel.analysis
+    assert not analysis.folder.visible  # nothing to analyse yet
+    assert panel.load(str(cli))  # (loading through the page is tested above)
+    page.get_by_text("e_step per sample").first.wait_for(timeout=T_MS)  # the histogram, drawn by plotly
+
+    # A histogram bin: the one holding pert's worst sample, to the Failures list of exactly its samples.
+    worst = _worst(cli, "pert")
+    expected = _expected_bin(rows, "pert", worst)
+    option = next(o for o in analysis.hist_bin.options if o.startswith("pert: ") and o.endswith(f"({len(expected)})")
+                  and worst in [k[1] for k in analysis.choices[id(analysis.hist_bin)][o][1].keys])
+    _pick(page, "Histogram bin", option)
+    page.get_by_role("button", name="Open bin in Failures").click()
+    wait_until(lambda: session.view.value == "Failures", what="the Failures view")
+    failures = session.panels["Failures"]
+    assert _listed_ids(page, failures, len(expected)) == expected
+
+    # A table cell: pert at step 3, the 3 samples of that step.
+    _pick(page, "View", "Evaluation")
+    step3 = sorted(r["sample_id"] for r in rows if r["method"] == "pert" and r["step"] == "3")
+    assert len(step3) == 3
+    target3 = next(r["target"] for r in rows if r["step"] == "3")
+    # The table as the browser draws it: pert's step-3 cell is evaluated / samples, then Acc@0.15d.
+    acc3 = np.mean([r["pass"] == "1" for r in rows if r["method"] == "pert" and r["step"] == "3"])
+    table = page.locator("table").filter(has_text="target").filter(has_text=target3).first
+    table.wait_for(timeout=T_MS)
+    assert f"3 / 3 · {acc3:.3f}" in table.inner_text()
+    _pick(page, "Table cell", f"pert: step 3, {target3} (3)")
+    page.get_by_role("button", name="Open cell in Failures").click()
+    wait_until(lambda: session.view.value == "Failures", what="the Failures view")
+    assert _listed_ids(page, failures, 3) == step3
+
+    # Another evaluation (the pert offsets reversed): the scatter, and what B fixes and breaks.
+    n = len([r for r in rows if r["method"] == "pert"])
+    other = _pert_evaluation(scored, tmp_path / "other", [2.0 + 2.5 * (n - 1 - k) for k in range(n)])
+    rows_b = _rows(other / "samples.csv")
+    passed = lambda rs: {r["sample_id"] for r in rs if r["method"] == "pert" and r["pass"] == "1"}  # noqa: E731
+    fixed, broken = sorted(passed(rows_b) - passed(rows)), sorted(passed(rows) - passed(rows_b))
+    assert fixed and broken
+    _pick(page, "View", "Evaluation")
+    input_for(page, "Other evaluation folder (B)").fill(str(other))
+    wait_until(lambda: analysis.other_text.value == str(other), what="the typed folder")
+    page.get_by_role("button", name="Compare", exact=True).click()
+    page.get_by_text("A (x) against B (y)").first.wait_for(timeout=T_MS)  # the scatter
+    assert len(analysis.comparison.sample_ids) == n  # one point per sample
+    page.get_by_text(f"fixed by B: {len(fixed)}").first.wait_for(timeout=T_MS)
+    _pick(page, "Comparison list", f"fixed by B (A fails, B passes) ({len(fixed)})")
+    page.get_by_role("button", name="Open comparison list in Failures").click()
+    wait_until(lambda: session.view.value == "Failures", what="the Failures view")
+    assert _listed_ids(page, failures, len(fixed)) == fixed
+    assert failures.folder_path == cli.resolve()  # A's rows: why A failed there
+    _pick(page, "View", "Evaluation")
+    _pick(page, "Comparison list", f"broken by B (A passes, B fails) ({len(broken)})")
+    page.get_by_role("button", name="Open comparison list in Failures").click()
+    wait_until(lambda: failures.folder_path == other.resolve(), what="B opened in the Failures view")
+    assert _listed_ids(page, failures, len(broken)) == broken

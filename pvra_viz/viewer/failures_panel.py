@@ -516,7 +516,7 @@ class FailuresPanel:
     def toggle_tag(self, tag: str) -> None:
         with self._lock:
             row = self.selected
-            if row is None or self.notes is None:
+            if row is None or self.notes is None or self._refuse_write():
                 return
             current = self.notes.get(row.sample_id)
             try:
@@ -529,13 +529,21 @@ class FailuresPanel:
             self._refresh_method_choices()
             self._draw_page(self.notes.tags())
 
+    def _refuse_write(self) -> bool:
+        """True (and a notification naming the allowed folders) when triage.json would be written
+        outside the folders the app may write into: an evaluation folder typed in a browser."""
+        refusal = self.app.write_roots.refusal(self.folder_path, "Tags and notes of")
+        if refusal is not None:
+            self.session.notify("Cannot save", refusal, error=True)
+        return refusal is not None
+
     def save_notes(self, tags_text: str, note: str) -> bool:
         """Save the selected sample's tags and note. If another tab or program changed them since
         they were shown here (while this tab's user edited them too), the first Save says so and
         shows theirs; a second Save replaces them."""
         with self._lock:
             row = self.selected
-            if row is None or self.notes is None:
+            if row is None or self.notes is None or self._refuse_write():
                 return False
             try:
                 tags = list(dict.fromkeys(triage.clean_tag(t) for t in tags_text.split(",") if t.strip()))

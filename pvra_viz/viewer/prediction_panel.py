@@ -51,7 +51,8 @@ class PredictionPanel:
         with self.folder:
             self.status = gui.add_markdown("")
             self.method_path = gui.add_text("Method", initial_value="",
-                                            hint="a checkpoint file, package.module:factory, or NAME=FILE of predictions")
+                                            hint="a checkpoint file, NAME=FILE of predictions, or a built-in name (gt, pvra); "
+                                                 "a plugin only from the command line (--model)")
             self.load_button = gui.add_button("Load method")
             self.methods_folder = gui.add_folder("Loaded methods")
             self.caption = gui.add_markdown("")

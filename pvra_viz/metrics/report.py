@@ -256,6 +256,22 @@ TABLE_LEGEND = (
 )
 
 
+def non_finite_rows_markdown(result: EvaluationResult, limit: int = 50) -> list[str]:
+    """The samples whose row in a prediction file held a NaN or inf (each one a failure, the rest
+    of the file scored): every one listed with the file, line and column, so the file can be fixed."""
+    from pvra_viz.predictors.records import NON_FINITE
+
+    bad = [s for s in result.scores if s.failure and NON_FINITE in s.failure]
+    if not bad:
+        return []
+    lines = ["", f"{len(bad)} prediction row(s) held a NaN or inf and were not scored (each counts as that "
+                 "sample's failure):", ""]
+    lines += [f"- `{s.sample_id}` ({s.method}): {s.failure}" for s in bad[:limit]]
+    if len(bad) > limit:
+        lines.append(f"- ... and {len(bad) - limit} more (samples.csv, column 'failure')")
+    return lines
+
+
 def report_markdown(result: EvaluationResult, overall: dict, per_step: dict) -> str:
     lines = [f"# Evaluation: {Path(result.dataset).name}", "",
              f"Dataset `{result.dataset}` ({result.layout}{', split ' + result.split if result.split else ''}), "
@@ -279,6 +295,7 @@ def report_markdown(result: EvaluationResult, overall: dict, per_step: dict) -> 
         if summ["evaluated_roles"] and roles:  # a method with roles that lacks them somewhere
             lines.append(f"  - roles not scored on {sum(roles.values())} sample(s): "
                          + "; ".join(f"{count} x {reason}" for reason, count in list(roles.items())[:5]))
+    lines += non_finite_rows_markdown(result)
     for t, summaries in per_step.items():
         lines += ["", f"## Step {t}", ""] + format_table(summaries)
     lines += ["", "## What-if: each error component removed", "",

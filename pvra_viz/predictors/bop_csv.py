@@ -13,7 +13,9 @@ for both layouts (6DAPose ``stage_<scene_id>/<im_id>``; BOP ``<scene_id:06d>/<im
 ids). ``obj_id``: the part's ``obj_id`` in the kit, else 1 + its index in the kit's order (the ids
 the BOP layout uses, :func:`pvra_viz.datasets.bop.bop_obj_ids`).
 
-Every bad file raises :class:`BopCsvError` naming the file and line.
+Every bad file raises :class:`BopCsvError` naming the file and line, except for a NaN or inf in
+a well-formed row: that row's sample is a failure saying which line and column (``NON_FINITE``),
+and the rest of the file is scored.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 from pvra_viz import geometry
 from pvra_viz.io import atomic_write_text
 from pvra_viz.predictors import Prediction
+from pvra_viz.predictors.records import NON_FINITE  # the words of such a failure, which the report lists
 
 BOP_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
 ROTATION_TOLERANCE = 1e-4  # max |R^T R - I|; BOP files print about 7 significant digits
@@ -43,9 +46,16 @@ class BopRow:
     im_id: int
     obj_id: int
     score: float
-    T_cam_obj: np.ndarray  # 4x4, metres
+    T_cam_obj: np.ndarray | None  # 4x4, metres; None when the row holds a non-finite number
     time_s: float | None  # None for -1 (unknown)
     line: int
+    problem: str | None = None  # why this row cannot be used (a NaN or inf): its sample's failure
+
+
+
+
+class _NonFinite(ValueError):
+    """A well-formed number that is NaN or inf: that row's sample fails, the file is still read."""
 
 
 def _int(text: str, where: str, column: str) -> int:
@@ -64,8 +74,10 @@ def _floats(text: str, n: int, where: str, column: str) -> np.ndarray:
         values = np.array([float(p) for p in parts])
     except ValueError:
         values = None
-    if values is None or len(parts) != n or not np.all(np.isfinite(values)):
+    if values is None or len(parts) != n:
         raise BopCsvError(f"{where}: column '{column}' must be {n} space-separated finite numbers, got {text.strip()!r}")
+    if not np.all(np.isfinite(values)):
+        raise _NonFinite(f"{NON_FINITE} in column '{column}' ({text.strip()[:60]!r})")
     return values
 
 
@@ -97,18 +109,26 @@ def read_bop_csv(path: str | Path) -> list[BopRow]:
         if len(cells) != len(BOP_HEADER):
             raise BopCsvError(f"{where}: expected {len(BOP_HEADER)} comma-separated fields "
                               f"({','.join(header)}), got {len(cells)}")
-        R = _floats(cells[col["R"]], 9, where, "R").reshape(3, 3)
+        ids = dict(scene_id=_int(cells[col["scene_id"]], where, "scene_id"),
+                   im_id=_int(cells[col["im_id"]], where, "im_id"), obj_id=_int(cells[col["obj_id"]], where, "obj_id"))
+        problems = []
+        values = {}
+        for column, n in (("R", 9), ("t", 3), ("score", 1), ("time", 1)):
+            try:
+                values[column] = _floats(cells[col[column]], n, where, column)
+            except _NonFinite as e:
+                problems.append(str(e))
+        if problems:  # that sample's failure (see prediction_from_rows); the rest of the file is scored
+            rows.append(BopRow(**ids, score=-math.inf, T_cam_obj=None, time_s=None, line=i + 1,
+                               problem=f"{path.name}: line {i + 1}: " + "; ".join(problems)))
+            continue
+        R = values["R"].reshape(3, 3)
         err = geometry.rotation_error(R)
         if err > ROTATION_TOLERANCE:
             detail = "its determinant is not +1" if math.isinf(err) else f"max |R^T R - I| = {err:.3g}"
             raise BopCsvError(f"{where}: column 'R' is not a rotation matrix (orthonormal, det +1): {detail}")
-        t_mm = _floats(cells[col["t"]], 3, where, "t")
-        score = _floats(cells[col["score"]], 1, where, "score")[0]
-        time = _floats(cells[col["time"]], 1, where, "time")[0]
-        rows.append(BopRow(scene_id=_int(cells[col["scene_id"]], where, "scene_id"),
-                           im_id=_int(cells[col["im_id"]], where, "im_id"),
-                           obj_id=_int(cells[col["obj_id"]], where, "obj_id"),
-                           score=float(score), T_cam_obj=geometry.make_T(R, t_mm / 1000.0),
+        time = values["time"][0]
+        rows.append(BopRow(**ids, score=float(values["score"][0]), T_cam_obj=geometry.make_T(R, values["t"] / 1000.0),
                            time_s=None if time < 0 else float(time), line=i + 1))
     return rows
 
@@ -163,8 +183,14 @@ def prediction_from_rows(rows: list[BopRow], sample_id: str, step: int, kit, met
     target gives T_cam_target, that of the base T_cam_base and so T_cam_assembled."""
     ids = _obj_ids(kit)
     st = kit.step(step)
+    unusable = [r.problem for r in rows if r.problem and r.obj_id in (ids[st.target], ids[st.base])]
+    if unusable:
+        return Prediction(sample_id=sample_id, method=method, T_cam_target=None, T_cam_assembled=None,
+                          failure="; ".join(unusable), info={"source": source, "lines": [r.line for r in rows if r.problem]})
     best: dict[int, BopRow] = {}
     for row in rows:
+        if row.problem:  # a row of a part this step does not score
+            continue
         if row.obj_id not in best or row.score > best[row.obj_id].score:
             best[row.obj_id] = row
     target_row, base_row = best.get(ids[st.target]), best.get(ids[st.base])

@@ -54,6 +54,15 @@ class RecordError(ValueError):
     """A records file (or its .npz) that cannot be read; the message names the file and line."""
 
 
+# The start of a failure a non-finite number in a prediction file gives; the report lists them.
+NON_FINITE = "non-finite number"
+
+
+class NonFiniteRecord(RecordError):
+    """A well-formed record with a NaN or inf where a number goes: :class:`RecordFile` makes it that
+    sample's failure (the message) and reads the rest of the file."""
+
+
 def side_npz_path(records_path: str | Path) -> Path:
     """Where a records file's arrays go: ``preds.jsonl`` -> ``preds.npz`` (same folder)."""
     p = Path(records_path)
@@ -308,8 +317,10 @@ def _numbers(value, n: int, where: str) -> np.ndarray:
     ok = isinstance(value, list) and len(value) == n and all(
         isinstance(x, (int, float)) and not isinstance(x, bool) for x in value)
     arr = np.asarray(value, dtype=float) if ok else None
-    if arr is None or not np.all(np.isfinite(arr)):
+    if arr is None:
         raise RecordError(f"{where}: expected {n} finite numbers, got {json.dumps(value)[:80]}")
+    if not np.all(np.isfinite(arr)):
+        raise NonFiniteRecord(f"{where}: {NON_FINITE} ({json.dumps(value)[:80]})")
     return arr
 
 
@@ -331,8 +342,10 @@ def record_to_prediction(record: dict, where: str) -> Prediction:
             raise RecordError(f"{where}: field '{key}' must be a non-empty string, got {record.get(key)!r}")
     poses = {name: _pose_from_json(record.get(name), f"{where}: field '{name}'") for name in POSE_FIELDS}
     time_s = record.get("time_s")
-    if time_s is not None and (not isinstance(time_s, (int, float)) or isinstance(time_s, bool) or not math.isfinite(time_s)):
+    if time_s is not None and (not isinstance(time_s, (int, float)) or isinstance(time_s, bool)):
         raise RecordError(f"{where}: field 'time_s' must be a number of seconds or null, got {time_s!r}")
+    if time_s is not None and not math.isfinite(time_s):
+        raise NonFiniteRecord(f"{where}: field 'time_s': {NON_FINITE} ({time_s!r})")
     failure = record.get("failure")
     if failure is not None and not isinstance(failure, str):
         raise RecordError(f"{where}: field 'failure' must be a string or null, got {failure!r}")
@@ -370,11 +383,16 @@ class RecordFile:
                 record = json.loads(line)
             except json.JSONDecodeError as e:
                 raise RecordError(f"{where}: not valid JSON ({e.msg} at column {e.colno})") from None
-            prediction = record_to_prediction(record, where)
+            ref = record.get("arrays") if isinstance(record, dict) else None
+            try:
+                prediction = record_to_prediction(record, where)
+            except NonFiniteRecord as e:  # that sample's failure, with its reason; the rest is read
+                prediction = Prediction(sample_id=record["sample_id"], method=record["method"], T_cam_target=None,
+                                        T_cam_assembled=None, failure=str(e), info={"bad_line": lineno})
+                ref = None
             if prediction.sample_id in self._records:
                 first = self._records[prediction.sample_id][2]
                 raise RecordError(f"{where}: a second record for sample {prediction.sample_id!r} (the first is on line {first})")
-            ref = record.get("arrays")
             if ref is not None:
                 self._check_ref(ref, where)
             self._records[prediction.sample_id] = (prediction, ref, lineno)

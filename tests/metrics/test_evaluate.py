@@ -270,3 +270,50 @@ def test_a_previous_evaluation_the_user_added_to_or_edited_is_not_replaced(tiny_
     assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(out), "--quiet"]) == 2
     assert "changed since pvra-viz evaluate wrote them: report.md" in capsys.readouterr().err
     assert _snapshot(out) == before
+
+
+def test_a_nan_or_inf_in_a_bop_csv_is_that_samples_failure_and_the_rest_is_scored(tiny_6dapose, tmp_path, capsys):
+    ds = open_dataset(tiny_6dapose)
+    path = tmp_path / "fp.csv"
+    _perturbed_csv(ds, path, skip="")
+    lines = path.read_text().splitlines()
+    cells = lines[1].split(",")  # stage_1/0's target row
+    cells[4] = "nan" + cells[4][cells[4].index(" "):]
+    lines[1] = ",".join(cells)
+    cells = lines[6].split(",")  # stage_2/0's base row
+    cells[5] = "0 inf 500"
+    lines[6] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(tiny_6dapose), "--pred", f"fp={path}", "--out", str(out), "--quiet"]) == 0
+    assert "| Samples | 6 / 8 |" in capsys.readouterr().out
+    rows = {r["sample_id"]: r for r in _rows(out / "samples.csv")}
+    assert rows["stage_1/0"]["e_step"] == "" and rows["stage_2/0"]["e_step"] == ""
+    assert rows["stage_1/0"]["failure"].startswith("fp.csv: line 2: non-finite number in column 'R' ('nan ")
+    assert rows["stage_2/0"]["failure"] == "fp.csv: line 7: non-finite number in column 't' ('0 inf 500')"
+    assert sum(r["e_step"] != "" for r in rows.values()) == 6
+    md = (out / "report.md").read_text()
+    assert "2 prediction row(s) held a NaN or inf and were not scored" in md
+    assert f"- `stage_2/0` (fp): {rows['stage_2/0']['failure']}" in md
+
+
+def test_a_nan_or_inf_in_a_records_file_is_that_samples_failure_and_the_rest_is_scored(tiny_6dapose, tmp_path, capsys):
+    records = tmp_path / "gt.jsonl"
+    assert main(["predict", "--pred", "gt", "--data", str(tiny_6dapose), "--out", str(records), "--quiet"]) == 0
+    lines = records.read_text().splitlines()
+    first, second = json.loads(lines[0]), json.loads(lines[3])
+    first["T_cam_target"]["t"][2] = float("nan")
+    second["T_cam_assembled"]["R"][0] = float("inf")
+    lines[0], lines[3] = json.dumps(first), json.dumps(second)  # NaN / Infinity, as Python's json writes them
+    records.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "eval"
+    capsys.readouterr()
+    assert main(["evaluate", str(tiny_6dapose), "--pred", f"r={records}", "--out", str(out), "--quiet"]) == 0
+    assert "| Samples | 6 / 8 |" in capsys.readouterr().out
+    rows = {r["sample_id"]: r for r in _rows(out / "samples.csv")}
+    bad1, bad2 = rows[first["sample_id"]], rows[second["sample_id"]]
+    assert bad1["e_step"] == "" and f"{records}: line 1: field 'T_cam_target'.t: non-finite number" in bad1["failure"]
+    assert bad2["e_step"] == "" and f"{records}: line 4: field 'T_cam_assembled'.R: non-finite number" in bad2["failure"]
+    assert sum(r["e_step"] != "" for r in rows.values()) == 6
+    md = (out / "report.md").read_text()
+    assert "2 prediction row(s) held a NaN or inf and were not scored" in md and bad2["failure"] in md

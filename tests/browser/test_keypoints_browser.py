@@ -245,3 +245,70 @@ def test_upload_the_downloaded_zip_asks_before_replacing_unsaved_edits(app_facto
     assert "evil.zip" in panel.last_error and "refused" in panel.last_error
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")} == before
     assert not list(tmp_path.parent.rglob("evil"))
+
+
+def test_a_bad_draft_is_moved_aside_and_the_tab_says_so(app_factory, open_page, tmp_path):
+    root = tmp_path / "annotations"
+    folder = root / "demo" / PART
+    folder.mkdir(parents=True)
+    (folder / "keypoints.draft.json").write_text("[]")  # a draft holding [] (written by hand, or truncated)
+    app = app_factory(annotations_root=root)
+    page, session = open_page(app, W, H)
+    panel = _keypoints_view(session)
+    # The part opens (8 FPS keypoints drawn) and the status names the file and where it was kept.
+    _wait(lambda: len(panel.scene3d.spheres) == 8, what="the part's spheres")
+    aside = _wait(lambda: list(folder.glob("keypoints.draft.unreadable-*.json")), what="the draft moved aside")
+    assert aside[0].read_text() == "[]"
+    page.get_by_text("could not be read").first.wait_for(timeout=T_MS)
+    status = page.get_by_text(aside[0].name).first
+    status.wait_for(timeout=T_MS)
+    assert "keypoints.draft.json" in status.inner_text() and "a draft must be an object" in status.inner_text()
+    assert panel.last_error is None
+
+
+def test_an_upload_over_the_limit_is_refused_while_it_arrives(app_factory, open_page):
+    from pvra_viz.keypoints.upload import MAX_UPLOAD_BYTES
+
+    app = app_factory()
+    page, session = open_page(app, W, H)
+    panel = _keypoints_view(session)
+    before = app.keypoints.get(app.kit, PART).state
+    big = b"PK" + b"\0" * (MAX_UPLOAD_BYTES + 3 * 512 * 1024)  # a few parts over the limit
+    page.locator('input[type="file"]').set_input_files(
+        files=[{"name": "huge.zip", "mimeType": "application/zip", "buffer": big}])
+    page.get_by_text("Cannot upload").wait_for(timeout=T_MS)
+    page.get_by_text("too large for keypoint files").first.wait_for(timeout=T_MS)
+    assert "huge.zip" in panel.last_error and "nothing was loaded" in panel.last_error
+    # Refused on its way in: viser never assembled the file nor called on_upload, and holds no parts.
+    _browser_caught_up(session)
+    assert panel.upload.value.content == b""
+    assert session.client.gui._current_file_upload_states == {}
+    assert app.keypoints.get(app.kit, PART).state == before
+
+
+def test_an_edit_in_a_second_app_on_the_same_folder_is_refused_and_shows_the_first_apps(app_factory, open_page, tmp_path):
+    root = tmp_path / "annotations"
+    app_a, app_b = app_factory(annotations_root=root), app_factory(annotations_root=root)
+    page_a, s_a = open_page(app_a, W, H)
+    page_b, s_b = open_page(app_b, W, H)
+    p_a, p_b = _keypoints_view(s_a), _keypoints_view(s_b)
+    first = app_b.keypoints.get(app_b.kit, PART).state
+    p_b.select(first.keypoints[2].uid)
+    # App A deletes #7 (its draft on disk is now newer than what app B read).
+    p_a.select(first.keypoints[7].uid)
+    page_a.get_by_role("button", name="Delete keypoint").click()
+    _wait(lambda: app_a.keypoints.get(app_a.kit, PART).state.k == 7, what="app A's delete")
+    # App B, which has not seen it, deletes #2: refused, said, and B's tab now shows A's keypoints.
+    page_b.get_by_role("button", name="Delete keypoint").click()
+    page_b.get_by_text("Cannot delete the keypoint").wait_for(timeout=T_MS)
+    page_b.get_by_text("another pvra-viz instance changed the keypoints").first.wait_for(timeout=T_MS)
+    page_b.get_by_text("your last edit was not applied").first.wait_for(timeout=T_MS)
+    _wait(lambda: len(p_b.scene3d.spheres) == 7, what="app B to show app A's 7 keypoints")
+    assert app_b.keypoints.get(app_b.kit, PART).state == app_a.keypoints.get(app_a.kit, PART).state
+    # Made again, B's delete lands on top of A's: both edits are in the draft a restart reads.
+    page_b.get_by_role("button", name="Delete keypoint").click()
+    _wait(lambda: app_b.keypoints.get(app_b.kit, PART).state.k == 6, what="app B's delete made again")
+    from pvra_viz.keypoints.store import KeypointStore
+
+    restarted = KeypointStore(root).get(app_a.kit, PART)
+    assert [kp.uid for kp in restarted.state.keypoints] == [kp.uid for kp in first.keypoints[:7] if kp.uid != first.keypoints[2].uid]

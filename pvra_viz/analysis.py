@@ -10,7 +10,7 @@ the row of samples.csv a Failures list shows.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
@@ -211,47 +211,129 @@ class Comparison:
     sample_ids: list[str]                # samples both scored, with a pose in both (the scatter's points)
     e_a: np.ndarray
     e_b: np.ndarray
-    n_common: int                        # samples both scored
+    paired: dict                         # pvra_viz.metrics.intervals.paired_comparison's result
     fixed: Cell                          # A fails, B passes: A's rows (why A failed)
     broken: Cell                         # A passes, B fails: B's rows (why B fails)
     no_pose: int = 0                     # common samples left off the scatter (no pose in A or B)
-    extra: dict = field(default_factory=dict)
+
+    @property
+    def n_common(self) -> int:
+        return self.paired["samples"]
+
+    def summary(self) -> str:
+        """The paired figures and the counts, in one line of markdown."""
+        return (f"{self.n_common} samples in both; **fixed by B: {len(self.fixed)}** (A fails, B passes), "
+                f"**broken by B: {len(self.broken)}** (A passes, B fails); "
+                f"Step Acc@0.15d {_difference(self.paired[ACC_KEY])}, SLA-AUC {_difference(self.paired['sla_auc'])} "
+                "(B - A, failures as misses, paired-bootstrap 95 % interval)")
 
     def markdown(self) -> str:
-        acc_a = sum(1 for e in self.e_a if e < HEADLINE_THRESHOLD)
-        acc_b = sum(1 for e in self.e_b if e < HEADLINE_THRESHOLD)
-        return (f"{self.n_common} samples in both; **fixed by B: {len(self.fixed)}** (A fails, B passes), "
-                f"**broken by B: {len(self.broken)}** (A passes, B fails).  \n"
-                f"Drawn: {len(self.sample_ids)} samples with a pose in both (passes at 0.15 d: A {acc_a}, B {acc_b})"
+        return (self.summary() + ".  \n"
+                f"Drawn: {len(self.sample_ids)} samples with a pose in both"
                 + (f"; {self.no_pose} without a pose in A or B are not drawn." if self.no_pose else "."))
+
+
+ACC_KEY = f"step_acc_{HEADLINE_THRESHOLD:.2f}"
+
+
+def _difference(d: dict) -> str:
+    """'0.500 -> 0.667 (+0.167 [-0.083, +0.417])' of a paired_comparison figure."""
+    if d.get("difference") is None:
+        return "-"
+    ci = d.get("ci95")
+    return (f"{d['a']:.3f} -> {d['b']:.3f} ({d['difference']:+.3f}"
+            + (f" [{ci[0]:+.3f}, {ci[1]:+.3f}])" if ci else ")"))
+
+
+def _paired_cells(pair: dict, rows_a: Sequence[Row], method_a: str, rows_b: Sequence[Row], method_b: str,
+                  label_a: str, label_b: str) -> tuple[Cell, Cell]:
+    """(fixed by B: A's rows, broken by B: B's rows) of a paired comparison, worst first."""
+    a = {r.sample_id: r for r in rows_a if r.method == method_a}
+    b = {r.sample_id: r for r in rows_b if r.method == method_b}
+    worst = lambda rs: sorted(rs, key=lambda r: (-r.rank_key, r.sample_id))  # noqa: E731
+    fixed = worst(a[sid] for sid in pair["fixed_by_b"])
+    broken = worst(b[sid] for sid in pair["broken_by_b"])
+    return (Cell(f"fixed by {label_b}: the {len(fixed)} samples {label_a} fails and {label_b} passes",
+                 tuple((r.method, r.sample_id) for r in fixed)),
+            Cell(f"broken by {label_b}: the {len(broken)} samples {label_a} passes and {label_b} fails",
+                 tuple((r.method, r.sample_id) for r in broken)))
 
 
 def compare(rows_a: Sequence[Row], method_a: str, rows_b: Sequence[Row], method_b: str,
             label_a: str = "A", label_b: str = "B") -> Comparison:
-    """Per sample both scored: e_step of A against B, and the samples B fixes and breaks."""
-    a = {r.sample_id: r for r in rows_a if r.method == method_a}
-    b = {r.sample_id: r for r in rows_b if r.method == method_b}
-    common = [sid for sid in a if sid in b]
-    ids, ea, eb, fixed, broken, no_pose = [], [], [], [], [], 0
-    for sid in common:
-        ra, rb = a[sid], b[sid]
-        if ra.e_step is None or rb.e_step is None:
+    """Per sample both scored: e_step of A against B; the difference of Step Acc@0.15d and SLA-AUC
+    with its paired-bootstrap interval, and the samples B fixes and breaks (the metrics engine's
+    :func:`~pvra_viz.metrics.intervals.paired_comparison`)."""
+    from pvra_viz.metrics.intervals import paired_comparison
+
+    ra = [r for r in rows_a if r.method == method_a]
+    rb = [r for r in rows_b if r.method == method_b]
+    pair = paired_comparison(ra, rb, label_a, label_b)
+    b = {r.sample_id: r for r in rb}
+    ids, ea, eb, no_pose = [], [], [], 0
+    for r in ra:
+        other = b.get(r.sample_id)
+        if other is None:
+            continue
+        if r.e_step is None or other.e_step is None:
             no_pose += 1
-        else:
-            ids.append(sid)
-            ea.append(ra.e_step)
-            eb.append(rb.e_step)
-        if rb.passed and not ra.passed:
-            fixed.append(ra)
-        elif ra.passed and not rb.passed:
-            broken.append(rb)
-    worst = lambda rs: sorted(rs, key=lambda r: (-r.rank_key, r.sample_id))  # noqa: E731
-    fixed_cell = Cell(f"fixed by {label_b} ({method_b}): {len(fixed)} samples {label_a} ({method_a}) fails",
-                      tuple((r.method, r.sample_id) for r in worst(fixed)))
-    broken_cell = Cell(f"broken by {label_b} ({method_b}): {len(broken)} samples {label_a} ({method_a}) passes",
-                       tuple((r.method, r.sample_id) for r in worst(broken)))
-    return Comparison(label_a, label_b, ids, np.array(ea, float), np.array(eb, float), len(common),
-                      fixed_cell, broken_cell, no_pose)
+            continue
+        ids.append(r.sample_id)
+        ea.append(r.e_step)
+        eb.append(other.e_step)
+    fixed, broken = _paired_cells(pair, ra, method_a, rb, method_b, label_a, label_b)
+    return Comparison(label_a, label_b, ids, np.array(ea, float), np.array(eb, float), pair, fixed, broken, no_pose)
+
+
+def paired_comparisons(rows: Sequence[Row]) -> list[Comparison]:
+    """Every two methods of one evaluation compared on the samples both scored (B = the later)."""
+    methods = list(dict.fromkeys(r.method for r in rows))
+    return [compare(rows, x, rows, y, x, y) for i, x in enumerate(methods) for y in methods[i + 1:]]
+
+
+# -- what-if ----------------------------------------------------------------------------------------
+
+@dataclass
+class WhatIf:
+    """Per method, Step Acc@0.15d and SLA-AUC as measured and with each error component removed
+    (:func:`pvra_viz.metrics.whatif.whatif_summary`), and per variant the samples it would fix."""
+
+    methods: list[str]
+    summaries: dict[str, dict]                    # method -> whatif_summary
+    fixes: dict[tuple[str, str], Cell]            # (method, variant) -> failing samples that would pass
+
+    def markdown(self) -> str:
+        from pvra_viz.metrics.whatif import VARIANTS, variant_label
+
+        lines = ["| estimate | " + " | ".join(f"{m}: Acc@0.15d / SLA-AUC (fixes)" for m in self.methods) + " |",
+                 "|---|" + "---|" * len(self.methods)]
+        for v in VARIANTS:
+            cells = []
+            for m in self.methods:
+                fig = self.summaries[m][v]
+                fixes = "" if v == "measured" else f" ({len(self.fixes.get((m, v), ()))})"
+                cells.append(f"{_fmt(fig[ACC_KEY])} / {_fmt(fig['sla_auc'])}{fixes}")
+            lines.append(f"| {variant_label(v)} | " + " | ".join(cells) + " |")
+        return "\n".join(lines)
+
+
+def whatif(rows: Sequence[Row]) -> WhatIf | None:
+    """The what-if table of an evaluation; None when samples.csv has no what-if columns."""
+    from pvra_viz.metrics.whatif import VARIANTS, variant_label, whatif_summary
+
+    if not any(getattr(r, f"e_step_{v}", None) is not None for r in rows for v in VARIANTS[1:]):
+        return None
+    methods = list(dict.fromkeys(r.method for r in rows))
+    summaries = {m: whatif_summary([r for r in rows if r.method == m]) for m in methods}
+    fixes: dict[tuple[str, str], Cell] = {}
+    for m in methods:
+        failing = [r for r in rows if r.method == m and r.e_step is not None and not r.passed]
+        for v in VARIANTS[1:]:
+            keys = tuple((m, r.sample_id) for r in failing
+                         if getattr(r, f"e_step_{v}", None) is not None and getattr(r, f"e_step_{v}") < HEADLINE_THRESHOLD)
+            if keys:
+                fixes[(m, v)] = Cell(f"{m}: the {len(keys)} failing samples that pass with the {variant_label(v)}", keys)
+    return WhatIf(methods, summaries, fixes)
 
 
 def keys_of(ids: Iterable[str], method: str) -> tuple[Key, ...]:

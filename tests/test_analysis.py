@@ -91,6 +91,38 @@ def test_compare_two_evaluations():
     # Fixed: A's rows (no pose first, then the worst); broken: B's rows.
     assert c.fixed.keys == (("pvra", "s4"), ("pvra", "s2")) and c.broken.keys == (("icp", "s3"),)
     assert "fixed by B: 2" in c.markdown() and "broken by B: 1" in c.markdown()
+    # The paired figures: Step Acc@0.15d on the 4 common samples, failures as misses: A 2/4, B 3/4.
+    acc = c.paired["step_acc_0.15"]
+    assert (acc["a"], acc["b"], acc["difference"]) == (0.5, 0.75, 0.25)
+    lo, hi = acc["ci95"]
+    assert lo <= 0.25 <= hi
+    assert "Step Acc@0.15d 0.500 -> 0.750 (+0.250 [" in c.summary()
+
+
+def test_paired_comparisons_within_one_evaluation():
+    rows = [_row("A", "s1", 0.05), _row("A", "s2", 0.30), _row("B", "s1", 0.20), _row("B", "s2", 0.01),
+            _row("C", "s1", 0.01)]
+    pairs = analysis.paired_comparisons(rows)
+    assert [(p.label_a, p.label_b) for p in pairs] == [("A", "B"), ("A", "C"), ("B", "C")]
+    ab = pairs[0]
+    assert ab.fixed.keys == (("A", "s2"),) and ab.broken.keys == (("B", "s1"),)
+    assert pairs[2].fixed.keys == (("B", "s1"),) and pairs[2].n_common == 1
+
+
+def test_whatif_fixes_are_the_failing_samples_that_pass_without_the_component():
+    rows = [_row("A", "s1", 0.30, e_step_without_target_twist=0.05, e_step_without_target_tilt=0.29),
+            _row("A", "s2", 0.20, e_step_without_target_twist=0.18, e_step_without_target_tilt=0.10),
+            _row("A", "s3", 0.05, e_step_without_target_twist=0.01, e_step_without_target_tilt=0.05),
+            _row("A", "s4", None)]
+    w = analysis.whatif(rows)
+    assert w.fixes[("A", "without_target_twist")].keys == (("A", "s1"),)
+    assert w.fixes[("A", "without_target_tilt")].keys == (("A", "s2"),)
+    assert ("A", "without_assembly_twist") not in w.fixes
+    assert w.summaries["A"]["measured"]["step_acc_0.15"] == pytest.approx(1 / 3)
+    assert w.summaries["A"]["without_target_twist"]["step_acc_0.15"] == pytest.approx(2 / 3)
+    md = w.markdown()
+    assert "| twist removed (target pose) | 0.667 / " in md and "(1) |" in md
+    assert analysis.whatif([_row("A", "s1", 0.3)]) is None  # an older samples.csv: no what-if columns
 
 
 def test_histogram_of_a_real_samples_csv(tmp_path):

@@ -15,8 +15,11 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
+import numpy as np
+
 from pvra_viz import analysis, triage
 from pvra_viz.analysis import Cell
+from pvra_viz.metrics.whatif import variant_label
 
 NONE = "-"
 PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#7f7f7f")
@@ -24,21 +27,12 @@ LIST_FIXED = "fixed by B (A fails, B passes)"
 LIST_BROKEN = "broken by B (A passes, B fails)"
 
 
-def bootstrap_interval():
-    """The metrics engine's 95 % bootstrap interval of a mean over 0/1 outcomes, or None while
-    pvra_viz.metrics.intervals does not exist (the tables then show no intervals)."""
-    try:
-        from pvra_viz.metrics import intervals
-    except ImportError:
-        return None
-    ci = getattr(intervals, "bootstrap_ci", None)
-    if ci is None:
-        return None
+def bootstrap_interval(outcomes) -> tuple[float, float] | None:
+    """The metrics engine's 95 % bootstrap interval of the mean of 0/1 outcomes (None: no samples)."""
+    from pvra_viz.metrics.intervals import bootstrap_ci
 
-    def interval(outcomes):
-        lo, hi = ci(outcomes)
-        return float(lo), float(hi)
-    return interval
+    lo, hi = bootstrap_ci(outcomes)
+    return None if np.isnan(lo) or np.isnan(hi) else (float(lo), float(hi))
 
 
 def histogram_figure(hist: analysis.Histogram):
@@ -92,6 +86,7 @@ class EvaluationAnalysis:
         self.parts: analysis.PartTable | None = None
         self.confusion: list[analysis.Confusion] = []
         self.comparison: analysis.Comparison | None = None
+        self.paired: list[analysis.Comparison] = []
         # id(dropdown) -> option text -> (evaluation folder the Failures view must have open, the cell)
         self.choices: dict[int, dict[str, tuple[Path, Cell]]] = {}
         self.hist_plot = None
@@ -113,6 +108,9 @@ class EvaluationAnalysis:
                                                         "given this predicted role")
             self.confusion_open = gui.add_button("Open confusion cell in Failures", disabled=True)
             self.whatif_md = gui.add_markdown("")
+            self.whatif_cell = gui.add_dropdown("What-if cell", [NONE], initial_value=NONE,
+                                                hint="a method's failing samples that pass with this component removed")
+            self.whatif_open = gui.add_button("Open what-if samples in Failures", disabled=True)
             self.paired_md = gui.add_markdown("")
             self.paired_list = gui.add_dropdown("Paired list", [NONE], initial_value=NONE,
                                                 hint="the samples one method passes and the other fails")
@@ -128,7 +126,8 @@ class EvaluationAnalysis:
             self.compare_list = gui.add_dropdown("Comparison list", [NONE], initial_value=NONE)
             self.compare_open = gui.add_button("Open comparison list in Failures", disabled=True)
         self._pairs = ((self.hist_bin, self.hist_open), (self.part_cell, self.part_open),
-                       (self.confusion_cell, self.confusion_open), (self.paired_list, self.paired_open),
+                       (self.confusion_cell, self.confusion_open), (self.whatif_cell, self.whatif_open),
+                       (self.paired_list, self.paired_open),
                        (self.compare_list, self.compare_open))
         for dropdown, button in self._pairs:
             button.on_click(lambda _e, d=dropdown: self.open_choice(d))
@@ -149,15 +148,14 @@ class EvaluationAnalysis:
         with self._lock:
             self.folder_path, self.rows = folder, rows
             self.hist = analysis.histogram(rows)
-            interval = bootstrap_interval()
-            self.parts = analysis.part_table(rows, interval)
+            self.parts = analysis.part_table(rows, bootstrap_interval)
             self.confusion = analysis.confusions(rows)
             self._draw_histogram()
             self.intro.content = (f"{len(rows)} rows of `{folder.name}/samples.csv`. Choose a bin or cell below a plot "
                                   "or table and open exactly its samples in the *Failures* view.")
-            self.parts_md.content = ("#### Per step and target part\n\nCells: evaluated / samples · Step Acc@0.15d"
-                                     + (" [95 % interval]" if interval else " (no intervals: the metrics engine "
-                                        "has no bootstrap_ci yet)") + " · median e_step\n\n" + self.parts.markdown())
+            self.parts_md.content = ("#### Per step and target part\n\nCells: evaluated / samples · Step Acc@0.15d "
+                                     "[95 % bootstrap interval] over the evaluated samples · median e_step\n\n"
+                                     + self.parts.markdown())
             self._set_choices(self.part_cell, {
                 f"{m}: step {s}, {t or '-'} ({c.n_rows})": (folder, c.cell)
                 for (s, t, m), c in sorted(self.parts.cells.items(), key=lambda kv: (kv[0][2], kv[0][0], kv[0][1]))})
@@ -207,9 +205,31 @@ class EvaluationAnalysis:
         self._set_choices(self.confusion_cell, options)
 
     def _draw_whatif_and_paired(self) -> None:
-        self.whatif_md.content = ""
-        self.paired_md.content = ""
-        self._set_choices(self.paired_list, {})
+        table = analysis.whatif(self.rows)
+        if table is None:
+            self.whatif_md.content = "#### What-if\n\n*No what-if columns in samples.csv* (an older evaluation)."
+            self._set_choices(self.whatif_cell, {})
+        else:
+            self.whatif_md.content = ("#### What-if: each error component removed (all steps)\n\nStep Acc@0.15d / "
+                                      "SLA-AUC over the evaluated samples with that component of the estimate "
+                                      "replaced by the ground truth's; (n): failing samples it would make pass.\n\n"
+                                      + table.markdown())
+            self._set_choices(self.whatif_cell, {
+                f"{m}: {variant_label(v)} ({len(c)})": (self.folder_path, c) for (m, v), c in table.fixes.items()})
+        pairs = analysis.paired_comparisons(self.rows)
+        self.paired = pairs
+        if not pairs:
+            self.paired_md.content = "#### Paired comparison\n\n*One method only: nothing to compare.*"
+            self._set_choices(self.paired_list, {})
+            return
+        lines = ["#### Paired comparison (B - A on the samples both scored, failures as misses)", ""]
+        lines += [f"- **{c.label_a} -> {c.label_b}**: {c.summary()}" for c in pairs]
+        self.paired_md.content = "\n".join(lines)
+        options = {}
+        for c in pairs:
+            options[f"{c.label_a} -> {c.label_b}: fixed by {c.label_b} ({len(c.fixed)})"] = (self.folder_path, c.fixed)
+            options[f"{c.label_a} -> {c.label_b}: broken by {c.label_b} ({len(c.broken)})"] = (self.folder_path, c.broken)
+        self._set_choices(self.paired_list, options)
 
     def _set_choices(self, dropdown, options: dict[str, tuple[Path, Cell]]) -> None:
         self.choices[id(dropdown)] = options

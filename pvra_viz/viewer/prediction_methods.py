@@ -12,8 +12,8 @@ and kept per (dataset, sample, method).
 
 from __future__ import annotations
 
+import heapq
 import itertools
-import queue
 import threading
 import time
 import traceback
@@ -26,6 +26,7 @@ from typing import Callable
 from pvra_viz.predictors import Prediction, Predictor, failed
 
 CACHE_KEEP = 64           # predictions kept (one with its votes is a few MB at N = 12288)
+MAX_QUEUED = 32           # predictions waiting to run (each holds its sample, ~2.5 MB); older prefetches dropped first
 PRIORITY_SHOWN = 0        # the sample a tab shows runs before any prefetch
 PRIORITY_PREFETCH = 1
 
@@ -181,35 +182,116 @@ def run_predictor(predictor: Predictor, name: str, sample) -> Scored:
     return Scored(prediction, run_ms=run_ms, sample=sample)
 
 
-class PredictionRunner:
-    """One worker thread running predictions by priority; results kept (LRU) per key."""
+@dataclass(eq=False)
+class _Job:
+    """A queued prediction: who still wants it, and where it stands in the queue."""
 
-    def __init__(self) -> None:
-        self._queue: queue.PriorityQueue = queue.PriorityQueue()
+    key: tuple
+    future: Future
+    run: Callable[[], Scored] | None  # dropped (set to None) once it runs or is dropped: frees its sample
+    priority: int
+    order: int                        # larger = asked later; the queue runs the latest first
+    wanted_by: set = field(default_factory=set)
+
+
+_ANYONE = "anyone"  # a request with no viewer (evaluation, Failures view): never withdrawn
+
+
+class PredictionRunner:
+    """One worker thread running predictions; results kept (LRU) per key.
+
+    Keys start with ``(dataset id, sample id)``. The queue is bounded (``max_queued``) and runs
+    the shown samples first, the latest asked first (after 300 quick Next clicks the sample on
+    screen runs next, not the 299 before it), then prefetches, latest first. A request names
+    the ``viewer`` (a tab) that asked; when that viewer shows another sample, or closes, its
+    queued requests for samples it no longer shows are withdrawn, and a job nobody wants any more
+    is dropped (its future cancelled, never run). When the bound is reached, the oldest prefetch
+    (else the oldest shown request) is dropped.
+
+    Done-callbacks of the futures run on the worker thread: they must not take a panel's lock
+    (hand the result to the panel's Applier instead), or one busy tab stalls every tab's predictions.
+    """
+
+    def __init__(self, max_queued: int = MAX_QUEUED) -> None:
+        self.max_queued = max_queued
+        self._lock = threading.Condition(threading.Lock())
+        self._heap: list[tuple[int, int, _Job]] = []   # (priority, -order, job); stale entries skipped
+        self._queued: dict[tuple, _Job] = {}          # key -> job not yet started
         self._order = itertools.count()
         self._futures: OrderedDict[tuple, Future] = OrderedDict()
-        self._lock = threading.Lock()
-        self._thread = threading.Thread(target=self._work, name="pvra-predict", daemon=True)
+        self._shows: dict[object, tuple] = {}         # viewer -> (dataset id, sample id) it shows
         self._stopped = False
+        self._thread = threading.Thread(target=self._work, name="pvra-predict", daemon=True)
         self._thread.start()
 
-    def get(self, key: tuple, job: Callable[[], Scored], priority: int = PRIORITY_SHOWN) -> Future:
+    def get(self, key: tuple, job: Callable[[], Scored], priority: int = PRIORITY_SHOWN,
+            viewer: object | None = None) -> Future:
         """The future of ``key``: cached, queued, or queued now. A shown request moves a queued
-        prefetch of the same key to the front."""
+        prefetch of the same key to the front; a shown request by ``viewer`` withdraws its queued
+        requests for other samples."""
+        dropped: list[Future] = []
         with self._lock:
+            if viewer is not None and priority == PRIORITY_SHOWN:
+                self._shows[viewer] = key[:2]
+                dropped += self._withdraw(viewer, keep=key[:2])
+            wanter = _ANYONE if viewer is None else viewer
             future = self._futures.get(key)
             if future is not None and not future.cancelled():
                 self._futures.move_to_end(key)
-                if priority == PRIORITY_SHOWN and not future.done() and not future.running():
-                    # queued as a prefetch: queue it again at the front; the worker skips the later copy
-                    self._queue.put((priority, next(self._order), key, future, job))
-                return future
-            future = Future()
-            self._futures[key] = future
-            while len(self._futures) > CACHE_KEEP:
-                self._futures.popitem(last=False)
-            self._queue.put((priority, next(self._order), key, future, job))
-            return future
+                queued = self._queued.get(key)
+                if queued is not None:
+                    queued.wanted_by.add(wanter)
+                    if priority <= queued.priority:  # asked again: it goes to the front of its class
+                        queued.priority, queued.order = priority, next(self._order)
+                        heapq.heappush(self._heap, (queued.priority, -queued.order, queued))
+            else:
+                future = Future()
+                self._futures[key] = future
+                while len(self._futures) > CACHE_KEEP:
+                    self._futures.popitem(last=False)
+                queued = _Job(key, future, job, priority, next(self._order), {wanter})
+                self._queued[key] = queued
+                heapq.heappush(self._heap, (priority, -queued.order, queued))
+                while len(self._queued) > self.max_queued:
+                    victim = max(self._queued.values(), key=lambda j: (j.priority, -j.order))
+                    dropped.append(self._drop(victim))
+                self._lock.notify()
+        for f in dropped:  # outside the lock: cancel() runs their callbacks here
+            f.cancel()
+        return future
+
+    def withdraw(self, viewer: object) -> None:
+        """``viewer`` (a closed tab) wants nothing any more: drop what only it asked for."""
+        with self._lock:
+            self._shows.pop(viewer, None)
+            dropped = self._withdraw(viewer, keep=None)
+        for f in dropped:
+            f.cancel()
+
+    def queued(self) -> int:
+        """How many predictions wait to run (the running one not counted)."""
+        with self._lock:
+            return len(self._queued)
+
+    def _withdraw(self, viewer: object, keep: tuple | None) -> list[Future]:
+        """Under the lock: take ``viewer`` off every queued job for a sample other than ``keep``;
+        drop the jobs that nobody wants then."""
+        dropped = []
+        for job in list(self._queued.values()):
+            if viewer in job.wanted_by and job.key[:2] != keep:
+                job.wanted_by.discard(viewer)
+                if not job.wanted_by:
+                    dropped.append(self._drop(job))
+        return dropped
+
+    def _drop(self, job: _Job) -> Future:
+        """Under the lock: forget a queued job (its heap entry is skipped later). The caller
+        cancels the returned future once the lock is released."""
+        del self._queued[job.key]
+        job.run = None
+        if self._futures.get(job.key) is job.future:
+            del self._futures[job.key]
+        return job.future
 
     def cached(self, key: tuple) -> Scored | None:
         with self._lock:
@@ -218,20 +300,33 @@ class PredictionRunner:
             return future.result()
         return None
 
+    def _next_job(self) -> _Job | None:
+        with self._lock:
+            while True:
+                if self._stopped:
+                    return None
+                while self._heap:
+                    _, neg_order, job = heapq.heappop(self._heap)
+                    if job.run is not None and -neg_order == job.order and self._queued.get(job.key) is job:
+                        del self._queued[job.key]
+                        return job
+                self._lock.wait()
+
     def _work(self) -> None:
         while True:
-            priority, _, key, future, job = self._queue.get()
+            job = self._next_job()
             if job is None:
                 return
-            if future.done() or future.running():
-                continue
+            run, job.run = job.run, None
+            future = job.future
             if not future.set_running_or_notify_cancel():
                 continue
             try:
-                result = job()
+                result = run()
             except Exception as e:  # run_predictor never raises; this is a bug, reported on the future
                 future.set_exception(e)
                 continue
+            del run
             future.set_result(result)  # the boxes are drawn now ...
             complete = getattr(result, "complete", None)
             if callable(complete):
@@ -241,13 +336,19 @@ class PredictionRunner:
                     traceback.print_exc()
 
     def forget(self, match: Callable[[tuple], bool]) -> None:
+        dropped = []
         with self._lock:
+            for job in [j for j in self._queued.values() if match(j.key)]:
+                dropped.append(self._drop(job))
             for key in [k for k in self._futures if match(k)]:
                 self._futures.pop(key)
+        for f in dropped:
+            f.cancel()
 
     def stop(self) -> None:
-        self._stopped = True
-        self._queue.put((-1, -1, None, None, None))
+        with self._lock:
+            self._stopped = True
+            self._lock.notify_all()
 
 
 class MethodRegistry:
@@ -312,10 +413,13 @@ class MethodRegistry:
             except Exception:  # one broken tab must not stop the others hearing
                 traceback.print_exc()
 
-    def prediction(self, dataset, sample, method: LoadedMethod, priority: int = PRIORITY_SHOWN) -> Future:
-        """Future[Scored] of ``method`` on ``sample``, run at most once per (dataset, sample, method)."""
+    def prediction(self, dataset, sample, method: LoadedMethod, priority: int = PRIORITY_SHOWN,
+                   viewer: object | None = None) -> Future:
+        """Future[Scored] of ``method`` on ``sample``, run at most once per (dataset, sample, method).
+        ``viewer`` (a tab) asking: its queued work for samples it no longer shows is dropped (the
+        future is then cancelled); without one the request is kept until it runs or the queue is full."""
         key = (id(dataset), sample.id, method.name, id(method.predictor))
-        return self.runner.get(key, lambda: run_predictor(method.predictor, method.name, sample), priority)
+        return self.runner.get(key, lambda: run_predictor(method.predictor, method.name, sample), priority, viewer)
 
     def cached(self, dataset, sample_id: str, method: LoadedMethod) -> Scored | None:
         return self.runner.cached((id(dataset), sample_id, method.name, id(method.predictor)))

@@ -54,6 +54,22 @@ def nema17_spec(tmp_path) -> Path:
     return path
 
 
+# No test hangs silently: pyproject.toml sets pytest-timeout's limit (every thread's stack, then
+# the run ends). Without the plugin (a bare pytest), faulthandler does the same job.
+try:
+    import pytest_timeout  # noqa: F401
+except ImportError:
+    import faulthandler
+
+    FALLBACK_TIMEOUT_S = 900
+
+    @pytest.fixture(autouse=True)
+    def _stacks_if_stuck():
+        faulthandler.dump_traceback_later(FALLBACK_TIMEOUT_S, exit=True)
+        yield
+        faulthandler.cancel_dump_traceback_later()
+
+
 # Generated data (the demo dataset) goes to a throw-away cache, never the user's.
 import tempfile as _tempfile
 

@@ -31,10 +31,17 @@ def _chromium_path() -> str | None:
     return shutil.which("chromium") or (os.path.exists("/usr/bin/chromium") and "/usr/bin/chromium") or None
 
 
+# A browser test takes 1-3 minutes on a loaded 2-core machine; past this it is stuck (a deadlock
+# once froze one for 17 minutes), and pytest-timeout prints every thread's stack and ends the run.
+BROWSER_TEST_TIMEOUT_S = 600
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if "tests/browser" in str(item.fspath).replace(os.sep, "/"):
             item.add_marker(pytest.mark.browser)
+            if item.get_closest_marker("timeout") is None:
+                item.add_marker(pytest.mark.timeout(BROWSER_TEST_TIMEOUT_S))
 
 
 @pytest.fixture(scope="session")

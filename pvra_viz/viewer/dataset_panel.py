@@ -7,6 +7,7 @@ Per browser tab: its own sample, its own scene. The dataset readers are shared t
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
 from collections import OrderedDict
@@ -18,6 +19,8 @@ import numpy as np
 
 from pvra_viz import roles
 from pvra_viz.viewer import draw
+from pvra_viz.viewer.applier import Applier
+from pvra_viz.viewer.framing import CameraFollower
 from pvra_viz.viewer.prediction_layers import PREDICTION_COLOURINGS
 from pvra_viz.viewer.prediction_panel import PredictionPanel
 from pvra_viz.viewer.sample_layers import POINT_COLOURINGS, SampleLayers, box_corners_cam, depth_colour_image, point_colours
@@ -41,7 +44,9 @@ def load_for_display(dataset, step: int, index: int, n_points):
 
 class SamplePrefetcher:
     """Loads the neighbours of the shown sample in the background, so Next and Previous find
-    them ready. One worker thread per tab; a miss loads in the caller's thread as before."""
+    them ready. One worker thread per tab; a miss (or a prefetch not started yet) loads in the
+    caller's thread. Callbacks on its futures must not take a panel's lock (post to the panel's
+    Applier): the panel waits for this worker."""
 
     def __init__(self, sanity) -> None:
         self._sanity = sanity  # sample -> {part: reprojection mm}, computed with the load
@@ -62,7 +67,14 @@ class SamplePrefetcher:
             future = self._futures.get(key)
             if future is not None:
                 self._futures.move_to_end(key)
+        if future is not None and future.cancel():
+            # Still queued (behind a jump's figures, say): load it here now rather than wait.
+            with self._lock:
+                if self._futures.get(key) is future:
+                    del self._futures[key]
+            future = None
         if future is not None and not future.cancelled():
+            # Loading (or loaded) on the worker, whose work never waits for a panel: wait for it.
             sample, cloud, sanity = future.result()
             done: Future = Future()
             done.set_result(sanity)
@@ -125,10 +137,15 @@ class DatasetPanel:
         self.app = session.app
         self.dataset = None
         self.shown = Shown()
+        # Guards the shown state and the scene. Never held while waiting for a load or for other
+        # threads (see show); results of background work come back through the applier.
         self._lock = threading.RLock()
+        self._generation = 0  # bumped by every switch: a load finished after a later switch is dropped
         self._syncing = False  # set while code (not the user) moves a GUI control
+        self.applier = Applier("pvra-apply-dataset")
         self.prefetcher = SamplePrefetcher(self.app.reprojection_summary)
         session.on_disconnect.append(self.prefetcher.close)
+        session.on_disconnect.append(self.applier.close)
         gui = session.client.gui
         self.root_frame = session.client.scene.add_frame(self.root, show_axes=False)
         self.layers = SampleLayers(session.client.scene, self.root)
@@ -155,6 +172,8 @@ class DatasetPanel:
             self.point_size_mm = gui.add_slider("Point size (mm)", min=0.3, max=5.0, step=0.1, initial_value=1.2)
             self.toggles = {label: gui.add_checkbox(label, initial_value=True) for label in LAYER_TOGGLES}
             self.view_from_camera = gui.add_button("View from camera")
+            self.frame_button = gui.add_button("Frame target", hint="frame the step's target and base (new samples "
+                                               "are framed so until you move the camera)")
             self.legend = gui.add_html(self._legend())
         self._wire()
         self.predictions = PredictionPanel(self)  # its own folder below; hooks: show, prefetch, points
@@ -184,6 +203,9 @@ class DatasetPanel:
             self.toggles[label].on_update(lambda _e, label=label, group=group:
                                           self.layers.set_visible(group, bool(self.toggles[label].value)))
         self.view_from_camera.on_click(lambda _e: self.camera_to_sample())
+        self.framer = CameraFollower(self.session.client.camera)  # issue 17: open framed on the parts
+        self.frame_button.on_click(lambda _e: self.framer.frame(self.shown.sample))
+        self.session.client.camera.on_update(self.framer.camera_moved)
         self.session.client.camera.on_update(self._camera_moved)
 
     def _camera_moved(self, camera) -> None:
@@ -204,7 +226,7 @@ class DatasetPanel:
             self.opened_once = True
             self.open(self.path.value)
         elif active:
-            self.camera_to_sample()
+            self.framer.frame(self.shown.sample)
 
     def on_kit_changed(self) -> None:
         # A BOP dataset takes its kit from the app; re-open it with the new one.
@@ -214,13 +236,13 @@ class DatasetPanel:
     # -- opening -------------------------------------------------------------------------------
     def open(self, path: str) -> bool:
         """Open a dataset; on failure the panel says why and keeps what it showed."""
+        try:  # without the panel's lock: opening may wait for another tab opening the same folder
+            dataset = self.app.dataset(path.strip() or "demo", progress=self._progress)
+        except Exception as e:  # DatasetError, KitError, OSError: all reported the same way
+            self.session.notify("Cannot open dataset", str(e), error=True)
+            self.dataset_info.content = f"**Cannot open** `{path}`: {e}"
+            return False
         with self._lock:
-            try:
-                dataset = self.app.dataset(path.strip() or "demo", progress=self._progress)
-            except Exception as e:  # DatasetError, KitError, OSError: all reported the same way
-                self.session.notify("Cannot open dataset", str(e), error=True)
-                self.dataset_info.content = f"**Cannot open** `{path}`: {e}"
-                return False
             self.dataset = dataset
             counts = ", ".join(f"step {s}: {dataset.count(s)}" for s in dataset.steps)
             self.dataset_info.content = (f"**{dataset.layout}** dataset, kit **{dataset.kit.name}**, "
@@ -233,8 +255,8 @@ class DatasetPanel:
                 self._syncing = False
             self._refresh_recent()
             step = self.shown.step if self.shown.step in dataset.steps else dataset.steps[0]
-            self.go(step, 0, move_camera=True)
-            return True
+        self.go(step, 0, move_camera=True)  # without the lock: show waits for the load
+        return True
 
     def _progress(self, text: str) -> None:
         self.dataset_info.content = text
@@ -260,7 +282,7 @@ class DatasetPanel:
         self.go(step, index)
 
     def go(self, step: int, index: int, move_camera: bool = False) -> None:
-        """Show sample (step, index), clamped to what exists."""
+        """Show sample (step, index), clamped to what exists. Call without the panel's lock."""
         with self._lock:
             dataset = self.dataset
             if dataset is None:
@@ -279,31 +301,47 @@ class DatasetPanel:
                 self.global_id.value = dataset.global_id(step, index) if count else ""
             finally:
                 self._syncing = False
-            self.show(step, index)
-            if move_camera:
-                self.camera_to_sample()
+        self.show(step, index)
+        if move_camera:
+            self.framer.frame(self.shown.sample)
 
     def show(self, step: int, index: int) -> dict:
         """Load, back-project, colour and send one sample. Returns its timings (ms).
 
         The scene's messages go out as one batch (viser's atomic): the browser never draws half a
-        switch, and the event loop is woken once, not for each of the ~80 messages."""
+        switch, and the event loop is woken once, not for each of the ~80 messages.
+
+        The load waits without the panel's lock (the tab keeps answering, and nothing the load
+        waits for can need that lock); if another switch began meanwhile, this one draws
+        nothing: the later one shows its own sample."""
+        if self._lock._is_owned():  # waiting with the lock held is how a tab froze for good (issue 15)
+            raise RuntimeError("DatasetPanel.show waits for a load: call it without the panel's lock")
+        t0 = time.perf_counter()
         with self._lock:
-            t0 = time.perf_counter()
+            self._generation += 1
+            generation = self._generation
             self.shown = Shown(step=step, index=index)
-            try:
-                # The reader back-projects while the RGB image decodes on another thread.
-                sample, cloud, sanity = self.prefetcher.get(self.dataset, step, index, self._n_points())
-            except Exception as e:  # SampleError for bad files; anything else is shown too, never raised
-                self._show_error(step, index, e)
+            dataset, n_points = self.dataset, self._n_points()
+        error = None
+        try:
+            # The reader back-projects while the RGB image decodes on another thread.
+            sample, cloud, sanity = self.prefetcher.get(dataset, step, index, n_points)
+        except Exception as e:  # SampleError for bad files; anything else is shown too, never raised
+            error = e
+        with self._lock:
+            if generation != self._generation or dataset is not self.dataset:
+                return {}  # a later switch (another click, another dataset) shows its own sample
+            if error is not None:
+                self._show_error(step, index, error)
                 return {}
             t1 = time.perf_counter()
             self.shown.sample = sample
             self.predictions.sample_shown(sample)  # cached predictions drawn now, others when ready
             if sanity.done():
                 self.shown.sanity = sanity.result()
-            else:  # a jump: the figures follow when ready, off the path of the switch
-                sanity.add_done_callback(lambda f, sample=sample: self._sanity_ready(sample, f))
+            else:  # a jump: the figures follow when ready, off the path of the switch, through the
+                # applier (the prefetch worker that computes them must never wait for this lock)
+                sanity.add_done_callback(self.applier.on_done(functools.partial(self._sanity_ready, sample)))
             with self.session.client.atomic():
                 self._draw_points(cloud)
                 t2 = time.perf_counter()
@@ -312,6 +350,7 @@ class DatasetPanel:
             self._draw_images(sample)
             t4 = time.perf_counter()
             self._write_info(sample)
+            self.framer.sample_shown(sample)  # unless the user moved the camera
             t5 = time.perf_counter()
             self._prefetch_neighbours(step, index)
             self.shown.timings_ms = {"load": (t1 - t0) * 1e3, "points": (t2 - t1) * 1e3, "ground_truth": (t3 - t2) * 1e3,

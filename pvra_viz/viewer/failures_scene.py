@@ -27,14 +27,6 @@ PREDICTION_WAIT_S = 120.0   # a CPU network on a busy machine; a hung predictor 
 LABEL_OFFSET_M = 0.01
 
 
-def view_aspect(camera, default: float) -> float:
-    """The browser canvas's width / height, or ``default`` before the browser has said it."""
-    try:
-        return float(camera.aspect) or default
-    except (AssertionError, ZeroDivisionError, AttributeError):
-        return default
-
-
 class FailuresScene:
     """Scene nodes under ``{root}/sample`` of one tab. ``on_drawn(text)`` reports each state."""
 
@@ -104,11 +96,8 @@ class FailuresScene:
         T_cam_target = sample.T_cam_part.get(st.target)
         T_cam_base = sample.T_cam_part.get(st.base)
         T_cam_assembled = T_cam_base @ kit.T_base_target(st.target) if T_cam_base is not None else None
-        boxes = [box_corners_cam(kit.parts[n], sample.T_cam_part[n]) for n in (st.target, st.base) if n in sample.T_cam_part]
         h, w = sample.depth_m.shape
-        fov_y = float(2 * np.arctan2(h / 2, sample.K[1, 1]))
-        aspect = view_aspect(self.session.client.camera, w / h)
-        framed = framing.frame_points(np.concatenate(boxes), fov_y, aspect) if boxes else None
+        framed = framing.sample_framing(sample, framing.camera_aspect(self.session.client.camera, w / h))
         method = self.app.methods.get(row.method) if hasattr(self.app, "methods") else None
         with self.session.client.atomic():
             self.layers.set_kit(kit)

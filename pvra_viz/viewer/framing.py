@@ -88,3 +88,72 @@ def apply_to_camera(camera, framing: Framing) -> None:
     camera.up_direction = tuple(float(v) for v in framing.up)
     camera.position = tuple(float(v) for v in framing.position)
     camera.look_at = tuple(float(v) for v in framing.look_at)
+
+
+def step_parts_points(sample) -> np.ndarray | None:
+    """The box corners (camera frame) of a sample's step target and base, None without their poses."""
+    kit = sample.kit
+    st = kit.step(sample.step)
+    corners = [kit.parts[n].bbox_corners @ sample.T_cam_part[n][:3, :3].T + sample.T_cam_part[n][:3, 3]
+               for n in (st.target, st.base) if n in sample.T_cam_part]
+    return np.concatenate(corners) if corners else None
+
+
+def sample_framing(sample, aspect: float | None = None, margin: float = DEFAULT_MARGIN) -> Framing | None:
+    """The framing of a sample's target and base, at the sample camera's field of view."""
+    points = step_parts_points(sample)
+    if points is None:
+        return None
+    h, w = sample.depth_m.shape
+    fov_y = float(2 * np.arctan2(h / 2, sample.K[1, 1]))
+    return frame_points(points, fov_y, aspect or w / h, margin=margin)
+
+
+def camera_aspect(camera, default: float) -> float:
+    """A viser camera's canvas width / height, or ``default`` before the browser has said it."""
+    try:
+        return float(camera.aspect) or default
+    except (AssertionError, ZeroDivisionError, AttributeError):
+        return default
+
+
+class CameraFollower:
+    """Frames each new sample's parts unless the user has moved the camera since the last framing.
+
+    A browser reports its camera after every change, ours included: the first report at the framed
+    position confirms it; any later report elsewhere is the user's (orbit, zoom or pan all move the
+    position). Holds no lock while anything waits; its fields are single writes."""
+
+    TOLERANCE_M = 1e-3
+
+    def __init__(self, camera) -> None:
+        self.camera = camera
+        self.follow = True
+        self.framing: Framing | None = None
+        self._confirmed = False
+
+    def frame(self, sample) -> Framing | None:
+        """Frame ``sample``'s target and base now, and follow the next samples again."""
+        if sample is None:
+            return None
+        h, w = sample.depth_m.shape
+        f = sample_framing(sample, camera_aspect(self.camera, w / h))
+        if f is None:
+            return None
+        self.follow, self.framing, self._confirmed = True, f, False
+        apply_to_camera(self.camera, f)
+        return f
+
+    def sample_shown(self, sample) -> None:
+        if self.follow:
+            self.frame(sample)
+
+    def camera_moved(self, camera) -> None:
+        f = self.framing
+        if f is None or not self.follow:
+            return
+        at_framing = np.linalg.norm(np.asarray(camera.position, float) - f.position) < self.TOLERANCE_M
+        if at_framing:
+            self._confirmed = True
+        elif self._confirmed:
+            self.follow = False  # the user moved it: switches keep their camera until Frame target

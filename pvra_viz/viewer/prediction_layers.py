@@ -100,6 +100,7 @@ class PredictionLayers:
         self.cad: dict[tuple[int, str, str], object] = {}      # (slot, part, pose) -> mesh
         self.votes_frame = scene.add_frame(f"{self.root}/votes", show_axes=False, visible=False)
         self.vote_nodes: dict[str, object] = {}
+        self.captions: dict[int, object] = {}  # slot -> the caption label beside its boxes
 
     def _frames(self, slot: int) -> dict[str, object]:
         if slot not in self.method_frames:
@@ -110,8 +111,25 @@ class PredictionLayers:
     def set_visible(self, slot: int, group: str, visible: bool) -> None:
         self._frames(slot)[group].visible = visible
 
+    def set_caption(self, slot: int, text: str | None, corners_cam: np.ndarray | None) -> None:
+        """The method's caption (e_step, pass / fail) as a label just above its target box, as the
+        paper's figure writes it under each tile; later slots a line lower. None hides it."""
+        label = self.captions.get(slot)
+        if text is None or corners_cam is None:
+            if label is not None:
+                label.visible = False
+            return
+        position = np.asarray(corners_cam, float).mean(axis=0)
+        position[1] = float(np.min(corners_cam[:, 1])) - 0.01 * (1 + slot)  # image up is -y
+        if label is None:
+            self.captions[slot] = self.scene.add_label(f"{self.root}/m{slot}/caption", text, position=position,
+                                                       font_screen_scale=1.1)
+        else:
+            label.text, label.position, label.visible = text, position, True
+
     def clear(self, slot: int) -> None:
         """Hide everything a method drew (no prediction for the shown sample, or it failed)."""
+        self.set_caption(slot, None, None)
         for key in [k for k in self.boxes if k[0] == slot]:
             self.boxes.pop(key).remove()
         for key, mesh in self.cad.items():

@@ -6,11 +6,14 @@ One per browser tab, owned by the DatasetPanel, which calls the hooks ``sample_s
 ``prefetch``, ``draw_points`` and ``set_active``; it shares the DatasetPanel's lock (every scene
 change of the view happens under one lock). Predictions come from the app's MethodRegistry
 (shared by every tab, run on its worker thread, cached per sample and method); this panel only
-draws them, so the GUI never waits for a network.
+draws them, so the GUI never waits for a network. Results come back through the DatasetPanel's
+applier, never on the shared worker's thread: a worker that waited for one tab's lock would stall
+every tab's predictions (and freeze this one if it waits on that worker).
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from concurrent.futures import Future
 
@@ -24,6 +27,7 @@ from pvra_viz.viewer.prediction_layers import (CONFUSION_HEX, CONFUSION_NAMES, G
                                                slot_box_hex, slot_cad_hex)
 from pvra_viz.viewer.prediction_methods import PRIORITY_PREFETCH, LoadedMethod, MethodLoadError, Scored, score
 from pvra_viz.viewer import prediction_votes as pv
+from pvra_viz.viewer.sample_layers import box_corners_cam
 
 MAX_VOTES_SHOWN = 60_000
 
@@ -84,6 +88,7 @@ class PredictionPanel:
         self.dp.colour_by.on_update(lambda _e: self._write_legend())  # its confusion colours come and go
 
     def _close(self) -> None:
+        self.registry.runner.withdraw(self)  # this tab shows nothing any more: drop what only it asked for
         for registered, item in ((self.registry.listeners, self._methods_changed), (self.registry.notifiers, self.session.notify)):
             if item in registered:
                 registered.remove(item)
@@ -171,15 +176,15 @@ class PredictionPanel:
             self._after_results()
             return
         for method in methods:
-            future = self.registry.prediction(self.dp.dataset, sample, method)
-            if future.done():
+            future = self.registry.prediction(self.dp.dataset, sample, method, viewer=self)
+            if future.done() and not future.cancelled():
                 self.results[method.name] = future.result()
                 self._draw_method(method)
                 self._caption_when_scored(method, sample)
             else:
                 self.running.add(method.name)
                 self.layers.clear(method.slot)
-                future.add_done_callback(lambda f, m=method, s=sample: self._arrived(m, s, f))
+                future.add_done_callback(self.dp.applier.on_done(functools.partial(self._arrived, method, sample)))
         self._after_results()
 
     def prefetch(self, keys: list[tuple[int, int]]) -> None:
@@ -188,16 +193,17 @@ class PredictionPanel:
         dataset = self.dp.dataset
         if not methods or dataset is None:
             return
+        shown = self.sample
         for step, index in keys:
             future = self.dp.prefetcher.pending(dataset, step, index, self.dp._n_points())
             if future is None:
                 continue
 
-            def loaded(f: Future, dataset=dataset) -> None:
-                if f.cancelled() or f.exception() is not None:
-                    return
+            def loaded(f: Future, dataset=dataset) -> None:  # on the prefetch worker: takes no panel lock
+                if f.cancelled() or f.exception() is not None or self.sample is not shown:
+                    return  # (the tab has moved on: these are no longer its neighbours)
                 for method in methods:
-                    self.registry.prediction(dataset, f.result()[0], method, PRIORITY_PREFETCH)
+                    self.registry.prediction(dataset, f.result()[0], method, PRIORITY_PREFETCH, viewer=self)
 
             future.add_done_callback(loaded)
 
@@ -221,10 +227,17 @@ class PredictionPanel:
 
     # -- drawing -----------------------------------------------------------------------------------
     def _arrived(self, method: LoadedMethod, sample, future: Future) -> None:
-        if future.cancelled() or future.exception() is not None:
+        """On the applier: a prediction is done (or was dropped from a full queue)."""
+        if not future.cancelled() and future.exception() is not None:
             return
         with self._lock:
             if sample is not self.sample or self.registry.get(method.name) is not method:
+                return
+            if future.cancelled():  # dropped from the queue: say so rather than "running..." for ever
+                self.running.discard(method.name)
+                self.session.notify("Prediction skipped", f"{method.name} on {sample.id}: too many predictions "
+                                    "were queued; show the sample again to run it", error=True)
+                self._after_results()
                 return
             self.results[method.name] = future.result()
             self.running.discard(method.name)
@@ -244,7 +257,7 @@ class PredictionPanel:
                 if sample is self.sample and self.results.get(method.name) is scored:
                     self._write_caption()
 
-        scored.when_scored(scored_now)
+        scored.when_scored(lambda: self.dp.applier.post(scored_now))  # scored on the shared worker
 
     def shown_prediction(self, method: LoadedMethod):
         """(prediction, scores, score error) of a method on the shown sample, refitted when the
@@ -309,6 +322,7 @@ class PredictionPanel:
                 lines.append(f"**{method.name}**: scoring...")
                 continue
             lines.append(caption_line(method.name, prediction, scores, error))
+            self._label_boxes(method, prediction, scores)
         method = self.inspected()
         scored = self.results.get(method.name) if method else None
         if scored is not None and self.sample is not None:
@@ -318,6 +332,15 @@ class PredictionPanel:
                 lines.append(f"roles of {method.name}'s {len(points[1]):,} points: "
                              + ", ".join(f"{CONFUSION_NAMES[i].split(' (')[0]} {counts[i]:,}" for i in range(4)))
         self.caption.content = "  \n".join(lines)
+
+    def _label_boxes(self, method: LoadedMethod, prediction, scores) -> None:
+        """The caption's e_step and verdict as a scene label by the method's target box (issue 17)."""
+        if prediction.T_cam_target is None or self.sample is None or scores is None or scores.e_step is None:
+            self.layers.set_caption(method.slot, None, None)
+            return
+        corners = box_corners_cam(self.sample.kit.parts[self.sample.target], prediction.T_cam_target)
+        text = f"{method.name}: e_step {scores.e_step:.3f} {'pass' if scores.passed else 'fail'}"
+        self.layers.set_caption(method.slot, text, corners)
 
     def _write_legend(self) -> None:
         entries = []

@@ -417,11 +417,18 @@ class KeypointAnnotation:
         if sha is not None and not isinstance(sha, str):
             raise ValueError(f"field 'mesh_sha256' must be a string or null, got {sha!r}"[:200])
 
+        n_faces = len(part.mesh.faces)
+
         def state(value, where: str) -> KeypointSet:
             try:
-                return KeypointSet.from_dict(value)
+                out = KeypointSet.from_dict(value)
             except ValueError as e:
                 raise type(e)(f"field '{where}': {e}") from None
+            for i, kp in enumerate(out.keypoints):
+                if kp.face >= n_faces:  # an export would index the mesh with it
+                    raise ValueError(f"field '{where}.keypoints[{i}].face': {kp.face} is not a face of the mesh "
+                                     f"({n_faces} faces)")
+            return out
 
         def history(name: str) -> list[tuple[str, KeypointSet]]:
             entries = d.get(name, [])

@@ -158,7 +158,7 @@ class KeypointStore:
         draft = folder / files.DRAFT_NAME
         self._generation[key], self._draft_stat[key] = None, None
         if draft.is_file():
-            with file_lock(draft):
+            with self._file_lock_or_note(key, draft):
                 read = self._read_draft(kit, part_name, draft)
             if read is not None:
                 ann, generation, st = read
@@ -219,10 +219,29 @@ class KeypointStore:
                     draft = self.draft_path(kit.name, name)
                 except UnsafePathError:
                     continue  # never written (noted at load time)
-                locks.enter_context(file_lock(draft))
+                locks.enter_context(self._file_lock_or_note((kit.name, name), draft))
                 if self._adopt_if_newer(kit, name, draft):
                     stale.append(name)
             yield stale
+
+    @contextlib.contextmanager
+    def _file_lock_or_note(self, key: tuple[str, str], draft: Path) -> Iterator[None]:
+        """file_lock(draft); on a folder the app cannot write (read-only annotations), a note and
+        no lock: edits then stay in memory (the autosave fails and says so), as they always did."""
+        try:
+            lock = file_lock(draft)
+            lock.__enter__()
+        except OSError as e:
+            msg = f"autosave failed: cannot lock {draft}: {e}"
+            notes = self._notes.setdefault(key, [])
+            if msg not in notes:
+                notes.append(msg)
+            yield
+            return
+        try:
+            yield
+        finally:
+            lock.__exit__(None, None, None)
 
     def _adopt_if_newer(self, kit: Kit, part_name: str, draft: Path) -> bool:
         """Replace the annotation by the draft on disk if another process wrote it since this

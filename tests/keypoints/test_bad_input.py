@@ -77,6 +77,8 @@ def test_a_bad_method_is_a_warning_naming_file_and_field(demo, tmp_path):
     ('{"format": "pvra-viz-keypoints-draft", "version": 1, "state": {"keypoints": [{"uid": 0, "position": [0, "x", 0]}]}}',
      "field 'state': field 'keypoints[0]': keypoint position must be 3 finite numbers"),
     ("{ not json", "Expecting property name"),
+    ('{"format": "pvra-viz-keypoints-draft", "version": 1, "state": {"keypoints": [{"uid": 0, "position": [0, 0, 0], '
+     '"face": 99999999}]}}', "field 'state.keypoints[0].face': 99999999 is not a face of the mesh"),
 ])
 def test_a_bad_draft_is_moved_aside_and_the_part_still_opens(demo, tmp_path, content, expected):
     folder = tmp_path / "demo" / PART

@@ -133,8 +133,7 @@ def start_auto_evaluation(app, dataset) -> AutoEvaluation | None:
     loaded = app.methods.methods()
     if dataset is None or not loaded:
         return None
-    out = default_output_dir(dataset.root)
-    out = evaluation_root(app) / f"auto-{out.name}"
+    out = default_output_dir(dataset.root, evaluation_root(app), prefix="auto-")
     job = AutoEvaluation(dataset, [method_from_predictor(m.predictor, m.name) for m in loaded], out,
                          [m.name for m in loaded])
     app.auto_evaluation = job

@@ -16,7 +16,6 @@ from __future__ import annotations
 import re
 import threading
 import time
-from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -30,12 +29,14 @@ PROGRESS_MIN_INTERVAL_S = 0.1      # GUI updates at most this often during a run
 PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#7f7f7f")
 
 
-def default_output_dir(dataset_root: Path) -> Path:
-    """<user cache>/evaluations/<dataset folder name>-<local time>: a new folder per run."""
+def default_output_dir(dataset_root: Path, parent: Path | None = None, prefix: str = "") -> Path:
+    """A new, empty folder ``<parent>/<prefix><dataset folder name>-<local time, microseconds>[-n]``
+    (parent: <user cache>/evaluations), created here, so two runs started at once never share one."""
     from pvra_viz.io import user_cache_dir
+    from pvra_viz.manifest import new_unique_dir
 
     name = re.sub(r"[^A-Za-z0-9._-]+", "_", Path(dataset_root).name) or "dataset"
-    return user_cache_dir() / "evaluations" / f"{name}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    return new_unique_dir(user_cache_dir() / "evaluations" if parent is None else parent, prefix + name)
 
 
 def report_for_panel(result) -> str:
@@ -227,8 +228,7 @@ class EvaluationPanel:
             from pvra_viz.viewer.security import WriteRefused
 
             root, typed = self.app.evaluations_root, self.out_text.value.strip()
-            out = default_output_dir(dataset.root)
-            out = (root / Path(typed).expanduser()) if typed else (out if out.parent == root else root / out.name)
+            out = (root / Path(typed).expanduser()) if typed else default_output_dir(dataset.root, root)
             try:
                 out = self.app.write_roots.check(out, "Output folder")  # a browser writes only where the app was told
                 check_output_dir(out)

@@ -18,6 +18,14 @@ Figures (goals from issue 8; a benchmark, not a timed test):
   datasets benchmark's figure). Goal: <= 10 s on this 2-core machine.
 - evaluate_demo_gt_per_sample: ``evaluate(demo dataset, ["gt"])``, samples read from disk
   (640x480), per sample: what a real run costs, I/O included.
+- bootstrap_1724x3 (issue 17): the 95 % bootstrap intervals of every Table 2 figure (overall and
+  per step) of 3 methods x 1,724 samples, and their 3 paired comparisons, from cold (no cached
+  resamples). Goal: <= 2 s.
+- decomposition_overhead_scoring: score_sample with the pose-error split and the what-if errors
+  against without them (ratio), on evaluation_1724x2's synthetic poses: what they cost the metrics.
+- decomposition_overhead_evaluate: ``evaluate(demo dataset, [a BOP CSV of perturbed gt poses])``
+  with against without them (ratio): the cheapest method there is, so the largest share they can
+  take of a real run. Goal: <= 1.10.
 - records_write_1724 / records_read_1724: a prediction-records file of 1,724 samples with
   12,288 labelled points each (pixel, role, role_prob, keypoints): write it, then open it and read
   every record with its arrays.
@@ -173,6 +181,105 @@ def bench_demo_gt() -> None:
          note="640x480 samples read from disk, the gt oracle, scoring; jobs=1")
 
 
+def _synthetic_scores(n: int, methods: int = 3) -> dict[str, list]:
+    from pvra_viz.metrics.errors import SampleScore
+
+    rng = np.random.default_rng(9)
+    out = {}
+    for k in range(methods):
+        scores = []
+        for i in range(n):
+            e_t, e_a = (None, None) if rng.random() < 0.04 else (float(rng.gamma(2, 0.04)), float(rng.gamma(2, 0.05)))
+            scores.append(SampleScore(f"stage_{1 + i % 4}/{i}", f"m{k}", 1 + i % 4, "t", "b", e_target=e_t, e_assembly=e_a,
+                                      e_step=None if e_t is None else (e_t + e_a) / 2, ssa=float(rng.random())))
+        out[f"m{k}"] = scores
+    return out
+
+
+def bench_bootstrap(n: int = 1724) -> None:
+    from pvra_viz.metrics.intervals import N_RESAMPLES, pairwise_comparisons, resample_counts, summary_intervals
+
+    by_method = _synthetic_scores(n)
+    resample_counts.cache_clear()
+    t0 = time.perf_counter()
+    for scores in by_method.values():
+        summary_intervals(scores)
+        for t in range(1, 5):
+            summary_intervals([s for s in scores if s.step == t])
+    pairwise_comparisons(by_method)
+    total = time.perf_counter() - t0
+    emit("bootstrap_1724x3", total, "s", samples=n, methods=3, resamples=N_RESAMPLES, goal="<= 2 s",
+         note="ci95 of every Table 2 figure overall and per step (4 steps), 3 paired comparisons; cold")
+
+
+def bench_decomposition_scoring(kit, n: int) -> None:
+    from pvra_viz.metrics.errors import score_sample
+    from pvra_viz.predictors import Prediction
+    from pvra_viz.datasets.sample import Sample
+
+    rng = np.random.default_rng(3)
+    tiny = dict(rgb=np.zeros((1, 1, 3), np.uint8), depth_m=np.zeros((1, 1), np.float32), K=np.eye(3),
+                labels=np.zeros((1, 1), np.uint8), source="synthetic")
+    pairs = []
+    for i, (T_est, T_base) in enumerate(_poses(n, seed=4)):
+        step = 1 + i % kit.n_steps
+        st = kit.step(step)
+        T_target = T_base @ geometry.make_T(np.eye(3), [0.1, 0.0, 0.0])
+        s = Sample(id=f"stage_{step}/{i}", step=step, index=i, kit=kit, T_cam_part={st.base: T_base, st.target: T_target}, **tiny)
+        noise = geometry.rotation_about_axis(rng.normal(size=3), rng.normal() * 0.1) @ geometry.make_T(np.eye(3), rng.normal(size=3) * 0.003)
+        pairs.append((s, Prediction(sample_id=s.id, method="m", T_cam_target=T_target @ noise,
+                                    T_cam_assembled=T_base @ noise @ kit.T_base_target(st.target))))
+    for s, p in pairs[:10]:  # hulls and part frames, as the first samples of a run
+        score_sample(s, p)
+    times = {}
+    for decompose in (False, True):
+        t0 = time.perf_counter()
+        for s, p in pairs:
+            score_sample(s, p, decompose=decompose)
+        times[decompose] = time.perf_counter() - t0
+    emit("decomposition_overhead_scoring", times[True] / times[False], "x", samples=n, with_s=round(times[True], 3),
+         without_s=round(times[False], 3), note="score_sample with / without the error split and what-if (6 more MSSDs "
+         "at most per sample; the twist's is skipped under a continuous symmetry)")
+
+
+def bench_decomposition_evaluate(limit: int | None = None) -> None:
+    import functools
+
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.datasets.demo_data import demo_dataset_path
+    from pvra_viz.metrics import evaluate as evaluate_module
+    from pvra_viz.metrics.errors import score_sample
+    from pvra_viz.predictors import Prediction
+    from pvra_viz.predictors.bop_csv import write_bop_csv
+
+    ds = open_dataset(demo_dataset_path(progress=False))
+    rng = np.random.default_rng(6)
+    preds = []
+    for step, index in ds.keys():
+        smp = ds.sample(step, index)
+        noise = geometry.rotation_about_axis(rng.normal(size=3), rng.normal() * 0.1) @ geometry.make_T(np.eye(3), rng.normal(size=3) * 0.003)
+        T_base = smp.T_cam_part[smp.base] @ noise
+        preds.append(Prediction(smp.id, "pert", smp.T_cam_part[smp.target] @ noise, T_base @ smp.kit.T_base_target(smp.target),
+                                T_cam_base=T_base))
+    with tempfile.TemporaryDirectory() as tmp:
+        csv_path = write_bop_csv(Path(tmp) / "pert.csv", preds, ds)
+        spec = f"pert={csv_path}"
+        evaluate_module.evaluate(ds, [spec], limit=2)  # warm-up
+        times = {}
+        original = evaluate_module.score_sample
+        try:
+            for decompose in (False, True, False, True):  # twice each, interleaved: drift shows
+                evaluate_module.score_sample = functools.partial(original, decompose=decompose)
+                r = evaluate_module.evaluate(ds, [spec], limit=limit)
+                times.setdefault(decompose, []).append(r.elapsed_s)
+        finally:
+            evaluate_module.score_sample = original
+    with_s, without_s = min(times[True]), min(times[False])
+    emit("decomposition_overhead_evaluate", with_s / without_s, "x", samples=r.n_done, with_s=round(with_s, 3),
+         without_s=round(without_s, 3), goal="<= 1.10",
+         note="evaluate(demo dataset, BOP CSV of perturbed gt poses), jobs=1, best of 2 each; samples read from disk")
+
+
 def bench_records(n: int = 1724) -> None:
     from pvra_viz.predictors import Prediction
     from pvra_viz.predictors.records import RecordFile, write_records
@@ -203,7 +310,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--samples", type=int, default=1724)
+    ap.add_argument("--only", default=None, metavar="NAMES",
+                    help="comma-separated groups to run: mssd, evaluation, records, demo, bootstrap, decomposition "
+                         "(default all)")
+    ap.add_argument("--limit", type=int, default=None, help="samples of the demo dataset for decomposition_overhead_evaluate")
     args = ap.parse_args(argv)
+    only = set(args.only.split(",")) if args.only else None
+    run = lambda group: only is None or group in only  # noqa: E731
     import trimesh
 
     if not (NEMA17_DIR / "Nema17.ply").is_file():
@@ -213,13 +326,22 @@ def main(argv=None) -> int:
         spec = Path(tmp) / "kit.json"
         spec.write_text(json.dumps(_nema17_spec(NEMA17_DIR)))
         kit = load_spec(spec)
-    motor = trimesh.load(NEMA17_DIR / "Nema17.ply", force="mesh")
-    bench_mssd_10k("nema17", _to_10k(motor), args.repeats)
-    bench_mssd_10k("cylinder", trimesh.creation.cylinder(radius=0.02, height=0.03, sections=5000), args.repeats)
-    bench_real_parts(kit, args.repeats)
-    bench_evaluation(kit, args.samples)
-    bench_records(args.samples)
-    bench_demo_gt()
+    if run("mssd"):
+        motor = trimesh.load(NEMA17_DIR / "Nema17.ply", force="mesh")
+        bench_mssd_10k("nema17", _to_10k(motor), args.repeats)
+        bench_mssd_10k("cylinder", trimesh.creation.cylinder(radius=0.02, height=0.03, sections=5000), args.repeats)
+        bench_real_parts(kit, args.repeats)
+    if run("evaluation"):
+        bench_evaluation(kit, args.samples)
+    if run("records"):
+        bench_records(args.samples)
+    if run("demo"):
+        bench_demo_gt()
+    if run("bootstrap"):
+        bench_bootstrap(args.samples)
+    if run("decomposition"):
+        bench_decomposition_scoring(kit, args.samples)
+        bench_decomposition_evaluate(args.limit)
     return 0
 
 

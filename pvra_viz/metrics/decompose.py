@@ -21,6 +21,7 @@ so a twist of one symmetry step reads 0 and a flipped symmetric part reads no ti
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,14 +50,19 @@ class _Split:
     twist_rad: float
 
 
-def _skew(a: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+_I3 = np.eye(3)
+
+
+def _cross(u, v) -> np.ndarray:
+    """u x v of two 3-vectors (np.cross costs more than the arithmetic for one pair)."""
+    return np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
 
 
 def axis_rotation(a: np.ndarray, angle_rad: float) -> np.ndarray:
     """3x3 rotation by ``angle_rad`` about the unit axis ``a`` (right hand)."""
-    K = _skew(np.asarray(a, dtype=float))
-    return np.eye(3) + math.sin(angle_rad) * K + (1.0 - math.cos(angle_rad)) * (K @ K)
+    x, y, z = (float(v) for v in a)
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return _I3 + math.sin(angle_rad) * K + (1.0 - math.cos(angle_rad)) * (K @ K)
 
 
 def _rotation_line(S: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -69,6 +75,28 @@ def _rotation_line(S: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     u = rotvec / np.linalg.norm(rotvec)
     point = np.linalg.lstsq(np.eye(3) - S[:3, :3], S[:3, 3] - (u @ S[:3, 3]) * u, rcond=None)[0]
     return point, u
+
+
+@dataclass(frozen=True)
+class _PartFrame:
+    """What the split needs of a part, computed once per part."""
+
+    centre: np.ndarray
+    axis: np.ndarray
+    observable: bool             # the twist (no continuous symmetry about the axis)
+    symmetries: np.ndarray       # (K, 4, 4), identity first
+
+
+_FRAMES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _frame(part) -> _PartFrame:
+    f = _FRAMES.get(part)
+    if f is None:
+        sym = np.stack([np.eye(4)] + [np.asarray(S, dtype=float) for S in part.symmetries_discrete])
+        f = _PartFrame(error_centre(part), np.asarray(part.insertion_axis, dtype=float), twist_observable(part), sym)
+        _FRAMES[part] = f
+    return f
 
 
 def error_centre(part) -> np.ndarray:
@@ -98,26 +126,33 @@ def twist_observable(part) -> bool:
                    for s in part.symmetries_continuous)
 
 
-def _swing_twist(R: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """(R_swing, R_twist, twist angle in (-pi, pi]) with R = R_swing @ R_twist, R_twist about a."""
-    from scipy.spatial.transform import Rotation
+def _across(a: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to a."""
+    v = _cross(a, (1.0, 0.0, 0.0) if abs(a[0]) < 0.9 else (0.0, 1.0, 0.0))
+    return v / np.linalg.norm(v)
 
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    along = np.array([x, y, z]) @ a
-    if abs(along) < 1e-15 and abs(w) < 1e-15:
-        twist = 0.0  # a half turn about an axis across a: the split is not unique, take no twist
-    else:
-        twist = 2.0 * math.atan2(along, w)
-        twist = math.remainder(twist, 2.0 * math.pi)
-        if twist <= -math.pi:
-            twist += 2.0 * math.pi
-    R_twist = axis_rotation(a, twist)
-    return R @ R_twist.T, R_twist, twist
+
+def _swing_twist(R: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R_swing, R_twist, twist angle in (-pi, pi]) with R = R_swing @ R_twist, R_twist about a.
+
+    The swing is the smallest rotation taking a to R a (its axis is across a: the swing-twist
+    split); the twist is what is left, R_swing^T R, which keeps a. For a tilt of exactly 180
+    degrees the swing's axis is not unique: any axis across a is taken."""
+    Ra = R @ a
+    n = _cross(a, Ra)
+    sin_tilt, cos_tilt = float(np.linalg.norm(n)), float(a @ Ra)
+    axis = n / sin_tilt if sin_tilt > 1e-15 else _across(a)
+    R_swing = axis_rotation(axis, math.atan2(sin_tilt, cos_tilt))
+    R_twist = R_swing.T @ R
+    u = _across(a)
+    v = R_twist @ u
+    twist = math.atan2(float(_cross(u, v) @ a), float(u @ v))
+    return R_swing, R_twist, twist
 
 
 def _tilt_rad(R: np.ndarray, a: np.ndarray) -> float:
     Ra = R @ a
-    return math.atan2(float(np.linalg.norm(np.cross(a, Ra))), float(a @ Ra))
+    return math.atan2(float(np.linalg.norm(_cross(a, Ra))), float(a @ Ra))
 
 
 def _rotation_angle(R: np.ndarray) -> float:
@@ -126,30 +161,40 @@ def _rotation_angle(R: np.ndarray) -> float:
 
 def _split(T_gt: np.ndarray, T_est: np.ndarray, part) -> _Split:
     T_gt, T_est = np.asarray(T_gt, dtype=float), np.asarray(T_est, dtype=float)
-    E0 = np.linalg.solve(T_gt, T_est)
-    a = np.asarray(part.insertion_axis, dtype=float)
-    observable = twist_observable(part)
-    best, best_key = E0, None
-    for S in [np.eye(4)] + [np.asarray(S, dtype=float) for S in part.symmetries_discrete]:
-        E = E0 @ S
-        key = _rotation_angle(E[:3, :3]) if observable else _tilt_rad(E[:3, :3], a)
-        if best_key is None or key < best_key - 1e-12:
-            best, best_key = E, key
-    c = error_centre(part)
+    f = _frame(part)
+    a = f.axis
+    # The exact estimate (the gt oracle) gives exactly no error, not the 1e-17 that solve would leave.
+    E0 = np.eye(4) if np.array_equal(T_gt, T_est) else np.linalg.solve(T_gt, T_est)
+    Es = E0[None] @ f.symmetries  # every symmetric equivalent (K, 4, 4)
+    Rs = Es[:, :3, :3]
+    if f.observable:  # the smallest rotation: the largest trace
+        k = int(np.argmax(np.trace(Rs, axis1=1, axis2=2) - 1e-12 * np.arange(len(Rs))))
+    else:  # the smallest tilt: R a closest to a
+        k = int(np.argmax(Rs @ a @ a - 1e-12 * np.arange(len(Rs))))
+    best = Es[k]
+    c = f.centre
     d = best[:3, :3] @ c + best[:3, 3] - c
     R_swing, R_twist, twist = _swing_twist(best[:3, :3], a)
-    return _Split(best, c, a, d, R_swing, R_twist, twist if observable else 0.0)
+    return _Split(best, c, a, d, R_swing, R_twist, twist if f.observable else 0.0)
 
 
 def decompose_pose_error(T_gt: np.ndarray, T_est: np.ndarray, part) -> PoseErrorParts:
     """Depth, lateral offset, tilt and twist of ``inv(T_gt) @ T_est`` (4x4, metres, same frame) along
     ``part``'s insertion axis, about its centre (see the module docstring)."""
-    s = _split(T_gt, T_est, part)
+    return _parts(_split(T_gt, T_est, part), _frame(part).observable)
+
+
+def _parts(s: _Split, observable: bool) -> PoseErrorParts:
     depth = float(s.a @ s.d)
     lateral = float(np.linalg.norm(s.d - depth * s.a))
     tilt = math.degrees(_tilt_rad(s.E[:3, :3], s.a))
-    twist = math.degrees(s.twist_rad) if twist_observable(part) else None
-    return PoseErrorParts(depth * 1000.0, lateral * 1000.0, tilt, twist)
+    return PoseErrorParts(depth * 1000.0, lateral * 1000.0, tilt, math.degrees(s.twist_rad) if observable else None)
+
+
+def decompose_and_correct(T_gt: np.ndarray, T_est: np.ndarray, part) -> tuple[PoseErrorParts, dict[str, np.ndarray]]:
+    """:func:`decompose_pose_error` and :func:`corrected_pose` for every component, from one split."""
+    s = _split(T_gt, T_est, part)
+    return _parts(s, _frame(part).observable), {c: _corrected(T_gt, s, c) for c in COMPONENTS}
 
 
 def perturbed_pose(T_gt: np.ndarray, part, depth_mm: float = 0.0, lateral_mm: float = 0.0,
@@ -182,7 +227,10 @@ def corrected_pose(T_gt: np.ndarray, T_est: np.ndarray, part, remove: str) -> np
     'twist' (the twist about the axis undone; the estimate itself under a continuous symmetry)."""
     if remove not in COMPONENTS:
         raise ValueError(f"unknown error component {remove!r} (choose from {', '.join(COMPONENTS)})")
-    s = _split(T_gt, T_est, part)
+    return _corrected(T_gt, _split(T_gt, T_est, part), remove)
+
+
+def _corrected(T_gt: np.ndarray, s: _Split, remove: str) -> np.ndarray:
     R = s.E[:3, :3]
     d = s.d
     if remove == "translation":

@@ -25,8 +25,8 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from pvra_viz.metrics.accuracy import HEADLINE_THRESHOLD
-from pvra_viz.metrics.decompose import COMPONENTS, corrected_pose, decompose_pose_error, twist_observable
-from pvra_viz.metrics.mssd import mssd_m
+from pvra_viz.metrics.decompose import COMPONENTS, decompose_and_correct, twist_observable
+from pvra_viz.metrics.mssd import mssd_m, mssd_many_m
 from pvra_viz.metrics.segmentation import role_ious, ssa
 from pvra_viz.roles import ROLE_NAMES
 
@@ -122,8 +122,10 @@ def ground_truth_poses(sample) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(sample.T_cam_part[target], dtype=float), T_base @ sample.kit.T_base_target(target)
 
 
-def score_sample(sample, prediction) -> SampleScore:
-    """Score one Prediction against its sample's ground truth (never reads anything else)."""
+def score_sample(sample, prediction, decompose: bool = True) -> SampleScore:
+    """Score one Prediction against its sample's ground truth (never reads anything else).
+    ``decompose``: also the error split and the what-if errors (False: only for the benchmark's
+    reference of what they cost)."""
     part = sample.kit.parts[sample.target]
     d_m = part.diameter_m
     s = SampleScore(sample_id=sample.id, method=prediction.method, step=sample.step, target=sample.target,
@@ -148,13 +150,15 @@ def score_sample(sample, prediction) -> SampleScore:
         mssd = mssd_m(part, T_est, T_gt)
         setattr(s, f"mssd_{pose}_mm", mssd * 1000.0)
         setattr(s, f"e_{pose}", mssd / d_m)
-        parts = decompose_pose_error(T_gt, T_est, part)
+        if not decompose:
+            continue
+        parts, corrected = decompose_and_correct(T_gt, T_est, part)
         for name in ("depth_mm", "lateral_mm", "tilt_deg", "twist_deg"):
             setattr(s, f"{pose}_{name}", getattr(parts, name))
-        without[pose] = _without(part, T_gt, T_est, mssd / d_m)
+        without[pose] = _without(part, T_gt, np.asarray(T_est, dtype=float), corrected, mssd / d_m)
     if s.e_target is not None and s.e_assembly is not None:
         s.e_step = (s.e_target + s.e_assembly) / 2.0
-        for c in COMPONENTS:
+        for c in COMPONENTS if without else ():
             e_t, e_a = without["target"][c], without["assembly"][c]
             setattr(s, f"e_step_without_target_{c}", (e_t + s.e_assembly) / 2.0)
             setattr(s, f"e_step_without_assembly_{c}", (s.e_target + e_a) / 2.0)
@@ -169,15 +173,20 @@ def score_sample(sample, prediction) -> SampleScore:
     return s
 
 
-def _without(part, T_gt: np.ndarray, T_est: np.ndarray, e: float) -> dict[str, float]:
+def _without(part, T_gt: np.ndarray, T_est: np.ndarray, corrected: dict[str, np.ndarray], e: float) -> dict[str, float]:
     """e (MSSD / d) of the estimate with each component corrected to the ground truth's."""
     d_m = part.diameter_m
-    out = {}
+    out, todo = {}, []
     for c in COMPONENTS:
         if c == "twist" and not twist_observable(part):
             out[c] = e  # a twist about a continuous symmetry's axis is a symmetry: MSSD cannot see it
+        elif np.array_equal(corrected[c], T_est):
+            out[c] = e  # that component was already exact (e.g. the gt oracle): nothing to recompute
         else:
-            out[c] = mssd_m(part, corrected_pose(T_gt, T_est, part, c), T_gt) / d_m
+            todo.append(c)
+    if todo:
+        for c, m in zip(todo, mssd_many_m(part, np.stack([corrected[c] for c in todo]), T_gt)):
+            out[c] = float(m) / d_m
     return out
 
 

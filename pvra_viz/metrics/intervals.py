@@ -23,7 +23,7 @@ import numpy as np
 
 from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, BOP_AUC_THRESHOLDS, HEADLINE_THRESHOLD
 
-N_RESAMPLES = 2000
+N_RESAMPLES = 1000
 SEED = 20_170_017
 CONFIDENCE = 0.95
 
@@ -53,16 +53,22 @@ def bootstrap_ci(values, mask=None, n_resamples: int = N_RESAMPLES, seed: int = 
         out = np.full((x.shape[1], 2), np.nan)
         return out[0] if one else out
     counts = resample_counts(n, n_resamples, seed)
-    w = m.astype(float)
     sums = counts @ np.where(m, x, 0.0)
-    dens = counts @ w
+    # Figures share few masks (the samples with an e_target, with an e_step, all of them...): one
+    # product per distinct mask, not per figure.
+    masks, which = np.unique(m, axis=1, return_inverse=True)
+    dens = (counts @ masks.astype(float))[:, np.asarray(which).reshape(-1)]
     with np.errstate(invalid="ignore", divide="ignore"):
         stats = sums / dens  # NaN where a resample drew no sample with a value
     lo, hi = (1.0 - confidence) / 2.0 * 100.0, (1.0 + confidence) / 2.0 * 100.0
     out = np.full((x.shape[1], 2), np.nan)
-    ok = ~np.all(np.isnan(stats), axis=0)
-    if ok.any():
-        out[ok] = np.nanpercentile(stats[:, ok], [lo, hi], axis=0).T
+    has_nan = np.isnan(stats).any(axis=0)
+    clean = ~has_nan
+    if clean.any():
+        out[clean] = np.percentile(stats[:, clean], [lo, hi], axis=0).T
+    partly = has_nan & ~np.all(np.isnan(stats), axis=0)
+    if partly.any():  # a resample without any sample that has the figure: left out (rare, small n)
+        out[partly] = np.nanpercentile(stats[:, partly], [lo, hi], axis=0).T
     return out[0] if one else out
 
 

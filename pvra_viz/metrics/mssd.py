@@ -120,6 +120,25 @@ def mssd_m(part_or_geometry, T_est: np.ndarray, T_gt: np.ndarray) -> float:
     return math.sqrt(max(_mssd_squared(geom, delta), 0.0))
 
 
+def mssd_many_m(part_or_geometry, T_ests: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
+    """:func:`mssd_m` of several estimates against one ground truth, (M,) metres: one vectorised
+    pass when the part has only discrete symmetries (the what-if errors: 3 corrected estimates)."""
+    T_ests = np.asarray(T_ests, dtype=float).reshape(-1, 4, 4)
+    T_gt = np.asarray(T_gt, dtype=float)
+    geom = part_or_geometry if isinstance(part_or_geometry, MssdGeometry) else part_geometry(part_or_geometry)
+    if geom.axis is not None or len(T_ests) < 2:
+        return np.array([mssd_m(geom, T, T_gt) for T in T_ests])
+    deltas = np.linalg.solve(T_gt[None], T_ests)  # T_gt^-1 T_est, (M, 4, 4)
+    x = geom.points
+    p = np.einsum("mij,nj->mni", deltas[:, :3, :3], x) + deltas[:, None, :3, 3]  # (M, N, 3)
+    y = np.einsum("kij,nj->kni", geom.discrete[:, :3, :3], x) + geom.discrete[:, None, :3, 3]  # (K, N, 3)
+    diff = p[:, None] - y[None]  # (M, K, N, 3)
+    sq = np.einsum("mkni,mkni->mkn", diff, diff).max(axis=2).min(axis=1)
+    out = np.sqrt(np.maximum(sq, 0.0))
+    out[np.all(T_ests == T_gt[None], axis=(1, 2))] = 0.0  # exactly, as mssd_m
+    return out
+
+
 def mssd_mm(part_or_geometry, T_est: np.ndarray, T_gt: np.ndarray) -> float:
     """MSSD in millimetres (see :func:`mssd_m`)."""
     return mssd_m(part_or_geometry, T_est, T_gt) * 1000.0

@@ -34,7 +34,7 @@ from pvra_viz.io import atomic_write_bytes, atomic_write_text
 from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, HEADLINE_THRESHOLD, accuracy_curve
 from pvra_viz.metrics.errors import DECOMPOSITION_FIELDS, ROLE_FIELDS, WHATIF_FIELDS, SampleScore
 from pvra_viz.metrics.evaluate import EvaluationResult, MethodInfo
-from pvra_viz.metrics.intervals import comparison_markdown, pairwise_comparisons
+from pvra_viz.metrics.intervals import N_RESAMPLES, comparison_markdown, pairwise_comparisons
 from pvra_viz.metrics.summary import AUC_ROWS
 from pvra_viz.metrics.whatif import whatif_markdown, whatif_table
 
@@ -62,7 +62,7 @@ DEFINITIONS = {
     "samples": "samples the method gave both poses for, of the readable samples",
     "with_failures": "the same figure over every readable sample, each failure counted as a miss",
     "ci95": "95 % percentile bootstrap interval of the figure beside it: the samples drawn with replacement "
-            "2000 times (seeded: the same every run), the figure computed on each draw",
+            f"{N_RESAMPLES} times (seeded: the same every run), the figure computed on each draw",
     "insertion_axis": "the target's insertion axis (kit spec 'insertion_axis', part frame; default its symmetry axis, "
                       "else z); pose errors inv(T_gt) @ T_est are split along it about the part's centre",
     "depth_mm": "signed translation of the part's centre along the insertion axis", "lateral_mm": "translation across it",
@@ -252,7 +252,7 @@ TABLE_LEGEND = (
     "of the accuracies at 0.05, 0.10, ..., 0.50), then ∫ the exact integral, mean(max(0.5 - e, 0) / 0.5). "
     "SSA = (IoU_target + IoU_base) / 2 over the points each method labelled; a role absent from both ground "
     "truth and prediction is left out of that sample's mean (a method without roles shows -). "
-    "In square brackets: the 95 % bootstrap interval over samples (2000 seeded resamples)."
+    f"In square brackets: the 95 % bootstrap interval over samples ({N_RESAMPLES} seeded resamples)."
 )
 
 

@@ -207,13 +207,13 @@ def evil_plugin(tmp_path, monkeypatch):
 
 
 def test_nothing_typed_in_the_method_field_imports_code(make_app, evil_plugin, monkeypatch):
-    """The Dataset view's Method field with a module:factory (and os:abort, which killed the
+    """The Dataset view's Method field with a module:factory (the issue typed os:getpid; os:abort killed the
     server): refused with a message naming --model, nothing imported."""
     app = make_app()
     with _tab(app) as session:
         seen = _notifications(session, monkeypatch)
         panel = session.panels["Dataset"].predictions
-        for text in (evil_plugin.spec, f"x={evil_plugin.spec}", "os:abort"):
+        for text in (evil_plugin.spec, f"x={evil_plugin.spec}", "os:getpid"):
             panel.method_path.value = text
             panel.load_button.value = True  # the Load method button's click
         assert not evil_plugin.mark.exists()

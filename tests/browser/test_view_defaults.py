@@ -7,6 +7,7 @@ PVRA_VIZ_DEFAULTS_DIR to keep them as PNGs to look at."""
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import cv2
@@ -56,6 +57,11 @@ def _pieces(mask: np.ndarray) -> int:
     return cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)[0] - 1
 
 
+def _at_framing(session, framer) -> bool:
+    f = framer.framing
+    return f is not None and np.linalg.norm(np.asarray(session.client.camera.position) - f.position) < 1e-3
+
+
 def test_dataset_view_untouched_defaults(app_factory, open_page):
     """Switch View to Dataset and look: the role-coloured cloud inside its dashed boxes, not the
     camera frustum's photo (issue 12: the image at 0.06 m in front of the camera filled the view)."""
@@ -66,12 +72,20 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
     panel = session.panels["Dataset"]
     wait_until(lambda: panel.shown.sample is not None, timeout_s=120, what="the demo dataset's first sample")
     assert all(box.value for box in panel.toggles.values())  # every layer as shipped
-    # The app puts the tab's camera at the sample's camera; wait until the browser reports it.
-    wait_until(lambda: np.linalg.norm(session.client.camera.position) < 1e-3, what="the camera at the sample's")
+    # The app frames the step's target and base (issue 17: from the sample's camera they were
+    # about 50 px wide); wait until the browser reports the framed camera.
+    wait_until(lambda: _at_framing(session, panel.framer), timeout_s=60, what="the camera framed on the parts")
     camera, fov = _tab_camera(session)
     img = render(session, H, W, camera, fov)
     _keep(img, "dataset_default")
     sample = panel.shown.sample
+    # Seen from the framed camera the target's dashed box spans a good part of the picture (it
+    # was about 50 of 1100 px from the sample's camera): measured on the box's own colour.
+    box_mask = hue_mask(img, roles.TARGET_BOX_RGB, hue_tol_deg=12, min_sat=0.35, min_val=0.55)
+    v, u = np.nonzero(box_mask)
+    assert len(u) > 40
+    span = max((u.max() - u.min()) / W, (v.max() - v.min()) / H)
+    assert span > 0.2, f"the target's box spans only {span:.0%} of the view"
     kit = sample.kit
     target_part = kit.parts[sample.target]
     T_cam_target = sample.T_cam_part[sample.target]
@@ -125,7 +139,7 @@ def test_dataset_view_photo_shows_in_the_frustum_once_the_camera_moves_away(app_
     page.get_by_role("option", name="Dataset", exact=True).click()
     panel = session.panels["Dataset"]
     wait_until(lambda: panel.shown.sample is not None, timeout_s=120, what="the first sample")
-    wait_until(lambda: np.linalg.norm(session.client.camera.position) < 1e-3, what="the camera at the sample's")
+    wait_until(lambda: _at_framing(session, panel.framer), timeout_s=60, what="the camera framed on the parts")
     # A person orbits out to look at the sample's camera from above and behind.
     wxyz, position = look_at((0.0, -0.25, -0.3), (0.0, 0.0, FRUSTUM_DEPTH_M), up=(0.0, -1.0, 0.0))
     cam = session.client.camera
@@ -210,3 +224,38 @@ def test_keypoints_view_untouched_defaults(app_factory, open_page):
     pieces = _pieces(cv2.morphologyEx(spheres.astype(np.uint8), cv2.MORPH_OPEN, np.ones((2, 2), np.uint8)))
     assert 4 <= pieces <= 8, f"{pieces} keypoint spheres seen"  # those on the far side are hidden by the mesh
     assert _inside(spheres, (lo, hi), margin=6) > 0.97
+
+
+def test_failures_view_untouched_defaults_opens_on_real_rows(app_factory, open_page, tmp_path):
+    """`python app.py`: the demo checkpoint is evaluated on the demo dataset in the background at
+    start, so the Failures view opens on its rows, the worst one drawn in the view's own 3D area
+    (its points framed, the method's caption beside its box), and the Evaluation view on its report."""
+    from pvra_viz.commands.app import _prepare_dataset
+
+    app = app_factory(annotations_root=ROOT / "annotations")
+    app.evaluations_root = tmp_path / "evaluations"
+    page, session = open_page(app)
+    page.set_default_timeout(60_000)
+    page.get_by_label("View").click()
+    page.get_by_role("option", name="Failures", exact=True).click()
+    _prepare_dataset(app, "demo", [], auto_evaluate=True)  # what `python app.py` runs on its start-up thread
+    job = app.auto_evaluation
+    assert job is not None and job.names == ["pvra"]
+    job.thread.join(timeout=600)
+    assert job.state == "done" and job.done == job.total == 24, (job.state, job.error, job.done, job.total)
+    panel = session.panels["Failures"]
+    wait_until(lambda: panel.folder_path == job.out_dir.resolve() and panel.selected is not None, timeout_s=60,
+               what="the start-up evaluation's rows")
+    assert len(panel.rows) == 24 and panel.method.value == "pvra"
+    page.get_by_text("Background evaluation of pvra").wait_for()
+    page.get_by_role("button", name=re.compile(r"^1\. ")).wait_for()
+    row = panel.selected
+    assert row is panel.shown[0] or not panel.shown[0].passed
+    scene = panel.scene
+    wait_until(lambda: scene.row is row and _at_framing(session, scene), timeout_s=120, what="the worst row drawn")
+    camera, fov = _tab_camera(session)
+    img = render(session, H, W, camera, fov)
+    _keep(img, "failures_default")
+    assert _points(img, roles.TARGET_RGB).sum() > 300 and _points(img, roles.BASE_RGB).sum() > 300
+    assert scene.label is not None and scene.label.visible and scene.label.text.startswith("pvra: ")
+    assert session.panels["Evaluation"].result is not None  # the Evaluation view shows the same run

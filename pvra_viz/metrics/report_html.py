@@ -50,29 +50,46 @@ def worst_scores(result, method: str, n: int = N_WORST) -> list:
 def worst_tiles(result, dataset, methods: Sequence, n: int = N_WORST, tile_width: int = TILE_WIDTH) -> dict[str, list[ReportTile]]:
     """The worst ``n`` samples of each method rendered as the qualitative figure's tiles.
 
-    ``methods``: the objects evaluate scored (with ``name`` and ``prediction(sample)``). A sample
-    or method that fails to render is left out (the report says how many tiles it has), never
+    ``methods``: what evaluate scored: objects with ``name`` and ``prediction(sample)``, or
+    ``--pred`` spec strings (resolved here against the dataset, and closed again). A sample or
+    method that fails to render is left out (the report says how many tiles it has), never
     raised: the report is written anyway."""
+    out: dict[str, list[ReportTile]] = {}
+    for method in methods:
+        if isinstance(method, str):
+            try:
+                from pvra_viz.predictors.methods import resolve_methods
+
+                (resolved,) = resolve_methods([method], dataset)
+            except Exception:  # noqa: BLE001  (it was scored, so this is unexpected: no tiles for it)
+                continue
+            try:
+                out[resolved.name] = _method_tiles(result, dataset, resolved, n, tile_width)
+            finally:
+                resolved.close()
+        else:
+            out[method.name] = _method_tiles(result, dataset, method, n, tile_width)
+    return out
+
+
+def _method_tiles(result, dataset, method, n: int, tile_width: int) -> list[ReportTile]:
     import cv2
 
     from pvra_viz.figures import caption, predict, sample_image
 
-    out: dict[str, list[ReportTile]] = {}
-    for method in methods:
-        tiles = []
-        for score in worst_scores(result, method.name, n):
-            try:
-                sample = dataset.sample(*dataset.locate(score.sample_id))
-                image = sample_image(sample, predict(method, sample), tile_width)
-                ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-                if not ok:
-                    continue
-            except Exception:  # noqa: BLE001  (a sample that cannot be drawn: no tile, the report goes on)
+    tiles = []
+    for score in worst_scores(result, method.name, n):
+        try:
+            sample = dataset.sample(*dataset.locate(score.sample_id))
+            image = sample_image(sample, predict(method, sample), tile_width)
+            ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            if not ok:
                 continue
-            text, passed = caption(score)
-            tiles.append(ReportTile(score.sample_id, data.tobytes(), text, passed))
-        out[method.name] = tiles
-    return out
+        except Exception:  # noqa: BLE001  (a sample that cannot be drawn: no tile, the report goes on)
+            continue
+        text, passed = caption(score)
+        tiles.append(ReportTile(score.sample_id, data.tobytes(), text, passed))
+    return tiles
 
 
 def _img(png: bytes, alt: str, cls: str = "") -> str:

@@ -269,12 +269,13 @@ class EvaluationPanel:
     def _run(self, dataset, methods, steps, limit, out: Path) -> None:
         from pvra_viz.metrics.evaluate import evaluate
         from pvra_viz.metrics.report import write_report
+        from pvra_viz.metrics.report_html import worst_tiles
 
         t0 = time.perf_counter()
         try:
             result = evaluate(dataset, methods, steps=steps, limit=limit,
                               progress=lambda d, n: self._progress(d, n, t0), stop=self._stop)
-            write_report(result, out)
+            write_report(result, out, tiles=worst_tiles(result, dataset, methods))  # report.html's images
         except Exception as e:  # a bad --pred spec, an unwritable folder: said in the panel, the app runs on
             self.error = f"{type(e).__name__}: {e}" if not isinstance(e, ValueError) else str(e)
             self.status.content = f"**Evaluation failed**: {self.error}"

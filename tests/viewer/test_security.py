@@ -316,3 +316,30 @@ def test_tags_are_not_written_into_an_evaluation_folder_typed_in_a_browser(make_
         panel.click_row(0)
         assert panel.save_notes("occluded", "a note") is True
         assert (foreign / "triage.json").is_file()
+
+
+def test_the_command_line_prints_the_url_with_its_token_beyond_loopback(tmp_path):
+    """``python app.py --host 0.0.0.0``: the printed URL carries a token; without it, 403."""
+    import re
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "app.py", "--host", "0.0.0.0", "--port", "0", "--data", str(tmp_path / "none"),
+                             "--annotations", str(tmp_path / "annotations")], cwd=repo, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            m = re.search(r"open (http://localhost:(\d+)/\?token=([\w-]+)) in a browser", line)
+            if m:
+                break
+        assert m, "".join(lines)
+        port, token = int(m.group(2)), m.group(3)
+        assert len(token) >= 32
+        assert _get(port, "/")[0] == 403
+        assert _get(port, f"/?token={token}")[0] == 200
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+        assert "anyone who can reach this machine and has the URL" in proc.stderr.read()

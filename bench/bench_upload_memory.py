@@ -39,11 +39,8 @@ def _peak_growth(browser, path: Path, guard: bool, tmp: Path) -> float:
     from pvra_viz.viewer.app import ViewerApp
 
     real = kp.limit_upload_size
-    kp.limit_upload_size = real if guard else (lambda *a, **k: False)
-    try:
-        app = ViewerApp(load_kit(None), host="127.0.0.1", port=0, annotations_root=tmp / f"ann{guard}")
-    finally:
-        kp.limit_upload_size = real
+    kp.limit_upload_size = real if guard else (lambda *a, **k: False)  # the panels are made per tab
+    app = ViewerApp(load_kit(None), host="127.0.0.1", port=0, annotations_root=tmp / f"ann{guard}")
     try:
         page = browser.new_page()
         page.goto(f"{app.url}/?fixedDpr=1")
@@ -62,7 +59,7 @@ def _peak_growth(browser, path: Path, guard: bool, tmp: Path) -> float:
 
         t = threading.Thread(target=sample, daemon=True)
         t.start()
-        page.locator('input[type="file"]').set_input_files(str(path))
+        page.locator('input[type="file"]').set_input_files(str(path), timeout=300_000)
         deadline = time.time() + 300
         while (panel.last_error is None or "too large" not in panel.last_error) and time.time() < deadline:
             time.sleep(0.05)
@@ -72,6 +69,7 @@ def _peak_growth(browser, path: Path, guard: bool, tmp: Path) -> float:
         page.close()
         return peak[0] - base
     finally:
+        kp.limit_upload_size = real
         app.stop()
 
 

@@ -112,3 +112,45 @@ def test_next_right_after_go_to_id_does_not_freeze_the_tab(tiny_dataset):
     finally:
         release_figures.set()
         app.stop()
+
+
+def test_a_busy_tab_does_not_stall_predictions_for_everyone(tiny_dataset):
+    """The same shape in the predictions: a result arriving for a tab whose lock is held (a long
+    redraw, or a wait) must not hold up the shared worker, which runs every tab's predictions."""
+    from pvra_viz.predictors.oracle import GroundTruthPredictor
+
+    app = ViewerApp(load_kit("demo"), port=0, data=str(tiny_dataset))
+    gate = threading.Event()
+
+    class SlowOracle:
+        name = "slow-oracle"
+
+        def __init__(self) -> None:
+            self.truth = GroundTruthPredictor("slow-oracle")
+
+        def predict(self, sample):
+            gate.wait(WAIT_S)
+            return self.truth.predict(sample)
+
+    try:
+        with headless_tab(app) as session:
+            session.view.value = "Dataset"
+            panel = session.panels["Dataset"]
+            shown = panel.shown.sample
+            app.methods.add(SlowOracle(), "test")  # the tab asks for it on the shown sample at once
+            assert "slow-oracle" in panel.predictions.running
+            other = panel.dataset.sample(3, 1)
+            with panel._lock:  # the tab is busy while its prediction arrives
+                gate.set()
+                later = app.methods.prediction(panel.dataset, other, app.methods.get("slow-oracle"))
+                try:
+                    later.result(WAIT_S)  # another tab's (or the evaluation's) prediction still runs
+                except TimeoutError:
+                    pytest.fail("the shared prediction worker is stuck on a busy tab:\n" + all_stacks())
+            panel.applier.flush(WAIT_S)
+            panel.applier.flush(WAIT_S)  # the caption follows once scored
+            assert panel.predictions.sample is shown and "slow-oracle" not in panel.predictions.running
+            assert "**slow-oracle**: T/A:" in panel.predictions.caption.content
+    finally:
+        gate.set()
+        app.stop()

@@ -6,7 +6,11 @@
 - :mod:`~pvra_viz.metrics.accuracy`: Acc@k and both AUC definitions.
 - :mod:`~pvra_viz.metrics.summary`: Table 2's figures of one method, failures counted both ways.
 - :mod:`~pvra_viz.metrics.evaluate`: score methods on a dataset (progress, Stop, worker processes).
+- :mod:`~pvra_viz.metrics.decompose`: a pose error as depth, lateral, tilt and twist about the insertion axis.
+- :mod:`~pvra_viz.metrics.whatif`: the figures with one error component corrected.
+- :mod:`~pvra_viz.metrics.intervals`: bootstrap intervals, paired comparison of two methods.
 - :mod:`~pvra_viz.metrics.report`: report.md, report.json, samples.csv, curves.png; reading them back.
+- :mod:`~pvra_viz.metrics.report_html`: report.html, the self-contained page to share.
 
 The API the viewer and commands call: ``pvra_viz.metrics.evaluate.evaluate(dataset, methods, ...)``,
 ``pvra_viz.metrics.report.write_report(result, out_dir)`` and ``load_evaluation(out_dir)``.

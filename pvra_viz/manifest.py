@@ -25,7 +25,7 @@ from pvra_viz.io import atomic_write_text
 
 MANIFEST_FORMAT = "pvra-viz-output-manifest"
 MANIFEST_VERSION = 1
-_TEMPORARY = re.compile(r"\..+\.[^.]+\.tmp\Z")  # what an interrupted atomic write leaves (.NAME.RANDOM.tmp)
+_TEMPORARY = re.compile(r"\..+\.[^.]+\.(?:pvra-)?tmp\Z")  # what an interrupted atomic write leaves (.NAME.RANDOM.pvra-tmp; .tmp before)
 
 
 class OutputDirError(ValueError):

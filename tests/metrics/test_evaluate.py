@@ -159,7 +159,8 @@ def test_output_folder_is_protected(tiny_6dapose, tmp_path, capsys):
     # a previous evaluate output is replaced
     again = tmp_path / "again"
     assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(again), "--quiet", "--limit", "2"]) == 0
-    (again / ".samples.csv.x1y2.tmp").write_text("")  # what an interrupted atomic write leaves
+    (again / ".samples.csv.x1y2.tmp").write_text("")  # what an interrupted atomic write leaves (older versions)
+    (again / ".report.json.k3j4.pvra-tmp").write_text("")  # and this version
     assert main(["evaluate", str(tiny_6dapose), "--pred", "gt", "--out", str(again), "--quiet"]) == 0
     assert len(_rows(again / "samples.csv")) == 8
 

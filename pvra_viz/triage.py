@@ -341,7 +341,9 @@ class TriageNotes:
     def _file_stamp(self) -> tuple | None:
         try:
             st = self.path.stat()
-            return (st.st_mtime_ns, st.st_size)
+            # The inode too: every atomic write makes a new one, so two writes within one clock
+            # tick with the same size still look different.
+            return (st.st_ino, st.st_mtime_ns, st.st_size)
         except FileNotFoundError:
             return None
 

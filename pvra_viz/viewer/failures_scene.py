@@ -96,8 +96,7 @@ class FailuresScene:
         T_cam_target = sample.T_cam_part.get(st.target)
         T_cam_base = sample.T_cam_part.get(st.base)
         T_cam_assembled = T_cam_base @ kit.T_base_target(st.target) if T_cam_base is not None else None
-        h, w = sample.depth_m.shape
-        framed = framing.sample_framing(sample, framing.camera_aspect(self.session.client.camera, w / h))
+        framed = framing.camera_framing(self.session.client.camera, sample)
         method = self.app.methods.get(row.method) if hasattr(self.app, "methods") else None
         with self.session.client.atomic():
             self.layers.set_kit(kit)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 DEFAULT_MARGIN = 0.15    # each side of the view keeps this share of its half-extent free
+CONTROL_PANEL_PX = 400   # viser's control panel (control_width="large") covers this much of the canvas's right side
 MIN_DISTANCE_M = 0.02    # never closer to the boxes' centre than this (a zero-size set of points)
 
 
@@ -35,7 +36,8 @@ class Framing:
 
 
 def frame_points(points_world: np.ndarray, fov_y: float, aspect: float, margin: float = DEFAULT_MARGIN,
-                 view_from: np.ndarray | None = None, up_hint: np.ndarray = np.array([0.0, -1.0, 0.0])) -> Framing:
+                 view_from: np.ndarray | None = None, up_hint: np.ndarray = np.array([0.0, -1.0, 0.0]),
+                 visible_width: float = 1.0) -> Framing:
     """The pose of a pinhole camera (vertical field of view ``fov_y``, width / height ``aspect``)
     that sees every point inside its image with ``margin`` to spare, looking from ``view_from``
     (default: the world origin, i.e. the sample's camera) towards the points' bounding-box centre.
@@ -43,12 +45,17 @@ def frame_points(points_world: np.ndarray, fov_y: float, aspect: float, margin: 
     The distance is the smallest that fits: for a point at offset o from the centre, with the
     camera at ``centre - t * d``, its depth is ``o.d + t`` and it fits when
     ``|o.r| <= tan_x * (o.d + t)`` and ``|o.u| <= tan_y * (o.d + t)``: ``t`` is the largest of those
-    bounds, solved in closed form."""
+    bounds, solved in closed form.
+
+    ``visible_width``: the share of the image's width, from the left, that is not hidden (viser's
+    control panel floats over the right of the canvas): the points are framed into that part, the
+    camera moved sideways (same direction) so that their centre sits in its middle."""
     pts = np.asarray(points_world, float).reshape(-1, 3)
     if len(pts) == 0 or not np.isfinite(pts).all():
         raise ValueError("frame_points needs at least one finite 3D point")
-    if not 0 < fov_y < np.pi or aspect <= 0 or not 0 <= margin < 1:
-        raise ValueError(f"fov_y {fov_y} (0..pi), aspect {aspect} (> 0) and margin {margin} (0..1) out of range")
+    if not 0 < fov_y < np.pi or aspect <= 0 or not 0 <= margin < 1 or not 0 < visible_width <= 1:
+        raise ValueError(f"fov_y {fov_y} (0..pi), aspect {aspect} (> 0), margin {margin} (0..1) or visible_width "
+                         f"{visible_width} (0..1] out of range")
     centre = (pts.min(axis=0) + pts.max(axis=0)) / 2
     origin = np.zeros(3) if view_from is None else np.asarray(view_from, float)
     d = centre - origin
@@ -62,13 +69,16 @@ def frame_points(points_world: np.ndarray, fov_y: float, aspect: float, margin: 
     down /= np.linalg.norm(down)
     right = np.cross(down, d)  # x = y cross z for a right-handed (x right, y down, z forward) frame
     tan_y = np.tan(fov_y / 2) * (1 - margin)
-    tan_x = np.tan(fov_y / 2) * aspect * (1 - margin)
+    tan_x = np.tan(fov_y / 2) * aspect * visible_width * (1 - margin)
     o = pts - centre
     t = float(np.max(np.maximum(np.abs(o @ right) / tan_x, np.abs(o @ down) / tan_y) - o @ d))
     t = max(t, MIN_DISTANCE_M)
+    # The visible part's middle is (1 - visible_width) half-widths left of the image centre: at the
+    # centre's depth t that is this many metres; moving the camera right by it puts the centre there.
+    shift = right * t * np.tan(fov_y / 2) * aspect * (1 - visible_width)
     T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, down, d, centre - t * d
-    return Framing(T, centre, float(fov_y))
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, down, d, centre - t * d + shift
+    return Framing(T, centre + shift, float(fov_y))
 
 
 def project(framing: Framing, points_world: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -99,14 +109,15 @@ def step_parts_points(sample) -> np.ndarray | None:
     return np.concatenate(corners) if corners else None
 
 
-def sample_framing(sample, aspect: float | None = None, margin: float = DEFAULT_MARGIN) -> Framing | None:
+def sample_framing(sample, aspect: float | None = None, margin: float = DEFAULT_MARGIN,
+                   visible_width: float = 1.0) -> Framing | None:
     """The framing of a sample's target and base, at the sample camera's field of view."""
     points = step_parts_points(sample)
     if points is None:
         return None
     h, w = sample.depth_m.shape
     fov_y = float(2 * np.arctan2(h / 2, sample.K[1, 1]))
-    return frame_points(points, fov_y, aspect or w / h, margin=margin)
+    return frame_points(points, fov_y, aspect or w / h, margin=margin, visible_width=visible_width)
 
 
 def camera_aspect(camera, default: float) -> float:
@@ -115,6 +126,22 @@ def camera_aspect(camera, default: float) -> float:
         return float(camera.aspect) or default
     except (AssertionError, ZeroDivisionError, AttributeError):
         return default
+
+
+def visible_share(camera) -> float:
+    """The share of a viser canvas's width left of the control panel (1.0 before the browser has
+    said its size; at least half: a narrow window shows the panel over the scene anyway)."""
+    try:
+        width = float(camera.image_width)
+    except (AssertionError, AttributeError, TypeError):
+        return 1.0
+    return 1.0 if width <= 0 else float(np.clip((width - CONTROL_PANEL_PX) / width, 0.5, 1.0))
+
+
+def camera_framing(camera, sample) -> Framing | None:
+    """The framing of a sample's parts for a viser camera: its canvas's shape, left of the panel."""
+    h, w = sample.depth_m.shape
+    return sample_framing(sample, camera_aspect(camera, w / h), visible_width=visible_share(camera))
 
 
 class CameraFollower:
@@ -136,8 +163,7 @@ class CameraFollower:
         """Frame ``sample``'s target and base now, and follow the next samples again."""
         if sample is None:
             return None
-        h, w = sample.depth_m.shape
-        f = sample_framing(sample, camera_aspect(self.camera, w / h))
+        f = camera_framing(self.camera, sample)
         if f is None:
             return None
         self.follow, self.framing, self._confirmed = True, f, False

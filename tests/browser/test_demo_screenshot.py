@@ -15,6 +15,7 @@ from tests.browser.helpers import hue_mask, wait_until
 def test_default_app_shows_the_demo_dataset(app_factory, open_page, tmp_path):
     app = app_factory()  # no --data: the built-in demo dataset, generated into the (test) cache
     page, session = open_page(app, width=1280, height=800)
+    page.set_default_timeout(90_000)  # a first software-rendered frame on a busy 2-core machine takes long
     page.get_by_label("View").click()
     page.get_by_role("option", name="Dataset", exact=True).click()
     panel = session.panels["Dataset"]

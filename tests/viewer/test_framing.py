@@ -58,3 +58,18 @@ def test_a_single_point_and_bad_input():
         frame_points(np.zeros((0, 3)), 0.8, 1.0)
     with pytest.raises(ValueError, match="out of range"):
         frame_points(np.ones((2, 3)), 0.8, 1.0, margin=1.5)
+
+
+def test_framed_into_the_part_left_of_the_control_panel():
+    """viser's panel covers the canvas's right: the boxes land in the visible left share, margins kept."""
+    corners = _boxes_of_a_step(0.5)
+    height, aspect, visible, margin = 760, 1100 / 760, 700 / 1100, 0.15
+    width = round(height * aspect)
+    f = frame_points(corners, np.deg2rad(45), aspect, margin=margin, visible_width=visible)
+    uv = project(f, corners, width, height)
+    left, right = 0.0, visible * width
+    half_w = (right - left) / 2
+    assert (uv[:, 0] >= left + margin * half_w * 0.8).all() and (uv[:, 0] <= right - margin * half_w * 0.8).all()
+    assert (np.abs(uv[:, 1] - height / 2) <= (1 - margin) * height / 2 + 1e-6).all()
+    centre_uv = project(f, [(corners.min(0) + corners.max(0)) / 2], width, height)[0]
+    assert abs(centre_uv[0] - right / 2) < 1.0  # the parts' centre in the middle of what is visible

@@ -449,68 +449,16 @@ class FailuresPanel:
         self.details.content = details_markdown(row, self.rows)
 
     def open_in_dataset_view(self, row: Row) -> None:
-        """Switch this tab to the Dataset view on the row's sample, with the row's method shown.
+        """Switch this tab to the Dataset view on the row's sample, with the row's method shown."""
+        from pvra_viz.viewer.failures_dataset_link import open_in_dataset_view
 
-        The dataset is the one report.json names when the Dataset view has another one open.
-        Predictions: the Dataset view's ``show_method(name)`` hook (issue 10 part 2) when it exists.
-        """
-        dataset_panel = self.session.panels.get("Dataset")
-        if dataset_panel is None:
-            return
-        wanted = evaluation_dataset(self.info)
-        open_ds = dataset_panel.dataset
-        if wanted and (open_ds is None or not same_dataset(open_ds, wanted)):
-            dataset_panel.path.value = wanted
-            dataset_panel.opened_once = True  # it is opened here, not again on activation
-            if not dataset_panel.open(wanted):
-                return
-        elif open_ds is None:
-            dataset_panel.opened_once = True
-            if not dataset_panel.open(dataset_panel.path.value):
-                return
-        self._show_method(dataset_panel, row.method)
-        dataset_panel.go_to_id(row.sample_id)
-        if self.session.view.value != "Dataset":
-            self.session.view.value = "Dataset"
+        open_in_dataset_view(self, row)
 
     def method_spec(self, name: str) -> str | None:
         """The --pred spec report.json gives for a method (what evaluate resolved), if any."""
-        for m in self.info.get("methods", []) or []:
-            if isinstance(m, dict) and m.get("name") == name and isinstance(m.get("spec"), str) and m["spec"]:
-                return m["spec"]
-        return None
+        from pvra_viz.viewer.failures_dataset_link import method_spec
 
-    def _show_method(self, dataset_panel, name: str) -> None:
-        """Make the row's method the one the Dataset view shows: the Dataset view's own
-        ``show_method`` hook if it has one; else load it into the app's methods (from its spec in
-        report.json) when it is not loaded yet, and choose it in the vote inspector."""
-        show_method = getattr(dataset_panel, "show_method", None)
-        if callable(show_method):
-            show_method(name)
-            return
-        registry = getattr(self.app, "methods", None)
-        if registry is None or not hasattr(registry, "get"):
-            return
-        if registry.get(name) is None:
-            spec = self.method_spec(name)
-            if spec is None:
-                self.session.notify("Predictions not shown", f"method {name!r} is not loaded in the app and "
-                                    "report.json does not say how to load it", error=True)
-                return
-            dataset = dataset_panel.dataset
-            kit = getattr(dataset, "kit", None)
-            try:
-                try:
-                    registry.load("predictions", spec, dataset=dataset, kit=kit)
-                except TypeError:  # a registry whose load() takes no dataset
-                    registry.load("predictions", spec, kit=kit)
-            except Exception as e:  # MethodLoadError and the loaders' own errors name the file
-                self.session.notify("Cannot load method", f"{name} ({spec}): {e}", error=True)
-                return
-        predictions = getattr(dataset_panel, "predictions", None)
-        inspect = getattr(predictions, "inspect", None)
-        if inspect is not None and name in list(inspect.options):
-            inspect.value = name
+        return method_spec(self.info, name)
 
     # -- tags and notes -------------------------------------------------------------------------
     def toggle_tag(self, tag: str) -> None:

@@ -8,6 +8,9 @@ Figures, on the demo dataset's noisy 640x480 frames (6 per step), the demo check
   plane, candidates, normals, image resize, sampling), the network and the voting; the sample is
   read beforehand. Median over samples of the median of --repeats runs. Goal: <= 100 ms.
 - pvra_infer_preprocess / pvra_infer_network / pvra_infer_voting: the same split by stage.
+- refine_pvra_total: ``refine-pvra`` per view, the network's prediction included (its own
+  ``time_s`` plus the CAD refinement of both poses), with the refinement alone beside it
+  (``refine_pvra_refinement``) and its ratio to the network's time. Goal: <= 120 ms in all.
 - pvra_target_points_median: the target's point count among the N the network sees (ground-truth
   labels at the sampled pixels), median over the samples (how well plane removal concentrates the
   points on the parts).
@@ -69,6 +72,27 @@ def main() -> None:
     for key, values in stages.items():
         extra = {"goal_ms": 100} if key == "total" else {}
         emit(f"pvra_infer_{key}", float(np.median(values)), "ms", samples=len(samples), load=round(load, 1), **extra)
+
+    from pvra_viz.predictors.refine import RefinePredictor
+
+    refiner = RefinePredictor(predictor, name="refine-pvra")
+    for sample in samples:  # build each part's model sample once, as a long-running app would have
+        refiner.refine_prediction(sample, predictor.predict(sample))
+    refine_total, refine_only = [], []
+    for sample in samples:
+        runs = []
+        for _ in range(args.repeats):
+            given = predictor.predict(sample)
+            refined = refiner.refine_prediction(sample, given)
+            runs.append((refined.time_s, refined.info["refine"]["time_s"]))
+        runs = np.array(runs) * 1000.0
+        refine_total.append(float(np.median(runs[:, 0])))
+        refine_only.append(float(np.median(runs[:, 1])))
+    network_ms = float(np.median(stages["total"]))
+    emit("refine_pvra_total", float(np.median(refine_total)), "ms", samples=len(samples), goal_ms=120,
+         load=round(os.getloadavg()[0], 1))
+    emit("refine_pvra_refinement", float(np.median(refine_only)), "ms", reference="pvra_infer_total",
+         ratio=round(float(np.median(refine_only)) / network_ms, 3), load=round(os.getloadavg()[0], 1))
     emit("pvra_target_points_median", float(np.median(target_points)), "points", n_points=predictor.cfg.n_points,
          samples=len(samples))
 
@@ -85,7 +109,7 @@ def main() -> None:
         t = time.perf_counter()
         batch = collate([views[int(i)] for i in rng.choice(len(views), 8, replace=False)])
         out = net(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
-        loss = pvra_loss(out, batch)["loss"]
+        loss = pvra_loss(out, batch, cfg.seg_role_weights)["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()

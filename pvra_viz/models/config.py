@@ -43,6 +43,13 @@ class ModelConfig:
     max_candidates: int = 16384       # off-plane pixels kept before sampling N
     # --- training targets: offsets are (point - keypoint) / d, d = the target's diameter (m)
     offset_normalisation: str = "target_diameter"
+    # Symmetric parts: "symmetric_min" = the loss takes, per view, the closest of every
+    # symmetry-equivalent keypoint set; "canonical" = one equivalent chosen from the view (the
+    # first demo checkpoint's targets). See models/targets.py.
+    offset_targets: str = "symmetric_min"
+    # SEG focal-loss weight of a point by its true role (background, target, base): the target
+    # and base are a small fraction of the N points.
+    seg_role_weights: tuple[float, ...] = (1.0, 3.0, 2.0)
     # --- voting (mean-shift bandwidth = this fraction of the target's diameter)
     bandwidth_fraction: float = 0.2
     min_role_points: int = 8          # fewer target (base) points than this: no pose, a failure

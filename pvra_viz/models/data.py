@@ -18,15 +18,15 @@ import torch
 from pvra_viz.datasets.sample import Dataset, SampleError, role_lut
 from pvra_viz.models import preprocess
 from pvra_viz.models.config import ModelConfig
-from pvra_viz.models.targets import KitKeypoints, keypoint_targets
+from pvra_viz.models.targets import KitKeypoints, equivalent_keypoints, keypoint_targets
 
 
 @dataclass
 class View:
     cands: preprocess.Candidates
     role: np.ndarray        # (M,) uint8 ground-truth role of each candidate
-    kp_target: np.ndarray   # (K, 3) canonical keypoints at the current pose, camera frame
-    kp_assembled: np.ndarray
+    kp_target: np.ndarray   # (G, K, 3) the correct keypoint sets at the current pose, camera frame, m
+    kp_assembled: np.ndarray  # (G', K, 3) at the assembled pose (G = 1 for canonical targets)
     diameter_m: float
     step: int
     sample_id: str
@@ -37,8 +37,13 @@ def make_view(sample, cfg: ModelConfig, keypoints: KitKeypoints, seed: int = 0) 
     c = preprocess.candidates(sample.rgb, sample.depth_m, sample.K, cfg, seed=seed)
     role = role_lut(kit, sample.step)[sample.labels.reshape(-1)[c.pixel]]
     T_t = sample.T_cam_part[sample.target]
-    T_a = sample.T_cam_part[sample.base] @ kit.T_base_target(sample.target)
-    kp_t, kp_a = keypoint_targets(kit, keypoints, sample.target, T_t, T_a)
+    T_b = sample.T_cam_part[sample.base]
+    if cfg.offset_targets == "symmetric_min":
+        kp_t, kp_a = equivalent_keypoints(kit, keypoints, sample.target, sample.base, T_t, T_b)
+    elif cfg.offset_targets == "canonical":
+        kp_t, kp_a = (k[None] for k in keypoint_targets(kit, keypoints, sample.target, T_t, T_b, sample.base))
+    else:
+        raise ValueError(f"model config offset_targets={cfg.offset_targets!r}: expected 'symmetric_min' or 'canonical'")
     return View(c, role, kp_t, kp_a, kit.parts[sample.target].diameter_m, sample.step, sample.id)
 
 
@@ -100,19 +105,37 @@ def example(v: View, cfg: ModelConfig, rng: np.random.Generator, augment: bool) 
         xyz = xyz + rng.normal(0, 0.001, xyz.shape).astype(np.float32)
     x = preprocess.net_input(c, idx, v.step, cfg.image_scale, rgb_points, image, xyz)
     role = v.role[idx]
-    d = np.float32(v.diameter_m)
-    kpof = (x.xyz[:, None, :] - v.kp_target[None].astype(np.float32)) / d
-    akpof = (x.xyz[:, None, :] - v.kp_assembled[None].astype(np.float32)) / d
+    # The offsets themselves, (point - keypoint) / d for each correct keypoint set, are made by the
+    # loss (pvra_viz.models.loss.offset_targets): G sets of N x K x 3 would not fit a batch.
     return {
         "xyz": torch.from_numpy(x.xyz), "features": torch.from_numpy(x.features), "uv": torch.from_numpy(x.uv),
         "image": torch.from_numpy(x.image), "step": torch.tensor(v.step, dtype=torch.long),
-        "role": torch.from_numpy(role.astype(np.int64)), "kpof": torch.from_numpy(kpof.astype(np.float32)),
-        "akpof": torch.from_numpy(akpof.astype(np.float32)),
+        "role": torch.from_numpy(role.astype(np.int64)),
+        "kp_target": torch.from_numpy(v.kp_target.astype(np.float32)),
+        "kp_assembled": torch.from_numpy(v.kp_assembled.astype(np.float32)),
+        "diameter": torch.tensor(v.diameter_m, dtype=torch.float32),
     }
+
+
+# Per-view sets of different sizes (parts with different symmetry groups) are padded to the
+# batch's largest by repeating the first set, with a mask saying which entries are real.
+_SETS = ("kp_target", "kp_assembled")
 
 
 def collate(items: list) -> dict[str, torch.Tensor] | None:
     items = [it for it in items if it is not None]
     if not items:
         return None
-    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+    out = {k: torch.stack([it[k] for it in items]) for k in items[0] if k not in _SETS}
+    for k in _SETS:
+        if k not in items[0]:
+            continue
+        g = max(len(it[k]) for it in items)
+        padded, valid = [], torch.zeros(len(items), g, dtype=torch.bool)
+        for i, it in enumerate(items):
+            sets = it[k]
+            valid[i, :len(sets)] = True
+            padded.append(torch.cat([sets, sets[:1].expand(g - len(sets), *sets.shape[1:])]) if len(sets) < g else sets)
+        out[k] = torch.stack(padded)
+        out[f"{k}_valid"] = valid
+    return out

@@ -213,7 +213,7 @@ def train(opts: TrainOptions) -> Path:
                 g["lr"] = lr_at(it)
             batch = {k: v.to(device) for k, v in batch.items()}
             outputs = model(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
-            losses = pvra_loss(outputs, batch)
+            losses = pvra_loss(outputs, batch, cfg.seg_role_weights)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             optimizer.step()

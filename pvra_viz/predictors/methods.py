@@ -10,7 +10,9 @@ Grammar:
 - ``NAME`` alone: a built-in method: ``gt`` (the ground-truth oracle), ``pvra`` (the demo
   checkpoint), ``icp-gt`` / ``icp-<method>`` (CAD-ICP-PCA on ground-truth masks or another
   method's roles: the ``--pred <method>=VALUE`` on the same command line, else the built-in
-  ``<method>``; ``icp-<method>=VALUE`` names the mask method's file itself). A built-in that
+  ``<method>``; ``icp-<method>=VALUE`` names the mask method's file itself), ``refine-<method>``
+  (CAD refinement of another method's poses on its roles, :mod:`pvra_viz.predictors.refine`;
+  the same rules for its source method as ``icp-``). A built-in that
   this install does not have yet is a clear error, never a fallback to something else.
 
 NAME labels the method's column in reports and its rows in samples.csv: letters, digits, ``.``,
@@ -33,7 +35,9 @@ from pvra_viz.predictors import Prediction, Predictor, failed
 
 CHECKPOINT_SUFFIXES = (".pth", ".pt", ".ckpt", ".pth.tar")  # PVN3D writes <name>.pth.tar
 _PLUGIN_RE = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_]\w*$")
-BUILTINS = ("gt", "pvra", "icp-gt", "icp-<method>")
+BUILTINS = ("gt", "pvra", "icp-gt", "icp-<method>", "refine-<method>")
+# Methods derived from another method's prediction: PREFIX + the source method's name.
+DERIVED_PREFIXES = ("icp-", "refine-")
 
 
 class MethodError(ValueError):
@@ -206,6 +210,8 @@ def resolve_method(spec: str, dataset=None, *, kit=None, allow_plugins: bool = F
         return _builtin_method(name, spec, dataset, kit)
     if name.startswith("icp-") and len(name) > 4:  # icp-X=VALUE: the masks of the method X=VALUE
         return _icp_method(name, name[4:], dataset, kit, spec, value)
+    if name.startswith("refine-") and len(name) > 7:  # refine-X=VALUE: the poses of the method X=VALUE
+        return _refine_method(name, name[7:], dataset, kit, spec, value)
     path = Path(value).expanduser()
     if path.suffix.lower() == ".csv":
         return BopCsvMethod(name, path, dataset, spec=spec)
@@ -225,16 +231,37 @@ def resolve_method(spec: str, dataset=None, *, kit=None, allow_plugins: bool = F
 
 def resolve_methods(specs: list[str], dataset=None, *, kit=None, allow_plugins: bool = False) -> list[Method]:
     """Every spec resolved; MethodError for two methods of one name. ``icp-X`` takes the masks
-    of the ``--pred X=VALUE`` given beside it. ``allow_plugins``: see :func:`resolve_method`."""
-    from pvra_viz.predictors.icp_pca import link_mask_specs
-
+    of the ``--pred X=VALUE`` given beside it, ``refine-X`` its poses and roles.
+    ``allow_plugins``: see :func:`resolve_method`."""
     methods: list[Method] = []
-    for spec in link_mask_specs(list(specs)):
+    for spec in link_derived_specs(list(specs)):
         m = resolve_method(spec, dataset, kit=kit, allow_plugins=allow_plugins)
         if any(other.name == m.name for other in methods):
             raise MethodError(f"--pred {spec!r}: a second method named {m.name!r} (each --pred needs its own NAME)")
         methods.append(m)
     return methods
+
+
+def link_derived_specs(specs: list[str]) -> list[str]:
+    """``icp-X`` or ``refine-X`` (no value) next to ``--pred X=VALUE`` on the same command line
+    becomes ``icp-X=VALUE`` (``refine-X=VALUE``): that very method, in a spec that a worker
+    process can resolve on its own. Other specs are returned unchanged."""
+    given = {}
+    for spec in specs:
+        name, sep, value = str(spec).strip().partition("=")
+        if sep and value.strip():
+            given.setdefault(name.strip(), value.strip())
+    out = []
+    for spec in specs:
+        name, sep, _ = str(spec).strip().partition("=")
+        name = name.strip()
+        prefix = next((p for p in DERIVED_PREFIXES if name.startswith(p)), "")
+        source = name[len(prefix):]
+        if not sep and prefix and source and source != "gt" and source in given:
+            out.append(f"{name}={given[source]}")
+        else:
+            out.append(spec)
+    return out
 
 
 def method_from_predictor(predictor: Predictor, name: str | None = None) -> Method:
@@ -254,6 +281,8 @@ def _builtin_method(name: str, spec: str, dataset, kit) -> Method:
         return _demo_checkpoint_method(name, dataset, kit, spec)
     if name.startswith("icp-") and len(name) > 4:
         return _icp_method(name, name[4:], dataset, kit, spec)
+    if name.startswith("refine-") and len(name) > 7:
+        return _refine_method(name, name[7:], dataset, kit, spec)
     if Path(name).suffix or Path(name).exists():
         raise MethodError(f"--pred {spec!r}: a file needs a name for its column: NAME=FILE, e.g. "
                           f"mine={name}")
@@ -325,3 +354,45 @@ def _icp_method(name: str, masks: str, dataset, kit, spec: str, masks_value: str
     from pvra_viz.predictors.icp_pca import icp_method
 
     return icp_method(name, masks, dataset, kit, spec, masks_value)
+
+
+def _refine_method(name: str, source: str, dataset, kit, spec: str, source_value: str | None = None) -> Method:
+    """``refine-<method>[=VALUE]``: the poses of the method ``<method>[=VALUE]`` (resolved with
+    :func:`resolve_method`) refined against the CAD models on its roles."""
+    from pvra_viz.predictors.refine import RefinePredictor
+
+    source_spec = source if source_value is None else f"{source}={source_value}"
+    try:
+        source_method = resolve_method(source_spec, dataset, kit=kit)
+    except MethodError as e:
+        raise MethodError(f"--pred {spec!r}: it refines the poses of the method {source_spec!r}, which cannot be "
+                          f"used: {e}") from None
+
+    class RefineMethod(Method):
+        """CAD refinement of another Method's prediction, which it runs per sample;
+        ``prediction_with_masks`` takes that method's Prediction where the caller has it
+        (``evaluate`` and the viewer run X once for X and refine-X)."""
+
+        kind = "builtin"
+
+        def __init__(self):
+            super().__init__(name, spec, f"CAD refinement of {source_method.name} ({source_method.source})")
+            self.source_method = source_method
+            self.masks_from = source_method.name
+            self.predictor = RefinePredictor(source_method, name=name)
+
+        def _predict(self, sample) -> Prediction:
+            return self.predictor.refine_prediction(sample, self.source_method.prediction(sample))
+
+        def prediction_with_masks(self, sample, source_prediction: Prediction) -> Prediction:
+            try:
+                p = self.predictor.refine_prediction(sample, source_prediction)
+            except Exception as e:  # a bad prediction is this sample's failure, never a crash
+                return failed(sample, self.name, f"{type(e).__name__}: {e}")
+            p.method = self.name
+            return p
+
+        def close(self) -> None:
+            self.source_method.close()
+
+    return RefineMethod()

@@ -1,5 +1,6 @@
-"""Voting and the fit: exact offsets give back the ground-truth poses (symmetric parts included,
-after canonicalisation); outlier votes do not move a mean-shift mode; a disabled keypoint is
+"""Voting and the fit: exact offsets give back the ground-truth poses (symmetric parts included:
+canonical targets under the target's group for the current pose and the base's group for the
+assembled pose; every equivalent set of the symmetric loss); outlier votes do not move a mean-shift mode; a disabled keypoint is
 left out of the fit."""
 
 from __future__ import annotations
@@ -14,37 +15,57 @@ from pvra_viz.kits.spec import load_spec
 from pvra_viz.metrics.errors import score_sample
 from pvra_viz.models import preprocess
 from pvra_viz.models.data import example, make_view
-from pvra_viz.models.targets import canonical_pose, part_symmetries
+from pvra_viz.models.loss import offset_targets
+from pvra_viz.models.targets import assembled_canonical_pose, canonical_pose, part_symmetries
 from pvra_viz.predictors.pvra import decode
 from pvra_viz.predictors.voting import fit_pose, mean_shift, pose_from_votes
 from tests.models.conftest import fps_keypoints, tiny_config
 
 
-def exact_prediction(sample, cfg, keypoints):
-    """What a perfect network would output for ``sample``, decoded like the real one."""
+def exact_prediction(sample, cfg, keypoints, which: int = 0):
+    """What a perfect network would output for ``sample`` (offsets to the view's keypoint set
+    ``which``), decoded like the real one."""
     view = make_view(sample, cfg, keypoints)
     rng = np.random.default_rng(0)
     ex = example(view, cfg, rng, augment=False)
     idx = preprocess.draw(view.cands, cfg.n_points, np.random.default_rng(0))
     role = ex["role"].numpy()
-    out = {"seg": np.eye(3)[role] * 20.0, "kpof": ex["kpof"].numpy(), "akpof": ex["akpof"].numpy()}
+    def offsets(key):
+        sets = ex[key][which % len(ex[key])][None, None]
+        return offset_targets(ex["xyz"][None], sets, ex["diameter"][None])[0, 0].numpy()
+    out = {"seg": np.eye(3)[role] * 20.0, "kpof": offsets("kp_target"), "akpof": offsets("kp_assembled")}
     return decode(out, ex["xyz"].numpy(), view.cands.pixel[idx], sample, keypoints, cfg, "exact"), view
 
 
 def _check_exact(dataset, keypoints):
-    cfg = tiny_config(n_points=1024, max_candidates=8192)
     for step, index in dataset.keys():
         sample = dataset.sample(step, index)
-        pred, view = exact_prediction(sample, cfg, keypoints)
-        assert pred.failure is None, pred.failure
         S = part_symmetries(sample.kit, sample.target)
         T_gt = sample.T_cam_part[sample.target]
-        T_gt_asm = sample.T_cam_part[sample.base] @ sample.kit.T_base_target(sample.target)
-        # The fit lands on the canonical symmetry-equivalent pose, within 1e-6 m (float32 offsets).
+        T_gt_base = sample.T_cam_part[sample.base]
+        T_gt_asm = T_gt_base @ sample.kit.T_base_target(sample.target)
+        # Canonical targets: the fit lands on the canonical symmetry-equivalent poses (the
+        # target's group for the current pose, the base's for the assembled one), within 1e-6 m
+        # (float32 offsets).
+        cfg = tiny_config(n_points=1024, max_candidates=8192, offset_targets="canonical")
+        pred, view = exact_prediction(sample, cfg, keypoints)
+        assert pred.failure is None, pred.failure
         np.testing.assert_allclose(pred.T_cam_target, canonical_pose(T_gt, S), atol=1e-6)
-        np.testing.assert_allclose(pred.T_cam_assembled, canonical_pose(T_gt_asm, S), atol=1e-6)
+        np.testing.assert_allclose(pred.T_cam_assembled,
+                                   assembled_canonical_pose(sample.kit, sample.target, sample.base, T_gt_base), atol=1e-6)
         score = score_sample(sample, pred)
         assert score.mssd_target_mm < 1e-3 and score.mssd_assembly_mm < 1e-3 and score.ssa == 1.0
+        # Symmetric targets: the first set is the ground truth itself, and any other set is an
+        # equivalent pose that MSSD scores as exact.
+        cfg = tiny_config(n_points=1024, max_candidates=8192, offset_targets="symmetric_min")
+        for which in (0, 1, 5):
+            pred, view = exact_prediction(sample, cfg, keypoints, which)
+            assert pred.failure is None, pred.failure
+            if which == 0:
+                np.testing.assert_allclose(pred.T_cam_target, T_gt, atol=1e-6)
+                np.testing.assert_allclose(pred.T_cam_assembled, T_gt_asm, atol=1e-6)
+            score = score_sample(sample, pred)
+            assert score.mssd_target_mm < 1e-3 and score.mssd_assembly_mm < 1e-3, (sample.id, which)
 
 
 def test_exact_offsets_give_back_the_ground_truth_poses_on_the_n_fold_demo_parts(demo_small_dataset, demo_keypoints):

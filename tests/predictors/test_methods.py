@@ -60,7 +60,7 @@ def test_record_of_a_sample_not_in_the_dataset(tiny_dataset, tmp_path):
 
 
 @pytest.mark.parametrize("spec, message", [
-    ("nothing", "unknown method 'nothing': built-in methods are gt, pvra, icp-gt, icp-<method>"),
+    ("nothing", "unknown method 'nothing': built-in methods are gt, pvra, icp-gt, icp-<method>, refine-<method>"),
     ("", "expected NAME=FILE or a built-in name"),
     ("a=", "nothing after '='"),
     ("../x=p.jsonl", "method name '../x' cannot be used"),

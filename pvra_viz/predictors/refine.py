@@ -1,0 +1,194 @@
+"""``refine-X``: CAD refinement of any method X's poses, as a method of its own.
+
+PVRA's poses come from voted keypoints: rarely far off, rarely precise, and for a symmetric part
+often rotated about its axis (the network must break the symmetry from the view). Starting from
+X's target pose and its base pose (X's own, or ``T_cam_assembled @ inv(T_base_target)`` where X
+gives only the assembled pose), on the points X labelled target and base:
+
+1. a search over one symmetry period about the part's axis (an n-fold part: 2 pi / n, in
+   ``yaw_steps`` candidates; a part without symmetry: the full turn; a continuous symmetry: none,
+   the angle is not observable), each candidate a few point-to-plane ICP steps and then scored;
+2. robust ICP of the best candidate (point-to-plane with a Tukey kernel, coarse to fine in the
+   correspondence distance: the vectorised ICP of CAD-ICP-PCA);
+3. the refined pose is kept only where it improves the fit (the score of CAD-ICP-PCA: truncated
+   distance of the observed points to the model plus the fraction of the model's visible points
+   that the depth image sees through) and moves the part less than ``max_move`` x d (a larger
+   jump is more likely a wrong basin than a correction).
+
+The assembled pose is then ``T_cam_base_refined @ kit.T_base_target(target)`` where the base
+was refined, X's own assembled pose where it was not. X's roles, votes and keypoints are kept,
+so the viewer shows them as X's.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from pvra_viz.geometry import rotation_about_axis
+from pvra_viz.predictors import Prediction, failed
+from pvra_viz.predictors.icp_pca import (IcpPcaPredictor, IcpSettings, _FreeSpace, assembled_pose, batched_icp,
+                                         batched_scores, predicted_mask_points)
+from pvra_viz.roles import ROLE_BASE, ROLE_TARGET
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """Knobs of the refinement; distances relative to the part's diameter d unless named ``_m``."""
+
+    min_points: int = 30            # fewer labelled points of a part: that part is left as X gave it (as CAD-ICP-PCA)
+    max_points: int = 500           # observed points used per part (a seeded subset)
+    yaw_steps: int = 24             # candidates over one symmetry period
+    search_distance: float = 0.10   # ICP correspondence distance of the search, x d
+    search_iterations: int = 4
+    schedule: tuple[float, ...] = (0.05, 0.02)  # refinement correspondence distances, x d
+    iterations: int = 6             # per refinement level
+    max_move: float = 0.5           # x d, the furthest a kept refinement may move the part
+    min_gain: float = 0.03          # a kept refinement lowers the score by at least this fraction
+    # Surface samples per CAD model: dense, so that the score's nearest-sample distance does not
+    # prefer a pose that puts samples under the noisy points over the true one.
+    model_points: int = 8000
+    seed: int = 0
+
+
+def symmetry_axis(part) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """(axis, a point on it, order n) of the part's rotational symmetry in the part frame:
+    n = 0 for a continuous symmetry, n >= 2 for an n-fold one; None without symmetry."""
+    if part.symmetries_continuous:
+        s = part.symmetries_continuous[0]
+        return np.asarray(s.axis, float) / np.linalg.norm(s.axis), np.asarray(s.offset_m, float), 0
+    best = None
+    for S in part.symmetries_discrete:
+        R, t = np.asarray(S, float)[:3, :3], np.asarray(S, float)[:3, 3]
+        angle = math.acos(max(-1.0, min(1.0, (np.trace(R) - 1) / 2)))
+        if angle < 1e-6:
+            continue
+        w, v = np.linalg.eig(R)
+        axis = np.real(v[:, np.argmin(np.abs(w - 1))])
+        point = np.linalg.lstsq(np.eye(3) - R, t, rcond=None)[0]
+        if best is None or angle < best[0]:
+            best = (angle, axis / np.linalg.norm(axis), point)
+    if best is None:
+        return None
+    return best[1], best[2], max(2, int(round(2 * math.pi / best[0])))
+
+
+def pose_change_m(T_a: np.ndarray, T_b: np.ndarray, corners: np.ndarray, symmetries: np.ndarray) -> float:
+    """How far a pose moved the part: the smallest, over the part's symmetries, of the largest
+    displacement of its bounding-box corners, metres."""
+    pa = corners @ T_a[:3, :3].T + T_a[:3, 3]
+    Tb = np.einsum("ij,sjk->sik", T_b, symmetries)
+    pb = np.einsum("kj,sij->ski", corners, Tb[:, :3, :3]) + Tb[:, None, :3, 3]
+    return float(np.linalg.norm(pb - pa[None], axis=-1).max(axis=1).min())
+
+
+class CadRefiner:
+    """Refines part poses against their CAD models (one cache of model samples per part)."""
+
+    def __init__(self, settings: RefineSettings | None = None):
+        self.settings = settings or RefineSettings()
+        # The model samples, their nearest-point grid and the scoring of CAD-ICP-PCA.
+        self.icp = IcpPcaPredictor("gt", IcpSettings(model_points=self.settings.model_points, seed=self.settings.seed))
+        self._symmetries: dict[int, np.ndarray] = {}
+
+    def _part_symmetries(self, part) -> np.ndarray:
+        key = id(part)
+        if key not in self._symmetries:
+            self._symmetries[key] = part.symmetry_transforms(max_step_rad=math.radians(5.0) / 2)
+        return self._symmetries[key]
+
+    def refine(self, sample, part_name: str, xyz: np.ndarray, T_cam_part: np.ndarray) -> tuple[np.ndarray, dict]:
+        """(pose, info): the refined pose of ``part_name`` from ``T_cam_part`` on its observed
+        points ``xyz`` (camera frame, m), or ``T_cam_part`` itself where refining does not help."""
+        s = self.settings
+        part = sample.kit.parts[part_name]
+        info: dict = {"points": int(len(xyz)), "kept": False}
+        if len(xyz) < s.min_points:
+            info["reason"] = f"too few points ({len(xyz)} < {s.min_points})"
+            return T_cam_part, info
+        model = self.icp.model(part)
+        d = model.diameter_m
+        floor = self.icp.settings.min_distance_m
+        rng = np.random.default_rng(s.seed)
+        obs = xyz if len(xyz) <= s.max_points else xyz[np.sort(rng.choice(len(xyz), s.max_points, replace=False))]
+        obs = np.asarray(obs, np.float64)
+        free = _FreeSpace(np.asarray(sample.depth_m, np.float32), sample.K, max(0.02 * d, floor))
+
+        sym = symmetry_axis(part)
+        if sym is None:
+            angles = np.linspace(0, 2 * math.pi, 2 * s.yaw_steps, endpoint=False)
+            sym = (np.array([0.0, 0.0, 1.0]), part.mesh.bounding_box.centroid, 1)
+            axis, point, _ = sym
+        else:
+            axis, point, n = sym
+            angles = np.zeros(1) if n == 0 else np.linspace(0, 2 * math.pi / n, s.yaw_steps, endpoint=False)
+        T0 = np.asarray(T_cam_part, np.float64)
+        cands = np.stack([T0 @ rotation_about_axis(axis, a, point) for a in angles])
+        # ICP works on T_model_cam (observed points into the model frame).
+        T_mc = _invert(cands)
+        T_mc = batched_icp(obs, model, T_mc, max(s.search_distance * d, floor), s.search_iterations)
+        scores = batched_scores(_invert(T_mc), obs, model, free, self.icp.settings)
+        best = T_mc[int(np.argmin(scores))][None]
+        for dist in s.schedule:
+            best = batched_icp(obs, model, best, max(dist * d, floor), s.iterations)
+        T_ref = _invert(best)[0]
+        before, after = batched_scores(np.stack([T0, T_ref]), obs, model, free, self.icp.settings)
+        move = pose_change_m(T_ref, T0, part.bbox_corners, self._part_symmetries(part))
+        info.update(score_before=float(before), score_after=float(after), move_d=move / d,
+                    yaw_candidates=int(len(angles)))
+        if not np.all(np.isfinite(T_ref)):
+            info["reason"] = "the refinement diverged"
+        elif after >= before * (1 - s.min_gain):
+            info["reason"] = "no better fit than the method's pose"
+        elif move > s.max_move * d:
+            info["reason"] = f"moved {move / d:.2f} d (> {s.max_move} d)"
+        else:
+            info["kept"] = True
+            return T_ref, info
+        return T0, info
+
+
+def _invert(T: np.ndarray) -> np.ndarray:
+    Rt = np.transpose(T[:, :3, :3], (0, 2, 1))
+    out = np.zeros_like(T)
+    out[:, :3, :3] = Rt
+    out[:, :3, 3] = -np.einsum("hij,hj->hi", Rt, T[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
+class RefinePredictor:
+    """``refine-X``: X's prediction (any Predictor, or its Prediction through
+    :meth:`refine_prediction`) with both poses refined against the CAD models."""
+
+    def __init__(self, source, name: str | None = None, settings: RefineSettings | None = None):
+        self.source = source
+        self.name = name or f"refine-{getattr(source, 'name', 'x')}"
+        self.refiner = CadRefiner(settings)
+
+    def predict(self, sample) -> Prediction:
+        return self.refine_prediction(sample, self.source.predict(sample))
+
+    def refine_prediction(self, sample, given: Prediction) -> Prediction:
+        """Refine ``given`` (X's prediction of ``sample``); never raises for a bad prediction."""
+        t0 = time.perf_counter()
+        if given.T_cam_target is None or given.T_cam_assembled is None:
+            return failed(sample, self.name, f"{given.method} gave no pose to refine ({given.failure or 'no reason given'})",
+                          pixel=given.pixel, role=given.role, role_prob=given.role_prob, xyz=given.xyz)
+        if given.role is None or given.pixel is None:
+            return failed(sample, self.name, f"{given.method} labelled no points (refine-X needs X's roles)")
+        kit = sample.kit
+        T_bt = kit.T_base_target(sample.target)
+        T_base0 = given.T_cam_base if given.T_cam_base is not None else given.T_cam_assembled @ np.linalg.inv(T_bt)
+        points = predicted_mask_points(sample, given)
+        T_target, info_t = self.refiner.refine(sample, sample.target, points.xyz[points.role == ROLE_TARGET],
+                                               given.T_cam_target)
+        T_base, info_b = self.refiner.refine(sample, sample.base, points.xyz[points.role == ROLE_BASE], T_base0)
+        T_asm = assembled_pose(kit, sample.target, T_base) if info_b["kept"] else given.T_cam_assembled
+        elapsed = time.perf_counter() - t0
+        info = {**given.info, "refine": {"target": info_t, "base": info_b, "time_s": elapsed, "from": given.method}}
+        return replace(given, method=self.name, T_cam_target=T_target, T_cam_assembled=T_asm, T_cam_base=T_base,
+                       time_s=(given.time_s or 0.0) + elapsed, info=info)

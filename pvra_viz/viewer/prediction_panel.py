@@ -171,6 +171,7 @@ class PredictionPanel:
         self.drawn_at = {}
         methods = self.registry.methods()
         if sample is None or self.dp.dataset is None:
+            self.registry.runner.withdraw(self)  # this tab shows no sample now: its queued work is dropped
             for method in methods:
                 self.layers.clear(method.slot)
             self._after_results()

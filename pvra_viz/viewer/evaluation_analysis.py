@@ -210,7 +210,7 @@ class EvaluationAnalysis:
             self.whatif_md.content = "#### What-if\n\n*No what-if columns in samples.csv* (an older evaluation)."
             self._set_choices(self.whatif_cell, {})
         else:
-            self.whatif_md.content = ("#### What-if: each error component removed (all steps)\n\nStep Acc@0.15d / "
+            self.whatif_md.content = ("#### What-if, all steps: the failing samples each removal makes pass\n\nStep Acc@0.15d / "
                                       "SLA-AUC over the evaluated samples with that component of the estimate "
                                       "replaced by the ground truth's; (n): failing samples it would make pass.\n\n"
                                       + table.markdown())

@@ -181,7 +181,9 @@ def test_failures_worst_first_opens_the_sample_and_tags_survive_a_restart(app_fa
     worst = _worst(cli, "pert")
     first = page.get_by_role("button", name=f"1. {worst} ")
     first.wait_for(timeout=T_MS)
-    first.click()
+    first.click()  # shown in the Failures view's own 3D area (tests/browser/test_failures_walk.py) ...
+    wait_until(lambda: panel.selected is not None and panel.selected.sample_id == worst, what="the row selected")
+    page.get_by_role("button", name="Show in Dataset view").click()  # ... and in the Dataset view
     wait_until(lambda: session.view.value == "Dataset", what="the Dataset view")
     dataset_panel = session.panels["Dataset"]
     wait_until(lambda: dataset_panel.shown.sample is not None and dataset_panel.shown.sample.id == worst,
@@ -318,7 +320,11 @@ def test_views_untouched_defaults(app_factory, open_page, scored):
     assert evaluation.out_text.value == "" and evaluation.stop_button.disabled and not evaluation.progress.visible
     assert evaluation.plot is None and evaluation.report.content == ""
     assert page.get_by_role("button", name="Run evaluation").is_enabled()
-    # Neither view draws a 3D scene of its own: after the Dataset view has drawn a sample, the
+    # The analysis panel waits for an evaluation: nothing of it in the page yet.
+    assert not evaluation.analysis.folder.visible and not evaluation.analysis.compare_folder.visible
+    assert evaluation.analysis.hist_plot is None and evaluation.analysis.hist_bin.value == "-"
+    assert page.get_by_role("button", name="Open bin in Failures").count() == 0
+    # With no evaluation open neither view draws a 3D scene: after the Dataset view has drawn a sample, the
     # Failures view shows none of its points or boxes.
     _pick(page, "View", "Dataset")
     dataset_panel = session.panels["Dataset"]
@@ -451,3 +457,82 @@ def test_analysis_bins_cells_and_comparison_open_exactly_their_samples(app_facto
     page.get_by_role("button", name="Open comparison list in Failures").click()
     wait_until(lambda: failures.folder_path == other.resolve(), what="B opened in the Failures view")
     assert _listed_ids(page, failures, len(broken)) == broken
+
+
+class Confused:
+    """The ground truth, except: view 0 of each step labels its target points as base, and view 1
+    estimates the target 50 mm off (a translation error that the what-if removes)."""
+
+    name = "confused"
+
+    def __init__(self) -> None:
+        from pvra_viz.predictors.oracle import GroundTruthPredictor
+
+        self.gt = GroundTruthPredictor("confused", n_points=2000)
+
+    def predict(self, sample) -> Prediction:
+        p = self.gt.predict(sample)
+        view = int(sample.id.rsplit("/", 1)[-1])
+        if view == 0:
+            p.role = np.where(p.role == roles.ROLE_TARGET, roles.ROLE_BASE, p.role).astype(p.role.dtype)
+        if view == 1:
+            p.T_cam_target = p.T_cam_target.copy()
+            p.T_cam_target[:3, 3] += np.array([0.05, 0.0, 0.0])
+        return p
+
+
+def test_analysis_confusion_whatif_and_paired_lists_open_exactly_their_samples(app_factory, open_page, scored, tmp_path):
+    app = app_factory(data=scored["data"])
+    if not hasattr(app, "methods"):
+        pytest.skip("the app has no method registry")
+    app.methods.add(Confused(), "test: confused")
+    page, session = open_page(app)
+    _pick(page, "View", "Evaluation")
+    panel = session.panels["Evaluation"]
+    wait_until(lambda: "confused" in panel.method_boxes, what="the method's checkbox")
+    page.get_by_role("checkbox", name="gt (ground-truth oracle)").check()
+    input_for(page, "Output folder").fill(str(tmp_path / "confused_eval"))
+    wait_until(lambda: panel.gt_box.value and panel.out_text.value.endswith("confused_eval"), what="the inputs")
+    page.get_by_role("button", name="Run evaluation").click()
+    page.get_by_text("Done (12 of 12 samples").wait_for(timeout=120000)
+    rows = _rows(tmp_path / "confused_eval" / "samples.csv")
+    view = lambda r: int(r["sample_id"].rsplit("/", 1)[-1])  # noqa: E731
+    mislabelled = sorted(r["sample_id"] for r in rows if r["method"] == "confused" and view(r) == 0)
+    shifted = sorted(r["sample_id"] for r in rows if r["method"] == "confused" and view(r) == 1)
+    assert len(mislabelled) == len(shifted) == 4
+    assert {r["sample_id"] for r in rows if r["method"] == "confused" and r["pass"] == "0"} == set(shifted)
+    failures = session.panels["Failures"]
+
+    # The confusion matrix as the page shows it: every target point of view 0 counted as base.
+    n_target_as_base = sum(int(r["roles_target_as_base"]) for r in rows if r["method"] == "confused")
+    assert n_target_as_base > 0
+    methods = list(dict.fromkeys(r["method"] for r in rows))  # one matrix per method, in this order
+    matrix = page.locator("table").filter(has_text="true \\ predicted").nth(methods.index("confused"))
+    matrix.wait_for(timeout=T_MS)
+    assert f"{n_target_as_base:,}" in matrix.inner_text()
+    _pick(page, "Confusion cell", "confused: target as base (4)")
+    page.get_by_role("button", name="Open confusion cell in Failures").click()
+    wait_until(lambda: session.view.value == "Failures", what="the Failures view")
+    assert _listed_ids(page, failures, 4) == mislabelled
+
+    # What-if: the 50 mm shift is all translation; removing it from the target pose passes them.
+    _pick(page, "View", "Evaluation")
+    page.get_by_text("What-if, all steps: the failing samples each removal makes pass").wait_for(timeout=T_MS)
+    _pick(page, "What-if cell", "confused: translation removed (target pose) (4)")
+    page.get_by_role("button", name="Open what-if samples in Failures").click()
+    wait_until(lambda: session.view.value == "Failures", what="the Failures view")
+    assert _listed_ids(page, failures, 4) == shifted
+
+    # The paired comparison: the oracle passes everywhere, so the shifted views are exactly where
+    # they disagree (A and B in samples.csv's order of methods).
+    _pick(page, "View", "Evaluation")
+    if methods[0] == "confused":
+        text, option = "fixed by B: 4", "confused -> gt: fixed by gt (4)"
+    else:
+        text, option = "broken by B: 4", "gt -> confused: broken by confused (4)"
+    page.get_by_text(text).first.wait_for(timeout=T_MS)
+    _pick(page, "Paired list", option)
+    page.get_by_role("button", name="Open paired list in Failures").click()
+    wait_until(lambda: session.view.value == "Failures", what="the Failures view")
+    assert _listed_ids(page, failures, 4) == shifted
+    assert {r.method for r in failures.shown} == {"confused"}  # the failing method's rows: why it failed

@@ -145,6 +145,15 @@ class EvaluationAnalysis:
         except triage.TriageError as e:
             self.session.notify("Cannot analyse the evaluation", str(e), error=True)
             return False
+        try:
+            self._analyse(folder, rows)
+        except Exception as e:  # an odd table must not take the Evaluation view's report with it
+            self.session.notify("Cannot analyse the evaluation", f"{folder / 'samples.csv'}: {type(e).__name__}: {e}",
+                                error=True)
+            return False
+        return True
+
+    def _analyse(self, folder: Path, rows: list[triage.Row]) -> None:
         with self._lock:
             self.folder_path, self.rows = folder, rows
             self.hist = analysis.histogram(rows)
@@ -168,7 +177,6 @@ class EvaluationAnalysis:
             self.compare_folder.visible = True
             if self.other_path is not None:
                 self._recompare()
-        return True
 
     def _draw_histogram(self) -> None:
         fig = histogram_figure(self.hist)

@@ -61,6 +61,11 @@ def _prepare_dataset(app, path: str, methods: list[tuple[str, str]] | None = Non
         start_auto_evaluation(app, dataset)
 
 
+def auto_evaluate_wanted(args: argparse.Namespace) -> bool:
+    """Evaluate in the background at start unless --no-auto-evaluate or the user gave an evaluation."""
+    return bool(args.auto_evaluate and not args.evaluation)
+
+
 def method_options(args: argparse.Namespace) -> list[tuple[str, str]]:
     """(kind, value) of every --checkpoint, --model and --predictions, in that order."""
     return ([("checkpoint", v) for v in args.checkpoint] + [("model", v) for v in args.model]
@@ -127,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(f"pvra-viz: kit '{kit.name}' ({len(kit.parts)} parts, {kit.n_steps} steps)")
     threading.Thread(target=_prepare_dataset, args=(app, args.data or "demo", method_options(args),
-                                                     args.auto_evaluate and not args.evaluation), daemon=True).start()
+                                                     auto_evaluate_wanted(args)), daemon=True).start()
     print(f"pvra-viz: open {app.open_url} in a browser (Ctrl-C to stop)", flush=True)
     try:
         threading.Event().wait()

@@ -1,0 +1,67 @@
+"""The start-up background evaluation without a browser: what it writes and where, that it stops,
+and that the command line turns it off (--no-auto-evaluate, or --evaluation DIR)."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+
+from pvra_viz import triage
+from pvra_viz.datasets import open_dataset
+from pvra_viz.viewer.auto_evaluate import start_auto_evaluation
+from pvra_viz.viewer.prediction_methods import MethodRegistry
+from tests.tiny_data import tiny_6dapose  # noqa: F401  (fixture)
+from tests.viewer.perturbed_predictor import PerturbedPredictor
+
+
+class _App:
+    """What start_auto_evaluation reads of a ViewerApp."""
+
+    def __init__(self, root) -> None:
+        self.lock = threading.RLock()
+        self.sessions = {}
+        self.methods = MethodRegistry()
+        self.evaluations_root = root
+
+
+def test_writes_the_loaded_methods_rows_into_the_evaluation_root(tiny_6dapose, tmp_path):  # noqa: F811
+    app = _App(tmp_path / "evaluations")
+    assert start_auto_evaluation(app, open_dataset(tiny_6dapose)) is None  # nothing loaded: nothing to do
+    app.methods.add(PerturbedPredictor(n_points=500, annotations_root="annotations"), "test")
+    dataset = open_dataset(tiny_6dapose)
+    seen = []
+    job = start_auto_evaluation(app, dataset)
+    job.listen(lambda j: seen.append((j.state, j.done)))
+    job.thread.join(timeout=300)
+    try:
+        assert app.auto_evaluation is job and job.state == "done", (job.state, job.error)
+        assert job.out_dir.parent == app.evaluations_root and job.out_dir.name.startswith("auto-")
+        rows = triage.read_samples_csv(job.out_dir / "samples.csv")
+        assert {r.method for r in rows} == {"perturbed"} and len(rows) == len(dataset) == job.total
+        assert (job.out_dir / "report.json").is_file()
+        assert seen[-1] == ("done", len(dataset)) and "Background evaluation of perturbed" in job.status_text()
+    finally:
+        app.methods.stop()
+
+
+def test_stop_before_any_sample_is_a_failure_said_in_words(tiny_6dapose, tmp_path):  # noqa: F811
+    app = _App(tmp_path / "evaluations")
+    app.methods.add(PerturbedPredictor(n_points=500, annotations_root="annotations"), "test")
+    from pvra_viz.viewer.auto_evaluate import AutoEvaluation
+
+    job = AutoEvaluation(open_dataset(tiny_6dapose), [], tmp_path / "out", ["perturbed"])
+    job.stop()
+    job.start().thread.join(timeout=60)
+    assert job.state == "failed" and "stopped before any sample" in job.error
+    assert "failed" in job.status_text() and not (tmp_path / "out").exists()
+    app.methods.stop()
+
+
+def test_command_line_turns_it_off():
+    from pvra_viz.commands.app import add_arguments, auto_evaluate_wanted
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert auto_evaluate_wanted(parser.parse_args([]))  # `python app.py`: on
+    assert not auto_evaluate_wanted(parser.parse_args(["--no-auto-evaluate"]))
+    assert not auto_evaluate_wanted(parser.parse_args(["--evaluation", "somewhere"]))  # the caller's own

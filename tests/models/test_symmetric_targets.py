@@ -143,3 +143,29 @@ def test_the_symmetry_cache_is_not_fooled_by_a_reused_id():
     del g
     gc.collect()
     np.testing.assert_allclose(part_symmetries(kit, "sun_gear"), S)
+
+
+def test_continuous_symmetries_train_on_the_real_nema17_kit(nema17_spec, tmp_path):
+    """The real kit declares a continuous symmetry for every part: its equivalent sets are the
+    10-degree steps about the axis, and a training step's loss is finite and differentiable."""
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.datasets.synth import SynthConfig, generate
+    from pvra_viz.kits.spec import load_spec
+    from pvra_viz.models.data import TrainingViews
+    from pvra_viz.models.loss import pvra_loss
+    from pvra_viz.models.network import PvraNet
+    from tests.models.conftest import fps_keypoints
+
+    kit = load_spec(nema17_spec)
+    generate(kit, tmp_path / "d", SynthConfig(width=160, height=120, views_per_step=1, seed=4), progress=False)
+    dataset = open_dataset(tmp_path / "d")
+    cfg = tiny_config()
+    views = TrainingViews(dataset, cfg, fps_keypoints(dataset.kit), augment=False)
+    batch = collate([views[i] for i in range(len(views))])
+    assert batch["kp_target"].shape[1] == 36 and int(batch["kp_assembled_valid"].sum(1).min()) >= 36
+    torch.manual_seed(0)
+    net = PvraNet(cfg)
+    out = net(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
+    losses = pvra_loss(out, batch, cfg.seg_role_weights)
+    losses["loss"].backward()
+    assert all(torch.isfinite(v) for v in losses.values())

@@ -43,6 +43,7 @@ class PredictionPanel:
         self.sample = None
         self.results: dict[str, Scored] = {}            # method -> its prediction on the shown sample
         self.running: set[str] = set()
+        self.pending: dict[str, Future] = {}            # method -> the future this tab waits for on the shown sample
         self.drawn_at: dict[str, float] = {}            # method -> perf_counter() when its boxes were sent
         self.last_shown_ms = 0.0                        # what sample_shown took (bench)
         self.disabled: dict[str, set[int]] = {"target": set(), "assembled": set()}
@@ -168,6 +169,7 @@ class PredictionPanel:
         self.sample = sample
         self.results = {}
         self.running = set()
+        self.pending = {}
         self.drawn_at = {}
         methods = self.registry.methods()
         if sample is None or self.dp.dataset is None:
@@ -184,6 +186,7 @@ class PredictionPanel:
                 self._caption_when_scored(method, sample)
             else:
                 self.running.add(method.name)
+                self.pending[method.name] = future
                 self.layers.clear(method.slot)
                 future.add_done_callback(self.dp.applier.on_done(functools.partial(self._arrived, method, sample)))
         self._after_results()
@@ -232,7 +235,8 @@ class PredictionPanel:
         if not future.cancelled() and future.exception() is not None:
             return
         with self._lock:
-            if sample is not self.sample or self.registry.get(method.name) is not method:
+            if (sample is not self.sample or self.registry.get(method.name) is not method
+                    or self.pending.get(method.name) is not future):  # (an older request's late news)
                 return
             if future.cancelled():  # dropped from the queue: say so rather than "running..." for ever
                 self.running.discard(method.name)

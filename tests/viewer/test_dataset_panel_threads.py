@@ -154,3 +154,45 @@ def test_a_busy_tab_does_not_stall_predictions_for_everyone(tiny_dataset):
     finally:
         gate.set()
         app.stop()
+
+
+def test_next_while_a_method_runs_predicts_the_sample_on_screen_first(tiny_dataset):
+    """Go to a sample while a slow method is busy, then Next at once: when the method is free it
+    runs the sample now on screen, not the one skipped over, and the tab draws it."""
+    from pvra_viz.predictors.oracle import GroundTruthPredictor
+
+    app = ViewerApp(load_kit("demo"), port=0, data=str(tiny_dataset))
+    gate = threading.Event()
+
+    class GatedOracle:
+        name = "gated"
+
+        def __init__(self) -> None:
+            self.truth = GroundTruthPredictor("gated")
+            self.calls: list[str] = []
+
+        def predict(self, sample):
+            self.calls.append(sample.id)
+            gate.wait(WAIT_S)  # busy until the test lets it go
+            return self.truth.predict(sample)
+
+    method = GatedOracle()
+    try:
+        with headless_tab(app) as session:
+            session.view.value = "Dataset"
+            panel = session.panels["Dataset"]
+            app.methods.add(method, "test")  # starts on the first sample and stays busy there
+            panel.go(2, 0)
+            panel.next_button.value = True  # Next right away: the tab answers while the method is busy
+            assert panel.shown.sample.id == panel.dataset.global_id(2, 1)
+            assert "gated" in panel.predictions.running
+            pending = panel.predictions.pending["gated"]
+            gate.set()
+            pending.result(WAIT_S)
+            assert method.calls[1] == panel.dataset.global_id(2, 1)  # the shown sample went first
+            panel.applier.flush(WAIT_S)
+            assert "gated" in panel.predictions.results and "gated" not in panel.predictions.running
+            assert (0, "target") in panel.predictions.layers.boxes
+    finally:
+        gate.set()
+        app.stop()

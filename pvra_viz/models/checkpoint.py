@@ -86,9 +86,25 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> Checkpoint:
     for key in ("model", "kit", "keypoints"):
         if key not in config:
             raise CheckpointError(f"{path}: config has no {key!r}")
+    _check_config_k(config, path)
     _check_field_types(data, path)
     return Checkpoint(path, int(data["epoch"]), int(data["it"]), float(data["best_prec"]), data["model_state"],
                       data.get("optimizer_state"), config)
+
+
+def _check_config_k(config: dict, path: Path) -> None:
+    """K (keypoints per part) in the config within the bound every other door applies (1..256)."""
+    from pvra_viz.keypoints.limits import KeypointCountError, check_k
+
+    for field, holder, key in (("keypoints.k", config.get("keypoints"), "k"),
+                               ("model.k_keypoints", config.get("model"), "k_keypoints")):
+        if not isinstance(holder, dict):
+            raise CheckpointError(f"{path}: config field '{field.split('.')[0]}' must be an object, got {holder!r}"[:300])
+        if key in holder or field == "keypoints.k":
+            try:
+                check_k(holder.get(key), f"{path}: config field '{field}'")
+            except KeypointCountError as e:
+                raise CheckpointError(str(e)) from None
 
 
 def _check_field_types(data: dict, path: Path) -> None:

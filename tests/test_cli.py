@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -56,3 +58,29 @@ def test_pvra_viz_help_lists_the_commands():
         assert name in result.stdout
     result = _run("-m", "pvra_viz.cli", "nonsense")
     assert result.returncode == 2 and "unknown command 'nonsense'" in result.stderr
+
+
+def test_malformed_inputs_of_train_and_predict_are_one_line_naming_the_option(tmp_path, capsys):
+    """Found trying each command with malformed input: each was a traceback before."""
+    from pvra_viz.cli import main
+
+    (tmp_path / "weights.pt").write_text("not a torch file")
+    import torch
+
+    torch.save([torch.zeros(2)], tmp_path / "list.pt")
+    data = str(tmp_path / "no_data")  # never opened: each input is checked first
+    for argv, message in (
+            (["train", "--data", data, "--set", "n_points=abc"], "--set 'n_points=abc': field 'n_points' must be like 2048 (int), got 'abc'"),
+            (["train", "--data", data, "--set", "sa_mlps=5"], "--set 'sa_mlps=5': field 'sa_mlps' must be like"),
+            (["train", "--data", data, "--cnn-weights", str(tmp_path / "weights.pt")],
+             f"--cnn-weights {tmp_path / 'weights.pt'}: not a torch file of plain tensors"),
+            (["train", "--data", data, "--cnn-weights", str(tmp_path / "list.pt")],
+             f"--cnn-weights {tmp_path / 'list.pt'}: expected a state dict (names -> tensors), got list")):
+        assert main([*argv, "--out", str(tmp_path / "run"), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(SystemExit) as e:  # argparse: usage and one error line, exit 2
+        main(["predict", "--pred", "gt", "--data", data, "--steps", "a,b", "--out", str(tmp_path / "p.jsonl")])
+    assert e.value.code == 2
+    assert "argument --steps: expected step numbers separated by commas" in capsys.readouterr().err

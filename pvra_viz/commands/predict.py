@@ -23,7 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="dataset folder (6DAPose or BOP layout)")
     parser.add_argument("--kit", default=None, help="assembly spec (default: the dataset's own kit)")
     parser.add_argument("--split", default=None, help="BOP split folder")
-    parser.add_argument("--steps", default=None, help="comma-separated steps (default: all)")
+    from pvra_viz.commands.evaluate import _steps
+
+    parser.add_argument("--steps", type=_steps, default=None, metavar="1,2,3", help="comma-separated steps (default: all)")
     parser.add_argument("--limit", type=int, default=None, metavar="N", help="N samples spread over the dataset")
     parser.add_argument("--votes", action="store_true", help="also store per-point votes and inliers (large)")
     parser.add_argument("--out", required=True, help="records file to write (.jsonl; its .npz goes beside it)")
@@ -50,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         dataset = open_dataset(args.data, kit=args.kit, split=args.split)
-        steps = [int(s) for s in args.steps.split(",")] if args.steps else None
+        steps = args.steps
     except (DatasetError, ValueError) as e:
         print(f"pvra-viz predict: {e}", file=sys.stderr)
         return 2

@@ -57,8 +57,33 @@ def _overrides(items: list[str]) -> dict:
             v = json.loads(value)
         except json.JSONDecodeError:
             v = value
+        try:
+            ModelConfig.from_dict({key: v})  # the field's type, said now rather than as a traceback mid-build
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"--set {item!r}: {e}") from None
         out[key] = tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
     return out
+
+
+def _check_cnn_weights(path: str) -> None:
+    """ValueError naming the file unless it is a state dict torch reads with weights_only=True."""
+    import pickle
+
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise ValueError(f"--cnn-weights {path}: no such file") from None
+    except pickle.UnpicklingError as e:
+        raise ValueError(f"--cnn-weights {path}: not a torch file of plain tensors (read with weights_only=True; nothing in it "
+                         f"was run): {str(e).splitlines()[0][:120]}") from None
+    except (RuntimeError, EOFError, OSError, ValueError, KeyError) as e:
+        raise ValueError(f"--cnn-weights {path}: not a readable torch file: {str(e).splitlines()[0][:200]}") from None
+    if isinstance(state, dict) and "state_dict" in state:
+        state = state["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"--cnn-weights {path}: expected a state dict (names -> tensors), got {type(state).__name__}")
 
 
 # What the trainer writes into --out (pvra_viz/models/train.py); a previous run is these files.
@@ -127,6 +152,8 @@ def run(args: argparse.Namespace) -> int:
         aside.rmdir()
 
     try:
+        if args.cnn_weights:
+            _check_cnn_weights(args.cnn_weights)
         opts = TrainOptions(data=args.data, val=args.val, kit=args.kit, annotations=args.annotations,
                             preset=args.preset, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
                             out=args.out, resume=args.resume, device=args.device, limit=args.limit,

@@ -60,6 +60,7 @@ def main() -> None:
             session = _Session(server)
             failures = session.panels["Failures"] = FailuresPanel(session)
             panel = EvaluationAnalysis(session)
+            panel.set_active(True)  # the Evaluation view open: the plots are sent (to no browser)
             emit(f"analysis_show_{n}", median_ms(lambda: panel.show(folder), args.repeats), "ms",
                  rows=3 * n, goal="once per evaluation shown")
             failures.open_folder(folder)

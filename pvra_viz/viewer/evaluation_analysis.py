@@ -91,6 +91,10 @@ class EvaluationAnalysis:
         self.choices: dict[int, dict[str, tuple[Path, Cell]]] = {}
         self.hist_plot = None
         self.scatter_plot = None
+        # Plotly's 3 MB script goes to a tab with its first plot: drawn only once the Evaluation view
+        # is open (a start-up evaluation must not load every tab that never looks at it).
+        self.active = False
+        self._pending: dict[str, object] = {}  # "hist" / "scatter" -> figure not sent yet
         gui = session.client.gui
         self.folder = gui.add_folder("Analysis", visible=False)
         with self.folder:
@@ -179,13 +183,7 @@ class EvaluationAnalysis:
                 self._recompare()
 
     def _draw_histogram(self) -> None:
-        fig = histogram_figure(self.hist)
-        if self.hist_plot is None:
-            with self.folder:
-                self.hist_plot = self.session.client.gui.add_plotly(fig, aspect=1.3, order=self.hist_bin.order - 0.5,
-                                                                    config={"displayModeBar": False})
-        else:
-            self.hist_plot.figure = fig
+        self._plot("hist", histogram_figure(self.hist))
         folder = self.folder_path
         options = {}
         for method in self.hist.counts:
@@ -238,6 +236,33 @@ class EvaluationAnalysis:
             options[f"{c.label_a} -> {c.label_b}: fixed by {c.label_b} ({len(c.fixed)})"] = (self.folder_path, c.fixed)
             options[f"{c.label_a} -> {c.label_b}: broken by {c.label_b} ({len(c.broken)})"] = (self.folder_path, c.broken)
         self._set_choices(self.paired_list, options)
+
+    def set_active(self, active: bool) -> None:
+        """Called by the Evaluation view when it opens or closes: draws the plots waiting for it."""
+        with self._lock:
+            self.active = active
+            if active:
+                for which, fig in list(self._pending.items()):
+                    self._plot(which, fig)
+
+    def _plot(self, which: str, fig) -> None:
+        """Send ``fig`` as the histogram or the scatter (now if the view is open, else when it opens)."""
+        if not self.active:
+            self._pending[which] = fig
+            return
+        self._pending.pop(which, None)
+        handle = self.hist_plot if which == "hist" else self.scatter_plot
+        if handle is not None:
+            handle.figure = fig
+            return
+        folder, before = (self.folder, self.hist_bin) if which == "hist" else (self.compare_folder, self.compare_md)
+        with folder:
+            handle = self.session.client.gui.add_plotly(fig, aspect=1.3 if which == "hist" else 1.0,
+                                                        order=before.order - 0.5, config={"displayModeBar": False})
+        if which == "hist":
+            self.hist_plot = handle
+        else:
+            self.scatter_plot = handle
 
     def _set_choices(self, dropdown, options: dict[str, tuple[Path, Cell]]) -> None:
         self.choices[id(dropdown)] = options
@@ -301,13 +326,7 @@ class EvaluationAnalysis:
             c = analysis.compare(self.rows, a, self.other_rows, b, label_a=f"{self.folder_path.name} {a}",
                                  label_b=f"{self.other_path.name} {b}")
             self.comparison = c
-            fig = scatter_figure(c)
-            if self.scatter_plot is None:
-                with self.compare_folder:
-                    self.scatter_plot = self.session.client.gui.add_plotly(
-                        fig, aspect=1.0, order=self.compare_md.order - 0.5, config={"displayModeBar": False})
-            else:
-                self.scatter_plot.figure = fig
+            self._plot("scatter", scatter_figure(c))
             self.compare_md.content = (f"A: `{self.folder_path}` ({a})  \nB: `{self.other_path}` ({b})  \n"
                                        + c.markdown())
             self._set_choices(self.compare_list, {

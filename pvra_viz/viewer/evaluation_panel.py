@@ -142,6 +142,7 @@ class EvaluationPanel:
     def set_active(self, active: bool) -> None:
         self.folder.visible = active
         self.root_frame.visible = active
+        self.analysis.set_active(active)
         if active:
             self._describe_dataset()
 

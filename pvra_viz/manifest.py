@@ -72,9 +72,11 @@ def _entries(folder: Path, skip: str) -> tuple[list[str], list[str], list[str]]:
     return sorted(files), sorted(empty), sorted(others)
 
 
-def record_folder(folder: str | Path, command: str) -> Path:
+def record_folder(folder: str | Path, command: str, with_times: bool = True) -> Path:
     """Write the manifest of ``folder``: every regular file in it now (the command's own writes:
-    the folder held only its files before, see :func:`check_replaceable`). Returns its path."""
+    the folder held only its files before, see :func:`check_replaceable`). Returns its path.
+    ``with_times=False`` leaves out the write time and the files' mtimes (sizes and hashes only),
+    for a command whose output must be the same bytes for the same input (synth with a seed)."""
     folder = Path(folder)
     name = manifest_name(command)
     files, empty, _ = _entries(folder, skip=name)
@@ -84,9 +86,13 @@ def record_folder(folder: str | Path, command: str) -> Path:
             continue
         p = folder / rel
         st = p.stat()
-        listed[rel] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": _sha256(p)}
-    doc = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "command": command,
-           "written": datetime.now().astimezone().isoformat(timespec="seconds"), "files": listed, "empty_folders": empty}
+        listed[rel] = {"size": st.st_size, "sha256": _sha256(p)}
+        if with_times:
+            listed[rel]["mtime_ns"] = st.st_mtime_ns
+    doc = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "command": command}
+    if with_times:
+        doc["written"] = datetime.now().astimezone().isoformat(timespec="seconds")
+    doc.update(files=listed, empty_folders=empty)
     path = folder / name
     atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
     return path
@@ -143,7 +149,7 @@ def _unchanged(path: Path, entry) -> bool:
         st = path.stat()
         if st.st_size != entry["size"]:
             return False
-        if st.st_mtime_ns == entry["mtime_ns"]:
+        if "mtime_ns" in entry and st.st_mtime_ns == entry["mtime_ns"]:
             return True
         return _sha256(path) == entry["sha256"]  # copied (new mtime) but the same bytes
     except (OSError, KeyError, TypeError):

@@ -484,7 +484,7 @@ def generate(kit: Kit, out: str | Path, config: SynthConfig, progress: bool = Tr
         summary = generate_into(kit, tmp, config, progress, staged=True)
         from pvra_viz import manifest
 
-        manifest.record_folder(tmp, MANIFEST_COMMAND)  # what a later --overwrite may replace, and only that
+        manifest.record_folder(tmp, MANIFEST_COMMAND, with_times=False)  # what a later --overwrite may replace; no times: same seed, same bytes
         if out.is_dir():
             check_replaceable(out)  # again: generating takes a while, and someone may have written there meanwhile
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))

@@ -22,7 +22,10 @@ from pvra_viz.viewer.failures_text import scene_caption
 from pvra_viz.viewer.prediction_layers import PredictionLayers
 from pvra_viz.viewer.sample_layers import SampleLayers, box_corners_cam, point_colours
 
-POINT_SIZE_M = 0.0012
+POINT_SIZE_M = 0.0015
+# The network's input count: framed close, every point of a 640x480 frame is several pixels wide,
+# and a software-rendered browser redraws them all every frame (the list beside it must stay quick).
+POINTS_SHOWN = 12288
 PREDICTION_WAIT_S = 120.0   # a CPU network on a busy machine; a hung predictor only leaves the boxes out
 LABEL_OFFSET_M = 0.01
 
@@ -83,7 +86,7 @@ class FailuresScene:
             return
         try:
             step, index = dataset.locate(row.sample_id)
-            sample, cloud = dataset.sample_with_cloud(step, index, n_points=None, seed=0, normals=False)
+            sample, cloud = dataset.sample_with_cloud(step, index, n_points=POINTS_SHOWN, seed=0, normals=False)
         except Exception as e:  # a missing or broken sample is said in the panel, the view goes on
             self.frame.visible = False
             self.on_drawn(f"**Cannot show `{row.sample_id}`**: {e}")

@@ -207,6 +207,7 @@ def test_failures_worst_first_opens_the_sample_and_tags_survive_a_restart(app_fa
     assert saved["samples"][worst] == {"tags": ["occluded"], "note": "motor hides half the gear"}
 
     # A server restart: a new app reads the tags and the note back from the evaluation folder.
+    page.close()  # the old tab would go on drawing its 3D area, slowing the new one's software WebGL
     app.stop()
     app2 = app_factory(data=scored["data"])
     page2, session2 = open_page(app2)

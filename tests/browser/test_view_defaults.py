@@ -259,3 +259,12 @@ def test_failures_view_untouched_defaults_opens_on_real_rows(app_factory, open_p
     assert _points(img, roles.TARGET_RGB).sum() > 300 and _points(img, roles.BASE_RGB).sum() > 300
     assert scene.label is not None and scene.label.visible and scene.label.text.startswith("pvra: ")
     assert session.panels["Evaluation"].result is not None  # the Evaluation view shows the same run
+    # ...with its analysis of those rows: the histogram holds pvra's 24 samples, drawn in the page.
+    analysis = session.panels["Evaluation"].analysis
+    wait_until(lambda: analysis.folder_path == job.out_dir.resolve(), what="the analysis of the start-up run")
+    assert sum(analysis.hist.counts["pvra"]) == 24 and analysis.folder.visible
+    assert analysis.hist_plot is None  # plotly's script is sent only to a tab that opens the view
+    page.get_by_label("View").click()
+    page.get_by_role("option", name="Evaluation", exact=True).click()
+    page.get_by_text("e_step per sample").first.wait_for()
+    assert page.get_by_role("button", name="Open bin in Failures").is_visible()

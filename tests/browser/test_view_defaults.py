@@ -80,12 +80,13 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
     _keep(img, "dataset_default")
     sample = panel.shown.sample
     # Seen from the framed camera the target's dashed box spans a good part of the picture (it
-    # was about 50 of 1100 px from the sample's camera): measured on the box's own colour.
+    # was about 50 of 1100 px from the sample's camera): measured on the box's own colour
     box_mask = hue_mask(img, roles.TARGET_BOX_RGB, hue_tol_deg=12, min_sat=0.35, min_val=0.55)
     v, u = np.nonzero(box_mask)
     assert len(u) > 40
     span = max((u.max() - u.min()) / W, (v.max() - v.min()) / H)
-    assert span > 0.2, f"the target's box spans only {span:.0%} of the view"
+    # (about 50 px is 5 % of this view; framed with the base beside it, left of the panel: 15 %)
+    assert span > 0.1, f"the target's box spans only {span:.0%} of the view"
     kit = sample.kit
     target_part = kit.parts[sample.target]
     T_cam_target = sample.T_cam_part[sample.target]

@@ -677,7 +677,7 @@ def icp_method(name: str, masks: str, dataset=None, kit=None, spec: str | None =
     checkpoint, a records file, a plugin); ``icp-X``: of the built-in ``X``. Raises MethodError
     naming the spec when the mask method cannot be resolved.
     """
-    from pvra_viz.predictors.methods import Method, MethodError, PredictorMethod, resolve_method
+    from pvra_viz.predictors.methods import DerivedMethod, MethodError, PredictorMethod, resolve_method
 
     spec = spec or name
     if masks == GT_MASKS:
@@ -693,30 +693,6 @@ def icp_method(name: str, masks: str, dataset=None, kit=None, spec: str | None =
         raise MethodError(f"--pred {spec!r}: its masks come from the method {masks_spec!r}, which cannot be "
                           f"used: {e}") from None
 
-    class IcpMethod(Method):
-        """CAD-ICP-PCA on the roles of another Method (``masks``), which it runs per sample;
-        ``prediction_with_masks`` takes that method's Prediction where the caller has it."""
-
-        kind = "builtin"
-
-        def __init__(self):
-            super().__init__(name, spec, f"CAD-ICP-PCA on the roles of {mask_method.name} ({mask_method.source})")
-            self.masks = mask_method
-            self.masks_from = mask_method.name
-            self.predictor = IcpPcaPredictor(mask_method, name=name)
-
-        def _predict(self, sample) -> Prediction:
-            return self.predictor.predict_with_masks(sample, self.masks.prediction(sample))
-
-        def prediction_with_masks(self, sample, mask_prediction: Prediction) -> Prediction:
-            try:
-                p = self.predictor.predict_with_masks(sample, mask_prediction)
-            except Exception as e:  # predict_with_masks does not raise; belt and braces for a caller's loop
-                return failed(sample, self.name, f"{type(e).__name__}: {e}")
-            p.method = self.name
-            return p
-
-        def close(self) -> None:
-            self.masks.close()
-
-    return IcpMethod()
+    predictor = IcpPcaPredictor(mask_method, name=name)
+    return DerivedMethod(name, spec, f"CAD-ICP-PCA on the roles of {mask_method.name} ({mask_method.source})",
+                         mask_method, predictor.predict_with_masks, predictor)

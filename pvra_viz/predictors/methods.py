@@ -242,6 +242,36 @@ def resolve_methods(specs: list[str], dataset=None, *, kit=None, allow_plugins: 
     return methods
 
 
+class DerivedMethod(Method):
+    """A method computed from another Method's prediction of the same sample (``icp-X``,
+    ``refine-X``): ``derive(sample, source_prediction) -> Prediction``. It runs the source per
+    sample; ``prediction_with_masks`` takes the source's Prediction where the caller already has
+    it (``evaluate`` runs X once for X and its derived methods: see ``masks_from``)."""
+
+    kind = "builtin"
+
+    def __init__(self, name: str, spec: str, source: str, source_method: Method, derive, predictor=None):
+        super().__init__(name, spec, source)
+        self.masks = source_method        # the method whose prediction (roles, poses) this one uses
+        self.masks_from = source_method.name
+        self.derive = derive
+        self.predictor = predictor
+
+    def _predict(self, sample) -> Prediction:
+        return self.derive(sample, self.masks.prediction(sample))
+
+    def prediction_with_masks(self, sample, source_prediction: Prediction) -> Prediction:
+        try:
+            p = self.derive(sample, source_prediction)
+        except Exception as e:  # derive does not raise for a bad prediction; belt and braces for a caller's loop
+            return failed(sample, self.name, f"{type(e).__name__}: {e}")
+        p.method = self.name
+        return p
+
+    def close(self) -> None:
+        self.masks.close()
+
+
 def link_derived_specs(specs: list[str]) -> list[str]:
     """``icp-X`` or ``refine-X`` (no value) next to ``--pred X=VALUE`` on the same command line
     becomes ``icp-X=VALUE`` (``refine-X=VALUE``): that very method, in a spec that a worker
@@ -368,31 +398,6 @@ def _refine_method(name: str, source: str, dataset, kit, spec: str, source_value
         raise MethodError(f"--pred {spec!r}: it refines the poses of the method {source_spec!r}, which cannot be "
                           f"used: {e}") from None
 
-    class RefineMethod(Method):
-        """CAD refinement of another Method's prediction, which it runs per sample;
-        ``prediction_with_masks`` takes that method's Prediction where the caller has it
-        (``evaluate`` and the viewer run X once for X and refine-X)."""
-
-        kind = "builtin"
-
-        def __init__(self):
-            super().__init__(name, spec, f"CAD refinement of {source_method.name} ({source_method.source})")
-            self.source_method = source_method
-            self.masks_from = source_method.name
-            self.predictor = RefinePredictor(source_method, name=name)
-
-        def _predict(self, sample) -> Prediction:
-            return self.predictor.refine_prediction(sample, self.source_method.prediction(sample))
-
-        def prediction_with_masks(self, sample, source_prediction: Prediction) -> Prediction:
-            try:
-                p = self.predictor.refine_prediction(sample, source_prediction)
-            except Exception as e:  # a bad prediction is this sample's failure, never a crash
-                return failed(sample, self.name, f"{type(e).__name__}: {e}")
-            p.method = self.name
-            return p
-
-        def close(self) -> None:
-            self.source_method.close()
-
-    return RefineMethod()
+    predictor = RefinePredictor(source_method, name=name)
+    return DerivedMethod(name, spec, f"CAD refinement of {source_method.name} ({source_method.source})",
+                         source_method, predictor.refine_prediction, predictor)

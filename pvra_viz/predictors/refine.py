@@ -30,8 +30,8 @@ import numpy as np
 
 from pvra_viz.geometry import rotation_about_axis
 from pvra_viz.predictors import Prediction, failed
-from pvra_viz.predictors.icp_pca import (IcpPcaPredictor, IcpSettings, _FreeSpace, assembled_pose, batched_icp,
-                                         batched_scores, predicted_mask_points)
+from pvra_viz.predictors.icp_pca import (IcpPcaPredictor, IcpSettings, _FreeSpace, _invert_batch, assembled_pose,
+                                         batched_icp, batched_scores, predicted_mask_points)
 from pvra_viz.roles import ROLE_BASE, ROLE_TARGET
 
 
@@ -128,13 +128,13 @@ class CadRefiner:
         T0 = np.asarray(T_cam_part, np.float64)
         cands = np.stack([T0 @ rotation_about_axis(axis, a, point) for a in angles])
         # ICP works on T_model_cam (observed points into the model frame).
-        T_mc = _invert(cands)
+        T_mc = _invert_batch(cands)
         T_mc = batched_icp(obs, model, T_mc, max(s.search_distance * d, floor), s.search_iterations)
-        scores = batched_scores(_invert(T_mc), obs, model, free, self.icp.settings)
+        scores = batched_scores(_invert_batch(T_mc), obs, model, free, self.icp.settings)
         best = T_mc[int(np.argmin(scores))][None]
         for dist in s.schedule:
             best = batched_icp(obs, model, best, max(dist * d, floor), s.iterations)
-        T_ref = _invert(best)[0]
+        T_ref = _invert_batch(best)[0]
         before, after = batched_scores(np.stack([T0, T_ref]), obs, model, free, self.icp.settings)
         move = pose_change_m(T_ref, T0, part.bbox_corners, self._part_symmetries(part))
         info.update(score_before=float(before), score_after=float(after), move_d=move / d,
@@ -149,15 +149,6 @@ class CadRefiner:
             info["kept"] = True
             return T_ref, info
         return T0, info
-
-
-def _invert(T: np.ndarray) -> np.ndarray:
-    Rt = np.transpose(T[:, :3, :3], (0, 2, 1))
-    out = np.zeros_like(T)
-    out[:, :3, :3] = Rt
-    out[:, :3, 3] = -np.einsum("hij,hj->hi", Rt, T[:, :3, 3])
-    out[:, 3, 3] = 1.0
-    return out
 
 
 class RefinePredictor:

@@ -47,7 +47,15 @@ def find_table_plane(xyz: np.ndarray, distance_m: float, seed: int = 0) -> np.nd
         return None
     o3d.utility.random.seed(seed)  # segment_plane draws its hypotheses from open3d's global generator
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
-    plane, inliers = pcd.segment_plane(distance_threshold=distance_m, ransac_n=3, num_iterations=200)
+    # RANSAC's iterations run in parallel and the best of tied hypotheses depends on thread order:
+    # one thread makes the plane a function of the seed (training is reproducible; 4,000 points
+    # x 200 iterations take about a millisecond).
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        plane, inliers = pcd.segment_plane(distance_threshold=distance_m, ransac_n=3, num_iterations=200)
+    finally:
+        o3d.utility.set_max_threads(threads)
     if len(inliers) < 0.15 * len(xyz):
         return None
     plane = np.asarray(plane, np.float64)

@@ -152,14 +152,12 @@ class CameraFollower:
     position). Holds no lock while anything waits; its fields are single writes."""
 
     TOLERANCE_M = 1e-3
-    REAPPLY = 3  # framings sent again while the browser has not yet shown one
 
     def __init__(self, camera) -> None:
         self.camera = camera
         self.follow = True
         self.framing: Framing | None = None
         self._confirmed = False
-        self._reapplied = 0
 
     def frame(self, sample) -> Framing | None:
         """Frame ``sample``'s target and base now, and follow the next samples again."""
@@ -168,7 +166,7 @@ class CameraFollower:
         f = camera_framing(self.camera, sample)
         if f is None:
             return None
-        self.follow, self.framing, self._confirmed, self._reapplied = True, f, False, 0
+        self.follow, self.framing, self._confirmed = True, f, False
         apply_to_camera(self.camera, f)
         return f
 
@@ -185,8 +183,3 @@ class CameraFollower:
             self._confirmed = True
         elif self._confirmed:
             self.follow = False  # the user moved it: switches keep their camera until Frame target
-        elif self._reapplied < self.REAPPLY:
-            # A report elsewhere before ours was ever confirmed: the browser's own first camera
-            # (a tab that connected while we framed) overrode the framing. Frame again.
-            self._reapplied += 1
-            apply_to_camera(self.camera, f)

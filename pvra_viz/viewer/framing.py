@@ -158,8 +158,6 @@ class CameraFollower:
         self.follow = True
         self.framing: Framing | None = None
         self._confirmed = False
-        self._before: np.ndarray | None = None  # the camera's position when the framing was sent
-        self._resent = 0
 
     def frame(self, sample) -> Framing | None:
         """Frame ``sample``'s target and base now, and follow the next samples again."""
@@ -168,11 +166,7 @@ class CameraFollower:
         f = camera_framing(self.camera, sample)
         if f is None:
             return None
-        try:
-            self._before = np.asarray(self.camera.position, float).copy()
-        except Exception:  # no camera state yet
-            self._before = None
-        self.follow, self.framing, self._confirmed, self._resent = True, f, False, 0
+        self.follow, self.framing, self._confirmed = True, f, False
         apply_to_camera(self.camera, f)
         return f
 
@@ -184,15 +178,8 @@ class CameraFollower:
         f = self.framing
         if f is None or not self.follow:
             return
-        position = np.asarray(camera.position, float)
-        at_framing = np.linalg.norm(position - f.position) < self.TOLERANCE_M
+        at_framing = np.linalg.norm(np.asarray(camera.position, float) - f.position) < self.TOLERANCE_M
         if at_framing:
             self._confirmed = True
         elif self._confirmed:
             self.follow = False  # the user moved it: switches keep their camera until Frame target
-        elif (self._before is not None and np.linalg.norm(position - self._before) < self.TOLERANCE_M
-              and self._resent < 3):
-            # Back where it was before the framing, which the browser never showed: its own earlier
-            # state (a tab still connecting) overrode ours. A user's move goes elsewhere.
-            self._resent += 1
-            apply_to_camera(self.camera, f)

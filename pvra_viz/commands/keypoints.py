@@ -2,8 +2,8 @@
 
 Writes, for each part, <out>/<kit>/<part>/: farthest.txt (K = 8) and farthest_<K>.txt
 (one `x y z` line per keypoint, metres, part frame, as PVN3D reads them), corners.txt,
-center.txt, radius.txt and keypoints.json (mesh sha256, method, seed, per-keypoint origin and
-surface location). The same files as the Keypoints view of the app exports.
+center.txt, radius.txt and keypoints.json (the mesh's geometry hash, method, seed, per-keypoint
+origin and surface location). The same files as the Keypoints view of the app exports.
 
 A part whose existing keypoints.json holds manual, imported or fixed keypoints is left alone
 (FPS never silently overwrites a manual edit): pass --keep-fixed to keep its fixed keypoints

@@ -6,9 +6,14 @@ One folder per kit and part, ``<root>/<kit>/<part>/``:
   author's fork): one ``x y z`` line per keypoint, read by PVN3D with ``numpy.loadtxt``;
 - ``corners.txt`` (8 bbox corners, index 4*bx + 2*by + bz), ``center.txt`` (bbox centre),
   ``radius.txt`` (half the bbox diagonal);
-- ``keypoints.json``: what the text files cannot say (kit, part, mesh sha256 and units, K,
-  method and seed, per keypoint its origin and surface location) and the sha256 of each text
-  file written with it.
+- ``keypoints.json``: what the text files cannot say (kit, part, the mesh's geometry hash and
+  units, K, method and seed, per keypoint its origin and surface location) and the sha256 of
+  each text file written with it.
+
+The mesh is identified by ``mesh.geometry_sha256``: the sha256 of its float32 vertices and its
+faces (:func:`pvra_viz.kits.spec.geometry_sha256`), not of the mesh file's bytes, so
+``sha256sum`` of the file gives another value. Files written before it was named so call it
+``mesh.sha256`` (the same hash); the reader takes either.
 
 Numbers are written with Python's shortest round-trip repr, so export then import is exact.
 Every file is written atomically (temporary file, fsync, rename), the text files first and
@@ -39,6 +44,8 @@ from pvra_viz.kits.spec import Kit, Part
 FORMAT = "pvra-viz-keypoints"
 FORMAT_VERSION = 1
 JSON_NAME = "keypoints.json"
+MESH_HASH_FIELD = "geometry_sha256"  # keypoints.json's mesh.<this>: the geometry hash
+OLD_MESH_HASH_FIELD = "sha256"  # its name in files written before (the same hash, misleadingly named)
 DRAFT_NAME = "keypoints.draft.json"
 _FARTHEST = re.compile(r"^farthest_?(\d+)\.txt$")
 
@@ -50,6 +57,13 @@ class KeypointFileError(ValueError):
 def annotation_dir(root: str | Path, kit_name: str, part_name: str) -> Path:
     """``<root>/<kit>/<part>``, refusing names that would leave root (UnsafePathError)."""
     return safe_join(root, check_name(kit_name, "kit name"), check_name(part_name, "part name"))
+
+
+def recorded_geometry_sha256(meta: dict | None) -> str | None:
+    """The geometry hash of the mesh the keypoints were made on, as a keypoints.json records it:
+    ``mesh.geometry_sha256``, or ``mesh.sha256`` in a file written before that name."""
+    mesh = (meta or {}).get("mesh") or {}
+    return mesh.get(MESH_HASH_FIELD) or mesh.get(OLD_MESH_HASH_FIELD)
 
 
 def farthest_names(k: int) -> list[str]:
@@ -116,7 +130,7 @@ def export_files(kit_name: str, part: Part, state: KeypointSet, mesh_units: str 
         "format": FORMAT, "version": FORMAT_VERSION,
         "kit": kit_name, "part": part.name,
         "mesh": {"file": None if part.mesh_path is None else Path(part.mesh_path).name,
-                 "sha256": part.mesh_sha256, "units": mesh_units},
+                 MESH_HASH_FIELD: part.mesh_sha256, "units": mesh_units},
         "units": "m", "frame": f"the frame of part '{part.name}' (its mesh's coordinates)",
         "k": state.k,
         "method": state.settings.to_dict(),
@@ -214,8 +228,9 @@ class Imported:
 
     @property
     def mesh_sha256(self) -> str | None:
-        """The sha256 of the mesh the keypoints were made on, as keypoints.json records it."""
-        return ((self.meta or {}).get("mesh") or {}).get("sha256")
+        """The geometry hash of the mesh the keypoints were made on, as keypoints.json records it
+        (``mesh.geometry_sha256``, or the older name ``mesh.sha256``); compare with Part.mesh_sha256."""
+        return recorded_geometry_sha256(self.meta)
 
 
 MAX_KEYPOINT_FILE_BYTES = 1024 * 1024  # 256 rows of 'x y z' are about 20 kB
@@ -256,8 +271,8 @@ def check_meta(meta, json_path: Path) -> dict:
     if "mesh" in meta:
         mesh = meta["mesh"]
         if not isinstance(mesh, dict):
-            raise bad("mesh", "an object {file, sha256, units}", mesh)
-        for name in ("file", "sha256", "units"):
+            raise bad("mesh", f"an object {{file, {MESH_HASH_FIELD}, units}}", mesh)
+        for name in ("file", MESH_HASH_FIELD, OLD_MESH_HASH_FIELD, "units"):
             if mesh.get(name) is not None and not isinstance(mesh[name], str):
                 raise bad(f"mesh.{name}", "a string or null", mesh[name])
     if "files" in meta:
@@ -343,7 +358,7 @@ def read_export(folder: str | Path, part: Part | None = None, k: int | None = No
 
     With keypoints.json, K, origins and the FPS settings come from it; the farthest file wins
     where the two disagree (a warning says so). Without it, every keypoint is ``imported``.
-    With ``part``, warns when the mesh's sha256 differs from the one the keypoints were made on
+    With ``part``, warns when the mesh's geometry hash differs from the one the keypoints were made on
     or when the points do not lie on its surface (wrong units or frame).
     """
     folder = Path(folder)
@@ -425,10 +440,10 @@ def read_export_files(folder: Path, names: list[str], read, part: Part | None = 
                 if len(json_pts) != len(pts):
                     json_kps = None
         if part is not None:
-            sha = (meta.get("mesh") or {}).get("sha256")
+            sha = recorded_geometry_sha256(meta)
             if sha and sha != part.mesh_sha256:
                 warnings.append(f"the mesh of part '{part.name}' has changed since these keypoints were made "
-                                f"(sha256 {sha[:12]}... in {JSON_NAME}, now {part.mesh_sha256[:12]}...): check them")
+                                f"(geometry hash {sha[:12]}... in {JSON_NAME}, now {part.mesh_sha256[:12]}...): check them")
             if meta.get("part") not in (None, part.name):
                 warnings.append(f"{json_path}: made for part '{meta.get('part')}', read for '{part.name}'")
 

@@ -385,7 +385,7 @@ class KeypointStore:
                       client_id: int | None = None) -> list[str]:
         """Replace the part's keypoints by the files in ``folder`` (default: its export folder).
 
-        Undoable; returns the warnings (changed mesh sha256, points off the surface, ...).
+        Undoable; returns the warnings (changed mesh geometry hash, points off the surface, ...).
         """
         own = self.folder(kit.name, part_name)
         folder = own if folder is None else Path(folder).expanduser().resolve()

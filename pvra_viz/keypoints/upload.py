@@ -3,7 +3,7 @@
 The zip is what *Download zip* writes (``<kit>/<part>/<file>``, one part or all), a zip of
 ``<part>/`` folders, or one part's files at its top level. Nothing is extracted: entries are
 read into memory and handed to the same reader as Import (:func:`files.read_export_bytes`), so
-the same checks run (sha256 of the mesh, points off the surface, files that disagree).
+the same checks run (the mesh's geometry hash, points off the surface, files that disagree).
 
 Refused outright, with the entry named: names that could leave a folder (``..``, absolute paths,
 backslashes, drive letters; anything :func:`pvra_viz.io.check_name` refuses), links, encrypted

@@ -81,7 +81,7 @@ def load_kit_keypoints(kit: Kit, annotations_root: str | Path, k: int = 8) -> Ki
             raise KeypointsMissingError(f"{imported.source}: {len(pts)} keypoints, expected K = {k}")
         points[name] = pts
         file_sha[name] = hashlib.sha256(Path(imported.source).read_bytes()).hexdigest()
-        mesh_sha[name] = (imported.meta or {}).get("mesh", {}).get("sha256")
+        mesh_sha[name] = imported.mesh_sha256  # the geometry hash (either name in keypoints.json)
         for w in imported.warnings:
             notes.append(w)
             warnings.warn(w, stacklevel=2)

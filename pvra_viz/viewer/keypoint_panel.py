@@ -541,7 +541,7 @@ class KeypointPanel:
         mark = "**● unsaved changes**" if dirty else "saved"
         lines = [f"**{kit.name} / {part.name}**: {state.k} keypoints, diameter {part.diameter_mm:.1f} mm — {mark}"]
         if mesh_changed:
-            lines.append("⚠ the mesh changed since these keypoints were made (sha256 differs): check them")
+            lines.append("⚠ the mesh changed since these keypoints were made (its geometry hash differs): check them")
         lines.extend(f"⚠ {n}" for n in notes)
         self.status.content = "  \n".join(lines)
         self.history.content = (f"undo: {undo_label or '—'} ({n_undo}) · redo: {redo_label or '—'} ({n_redo})")

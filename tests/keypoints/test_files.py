@@ -63,7 +63,7 @@ def test_export_writes_pvn3d_files_that_numpy_reads_in_metres_on_the_mesh(nema17
         meta = json.loads((folder / "keypoints.json").read_text())
         assert meta["kit"] == "nema17_reducer" and meta["part"] == name and meta["k"] == 8
         assert meta["mesh"] == {"file": f"{name}.ply", "units": "m",
-                                "sha256": geometry_sha256(part.mesh)}
+                                "geometry_sha256": geometry_sha256(part.mesh)}
         assert meta["method"] == {"algorithm": "fps", "source": "surface", "n_samples": 20000, "seed": 3, "init_center": False}
         assert [k["origin"] for k in meta["keypoints"]] == ["fps", "manual", "fps", "manual", "fps", "fps", "fps", "fps"]
         assert [k["fixed"] for k in meta["keypoints"]][:4] == [False, True, True, True]
@@ -121,6 +121,79 @@ def test_plain_pvn3d_folder_imports_and_warns_about_units_and_changed_meshes(dem
     files.write_export(tmp_path, "demo", other, initial_annotation("demo", other).state)
     imp = files.read_export(tmp_path / "demo" / "carrier", part)
     assert any("has changed since these keypoints were made" in w for w in imp.warnings)
+
+
+def _kit_from_a_ply_file(demo, tmp_path):
+    """A one-step kit whose parts are read from PLY files (the demo kit has no mesh files)."""
+    from pvra_viz.kits.spec import load_kit
+
+    (tmp_path / "meshes").mkdir()
+    for name in ("housing", "cover"):
+        demo.parts[name].mesh.export(tmp_path / "meshes" / f"{name}.ply")
+    spec = {"name": "plies", "units": "m", "order": ["housing", "cover"],
+            "parts": [{"name": n, "mesh": f"meshes/{n}.ply"} for n in ("housing", "cover")],
+            "assembled": {"cover": {"R": [1, 0, 0, 0, 1, 0, 0, 0, 1], "t": [0, 0, 20]}}}
+    (tmp_path / "kit.json").write_text(json.dumps(spec))
+    return load_kit(tmp_path / "kit.json")
+
+
+def test_keypoints_json_names_the_mesh_hash_geometry_sha256_not_a_file_hash(demo, tmp_path):
+    kit = _kit_from_a_ply_file(demo, tmp_path)
+    part = kit.parts["cover"]
+    files.write_export(tmp_path / "out", kit.name, part, initial_annotation(kit.name, part).state)
+    mesh = json.loads((tmp_path / "out" / "plies" / "cover" / "keypoints.json").read_text())["mesh"]
+    assert set(mesh) == {"file", "geometry_sha256", "units"}  # the old name is no longer written
+    assert mesh["file"] == "cover.ply"
+    assert mesh["geometry_sha256"] == geometry_sha256(part.mesh) == part.mesh_sha256
+    file_sha256 = hashlib.sha256((tmp_path / "meshes" / "cover.ply").read_bytes()).hexdigest()  # `sha256sum cover.ply`
+    assert mesh["geometry_sha256"] != file_sha256
+
+
+def _as_old_file(folder: Path) -> None:
+    """Rewrite keypoints.json as files written before the rename: mesh.sha256, same hash."""
+    path = folder / "keypoints.json"
+    meta = json.loads(path.read_text())
+    meta["mesh"] = {"file": meta["mesh"]["file"], "sha256": meta["mesh"]["geometry_sha256"], "units": meta["mesh"]["units"]}
+    path.write_text(json.dumps(meta, indent=1))
+
+
+def test_an_old_keypoints_json_with_mesh_sha256_still_reads_and_still_notices_a_changed_mesh(demo, tmp_path):
+    kit = _kit_from_a_ply_file(demo, tmp_path)
+    part = kit.parts["housing"]
+    files.write_export(tmp_path / "out", kit.name, part, initial_annotation(kit.name, part).state)
+    folder = tmp_path / "out" / "plies" / "housing"
+    _as_old_file(folder)
+    old = files.read_export(folder, part)
+    assert old.warnings == [] and old.state.k == 8
+    assert old.mesh_sha256 == part.mesh_sha256  # read from the old name
+    # The same folder read for another mesh: the old field still tells it changed.
+    other = demo.parts["carrier"]
+    stale = files.read_export(folder, other)
+    assert any("has changed since these keypoints were made" in w for w in stale.warnings), stale.warnings
+    # A malformed old field is still a message naming it.
+    meta = json.loads((folder / "keypoints.json").read_text())
+    meta["mesh"]["sha256"] = 42
+    (folder / "keypoints.json").write_text(json.dumps(meta))
+    with pytest.raises(files.KeypointFileError, match=r"field 'mesh\.sha256' must be a string or null"):
+        files.read_export(folder, part)
+
+
+def test_training_reads_the_mesh_hash_under_either_name(demo, tmp_path):
+    """What a checkpoint records as the mesh its keypoints were made on (checked when it loads)."""
+    import shutil
+
+    from pvra_viz.models.targets import load_kit_keypoints
+
+    shutil.copytree(ROOT / "annotations" / "demo", tmp_path / "demo")
+    _as_old_file(tmp_path / "demo" / "cover")
+    kps = load_kit_keypoints(demo, tmp_path, 8)
+    assert kps.mesh_sha256 == {name: part.mesh_sha256 for name, part in demo.parts.items()}
+
+
+def test_the_committed_demo_keypoints_use_the_new_name(demo):
+    for name, part in demo.parts.items():
+        mesh = json.loads((ROOT / "annotations" / "demo" / name / "keypoints.json").read_text())["mesh"]
+        assert mesh.get("geometry_sha256") == part.mesh_sha256 and "sha256" not in mesh, name
 
 
 def test_hand_edited_text_file_wins_and_is_reported(demo, tmp_path):

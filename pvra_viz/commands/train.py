@@ -86,7 +86,7 @@ def _check_cnn_weights(path: str) -> None:
         raise ValueError(f"--cnn-weights {path}: expected a state dict (names -> tensors), got {type(state).__name__}")
 
 
-# What the trainer writes into --out (pvra_viz/models/train.py); a previous run is these files.
+# What the trainer writes into --out (pvra_viz/training/trainer.py); a previous run is these files.
 RUN_FILES = ("log.jsonl", "last.pth.tar", "best.pth.tar")
 
 
@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     from pvra_viz.datasets import DatasetError
     from pvra_viz.models.checkpoint import CheckpointError
     from pvra_viz.models.targets import KeypointsMissingError
-    from pvra_viz.models.train import TrainOptions, train
+    from pvra_viz.training.trainer import TrainOptions, train
 
     out_dir = Path(args.out)
     try:

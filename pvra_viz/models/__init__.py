@@ -6,7 +6,9 @@
 - ``targets``: training targets (roles, canonicalised keypoint offsets).
 - ``pointnet``: farthest point sampling, kNN grouping, set abstraction, feature propagation.
 - ``network``: the RGB stream, the point stream, dense fusion and the SEG / KpOF / AKpOF heads.
-- ``loss``, ``data``, ``train`` (one device or torchrun), ``checkpoint`` (weights_only files).
+- ``loss``, ``data`` (training views and batches), ``checkpoint`` (weights_only files).
 
-Nothing here imports the viewer; ``pvra_viz.predictors.pvra`` turns a checkpoint into a Predictor.
+Nothing here imports anything above it (predictors, metrics, the viewer): ``pvra_viz.predictors.pvra``
+turns a checkpoint into a Predictor, and the training loop that validates through it is
+:mod:`pvra_viz.training`.
 """

@@ -7,8 +7,9 @@ in one process on one device. On CPU, with a seed, two runs give the same weight
 
 Each epoch: a progress bar with the loss; validation on the ``--val`` views through the same
 inference path as ``pvra-viz predict`` (voting and fit included), scored by ``pvra_viz.metrics``
-(SSA, Step Acc@0.15d, SLA-AUC); a line in ``log.jsonl``; ``last.pth.tar`` and, when the
-validation SLA-AUC (failures counted as misses) improves, ``best.pth.tar``.
+(SSA, Step Acc@0.15d, SLA-AUC; :mod:`~pvra_viz.training.validation`); a line in ``log.jsonl``;
+``last.pth.tar`` and, when the validation SLA-AUC (failures counted as misses) improves,
+``best.pth.tar``.
 """
 
 from __future__ import annotations
@@ -85,30 +86,6 @@ def data_summary(dataset) -> dict:
             "samples": {str(s): dataset.count(s) for s in dataset.steps}}
 
 
-def validate(predictor, dataset, keys) -> dict:
-    """The predictor on ``keys`` of ``dataset``, scored: the metrics module's summary."""
-    from pvra_viz.datasets import SampleError
-    from pvra_viz.metrics.errors import score_sample
-    from pvra_viz.metrics.summary import summarise
-
-    scores = []
-    for step, index in keys:
-        try:
-            sample = dataset.sample(step, index)
-        except SampleError:
-            continue
-        scores.append(score_sample(sample, predictor.predict(sample)))
-    return summarise(scores)
-
-
-def headline(summary: dict) -> dict:
-    """The three figures training reports: SSA, Step Acc@0.15d and SLA-AUC (BOP-style), the last
-    two with failures counted as misses."""
-    return {"ssa": summary.get("ssa"), "acc_0.15": summary["step_acc"]["0.15"]["with_failures"],
-            "sla_auc": summary["sla_auc"]["bop"]["with_failures"], "evaluated": summary["evaluated"],
-            "samples": summary["samples"]}
-
-
 def train(opts: TrainOptions) -> Path:
     """Train PVRA as ``opts`` says; returns the run folder."""
     import torch
@@ -123,7 +100,7 @@ def train(opts: TrainOptions) -> Path:
     from pvra_viz.models.loss import pvra_loss
     from pvra_viz.models.network import PvraNet, count_parameters
     from pvra_viz.models.targets import load_kit_keypoints
-    from pvra_viz.predictors.pvra import PvraPredictor
+    from pvra_viz.training.validation import epoch_predictor, headline, validate
 
     rank, world, local_rank = _distributed()
     is_main = rank == 0
@@ -238,10 +215,7 @@ def train(opts: TrainOptions) -> Path:
         if val_keys:
             t_val = time.time()
             net.eval()
-            from pvra_viz.models.checkpoint import Checkpoint
-
-            predictor = PvraPredictor(Checkpoint(None, epoch, it, best, net.state_dict(), None,
-                                                 {**config, "format": "pvra-viz-checkpoint", "format_version": 1}), device=str(device))
+            predictor = epoch_predictor(net, config, epoch, it, best, str(device))
             h = headline(validate(predictor, val, val_keys))
             record.update({f"val_{k}": v for k, v in h.items()}, val_s=round(time.time() - t_val, 1))
             prec = h["sla_auc"] if h["sla_auc"] is not None else 0.0

@@ -35,7 +35,7 @@ def _rss_mb() -> float:
 
 def _peak_growth(browser, path: Path, guard: bool, tmp: Path) -> float:
     import pvra_viz.viewer.keypoint_panel as kp
-    from pvra_viz.kits.spec import load_kit
+    from pvra_viz.kits.catalog import load_kit
     from pvra_viz.viewer.app import ViewerApp
 
     real = kp.limit_upload_size

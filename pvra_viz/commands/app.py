@@ -109,7 +109,8 @@ def _demo_checkpoint():
 
 def run(args: argparse.Namespace) -> int:
     """Start the server, print its URL and serve until Ctrl-C."""
-    from pvra_viz.kits.spec import KitError, load_kit
+    from pvra_viz.kits.catalog import load_kit
+    from pvra_viz.kits.spec import KitError
     from pvra_viz.viewer.security import is_loopback
     from pvra_viz.viewer.app import PortBusyError, ViewerApp
     from pvra_viz.viewer.security import SeamChangedError

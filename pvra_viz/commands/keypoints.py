@@ -21,7 +21,8 @@ from pvra_viz.keypoints import files
 from pvra_viz.keypoints.annotation import KeypointAnnotation, ManualOverwriteError, initial_annotation
 from pvra_viz.keypoints.fps import DEFAULT_K, DEFAULT_N_SAMPLES, DEFAULT_SEED, SOURCES, FPSSettings
 from pvra_viz.keypoints.limits import K_MAX, K_MIN, KeypointCountError, check_k
-from pvra_viz.kits.spec import KitError, load_kit
+from pvra_viz.kits.catalog import load_kit
+from pvra_viz.kits.spec import KitError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -48,7 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pvra_viz.datasets.synth import OutputExistsError, SynthConfig, generate
     from pvra_viz.io import UnsafePathError
-    from pvra_viz.kits.spec import KitError, load_kit
+    from pvra_viz.kits.catalog import load_kit
+    from pvra_viz.kits.spec import KitError
 
     try:
         config = SynthConfig(views_per_step=args.views_per_step, seed=args.seed, width=args.width, height=args.height,

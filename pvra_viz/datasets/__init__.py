@@ -9,7 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from pvra_viz.datasets.sample import Dataset, DatasetError, PointCloud, Sample, SampleError
-from pvra_viz.kits.spec import Kit, KitError, load_kit
+from pvra_viz.kits.catalog import load_kit
+from pvra_viz.kits.spec import Kit, KitError
 
 __all__ = ["Dataset", "DatasetError", "PointCloud", "Sample", "SampleError", "open_dataset", "detect_layout"]
 

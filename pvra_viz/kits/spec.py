@@ -194,12 +194,10 @@ def geometry_sha256(mesh: trimesh.Trimesh) -> str:
 # Loading
 
 
-def load_kit(path: str | Path | None) -> Kit:
-    """Load a kit: ``None`` or ``"demo"`` (built in), a spec JSON file, or a 6DAPose folder."""
-    if path is None or str(path) == "demo":
-        from pvra_viz.kits.demo import demo_kit
-
-        return demo_kit()
+def load_kit_path(path: str | Path) -> Kit:
+    """Load a kit from disk: a spec JSON file, a folder holding kit.json / spec.json, or a 6DAPose
+    dataset folder. The built-in kit's name is known one level up, in :mod:`pvra_viz.kits.catalog`
+    (the demo kit is built from this module's types, so this module cannot import it)."""
     path = Path(path)
     if path.is_file():
         return load_spec(path)

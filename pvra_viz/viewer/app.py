@@ -20,7 +20,8 @@ import numpy as np
 import viser
 
 from pvra_viz.io import atomic_write_text, user_cache_dir
-from pvra_viz.kits.spec import Kit, KitError, load_kit
+from pvra_viz.kits.catalog import load_kit
+from pvra_viz.kits.spec import Kit, KitError
 
 RECENT_FILE = "recent_datasets.json"
 RECENT_MAX = 8

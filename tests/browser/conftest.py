@@ -64,7 +64,7 @@ def browser():
 
 @pytest.fixture
 def app_factory(tmp_path, tmp_path_factory):
-    from pvra_viz.kits.spec import load_kit
+    from pvra_viz.kits.catalog import load_kit
     from pvra_viz.viewer.app import ViewerApp
 
     apps = []

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from pvra_viz.kits.demo import demo_kit
-from pvra_viz.kits.spec import load_kit
+from pvra_viz.kits.catalog import load_kit
 
 
 @pytest.fixture(scope="session")

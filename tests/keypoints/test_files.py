@@ -125,7 +125,7 @@ def test_plain_pvn3d_folder_imports_and_warns_about_units_and_changed_meshes(dem
 
 def _kit_from_a_ply_file(demo, tmp_path):
     """A one-step kit whose parts are read from PLY files (the demo kit has no mesh files)."""
-    from pvra_viz.kits.spec import load_kit
+    from pvra_viz.kits.catalog import load_kit
 
     (tmp_path / "meshes").mkdir()
     for name in ("housing", "cover"):

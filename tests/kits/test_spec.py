@@ -8,7 +8,8 @@ import shutil
 import numpy as np
 import pytest
 
-from pvra_viz.kits.spec import KitError, load_kit, write_kit
+from pvra_viz.kits.catalog import load_kit
+from pvra_viz.kits.spec import KitError, write_kit
 from tests.conftest import NEMA17_DIAMETER_MM, NEMA17_DIR, NEMA17_ORDER, NEMA17_T_MM, nema17_spec_dict, require_nema17
 
 

@@ -11,7 +11,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from pvra_viz import geometry
-from pvra_viz.kits.spec import Part, load_kit
+from pvra_viz.kits.catalog import load_kit
+from pvra_viz.kits.spec import Part
 from pvra_viz.metrics.decompose import corrected_pose, decompose_pose_error, error_centre, perturbed_pose
 from pvra_viz.metrics.mssd import mssd_m
 from tests.conftest import NEMA17_DIR, NEMA17_ORDER, require_nema17

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from pvra_viz.kits.spec import load_kit
+from pvra_viz.kits.catalog import load_kit
 from pvra_viz.viewer.app import ViewerApp
 
 ROOT = Path(__file__).resolve().parents[2]

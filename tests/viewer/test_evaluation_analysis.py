@@ -27,7 +27,7 @@ def _write(folder: Path, rows: list[list]) -> Path:
 
 @pytest.fixture
 def tab(tmp_path):
-    from pvra_viz.kits.spec import load_kit
+    from pvra_viz.kits.catalog import load_kit
     from pvra_viz.viewer.app import ViewerApp
 
     app = ViewerApp(load_kit("demo"), host="127.0.0.1", port=0, annotations_root=tmp_path / "annotations",

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from pvra_viz import triage
-from pvra_viz.kits.spec import load_kit
+from pvra_viz.kits.catalog import load_kit
 from pvra_viz.viewer.app import ViewerApp
 from tests.viewer.headless_tab import headless_tab
 

@@ -30,8 +30,10 @@ import numpy as np
 
 from pvra_viz.geometry import rotation_about_axis
 from pvra_viz.predictors import Prediction, failed
-from pvra_viz.predictors.icp_pca import (IcpPcaPredictor, IcpSettings, _FreeSpace, _invert_batch, assembled_pose,
-                                         batched_icp, batched_scores, predicted_mask_points)
+from pvra_viz.predictors.batched_icp import batched_icp, invert_batch
+from pvra_viz.predictors.icp_pca import IcpPcaPredictor, assembled_pose, predicted_mask_points
+from pvra_viz.predictors.icp_types import IcpSettings
+from pvra_viz.predictors.pose_score import FreeSpace, batched_scores
 from pvra_viz.roles import ROLE_BASE, ROLE_TARGET
 
 
@@ -115,7 +117,7 @@ class CadRefiner:
         rng = np.random.default_rng(s.seed)
         obs = xyz if len(xyz) <= s.max_points else xyz[np.sort(rng.choice(len(xyz), s.max_points, replace=False))]
         obs = np.asarray(obs, np.float64)
-        free = _FreeSpace(np.asarray(sample.depth_m, np.float32), sample.K, max(0.02 * d, floor))
+        free = FreeSpace(np.asarray(sample.depth_m, np.float32), sample.K, max(0.02 * d, floor))
 
         sym = symmetry_axis(part)
         if sym is None:
@@ -128,13 +130,13 @@ class CadRefiner:
         T0 = np.asarray(T_cam_part, np.float64)
         cands = np.stack([T0 @ rotation_about_axis(axis, a, point) for a in angles])
         # ICP works on T_model_cam (observed points into the model frame).
-        T_mc = _invert_batch(cands)
+        T_mc = invert_batch(cands)
         T_mc = batched_icp(obs, model, T_mc, max(s.search_distance * d, floor), s.search_iterations)
-        scores = batched_scores(_invert_batch(T_mc), obs, model, free, self.icp.settings)
+        scores = batched_scores(invert_batch(T_mc), obs, model, free, self.icp.settings)
         best = T_mc[int(np.argmin(scores))][None]
         for dist in s.schedule:
             best = batched_icp(obs, model, best, max(dist * d, floor), s.iterations)
-        T_ref = _invert_batch(best)[0]
+        T_ref = invert_batch(best)[0]
         before, after = batched_scores(np.stack([T0, T_ref]), obs, model, free, self.icp.settings)
         move = pose_change_m(T_ref, T0, part.bbox_corners, self._part_symmetries(part))
         info.update(score_before=float(before), score_after=float(after), move_d=move / d,
@@ -183,3 +185,4 @@ class RefinePredictor:
         info = {**given.info, "refine": {"target": info_t, "base": info_b, "time_s": elapsed, "from": given.method}}
         return replace(given, method=self.name, T_cam_target=T_target, T_cam_assembled=T_asm, T_cam_base=T_base,
                        time_s=(given.time_s or 0.0) + elapsed, info=info)
+

@@ -10,7 +10,8 @@ import pytest
 
 from pvra_viz import geometry
 from pvra_viz.predictors import Prediction, Predictor, failed
-from pvra_viz.predictors.icp_pca import IcpPcaPredictor, IcpSettings, PartFit
+from pvra_viz.predictors.icp_pca import IcpPcaPredictor, PartFit
+from pvra_viz.predictors.icp_types import IcpSettings
 from pvra_viz.roles import ROLE_BACKGROUND, ROLE_BASE, ROLE_TARGET
 
 
@@ -192,7 +193,8 @@ def test_hypotheses_cover_the_pca_ambiguities_once_per_symmetry():
 
     from pvra_viz.kits.demo import demo_kit
     from pvra_viz.kits.spec import ContinuousSymmetry, Part
-    from pvra_viz.predictors.icp_pca import build_model_sample, hypotheses
+    from pvra_viz.predictors.icp_pca import build_model_sample
+    from pvra_viz.predictors.pca_hypotheses import hypotheses
     from tests.predictors.conftest import asymmetric_kit
 
     settings = IcpSettings()

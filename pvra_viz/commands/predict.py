@@ -4,8 +4,8 @@ prediction records, so a model trained on a GPU machine can be scored and browse
     pvra-viz predict --checkpoint runs/x/best.pth.tar --data DIR --out preds.jsonl
     pvra-viz predict --model mypkg.module:factory --data DIR --out preds.jsonl
 
-The records file is JSON lines plus a side .npz of per-point arrays (see README, "Prediction
-records"); `pvra-viz evaluate DIR --pred NAME=preds.jsonl` scores it.
+The records file is JSON lines plus a side .npz of per-point arrays (see docs/file-formats.md,
+"Prediction records"); `pvra-viz evaluate DIR --pred NAME=preds.jsonl` scores it.
 """
 
 from __future__ import annotations

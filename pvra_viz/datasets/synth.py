@@ -8,7 +8,8 @@ oriented by ``R.from_euler('xyz', [0, elevation, azimuth + 180])`` so that its x
 scene; the depth optical frame (z forward, x right, y down) is mounted on the body with the ROS
 rotation and a small offset, so a reader that takes the body pose for the optical one is visibly off.
 
-Domain randomisation (a network trained on flat colours learns a colour lookup, see the README):
+Domain randomisation (a network trained on flat colours learns a colour lookup, see
+`pvra-viz synth --colours` in docs/commands.md):
 shared, metallic-looking part colours, random light direction and ambient level, cast shadows,
 a textured table of random colour, the assembly's place and yaw, optional distractor objects and
 (``noise=True``) depth and colour sensor noise. Everything is drawn from numpy Generators seeded by

@@ -23,7 +23,7 @@ DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "demo" / "
 
 
 def demo_checkpoint_path() -> Path:
-    """The checkpoint shipped with the package (trained on the demo kit; see README)."""
+    """The checkpoint shipped with the package (trained on the demo kit; see docs/models-and-training.md)."""
     return DEMO_CHECKPOINT
 
 

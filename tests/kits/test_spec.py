@@ -33,7 +33,7 @@ def test_real_nema17_kit_from_spec(nema17_spec):
     assert kit.step(3).assembled == ("Nema17", "sun_gear", "housing")
     # The cover's assembled pose in its base's (the housing's) frame: 84.5 - 50.5 mm up.
     np.testing.assert_allclose(kit.T_base_target("cover")[:3, 3], [0, 0, 0.034])
-    # Housing extents 42 x 42 x 31 mm (README), in metres inside.
+    # Housing extents 42 x 42 x 31 mm (the real mesh), in metres inside.
     np.testing.assert_allclose(kit.parts["housing"].bbox_max - kit.parts["housing"].bbox_min, [0.042, 0.042, 0.031], atol=2e-4)
     assert kit.parts["cover"].symmetry_transforms().shape == (315, 4, 4)
 

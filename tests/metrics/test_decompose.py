@@ -34,7 +34,7 @@ def _random_pose(rng) -> np.ndarray:
 
 
 def _n_fold(name: str, n: int) -> Part:
-    """A real Nema17 part with its exact discrete symmetry (README: carrier 3-fold, cover 4-fold
+    """A real Nema17 part with its exact discrete symmetry (carrier 3-fold, cover 4-fold
     about its local Z), declared as BOP's discrete rotations and no continuous one."""
     mesh = trimesh.load(NEMA17_DIR / f"{name}.ply", process=False)
     steps = [geometry.rotation_about_axis(np.array([0.0, 0.0, 1.0]), 2 * math.pi * k / n, np.zeros(3)) for k in range(1, n)]

@@ -24,7 +24,7 @@ def test_the_demo_checkpoint_loads_with_its_config():
 
 
 def test_the_demo_checkpoint_passes_most_unseen_views(tmp_path):
-    # The training data's settings (README) with a seed it never saw, 3 views per step.
+    # The training data's settings (docs/models-and-training.md) with a seed it never saw, 3 views per step.
     generate(demo_kit(), tmp_path / "unseen", SynthConfig(views_per_step=3, seed=987654, noise=True, distractors=2),
              progress=False)
     dataset = open_dataset(tmp_path / "unseen")

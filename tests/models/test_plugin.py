@@ -1,4 +1,5 @@
-"""The plugin contract as the README shows it: its example, copied from the README, runs."""
+"""The plugin contract as the docs show it: the example in docs/models-and-training.md, copied
+from the page, runs."""
 
 from __future__ import annotations
 
@@ -11,13 +12,13 @@ import numpy as np
 from pvra_viz.metrics.errors import score_sample
 from pvra_viz.predictors.methods import resolve_method
 
-README = Path(__file__).resolve().parents[2] / "README.md"
+PAGE = Path(__file__).resolve().parents[2] / "docs" / "models-and-training.md"
 
 
-def test_the_readme_plugin_example_runs_through_pred(tmp_path, demo_small_dataset, monkeypatch):
-    text = README.read_text()
+def test_the_docs_plugin_example_runs_through_pred(tmp_path, demo_small_dataset, monkeypatch):
+    text = PAGE.read_text()
     m = re.search(r"<!-- plugin-example: (\w+\.py) -->\s*```python\n(.*?)```", text, re.S)
-    assert m, "README has no plugin example block"
+    assert m, f"{PAGE} has no plugin example block"
     (tmp_path / m.group(1)).write_text(m.group(2))
     monkeypatch.syspath_prepend(str(tmp_path))
     method = resolve_method(f"mine={Path(m.group(1)).stem}:factory", demo_small_dataset, allow_plugins=True)

@@ -4,6 +4,7 @@ under 200 lines, each relative link (and #anchor) of README.md and docs/*.md poi
 
 from __future__ import annotations
 
+import importlib
 import re
 from pathlib import Path
 
@@ -78,7 +79,43 @@ def test_every_docs_page_is_linked_from_the_readme():
     assert PAGES and not [p.name for p in PAGES if p.resolve() not in linked]
 
 
+def _code_names(path: Path) -> list[str]:
+    """The project's files (``pvra_viz/x/y.py``) and names (``pvra_viz.x.y``) that a page's
+    inline code mentions."""
+    text = re.sub(r"^```.*?^```", "", path.read_text(), flags=re.S | re.M)
+    spans = re.findall(r"`([^`\n]*)`", text)
+    return [m for span in spans for m in re.findall(r"pvra_viz(?:[/.][\w]+(?:\.py)?)*/?", span)]
+
+
+def _exists(name: str) -> bool:
+    if "/" in name or name == "pvra_viz":
+        return (ROOT / name).exists()
+    parts = name.split(".")
+    for i in range(len(parts), 0, -1):  # the longest importable module, then attributes
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        for attr in parts[i:]:
+            if not hasattr(obj, attr):
+                return False
+            obj = getattr(obj, attr)
+        return True
+    return False
+
+
+def test_the_modules_and_names_the_docs_mention_exist():
+    """Files move (models/train.py went to training/): a page naming a module that is no longer
+    there fails here, not in a newcomer's hands."""
+    missing = [f"{p.relative_to(ROOT)}: {name}" for p in [README, *PAGES] for name in _code_names(p) if not _exists(name)]
+    assert not missing, "docs name modules that do not exist:\n" + "\n".join(missing)
+
+
 def test_the_link_check_finds_a_broken_link_and_anchor(tmp_path):
     (tmp_path / "a.md").write_text("# Title\n\n[ok](#title) [bad](#nope) [gone](missing.md) `[code](x.md)`\n")
     assert _links(tmp_path / "a.md") == ["#title", "#nope", "missing.md"]
     assert anchors(tmp_path / "a.md") == {"title"}
+    (tmp_path / "b.md").write_text("`pvra_viz/models/train.py`, `pvra_viz.metrics.no_such_name` and `pvra_viz/geometry.py`")
+    names = _code_names(tmp_path / "b.md")
+    assert names == ["pvra_viz/models/train.py", "pvra_viz.metrics.no_such_name", "pvra_viz/geometry.py"]
+    assert [_exists(n) for n in names] == [False, False, True]

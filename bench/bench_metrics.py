@@ -133,7 +133,8 @@ def bench_evaluation(kit, n_samples: int) -> None:
     from pvra_viz.datasets.sample import Sample
     from pvra_viz.metrics.errors import score_sample
     from pvra_viz.metrics.evaluate import EvaluationResult, MethodInfo
-    from pvra_viz.metrics.report import samples_csv_text, table_rows
+    from pvra_viz.metrics.report import samples_csv_text
+    from pvra_viz.metrics.tables import table_rows
     from pvra_viz.predictors import Prediction
 
     rng = np.random.default_rng(3)

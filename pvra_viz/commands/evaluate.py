@@ -56,8 +56,9 @@ def run(args: argparse.Namespace) -> int:
     """``pvra-viz evaluate``: resolve the methods, score every sample, write and print the report."""
     from pvra_viz.datasets import DatasetError, open_dataset
     from pvra_viz.metrics.evaluate import EvaluationError, evaluate, select_keys
-    from pvra_viz.metrics.report import OutputDirError, check_output_dir, format_table, write_report
+    from pvra_viz.metrics.report import OutputDirError, check_output_dir, write_report
     from pvra_viz.metrics.report_html import worst_tiles
+    from pvra_viz.metrics.tables import format_table
     from pvra_viz.predictors.methods import MethodError, resolve_methods
 
     def fail(message: str) -> int:

@@ -9,6 +9,7 @@
 - :mod:`~pvra_viz.metrics.decompose`: a pose error as depth, lateral, tilt and twist about the insertion axis.
 - :mod:`~pvra_viz.metrics.whatif`: the figures with one error component corrected.
 - :mod:`~pvra_viz.metrics.intervals`: bootstrap intervals, paired comparison of two methods.
+- :mod:`~pvra_viz.metrics.tables`: Table 2's rows, markdown and legend; the paired comparisons of an evaluation.
 - :mod:`~pvra_viz.metrics.report`: report.md, report.json, samples.csv, curves.png; reading them back.
 - :mod:`~pvra_viz.metrics.report_html`: report.html, the self-contained page to share.
 

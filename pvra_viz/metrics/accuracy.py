@@ -20,6 +20,10 @@ HEADLINE_THRESHOLD = 0.15
 AUC_MAX = 0.50
 BOP_AUC_THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(1, 11))  # 0.05 .. 0.50
 AUC_DEFINITIONS = ("bop", "integral")
+# Table 2's AUC rows: the report key, the label, the per-sample error it is over (summary,
+# intervals and the reports all walk these rows).
+AUC_ROWS = (("target_auc", "Target AUC", "e_target"), ("assembly_auc", "Assembly AUC", "e_assembly"),
+            ("sla_auc", "SLA-AUC", "e_step"))
 
 
 def _errors(errors) -> np.ndarray:

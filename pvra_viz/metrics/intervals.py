@@ -21,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, BOP_AUC_THRESHOLDS, HEADLINE_THRESHOLD
+from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, AUC_ROWS, BOP_AUC_THRESHOLDS, HEADLINE_THRESHOLD
 
 N_RESAMPLES = 1000
 SEED = 20_170_017
@@ -88,8 +88,6 @@ def summary_intervals(scores: Sequence, n_resamples: int = N_RESAMPLES, seed: in
     """The ci95 of every figure :func:`pvra_viz.metrics.summary.summarise` gives, in its layout:
     ``{"ssa": [lo, hi], "<auc key>": {"bop"|"integral": {"value": ci, "with_failures": ci}},
     "step_acc": {"0.15": {"value": ci, "with_failures": ci}}}`` (None where there is no figure)."""
-    from pvra_viz.metrics.summary import AUC_ROWS
-
     scores = [s for s in scores if getattr(s, "readable", True)]
     columns, masks, where = [], [], []  # one column per (figure, value|with_failures)
 

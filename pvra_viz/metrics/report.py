@@ -9,6 +9,8 @@ Into the output folder:
 - ``report.md``: the paper's Table 2 layout (one column per method) overall and per step.
 - ``curves.png``: step accuracy against the threshold (0 to 0.50 d) per method.
 - ``report.html``: all of it in one self-contained page (:mod:`~pvra_viz.metrics.report_html`).
+  Table 2's rows and legend, shared by report.md, report.html and the terminal, are
+  :mod:`~pvra_viz.metrics.tables`.
 
 Every figure of Table 2 carries its 95 % bootstrap interval (``ci95`` beside ``value``); report.json
 and report.md also hold the what-if table (:mod:`~pvra_viz.metrics.whatif`) and the paired
@@ -31,11 +33,12 @@ import numpy as np
 
 from pvra_viz import manifest
 from pvra_viz.io import atomic_write_bytes, atomic_write_text
-from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, HEADLINE_THRESHOLD, accuracy_curve
+from pvra_viz.metrics.accuracy import AUC_MAX, HEADLINE_THRESHOLD, accuracy_curve
 from pvra_viz.metrics.errors import DECOMPOSITION_FIELDS, ROLE_FIELDS, WHATIF_FIELDS, SampleScore
 from pvra_viz.metrics.evaluate import EvaluationResult, MethodInfo
-from pvra_viz.metrics.intervals import N_RESAMPLES, comparison_markdown, pairwise_comparisons
-from pvra_viz.metrics.summary import AUC_ROWS
+from pvra_viz.metrics.intervals import N_RESAMPLES, comparison_markdown
+from pvra_viz.metrics.report_html import report_html
+from pvra_viz.metrics.tables import TABLE_LEGEND, comparisons, format_table
 from pvra_viz.metrics.whatif import whatif_markdown, whatif_table
 
 REPORT_FORMAT = "pvra-viz-evaluation"
@@ -93,7 +96,6 @@ def check_output_dir(out_dir: str | Path) -> Path:
 def write_report(result: EvaluationResult, out_dir: str | Path, tiles: dict | None = None) -> dict[str, Path]:
     """Write samples.csv, report.json, report.md, curves.png and report.html; returns their paths by
     name. ``tiles``: the worst samples' images for report.html (:func:`report_html.worst_tiles`)."""
-    from pvra_viz.metrics.report_html import report_html
     out = check_output_dir(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     overall, per_step = result.overall(), result.per_step()
@@ -180,11 +182,6 @@ def report_json(result: EvaluationResult, overall: dict | None = None, per_step:
     }
 
 
-def comparisons(result: EvaluationResult) -> list[dict]:
-    """The paired comparison of every two methods of the evaluation."""
-    return pairwise_comparisons({m: result.scores_of(m) for m in result.method_names})
-
-
 def load_evaluation(out_dir: str | Path) -> EvaluationResult:
     """An evaluation folder read back (report.json + samples.csv), e.g. for the viewer."""
     out = Path(out_dir)
@@ -208,52 +205,7 @@ def load_evaluation(out_dir: str | Path) -> EvaluationResult:
 
 
 # ---------------------------------------------------------------------------------------------
-# Table 2 (report.md and the terminal)
-
-
-def _f(x) -> str:
-    return "-" if x is None else f"{x:.3f}"
-
-
-def _fci(x, ci) -> str:
-    """``0.893 [0.856, 0.925]``: a figure with its 95 % interval (the figure alone without one)."""
-    return _f(x) if x is None or not ci else f"{x:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
-
-
-def table_rows(summaries: dict[str, dict]) -> list[tuple[str, list[str]]]:
-    """(label, one cell per method) for Table 2's rows."""
-    names = list(summaries)
-    rows = [("Samples", [f"{summaries[m]['evaluated']} / {summaries[m]['samples']}" for m in names]),
-            ("SSA", [_fci(summaries[m]["ssa"], summaries[m].get("ssa_ci95")) for m in names])]
-    for key, label, _ in AUC_ROWS:
-        cells = []
-        for m in names:
-            a = summaries[m][key]
-            cells.append(f"{_fci(a['bop']['value'], a['bop'].get('ci95'))} ({_f(a['bop']['with_failures'])}); "
-                         f"∫ {_f(a['integral']['value'])} ({_f(a['integral']['with_failures'])})")
-        rows.append((label, cells))
-    for k in ACC_THRESHOLDS:
-        label = f"Step Acc@{k:.2f}d" + (" (headline)" if k == HEADLINE_THRESHOLD else "")
-        rows.append((label, [f"{_fci(summaries[m]['step_acc'][f'{k:.2f}']['value'], summaries[m]['step_acc'][f'{k:.2f}'].get('ci95'))} "
-                             f"({_f(summaries[m]['step_acc'][f'{k:.2f}']['with_failures'])})" for m in names]))
-    return rows
-
-
-def format_table(summaries: dict[str, dict]) -> list[str]:
-    """Table 2 as markdown lines (one column per method)."""
-    lines = ["| metric | " + " | ".join(summaries) + " |", "|---|" + "---|" * len(summaries)]
-    lines += [f"| {label} | " + " | ".join(cells) + " |" for label, cells in table_rows(summaries)]
-    return lines
-
-
-TABLE_LEGEND = (
-    "Samples: samples with both poses / readable samples. Each accuracy and AUC: over the evaluated samples, "
-    "in brackets with every failure counted as a miss. AUC over 0 to 0.50 d: first BOP's definition (the mean "
-    "of the accuracies at 0.05, 0.10, ..., 0.50), then ∫ the exact integral, mean(max(0.5 - e, 0) / 0.5). "
-    "SSA = (IoU_target + IoU_base) / 2 over the points each method labelled; a role absent from both ground "
-    "truth and prediction is left out of that sample's mean (a method without roles shows -). "
-    f"In square brackets: the 95 % bootstrap interval over samples ({N_RESAMPLES} seeded resamples)."
-)
+# report.md (Table 2 itself: pvra_viz/metrics/tables.py)
 
 
 def non_finite_rows_markdown(result: EvaluationResult, limit: int = 50) -> list[str]:

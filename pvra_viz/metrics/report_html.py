@@ -23,6 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
+from pvra_viz.metrics.tables import TABLE_LEGEND, comparisons, table_rows
+
 N_WORST = 8
 TILE_WIDTH = 320
 HIST_BINS = np.linspace(0.0, 0.5, 26)  # e_step bins of 0.02 d; larger errors go to the last bin
@@ -130,8 +132,6 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]], cls: str) -> st
 
 
 def _table2(summaries: dict, cls: str) -> str:
-    from pvra_viz.metrics.report import table_rows
-
     return _table(["metric", *summaries], [[label, *cells] for label, cells in table_rows(summaries)], cls)
 
 
@@ -193,7 +193,6 @@ figcaption { font-size: 0.8em; }
 
 def report_html(result, overall: dict, per_step: dict, curves_png: bytes, tiles: dict[str, list[ReportTile]] | None = None) -> str:
     """The page's text (see the module docstring)."""
-    from pvra_viz.metrics.report import TABLE_LEGEND, comparisons
     from pvra_viz.metrics.whatif import whatif_table
 
     title = f"Evaluation: {Path(result.dataset).name}"

@@ -16,12 +16,9 @@ from collections import Counter
 
 import numpy as np
 
-from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, accuracy, auc_bop, auc_integral
+from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_ROWS, accuracy, auc_bop, auc_integral
 from pvra_viz.metrics.errors import SampleScore
-
-# Table 2's AUC rows: the report key, the label, the per-sample error it is over.
-AUC_ROWS = (("target_auc", "Target AUC", "e_target"), ("assembly_auc", "Assembly AUC", "e_assembly"),
-            ("sla_auc", "SLA-AUC", "e_step"))
+from pvra_viz.metrics.intervals import add_intervals
 
 
 def _errors(scores: list[SampleScore], attr: str) -> tuple[np.ndarray, np.ndarray]:
@@ -61,7 +58,5 @@ def summarise(scores: list[SampleScore], intervals: bool = True) -> dict:
     out["failures"] = dict(Counter(s.failure for s in scores if s.e_step is None).most_common())
     out["roles_failures"] = dict(Counter(s.roles_failure for s in scores if s.ssa is None).most_common())
     if intervals:
-        from pvra_viz.metrics.intervals import add_intervals
-
         add_intervals(out, scores)
     return out

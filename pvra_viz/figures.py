@@ -160,13 +160,13 @@ def grid_image(rows: Sequence[tuple[str, Sequence[Tile]]], column_titles: Sequen
     return out
 
 
-def qualitative_figure(samples: Sequence, methods: Sequence, score: Callable | None = None,
+def qualitative_figure(samples: Sequence, methods: Sequence, score: Callable,
                        tile_width: int = TILE_WIDTH) -> tuple[np.ndarray, list[list[Tile]]]:
     """The grid for ``samples`` (Sample objects) and ``methods`` (objects with ``name`` and
     ``prediction(sample) -> Prediction``). ``score(sample, prediction)`` is the metrics module's
-    per-sample scoring (default: :func:`pvra_viz.metrics.score_sample`).
+    per-sample scoring, :func:`pvra_viz.metrics.errors.score_sample` (passed in: the metrics'
+    report.html draws its tiles with this module, so this module imports no metrics).
     Returns the RGB image and the tiles (for tests and callers that want the numbers)."""
-    score = score or default_score()
     rows = []
     for method in methods:
         row = []
@@ -177,13 +177,6 @@ def qualitative_figure(samples: Sequence, methods: Sequence, score: Callable | N
         rows.append((method.name, row))
     image = grid_image(rows, [s.id for s in samples], tile_width)
     return image, [row for _, row in rows]
-
-
-def default_score() -> Callable:
-    """The metrics module's per-sample scoring, as ``score(sample, prediction) -> record``."""
-    from pvra_viz.metrics.errors import score_sample  # issue 8: the same scores evaluate writes
-
-    return score_sample
 
 
 def predict(method, sample):

@@ -82,7 +82,7 @@ def _exact(img, rgb):
 def test_box_pixels_lie_where_the_poses_project(small, tmp_path):
     ds = open_dataset(small)
     sample = ds.sample(*ds.locate("stage_3/1"))
-    image, tiles = figures.qualitative_figure([sample], [Shifted(), NoPose()], tile_width=TILE_W)
+    image, tiles = figures.qualitative_figure([sample], [Shifted(), NoPose()], score_sample, tile_width=TILE_W)
     out = figures.write_png(tmp_path / "fig.png", image)
     png = cv2.imread(str(out))[..., ::-1]
     assert png.shape == image.shape and np.array_equal(png, image)

@@ -47,6 +47,7 @@ def method_specs(args: argparse.Namespace) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     from pvra_viz.datasets import DatasetError, SampleError, open_dataset
     from pvra_viz.figures import qualitative_figure, write_png
+    from pvra_viz.metrics.errors import score_sample
 
     ids = [s.strip() for s in args.samples.split(",") if s.strip()]
     if not ids:
@@ -83,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
     except (MethodError, ValueError) as e:  # names the spec, the file and the line
         print(f"pvra-viz figure: {e}", file=sys.stderr)
         return 2
-    image, tiles = qualitative_figure(samples, methods, tile_width=args.tile_width)
+    # The same per-sample scores evaluate writes (the captions match samples.csv).
+    image, tiles = qualitative_figure(samples, methods, score_sample, tile_width=args.tile_width)
     try:
         path = write_png(args.out, image)
     except OSError as e:

@@ -57,6 +57,7 @@ from pvra_viz import geometry
 from pvra_viz.predictors import Prediction, failed
 from pvra_viz.predictors.batched_icp import NearestGrid, batched_icp, invert_batch
 from pvra_viz.predictors.icp_types import IcpSettings, ModelSample
+from pvra_viz.predictors.method_types import DerivedMethod, Method, PredictorMethod
 from pvra_viz.predictors.pca_hypotheses import initial_poses, principal_axes, rotation_factors, tilted
 from pvra_viz.predictors.pose_score import FreeSpace, batched_scores
 from pvra_viz.roles import ROLE_BASE, ROLE_NAMES, ROLE_TARGET
@@ -364,33 +365,16 @@ def predicted_mask_points(sample, prediction: Prediction) -> MaskPoints:
 
 
 # ---------------------------------------------------------------------------------------------
-# ``--pred icp-gt`` / ``--pred icp-<method>`` (wired in pvra_viz.predictors.methods)
+# ``--pred icp-gt`` / ``--pred icp-<method>`` (resolved in pvra_viz.predictors.methods)
 
 
-def icp_method(name: str, masks: str, dataset=None, kit=None, spec: str | None = None,
-               masks_value: str | None = None):
-    """The Method of ``--pred icp-gt`` or ``--pred icp-<masks>[=VALUE]``.
-
-    ``icp-gt``: ground-truth masks. ``icp-X=VALUE``: the roles of the method ``X=VALUE`` (a
-    checkpoint, a records file, a plugin); ``icp-X``: of the built-in ``X``. Raises MethodError
-    naming the spec when the mask method cannot be resolved.
-    """
-    from pvra_viz.predictors.methods import DerivedMethod, MethodError, PredictorMethod, resolve_method
-
-    spec = spec or name
-    if masks == GT_MASKS:
-        if masks_value is not None:
-            raise MethodError(f"--pred {spec!r}: icp-gt registers the dataset's own masks and takes no file "
-                              "(write --pred icp-gt)")
+def icp_method(name: str, spec: str, masks) -> Method:
+    """The Method of ``--pred icp-gt`` (``masks="gt"``: the dataset's masks) or ``--pred
+    icp-<method>[=VALUE]`` (``masks``: that method, already resolved by the registry, whose roles
+    are registered)."""
+    if isinstance(masks, str):
         return PredictorMethod(name, IcpPcaPredictor(GT_MASKS, name=name), spec=spec, kind="builtin",
                                source="CAD-ICP-PCA on the ground-truth masks")
-    masks_spec = masks if masks_value is None else f"{masks}={masks_value}"
-    try:
-        mask_method = resolve_method(masks_spec, dataset, kit=kit)
-    except MethodError as e:
-        raise MethodError(f"--pred {spec!r}: its masks come from the method {masks_spec!r}, which cannot be "
-                          f"used: {e}") from None
-
-    predictor = IcpPcaPredictor(mask_method, name=name)
-    return DerivedMethod(name, spec, f"CAD-ICP-PCA on the roles of {mask_method.name} ({mask_method.source})",
-                         mask_method, predictor.predict_with_masks, predictor)
+    predictor = IcpPcaPredictor(masks, name=name)
+    return DerivedMethod(name, spec, f"CAD-ICP-PCA on the roles of {masks.name} ({masks.source})",
+                         masks, predictor.predict_with_masks, predictor)

@@ -16,7 +16,7 @@ Grammar:
   this install does not have yet is a clear error, never a fallback to something else.
 
 NAME labels the method's column in reports and its rows in samples.csv: letters, digits, ``.``,
-``_``, ``-``. A :class:`Method` is a :class:`~pvra_viz.predictors.Predictor` too (``name``,
+``_``, ``-``. A :class:`~pvra_viz.predictors.method_types.Method` is a :class:`~pvra_viz.predictors.Predictor` too (``name``,
 ``predict``). ``prediction(sample)`` never raises: a sample that a file has no record of is the
 failure "no prediction", a predictor that raises is a failure with its reason. For worker
 processes (``evaluate --jobs``) a Method is rebuilt from its ``spec`` string
@@ -26,84 +26,17 @@ processes (``evaluate --jobs``) a Method is rebuilt from its ``spec`` string
 from __future__ import annotations
 
 import re
-import time
-import traceback
 from pathlib import Path
 
 from pvra_viz.io import UnsafePathError, check_name
 from pvra_viz.predictors import Prediction, Predictor, failed
+from pvra_viz.predictors.method_types import Method, MethodError, MethodNotAvailable, PluginsRefused, PredictorMethod
 
 CHECKPOINT_SUFFIXES = (".pth", ".pt", ".ckpt", ".pth.tar")  # PVN3D writes <name>.pth.tar
 _PLUGIN_RE = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_]\w*$")
 BUILTINS = ("gt", "pvra", "icp-gt", "icp-<method>", "refine-<method>")
 # Methods derived from another method's prediction: PREFIX + the source method's name.
 DERIVED_PREFIXES = ("icp-", "refine-")
-
-
-class MethodError(ValueError):
-    """A ``--pred`` spec that cannot be resolved; the message names the spec (and file, line)."""
-
-
-class PluginsRefused(MethodError):
-    """A ``package.module:factory`` spec where the caller did not allow importing code."""
-
-
-class Method:
-    """A named method: ``prediction(sample) -> Prediction``, never raising.
-
-    ``spec``: the ``--pred`` text it was resolved from (what a worker process resolves again);
-    ``kind``: 'builtin', 'records', 'bop_csv', 'checkpoint', 'plugin' or 'predictor';
-    ``source``: the file or object behind it, for messages and reports.
-    """
-
-    kind = "predictor"
-
-    def __init__(self, name: str, spec: str | None = None, source: str = ""):
-        self.name = name
-        self.spec = spec
-        self.source = source
-
-    def prediction(self, sample) -> Prediction:
-        try:
-            p = self._predict(sample)
-            if not isinstance(p, Prediction):
-                return failed(sample, self.name, f"the method returned {type(p).__name__}, not a Prediction")
-        except Exception as e:  # a method's bug or bad input is that sample's failure, not a crash
-            last = traceback.extract_tb(e.__traceback__)[-1:]
-            where = f" ({Path(last[0].filename).name}:{last[0].lineno})" if last else ""
-            return failed(sample, self.name, f"{type(e).__name__}: {e}{where}")
-        p.method = self.name
-        return p
-
-    def predict(self, sample) -> Prediction:  # the Predictor protocol
-        return self.prediction(sample)
-
-    def _predict(self, sample) -> Prediction:
-        raise NotImplementedError
-
-    def close(self) -> None:
-        """Release files (records' .npz)."""
-
-    def __repr__(self) -> str:
-        return f"<{type(self).__name__} {self.name!r} {self.kind} {self.source}>"
-
-
-class PredictorMethod(Method):
-    """Any Predictor (the oracle, a checkpoint, a plugin) as a Method; fills ``time_s`` with the
-    wall time of ``predict`` when the predictor does not."""
-
-    def __init__(self, name: str, predictor: Predictor, spec: str | None = None, kind: str = "predictor",
-                 source: str = ""):
-        super().__init__(name, spec, source or type(predictor).__name__)
-        self.predictor = predictor
-        self.kind = kind
-
-    def _predict(self, sample) -> Prediction:
-        t0 = time.perf_counter()
-        p = self.predictor.predict(sample)
-        if isinstance(p, Prediction) and p.time_s is None:
-            p.time_s = time.perf_counter() - t0
-        return p
 
 
 class RecordsMethod(Method):
@@ -206,12 +139,11 @@ def resolve_method(spec: str, dataset=None, *, kit=None, allow_plugins: bool = F
     """
     name, value = parse_spec(spec)
     kit = kit if kit is not None else getattr(dataset, "kit", None)
+    derived = _derived_method(name, spec, dataset, kit, value)  # icp-X[=VALUE], refine-X[=VALUE]
+    if derived is not None:
+        return derived
     if value is None:
         return _builtin_method(name, spec, dataset, kit)
-    if name.startswith("icp-") and len(name) > 4:  # icp-X=VALUE: the masks of the method X=VALUE
-        return _icp_method(name, name[4:], dataset, kit, spec, value)
-    if name.startswith("refine-") and len(name) > 7:  # refine-X=VALUE: the poses of the method X=VALUE
-        return _refine_method(name, name[7:], dataset, kit, spec, value)
     path = Path(value).expanduser()
     if path.suffix.lower() == ".csv":
         return BopCsvMethod(name, path, dataset, spec=spec)
@@ -240,36 +172,6 @@ def resolve_methods(specs: list[str], dataset=None, *, kit=None, allow_plugins: 
             raise MethodError(f"--pred {spec!r}: a second method named {m.name!r} (each --pred needs its own NAME)")
         methods.append(m)
     return methods
-
-
-class DerivedMethod(Method):
-    """A method computed from another Method's prediction of the same sample (``icp-X``,
-    ``refine-X``): ``derive(sample, source_prediction) -> Prediction``. It runs the source per
-    sample; ``prediction_with_masks`` takes the source's Prediction where the caller already has
-    it (``evaluate`` runs X once for X and its derived methods: see ``masks_from``)."""
-
-    kind = "builtin"
-
-    def __init__(self, name: str, spec: str, source: str, source_method: Method, derive, predictor=None):
-        super().__init__(name, spec, source)
-        self.masks = source_method        # the method whose prediction (roles, poses) this one uses
-        self.masks_from = source_method.name
-        self.derive = derive
-        self.predictor = predictor
-
-    def _predict(self, sample) -> Prediction:
-        return self.derive(sample, self.masks.prediction(sample))
-
-    def prediction_with_masks(self, sample, source_prediction: Prediction) -> Prediction:
-        try:
-            p = self.derive(sample, source_prediction)
-        except Exception as e:  # derive does not raise for a bad prediction; belt and braces for a caller's loop
-            return failed(sample, self.name, f"{type(e).__name__}: {e}")
-        p.method = self.name
-        return p
-
-    def close(self) -> None:
-        self.masks.close()
 
 
 def link_derived_specs(specs: list[str]) -> list[str]:
@@ -309,10 +211,6 @@ def _builtin_method(name: str, spec: str, dataset, kit) -> Method:
                                source="the dataset's ground truth")
     if name == "pvra":
         return _demo_checkpoint_method(name, dataset, kit, spec)
-    if name.startswith("icp-") and len(name) > 4:
-        return _icp_method(name, name[4:], dataset, kit, spec)
-    if name.startswith("refine-") and len(name) > 7:
-        return _refine_method(name, name[7:], dataset, kit, spec)
     if Path(name).suffix or Path(name).exists():
         raise MethodError(f"--pred {spec!r}: a file needs a name for its column: NAME=FILE, e.g. "
                           f"mine={name}")
@@ -323,10 +221,6 @@ def _builtin_method(name: str, spec: str, dataset, kit) -> Method:
 # ---------------------------------------------------------------------------------------------
 # Dispatch points of methods that other parts of the project provide. Each raises a clear
 # MethodError until its owner fills it in; none falls back to another method.
-
-
-class MethodNotAvailable(MethodError):
-    """A method that this install of pvra-viz does not provide yet."""
 
 
 def _checkpoint_method(name: str, path: Path, dataset, kit, spec: str) -> Method:
@@ -378,26 +272,34 @@ def _plugin_method(name: str, target: str, dataset, kit, spec: str) -> Method:
     return PredictorMethod(name, predictor, spec=spec, kind="plugin", source=target)
 
 
-def _icp_method(name: str, masks: str, dataset, kit, spec: str, masks_value: str | None = None) -> Method:
-    """ICP helper (issue 11): ``icp-gt`` (ground-truth masks) and ``icp-<method>[=VALUE]`` (the
-    roles of the method ``<method>[=VALUE]``, resolved with :func:`resolve_method`)."""
-    from pvra_viz.predictors.icp_pca import icp_method
-
-    return icp_method(name, masks, dataset, kit, spec, masks_value)
 
 
-def _refine_method(name: str, source: str, dataset, kit, spec: str, source_value: str | None = None) -> Method:
-    """``refine-<method>[=VALUE]``: the poses of the method ``<method>[=VALUE]`` (resolved with
-    :func:`resolve_method`) refined against the CAD models on its roles."""
-    from pvra_viz.predictors.refine import RefinePredictor
+def _derived_method(name: str, spec: str, dataset, kit, value: str | None) -> Method | None:
+    """``icp-X[=VALUE]`` (CAD-ICP-PCA on the roles of the method ``X[=VALUE]``; ``icp-gt``: on the
+    ground-truth masks) and ``refine-X[=VALUE]`` (the poses of ``X[=VALUE]`` refined against the
+    CAD models on its roles); None for any other name."""
+    if name.startswith("icp-") and len(name) > 4:
+        from pvra_viz.predictors.icp_pca import GT_MASKS, icp_method
 
-    source_spec = source if source_value is None else f"{source}={source_value}"
+        if name[4:] == GT_MASKS:
+            if value is not None:
+                raise MethodError(f"--pred {spec!r}: icp-gt registers the dataset's own masks and takes no file "
+                                  "(write --pred icp-gt)")
+            return icp_method(name, spec, GT_MASKS)
+        return icp_method(name, spec, _source_method(spec, "its masks come from", name[4:], value, dataset, kit))
+    if name.startswith("refine-") and len(name) > 7:
+        from pvra_viz.predictors.refine import refine_method
+
+        return refine_method(name, spec, _source_method(spec, "it refines the poses of", name[7:], value, dataset,
+                                                         kit))
+    return None
+
+
+def _source_method(spec: str, uses: str, source: str, value: str | None, dataset, kit) -> Method:
+    """The method ``source[=value]`` that a derived method builds on, resolved like any other;
+    a MethodError naming the derived spec (``uses`` says what it takes from it) where it cannot be."""
+    source_spec = source if value is None else f"{source}={value}"
     try:
-        source_method = resolve_method(source_spec, dataset, kit=kit)
+        return resolve_method(source_spec, dataset, kit=kit)
     except MethodError as e:
-        raise MethodError(f"--pred {spec!r}: it refines the poses of the method {source_spec!r}, which cannot be "
-                          f"used: {e}") from None
-
-    predictor = RefinePredictor(source_method, name=name)
-    return DerivedMethod(name, spec, f"CAD refinement of {source_method.name} ({source_method.source})",
-                         source_method, predictor.refine_prediction, predictor)
+        raise MethodError(f"--pred {spec!r}: {uses} the method {source_spec!r}, which cannot be used: {e}") from None

@@ -33,6 +33,7 @@ from pvra_viz.predictors import Prediction, failed
 from pvra_viz.predictors.batched_icp import batched_icp, invert_batch
 from pvra_viz.predictors.icp_pca import IcpPcaPredictor, assembled_pose, predicted_mask_points
 from pvra_viz.predictors.icp_types import IcpSettings
+from pvra_viz.predictors.method_types import DerivedMethod, Method
 from pvra_viz.predictors.pose_score import FreeSpace, batched_scores
 from pvra_viz.roles import ROLE_BASE, ROLE_TARGET
 
@@ -186,3 +187,10 @@ class RefinePredictor:
         return replace(given, method=self.name, T_cam_target=T_target, T_cam_assembled=T_asm, T_cam_base=T_base,
                        time_s=(given.time_s or 0.0) + elapsed, info=info)
 
+
+def refine_method(name: str, spec: str, source_method: Method) -> Method:
+    """The Method of ``--pred refine-<method>[=VALUE]``: the poses of ``source_method`` (resolved by
+    the registry) refined against the CAD models on its roles."""
+    predictor = RefinePredictor(source_method, name=name)
+    return DerivedMethod(name, spec, f"CAD refinement of {source_method.name} ({source_method.source})",
+                         source_method, predictor.refine_prediction, predictor)

@@ -30,7 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._common import emit  # noqa: E402
 from pvra_viz.datasets import open_dataset  # noqa: E402
 from pvra_viz.datasets.demo_data import demo_dataset_path  # noqa: E402
-from pvra_viz.predictors.icp_pca import IcpPcaPredictor, IcpSettings, build_model_sample  # noqa: E402
+from pvra_viz.predictors.icp_pca import IcpPcaPredictor, build_model_sample  # noqa: E402
+from pvra_viz.predictors.icp_types import IcpSettings  # noqa: E402
 
 GOAL_MS = 150.0
 

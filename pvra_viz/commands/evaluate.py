@@ -59,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
     from pvra_viz.metrics.report import OutputDirError, check_output_dir, write_report
     from pvra_viz.metrics.report_html import worst_tiles
     from pvra_viz.metrics.tables import format_table
-    from pvra_viz.predictors.methods import MethodError, resolve_methods
+    from pvra_viz.predictors.method_types import MethodError
+    from pvra_viz.predictors.methods import resolve_methods
 
     def fail(message: str) -> int:
         print(f"pvra-viz evaluate: {message}", file=sys.stderr)

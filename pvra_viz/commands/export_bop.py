@@ -33,7 +33,8 @@ def run(args: argparse.Namespace) -> int:
     from pvra_viz.datasets import DatasetError, SampleError, open_dataset
     from pvra_viz.metrics.evaluate import select_keys
     from pvra_viz.predictors.bop_csv import write_bop_csv
-    from pvra_viz.predictors.methods import MethodError, RecordsMethod, resolve_method
+    from pvra_viz.predictors.method_types import MethodError
+    from pvra_viz.predictors.methods import RecordsMethod, resolve_method
     from pvra_viz.predictors.records import RecordError
 
     def fail(message: str) -> int:

@@ -77,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
         except SampleError as e:
             print(f"pvra-viz figure: sample {sid} cannot be read: {e}", file=sys.stderr)
             return 2
-    from pvra_viz.predictors.methods import MethodError, resolve_methods
+    from pvra_viz.predictors.method_types import MethodError
+    from pvra_viz.predictors.methods import resolve_methods
 
     try:
         methods = resolve_methods(method_specs(args), dataset, allow_plugins=True)  # the user typed it

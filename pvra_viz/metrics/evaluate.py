@@ -2,7 +2,7 @@
 evaluation panel.
 
 ``evaluate(dataset, methods, ...)`` reads each sample once, asks every method for its Prediction
-(:meth:`pvra_viz.predictors.methods.Method.prediction`, which never raises), scores it
+(:meth:`pvra_viz.predictors.method_types.Method.prediction`, which never raises), scores it
 (:func:`pvra_viz.metrics.errors.score_sample`) and returns an :class:`EvaluationResult` holding
 every per-sample score; Table 2's figures are computed from those (``overall()``, ``per_step()``).
 A sample that cannot be read is recorded with its error and counted for no method. With
@@ -147,7 +147,8 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
     threading.Event) ends the run early: the result holds what was scored and ``stopped`` is True.
     """
     from pvra_viz.datasets import open_dataset
-    from pvra_viz.predictors.methods import Method, method_from_predictor, resolve_methods
+    from pvra_viz.predictors.method_types import Method
+    from pvra_viz.predictors.methods import method_from_predictor, resolve_methods
 
     t0 = time.perf_counter()
     if isinstance(dataset, (str, os.PathLike)):

@@ -92,7 +92,8 @@ def load_method(kind: str, value: str, dataset=None, kit=None, *, allow_plugins:
     module:factory (in any kind, also inside NAME=...) is refused and nothing is imported, so
     what a browser types or a report.json names never runs code.
     Raises MethodLoadError naming ``value`` and the reason; nothing of a refused file is run."""
-    from pvra_viz.predictors.methods import PluginsRefused, resolve_method
+    from pvra_viz.predictors.method_types import PluginsRefused
+    from pvra_viz.predictors.methods import resolve_method
 
     value = value.strip()
     if not value:

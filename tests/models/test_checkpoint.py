@@ -11,7 +11,8 @@ import torch
 
 from pvra_viz.models.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from pvra_viz.models.network import PvraNet
-from pvra_viz.predictors.methods import MethodError, resolve_method
+from pvra_viz.predictors.method_types import MethodError
+from pvra_viz.predictors.methods import resolve_method
 from pvra_viz.predictors.pvra import PvraPredictor
 from tests.models.conftest import tiny_config
 

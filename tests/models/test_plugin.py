@@ -37,7 +37,7 @@ def test_a_plugin_that_is_not_a_predictor_is_refused(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(tmp_path))
     import pytest
 
-    from pvra_viz.predictors.methods import MethodError
+    from pvra_viz.predictors.method_types import MethodError
 
     with pytest.raises(MethodError, match="returned int, which is not a Predictor"):
         resolve_method("x=not_a_predictor:factory", allow_plugins=True)

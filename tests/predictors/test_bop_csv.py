@@ -10,7 +10,8 @@ from tests.tiny_data import tiny_6dapose, tiny_bop, tiny_dataset  # noqa: F401  
 from pvra_viz import geometry
 from pvra_viz.datasets.bop import bop_obj_ids
 from pvra_viz.predictors.bop_csv import BopCsvError, predictions_from_bop_csv, read_bop_csv, write_bop_csv
-from pvra_viz.predictors.methods import MethodError, resolve_method
+from pvra_viz.predictors.method_types import MethodError
+from pvra_viz.predictors.methods import resolve_method
 
 HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 

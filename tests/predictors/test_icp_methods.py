@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pvra_viz.predictors.methods import MethodError, resolve_method, resolve_methods
+from pvra_viz.predictors.method_types import MethodError
+from pvra_viz.predictors.methods import resolve_method, resolve_methods
 from pvra_viz.predictors.records import write_records
 from tests.predictors.test_icp_pca import PointSegmenter, max_vertex_error_mm
 

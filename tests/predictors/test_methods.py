@@ -9,8 +9,9 @@ import pytest
 
 from tests.tiny_data import tiny_6dapose, tiny_bop, tiny_dataset  # noqa: F401  (fixtures)
 from pvra_viz.predictors import Prediction, Predictor
-from pvra_viz.predictors.methods import (BopCsvMethod, MethodError, RecordsMethod,
-                                         method_from_predictor, parse_spec, resolve_method, resolve_methods)
+from pvra_viz.predictors.method_types import MethodError
+from pvra_viz.predictors.methods import (BopCsvMethod, RecordsMethod, method_from_predictor, parse_spec,
+                                         resolve_method, resolve_methods)
 from pvra_viz.predictors.records import write_records
 from pvra_viz.roles import ROLE_BASE, ROLE_TARGET
 

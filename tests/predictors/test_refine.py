@@ -15,7 +15,8 @@ from pvra_viz.datasets.synth import SynthConfig, generate
 from pvra_viz.geometry import rotation_about_axis
 from pvra_viz.kits.demo import demo_kit
 from pvra_viz.metrics.errors import score_sample
-from pvra_viz.predictors.methods import MethodError, resolve_method, resolve_methods
+from pvra_viz.predictors.method_types import MethodError
+from pvra_viz.predictors.methods import resolve_method, resolve_methods
 from pvra_viz.predictors.records import write_records
 from pvra_viz.predictors.refine import pose_change_m, symmetry_axis
 

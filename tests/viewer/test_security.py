@@ -226,7 +226,7 @@ def test_a_report_json_never_names_code_that_a_click_imports(make_app, evil_plug
     """The Failures view loads a row's method from report.json's spec: a plugin spec there is
     refused; so is one typed in the Evaluation view's More methods."""
     from pvra_viz.metrics.evaluate import evaluate
-    from pvra_viz.predictors.methods import MethodError
+    from pvra_viz.predictors.method_types import MethodError
     from pvra_viz.viewer.prediction_methods import MethodLoadError
 
     app = make_app()

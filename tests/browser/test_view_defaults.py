@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import re
+import time
 from pathlib import Path
 
 import cv2
@@ -146,9 +147,9 @@ def test_dataset_view_photo_shows_in_the_frustum_once_the_camera_moves_away(app_
     cam = session.client.camera
     cam.position, cam.wxyz = position, wxyz
     wait_until(lambda: panel.layers.camera_image_shown, what="the photo to come back in the frustum")
-    camera, fov = _tab_camera(session)
-    img = render(session, H, W, camera, fov)
-    _keep(img, "dataset_frustum_from_behind")
+    # Render from the camera we set (the tab's report can lag behind it), and look again until the
+    # browser has decoded the photo's texture: the server's flag flips before the browser draws it.
+    camera, fov = (np.asarray(wxyz, float), np.asarray(position, float)), float(cam.fov)
     sample = panel.shown.sample
     fov_y = float(2 * np.arctan2(sample.height / 2, sample.K[1, 1]))
     half_h = FRUSTUM_DEPTH_M * np.tan(fov_y / 2)
@@ -156,12 +157,23 @@ def test_dataset_view_photo_shows_in_the_frustum_once_the_camera_moves_away(app_
     quad = np.array([[-half_w, -half_h, FRUSTUM_DEPTH_M], [half_w, -half_h, FRUSTUM_DEPTH_M],
                      [half_w, half_h, FRUSTUM_DEPTH_M], [-half_w, half_h, FRUSTUM_DEPTH_M]])
     uv = project(quad, *camera, fov, H, W).astype(np.float32)
+    to_photo = cv2.getPerspectiveTransform(uv, np.float32([[0, 0], [160, 0], [160, 120], [0, 120]]))
     photo = cv2.resize(sample.rgb, (160, 120), interpolation=cv2.INTER_AREA).astype(float)
-    seen = cv2.warpPerspective(img, cv2.getPerspectiveTransform(uv, np.float32([[0, 0], [160, 0], [160, 120], [0, 120]])),
-                               (160, 120)).astype(float)
     inner = (slice(10, -10), slice(10, -10))  # away from the frustum's lines
-    corr = np.corrcoef(seen[inner].mean(2).ravel(), photo[inner].mean(2).ravel())[0, 1]
-    assert corr > 0.6, f"the frustum does not show the sample's photo (correlation {corr:.2f})"
+
+    def photo_correlation() -> float:
+        img = render(session, H, W, camera, fov)
+        _keep(img, "dataset_frustum_from_behind")
+        seen = cv2.warpPerspective(img, to_photo, (160, 120)).astype(float)[inner].mean(2).ravel()
+        if seen.std() == 0:  # one flat colour: nothing drawn there yet
+            return 0.0
+        return float(np.corrcoef(seen, photo[inner].mean(2).ravel())[0, 1])
+
+    corrs: list[float] = []
+    deadline = time.time() + 60
+    while time.time() < deadline and not (corrs and corrs[-1] > 0.6):
+        corrs.append(photo_correlation())
+    assert corrs[-1] > 0.6, f"the frustum does not show the sample's photo (correlations {np.round(corrs, 2)})"
     page.get_by_role("button", name="View from camera").click()
     wait_until(lambda: not panel.layers.camera_image_shown, what="the photo to hide at the sample's camera")
 

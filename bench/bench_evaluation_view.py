@@ -23,41 +23,24 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench._common import emit, median_ms  # noqa: E402
+from bench._common import emit, median_ms, panel_session  # noqa: E402
 from bench.bench_triage import write_table  # noqa: E402
 
 
-class _Session:
-    """Enough of a ClientSession for the two panels on a viser server with no browser."""
-
-    def __init__(self, server) -> None:
-        self.client = server
-        self.app = type("App", (), {"evaluation_dir": None})()
-        self.panels = {}
-        self.on_disconnect = []
-        self.view = type("View", (), {"value": "Evaluation"})()
-
-    def notify(self, *a, **k) -> None:
-        pass
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    """Time the analysis panel on a new evaluation and a histogram bin opened in Failures."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, default=1724)
     parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args()
     n = args.samples
-    import viser
-
     from pvra_viz.viewer.evaluation_analysis import EvaluationAnalysis
     from pvra_viz.viewer.failures_panel import FailuresPanel
 
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         write_table(folder / "samples.csv", n, methods=("A", "B", "C"))
-        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-        try:
-            session = _Session(server)
+        with panel_session("Evaluation") as session:
             failures = session.panels["Failures"] = FailuresPanel(session)
             panel = EvaluationAnalysis(session)
             panel.set_active(True)  # the Evaluation view open: the plots are sent (to no browser)
@@ -75,8 +58,6 @@ def main() -> None:
                 assert {(r.method, r.sample_id) for r in failures.shown} == set(want)
             emit(f"bin_to_failures_{n}", median_ms(bin_to_failures, args.repeats), "ms", rows=3 * n,
                  goal="<= 100 ms server side")
-        finally:
-            server.stop()
 
 
 if __name__ == "__main__":

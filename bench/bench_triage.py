@@ -27,13 +27,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench._common import emit, median_ms  # noqa: E402
+from bench._common import emit, median_ms, panel_session  # noqa: E402
 from pvra_viz import triage  # noqa: E402
 
 TARGETS = {1: "sun_gear", 2: "housing", 3: "carrier", 4: "cover"}
 
 
 def write_table(path: Path, n: int, methods=("A", "B"), seed: int = 0) -> Path:
+    """A synthetic samples.csv of ``n`` rows per method (also bench_evaluation_view's)."""
     rng = np.random.default_rng(seed)
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
@@ -51,22 +52,9 @@ def write_table(path: Path, n: int, methods=("A", "B"), seed: int = 0) -> Path:
     return path
 
 
-class _Session:
-    """Enough of a ClientSession for a panel on a viser server with no browser."""
-
-    def __init__(self, server) -> None:
-        self.client = server
-        self.app = type("App", (), {"evaluation_dir": None})()
-        self.panels = {}
-        self.on_disconnect = []
-        self.view = type("View", (), {"value": "Failures"})()
-
-    def notify(self, *a, **k) -> None:
-        pass
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser()
+    """Time reading, ranking, filtering and comparing a synthetic samples.csv; one JSON line per figure."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rows", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args()
@@ -83,21 +71,16 @@ def main() -> None:
         emit(f"triage_compare_{n}", median_ms(lambda: triage.disagreements(rows, "A", "B"), args.repeats), "ms",
              goal="< 50 ms")
 
-        import viser
-
         from pvra_viz.viewer.failures_panel import FailuresPanel
 
-        server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-        try:
-            panel = FailuresPanel(_Session(server))
+        with panel_session("Failures") as session:
+            panel = FailuresPanel(session)
             panel.open_folder(Path(tmp))
             outcomes = iter(["fail", "all"] * (args.repeats + 10))
 
             def refresh():
                 panel.outcome.value = next(outcomes)  # fires the panel's own on_update, as a click does
             emit(f"failures_refresh_{n}", median_ms(refresh, args.repeats), "ms", goal="< 50 ms")
-        finally:
-            server.stop()
 
 
 if __name__ == "__main__":

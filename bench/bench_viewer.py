@@ -17,7 +17,11 @@ Two conditions:
 Also measures how much of the picture changes at 1100 x 760 when only every second point is
 sent: the number of points the browser needs at that size.
 
-    .venv/bin/python bench/bench_viewer.py [--samples 24] [--drawn 8]
+A frame (or the page) that does not come within ``--wait-s`` seconds, or a run longer than
+``--budget-s``, stops the bench: it prints the figures measured so far, then a line
+``{"stopped": "<why>", ...}``, and exits with status 3 (bench/_common.py).
+
+    .venv/bin/python bench/bench_viewer.py [--samples 24] [--drawn 8] [--budget-s 300] [--wait-s 60]
 """
 
 from __future__ import annotations
@@ -26,8 +30,6 @@ import argparse
 import json
 import os
 import random
-import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -38,125 +40,115 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench._common import (Budget, add_budget_options, dataset_view, emit, emit_timings, run,  # noqa: E402
+                           synth_dataset)
+
 KEYS = ("total", "load", "points", "ground_truth", "images", "info")
 PAGE_W, PAGE_H = 1100, 760
+CONDITIONS = ("next", "jump", "next_server_only", "jump_server_only")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+def main() -> int:
+    """Time the Dataset view's sample switches; print one JSON line per figure (see the docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, default=24, help="switches of each kind, server only")
     parser.add_argument("--drawn", type=int, default=8, help="switches of each kind with the browser drawing (0: none)")
     parser.add_argument("--no-points-needed", action="store_true", help="skip the half-points picture comparison")
+    add_budget_options(parser)
     args = parser.parse_args()
-    from playwright.sync_api import sync_playwright
+    budget = Budget(args.budget_s)
+    # Filled as they are measured, so that a bench that stops early still prints them.
+    runs: dict[str, list[dict]] = {label: [] for label in CONDITIONS}
+    got: dict = {}
 
-    from pvra_viz.kits.demo import demo_kit
-    from pvra_viz.viewer.app import ViewerApp
-    from tests.browser.conftest import CHROMIUM_ARGS
+    def measure() -> None:
+        with tempfile.TemporaryDirectory() as tmp:
+            data = synth_dataset(Path(tmp) / "bench640", max(2, args.samples // 4), budget)
+            with dataset_view(data, budget, args.wait_s, PAGE_W, PAGE_H) as (app, session, panel):
+                switch_all(args, budget, session, panel, runs, got)
 
-    started = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        data = Path(tmp) / "bench640"
-        subprocess.run([sys.executable, "-m", "pvra_viz.cli", "synth", "--kit", "demo", "--out", str(data),
-                        "--views-per-step", str(max(2, args.samples // 4)), "--width", "640", "--height", "480",
-                        "--seed", "1", "--noise", "--quiet"], cwd=ROOT, check=True, capture_output=True)
-        app = ViewerApp(demo_kit(), port=0, data=data, annotations_root=ROOT / "annotations")
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": PAGE_W, "height": PAGE_H})
-            page.goto(f"{app.url}/?fixedDpr=1")
-            while not app.sessions:
-                time.sleep(0.05)
-            session = next(iter(app.sessions.values()))
-            session.view.value = "Dataset"
-            panel = session.panels["Dataset"]
-            while panel.shown.sample is None:
-                time.sleep(0.05)
-            keys = [(s, i) for s in panel.dataset.steps for i in range(panel.dataset.count(s))][: args.samples]
-            rng = random.Random(0)
-            jumps = [keys[rng.randrange(len(keys))] for _ in range(3 * len(keys))]
-            jumps = [k for a, k in zip([None] + jumps, jumps) if a is None or abs(a[1] - k[1]) > 1 or a[0] != k[0]]
-            jumps = jumps[: len(keys)]
+    def report() -> None:
+        for label in CONDITIONS:
+            timings = runs[label]
+            for key in KEYS if timings else ():
+                extra = {}
+                if key == "total":
+                    extra = dict(goal_ms=15 if label.startswith("next") else 30, points_shown=got["points_shown"],
+                                 thread_cpu_ms=round(float(np.median([t["thread_cpu"] for t in timings])), 2))
+                emit_timings(f"dataset_view_{label}_{key}_ms", [t[key] for t in timings], resolution="640x480", **extra)
+        if "recolour_ms" in got:
+            emit("dataset_view_toggle_layer_ms", got["toggle_ms"], "ms")
+            emit("dataset_view_recolour_ms", got["recolour_ms"], "ms", digits=2, points=got["points_shown"])
+        if "points_needed" in got:
+            print(json.dumps(got["points_needed"]), flush=True)
+        emit("bench_viewer_wall_s", budget.elapsed(), "s", digits=1,
+             switches=sum(len(r) for r in runs.values()), load_average_1min=os.getloadavg()[0])
 
-            def idle_worker(forget: bool) -> None:
-                """Wait until the tab's loader has finished its background work (a person clicks
-                after a moment); for a jump, then forget every loaded sample."""
-                pf = panel.prefetcher
-                deadline = time.time() + 30
-                while time.time() < deadline:
-                    with pf._lock:
-                        busy = [f for f in pf._futures.values() if not f.done()]
-                    if not busy:
-                        break
-                    time.sleep(0.01)
-                if forget:
-                    with pf._lock:
-                        pf._futures.clear()
-
-            stalled: list = []
-
-            def switch_times(order, settle_s: float, jump: bool):
-                out = []
-                for s, i in order:
-                    # A person clicks once the browser has drawn the last sample; without the wait the
-                    # software-rendering browser competes for the same 2 cores and the figure measures it.
-                    try:
-                        session.client.get_render(120, 160, timeout=120)
-                    except TimeoutError:  # a machine so busy that no frame came: switch anyway, say so
-                        stalled.append((s, i))
-                    time.sleep(settle_s)
-                    idle_worker(forget=jump)
-                    cpu0 = time.thread_time()
-                    timings = dict(panel.show(s, i))
-                    # CPU time of the switching thread: what the switch costs, without the waits for
-                    # a core that a busy machine adds to the wall time (the RGB decode thread excluded).
-                    timings["thread_cpu"] = (time.thread_time() - cpu0) * 1e3
-                    out.append(timings)
-                return out
-
-            panel.show(*keys[0])  # warm-up (imports, first mesh scenes)
-            points_needed = None if args.no_points_needed else _points_needed(session, panel)
-            drawn_next = switch_times(keys[1: args.drawn + 1], 0.2, jump=False) if args.drawn else []
-            drawn_jump = switch_times(jumps[: args.drawn], 0.2, jump=True) if args.drawn else []
-            session.view.value = "Assembly"
-            wait = time.time() + 10
-            while panel.root_frame.visible and time.time() < wait:
-                time.sleep(0.05)
-            server_next = switch_times(keys, 0.05, jump=False)[1:]  # the first is a jump from the last one
-            server_jump = switch_times(jumps, 0.05, jump=True)
-            # A display toggle: must not reload anything.
-            t0 = time.perf_counter()
-            panel.toggles["CAD models"].value = False
-            panel.toggles["CAD models"].value = True
-            toggle_ms = (time.perf_counter() - t0) * 1e3 / 2
-            t0 = time.perf_counter()
-            panel.colour_by.value = "rgb"
-            recolour_ms = (time.perf_counter() - t0) * 1e3
-            n_points = len(panel.shown.cloud)
-            browser.close()
-        app.stop()
-    for label, runs in (("next", drawn_next), ("jump", drawn_jump), ("next_server_only", server_next),
-                        ("jump_server_only", server_jump)):
-        goal = 15 if label.startswith("next") else 30
-        for key in KEYS if runs else ():
-            median = statistics.median(t[key] for t in runs)
-            fig = {"name": f"dataset_view_{label}_{key}_ms", "value": round(median, 2), "unit": "ms (median)",
-                   "samples": len(runs), "resolution": "640x480"}
-            if key == "total":
-                fig.update(goal_ms=goal, points_shown=n_points, p90_ms=round(float(np.percentile([t[key] for t in runs], 90)), 2),
-                           thread_cpu_ms=round(statistics.median(t["thread_cpu"] for t in runs), 2))
-            print(json.dumps(fig), flush=True)
-    print(json.dumps({"name": "dataset_view_toggle_layer_ms", "value": round(toggle_ms, 3), "unit": "ms"}))
-    print(json.dumps({"name": "dataset_view_recolour_ms", "value": round(recolour_ms, 2), "unit": "ms",
-                      "points": n_points}))
-    if points_needed is not None:
-        print(json.dumps(points_needed))
-    print(json.dumps({"name": "bench_viewer_wall_s", "value": round(time.perf_counter() - started, 1), "unit": "s",
-                      "switches": len(drawn_next) + len(drawn_jump) + len(server_next) + len(server_jump),
-                      "load_average_1min": os.getloadavg()[0], "frames_timed_out": len(stalled)}))
+    return run("bench_viewer", budget, measure, report)
 
 
-def _points_needed(session, panel) -> dict:
+def switch_all(args, budget: Budget, session, panel, runs: dict, got: dict) -> None:
+    """The four conditions' switches, a layer toggle and a recolour, into ``runs`` and ``got``."""
+    keys = [(s, i) for s in panel.dataset.steps for i in range(panel.dataset.count(s))][: args.samples]
+    rng = random.Random(0)
+    jumps = [keys[rng.randrange(len(keys))] for _ in range(3 * len(keys))]
+    jumps = [k for a, k in zip([None] + jumps, jumps) if a is None or abs(a[1] - k[1]) > 1 or a[0] != k[0]]
+    jumps = jumps[: len(keys)]
+
+    def idle_worker(forget: bool) -> None:
+        """Wait until the tab's loader has finished its background work (a person clicks
+        after a moment); for a jump, then forget every loaded sample."""
+        pf = panel.prefetcher
+
+        def idle() -> bool:
+            with pf._lock:
+                return all(f.done() for f in pf._futures.values())
+
+        budget.wait_until(idle, "the tab's sample loader to finish its background work", args.wait_s, poll_s=0.01)
+        if forget:
+            with pf._lock:
+                pf._futures.clear()
+
+    def switch_times(label: str, order, settle_s: float, jump: bool, skip_first: bool = False) -> None:
+        for n, (s, i) in enumerate(order):
+            # A person clicks once the browser has drawn the last sample; without the wait the
+            # software-rendering browser competes for the same 2 cores and the figure measures it.
+            budget.call(f"a frame from the browser before switch {n + 1} ({label})", args.wait_s,
+                        lambda timeout: session.client.get_render(120, 160, timeout=timeout))
+            time.sleep(settle_s)
+            idle_worker(forget=jump)
+            cpu0 = time.thread_time()
+            timings = dict(panel.show(s, i))
+            # CPU time of the switching thread: what the switch costs, without the waits for
+            # a core that a busy machine adds to the wall time (the RGB decode thread excluded).
+            timings["thread_cpu"] = (time.thread_time() - cpu0) * 1e3
+            if not (skip_first and n == 0):
+                runs[label].append(timings)
+
+    panel.show(*keys[0])  # warm-up (imports, first mesh scenes)
+    got["points_shown"] = len(panel.shown.cloud)
+    if not args.no_points_needed:
+        got["points_needed"] = _points_needed(budget, args.wait_s, session, panel)
+    if args.drawn:
+        switch_times("next", keys[1: args.drawn + 1], 0.2, jump=False)
+        switch_times("jump", jumps[: args.drawn], 0.2, jump=True)
+    session.view.value = "Assembly"
+    budget.wait_until(lambda: not panel.root_frame.visible, "the Dataset view to hide", args.wait_s)
+    # The first is a jump from the last drawn one, not a Next.
+    switch_times("next_server_only", keys, 0.05, jump=False, skip_first=True)
+    switch_times("jump_server_only", jumps, 0.05, jump=True)
+    # A display toggle: must not reload anything.
+    t0 = time.perf_counter()
+    panel.toggles["CAD models"].value = False
+    panel.toggles["CAD models"].value = True
+    got["toggle_ms"] = (time.perf_counter() - t0) * 1e3 / 2
+    t0 = time.perf_counter()
+    panel.colour_by.value = "rgb"
+    got["recolour_ms"] = (time.perf_counter() - t0) * 1e3
+    got["points_shown"] = len(panel.shown.cloud)
+
+
+def _points_needed(budget: Budget, wait_s: float, session, panel) -> dict:
     """Pixels of the browser's own 1100 x 760 view (camera at the sample's) that change when only
     every second point (a checkerboard of pixels) is sent, the point size unchanged."""
     cam = session.client.camera
@@ -166,7 +158,9 @@ def _points_needed(session, panel) -> dict:
         kw = dict(wxyz=np.asarray(cam.wxyz), position=np.asarray(cam.position), fov=float(cam.fov))
         last = None
         for _ in range(8):
-            img = session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=120, **kw)[..., :3].astype(int)
+            img = budget.call("a frame of the whole view from the browser", wait_s, lambda timeout:
+                              session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=timeout, **kw))
+            img = img[..., :3].astype(int)
             if last is not None and (np.abs(img - last).sum(2) > 30).mean() < 0.002:
                 return img
             last = img
@@ -189,4 +183,4 @@ def _points_needed(session, panel) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,6 +1,6 @@
 """Server memory taken by an upload over the keypoint limit: refused while it arrives, or after.
 
-    .venv/bin/python bench/bench_upload_memory.py [--mib 64]
+    .venv/bin/python bench/bench_upload_memory.py [--mib 64] [--budget-s 300] [--wait-s 60]
 
 A zip of ``--mib`` MiB (over MAX_UPLOAD_BYTES) is uploaded through the Keypoints view's *Upload zip*
 in headless Chromium (the file is handed to the browser by path, so it never passes through this
@@ -9,6 +9,11 @@ from before the upload until the refusal is shown. Figures (MB above the level b
 - upload_refused_rss_mb: with the app's limit (pvra_viz/viewer/upload_limit.py);
 - reference: viser's own path (the whole file assembled, then refused by the size check);
   ``ratio`` = ours / reference.
+
+An upload not refused within 4 x ``--wait-s`` seconds, another wait on the browser longer than
+``--wait-s``, or a run longer than ``--budget-s`` stops the bench: it prints the figure if both
+runs were measured (else the one it has), then a line ``{"stopped": "<why>", ...}``, and exits
+with status 3 (bench/_common.py).
 """
 
 from __future__ import annotations
@@ -23,7 +28,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench._common import emit  # noqa: E402
+from bench._common import (Budget, add_budget_options, chromium, emit, open_page, page_call, run,  # noqa: E402
+                           viser_to_stderr)
 
 
 def _rss_mb() -> float:
@@ -33,20 +39,17 @@ def _rss_mb() -> float:
     return float("nan")
 
 
-def _peak_growth(browser, path: Path, guard: bool, tmp: Path) -> float:
+def _peak_growth(browser, path: Path, guard: bool, tmp: Path, budget: Budget, wait_s: float) -> float:
     import pvra_viz.viewer.keypoint_panel as kp
     from pvra_viz.kits.catalog import load_kit
     from pvra_viz.viewer.app import ViewerApp
 
     real = kp.limit_upload_size
     kp.limit_upload_size = real if guard else (lambda *a, **k: False)  # the panels are made per tab
-    app = ViewerApp(load_kit(None), host="127.0.0.1", port=0, annotations_root=tmp / f"ann{guard}")
+    with viser_to_stderr():
+        app = ViewerApp(load_kit(None), host="127.0.0.1", port=0, annotations_root=tmp / f"ann{guard}")
     try:
-        page = browser.new_page()
-        page.goto(f"{app.url}/?fixedDpr=1")
-        while not app.sessions:
-            time.sleep(0.05)
-        session = next(iter(app.sessions.values()))
+        page, session = open_page(browser, app, budget, wait_s)
         session.view.value = "Keypoints"
         panel = session.panels["Keypoints"]
         time.sleep(1.0)
@@ -59,41 +62,53 @@ def _peak_growth(browser, path: Path, guard: bool, tmp: Path) -> float:
 
         t = threading.Thread(target=sample, daemon=True)
         t.start()
-        page.locator('input[type="file"]').set_input_files(str(path), timeout=300_000)
-        deadline = time.time() + 300
-        while (panel.last_error is None or "too large" not in panel.last_error) and time.time() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.5)
-        done.set()
-        t.join()
+        try:
+            # The file is read by the browser and sent in chunks: longer than a frame or a page.
+            upload_s = 4 * wait_s
+            page_call(budget, f"the browser to take the {path.stat().st_size >> 20} MiB file", upload_s,
+                      lambda ms: page.locator('input[type="file"]').set_input_files(str(path), timeout=ms))
+            budget.wait_until(lambda: panel.last_error is not None and "too large" in panel.last_error,
+                              "the upload's refusal", upload_s)
+            time.sleep(0.5)
+        finally:
+            done.set()
+            t.join()
         page.close()
         return peak[0] - base
     finally:
         kp.limit_upload_size = real
-        app.stop()
+        with viser_to_stderr():
+            app.stop()
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
+def main() -> int:
+    """Peak server memory while an oversized upload is refused, with the app's limit and without."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--mib", type=int, default=64)
+    add_budget_options(ap)
     args = ap.parse_args()
-    from playwright.sync_api import sync_playwright
+    budget = Budget(args.budget_s)
+    got: dict[str, float] = {}  # filled as measured, so that a bench that stops early still prints it
 
-    from tests.browser.conftest import CHROMIUM_ARGS
+    def measure() -> None:
+        with tempfile.TemporaryDirectory() as d, chromium() as browser:
+            tmp = Path(d)
+            path = tmp / "huge.zip"
+            path.write_bytes(b"PK" + b"\0" * (args.mib * 1024 * 1024))
+            got["ours"] = _peak_growth(browser, path, True, tmp, budget, args.wait_s)
+            got["reference"] = _peak_growth(browser, path, False, tmp, budget, args.wait_s)
 
-    with tempfile.TemporaryDirectory() as d, sync_playwright() as p:
-        tmp = Path(d)
-        path = tmp / "huge.zip"
-        path.write_bytes(b"PK" + b"\0" * (args.mib * 1024 * 1024))
-        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
-        try:
-            ours = _peak_growth(browser, path, True, tmp)
-            ref = _peak_growth(browser, path, False, tmp)
-        finally:
-            browser.close()
-    emit("upload_refused_rss_mb", ours, "MB", digits=1, upload_mib=args.mib, reference=round(ref, 1),
-         ratio=round(ours / ref, 3) if ref > 0 else None)
+    def report() -> None:
+        if "reference" in got:
+            ours, ref = got["ours"], got["reference"]
+            emit("upload_refused_rss_mb", ours, "MB", digits=1, upload_mib=args.mib, reference=round(ref, 1),
+                 ratio=round(ours / ref, 3) if ref > 0 else None)
+        elif "ours" in got:
+            emit("upload_refused_rss_mb", got["ours"], "MB", digits=1, upload_mib=args.mib, reference=None,
+                 note="the reference run did not finish")
+
+    return run("bench_upload_memory", budget, measure, report)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -15,7 +15,6 @@ In CI (CI set in the environment) a missing Chromium fails the run; locally it s
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -23,13 +22,8 @@ from pathlib import Path
 
 import pytest
 
-CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
-
-
-def _chromium_path() -> str | None:
-    return shutil.which("chromium") or (os.path.exists("/usr/bin/chromium") and "/usr/bin/chromium") or None
-
+# The benches launch Chromium the same way: one list of flags, beside their set-up (a light module).
+from bench._common import CHROMIUM_ARGS, chromium_path
 
 # A browser test takes 1-3 minutes on a loaded 2-core machine; past this it is stuck (a deadlock
 # once froze one for 17 minutes), and pytest-timeout prints every thread's stack and ends the run.
@@ -46,7 +40,7 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session")
 def browser():
-    path = _chromium_path()
+    path = chromium_path()
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:

@@ -11,43 +11,38 @@ from pvra_viz.models.network import PvraNet
 from tests.models.conftest import tiny_config
 
 
-def _batch(views, idx):
-    return collate([views[i] for i in idx])
+def _tiny_net(dataset, keypoints, views_idx, lr: float):
+    """A seeded tiny network, its optimiser, and one batch of ``views_idx`` of ``dataset``."""
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    views = TrainingViews(dataset, cfg, keypoints, augment=False)
+    net = PvraNet(cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    return net, opt, collate([views[i] for i in views_idx])
+
+
+def _step(net, opt, batch) -> float:
+    """One gradient step on ``batch``; returns its loss."""
+    out = net(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
+    loss = pvra_loss(out, batch)["loss"]
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    return loss.item()
 
 
 def test_a_few_gradient_steps_lower_the_loss(demo_small_dataset, demo_keypoints):
-    torch.manual_seed(0)
-    cfg = tiny_config()
-    views = TrainingViews(demo_small_dataset, cfg, demo_keypoints, augment=False)
-    net = PvraNet(cfg)
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    batch = _batch(views, range(4))
-    losses = []
-    for _ in range(8):
-        out = net(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
-        loss = pvra_loss(out, batch)["loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    net, opt, batch = _tiny_net(demo_small_dataset, demo_keypoints, range(4), lr=3e-3)
+    losses = [_step(net, opt, batch) for _ in range(8)]
     assert losses[-1] < 0.8 * losses[0], losses
 
 
 def test_a_tiny_model_overfits_four_samples_until_its_roles_match(demo_small_dataset, demo_keypoints):
-    torch.manual_seed(0)
-    cfg = tiny_config()
-    views = TrainingViews(demo_small_dataset, cfg, demo_keypoints, augment=False)
-    net = PvraNet(cfg)
-    opt = torch.optim.Adam(net.parameters(), lr=5e-3)
-    batch = _batch(views, [0, 2, 4, 6])  # one view of each step
+    net, opt, batch = _tiny_net(demo_small_dataset, demo_keypoints, [0, 2, 4, 6], lr=5e-3)  # one view per step
     match = 0.0
     for step in range(400):
         net.train()
-        out = net(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
-        loss = pvra_loss(out, batch)["loss"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        _step(net, opt, batch)
         if step % 25 == 24:
             net.eval()
             with torch.no_grad():

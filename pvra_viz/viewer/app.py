@@ -240,6 +240,7 @@ class ClientSession:
         from pvra_viz.viewer.dataset_panel import DatasetPanel
         from pvra_viz.viewer.evaluation_panel import EvaluationPanel
         from pvra_viz.viewer.failures_panel import FailuresPanel
+        from pvra_viz.viewer.framing import CameraPlacer
         from pvra_viz.viewer.keypoint_panel import KeypointPanel
 
         self.app = app
@@ -247,6 +248,9 @@ class ClientSession:
         self.on_disconnect: list[Callable[[], None]] = []
         client.scene.set_up_direction("+z")
         client.gui.configure_theme(control_width="large")
+        # Every view moves the tab's camera through this one placer (the last placement wins).
+        self.camera_placer = CameraPlacer(client.camera)
+        client.camera.on_update(self.camera_placer.reported)
         panel_types: list[type] = [AssemblyPanel, KeypointPanel, DatasetPanel, EvaluationPanel, FailuresPanel]
         self.view = client.gui.add_dropdown("View", [t.title for t in panel_types], initial_value=panel_types[0].title)
         self.panels: dict[str, Panel] = {}

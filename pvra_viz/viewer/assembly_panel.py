@@ -6,6 +6,7 @@ import numpy as np
 
 from pvra_viz import roles
 from pvra_viz.viewer import draw
+from pvra_viz.viewer.framing import Framing
 
 
 class AssemblyPanel:
@@ -74,11 +75,8 @@ class AssemblyPanel:
             for n in kit.order])
         center = (corners.min(0) + corners.max(0)) / 2
         radius = float(np.linalg.norm(corners.max(0) - corners.min(0))) / 2
-        camera = self.session.client.camera
-        camera.up_direction = (0.0, 0.0, 1.0)
-        # position first: viser's position setter drags look_at along with it.
-        camera.position = center + np.array([1.0, -1.0, 0.7]) / np.linalg.norm([1.0, -1.0, 0.7]) * radius * 3.2
-        camera.look_at = center
+        position = center + np.array([1.0, -1.0, 0.7]) / np.linalg.norm([1.0, -1.0, 0.7]) * radius * 3.2
+        self.session.camera_placer.place(Framing.looking_at(position, center, up=(0.0, 0.0, 1.0)))
 
     def update(self) -> None:
         kit = self.kit

@@ -20,7 +20,7 @@ import numpy as np
 from pvra_viz import roles
 from pvra_viz.viewer import draw
 from pvra_viz.viewer.applier import Applier
-from pvra_viz.viewer.framing import CameraFollower
+from pvra_viz.viewer.framing import CameraFollower, Framing
 from pvra_viz.viewer.prediction_layers import PREDICTION_COLOURINGS
 from pvra_viz.viewer.prediction_panel import PredictionPanel
 from pvra_viz.viewer.sample_layers import POINT_COLOURINGS, SampleLayers, box_corners_cam, depth_colour_image, point_colours
@@ -203,7 +203,7 @@ class DatasetPanel:
             self.toggles[label].on_update(lambda _e, label=label, group=group:
                                           self.layers.set_visible(group, bool(self.toggles[label].value)))
         self.view_from_camera.on_click(lambda _e: self.camera_to_sample())
-        self.framer = CameraFollower(self.session.client.camera)  # issue 17: open framed on the parts
+        self.framer = CameraFollower(self.session.camera_placer)  # issue 17: open framed on the parts
         self.frame_button.on_click(lambda _e: self.framer.frame(self.shown.sample))
         self.session.client.camera.on_update(self.framer.camera_moved)
         self.session.client.camera.on_update(self._camera_moved)
@@ -492,9 +492,7 @@ class DatasetPanel:
         valid = sample.depth_m[sample.depth_m > 0]
         distance = float(np.median(valid)) if valid.size else 0.4
         self.layers.show_camera_image(False)  # from there the photo would fill the view
-        camera = self.session.client.camera
-        camera.fov = float(2 * np.arctan2(h / 2, sample.K[1, 1]))
-        camera.up_direction = (0.0, -1.0, 0.0)
-        camera.position = (0.0, 0.0, 0.0)
-        camera.look_at = (float((w / 2 - sample.K[0, 2]) / sample.K[0, 0] * distance),
-                          float((h / 2 - sample.K[1, 2]) / sample.K[1, 1] * distance), distance)
+        look_at = ((w / 2 - sample.K[0, 2]) / sample.K[0, 0] * distance, (h / 2 - sample.K[1, 2]) / sample.K[1, 1] * distance,
+                   distance)
+        self.session.camera_placer.place(Framing.looking_at((0.0, 0.0, 0.0), look_at, up=(0.0, -1.0, 0.0),
+                                                            fov_y=float(2 * np.arctan2(h / 2, sample.K[1, 1]))))

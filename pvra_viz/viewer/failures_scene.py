@@ -52,6 +52,7 @@ class FailuresScene:
         self.sample = None
         self.framing: framing.Framing | None = None
         self.active = False
+        self.placer = session.camera_placer  # the tab's: sends again until the browser is there
         session.on_disconnect.append(lambda: self._pool.shutdown(wait=False, cancel_futures=True))
 
     def show(self, row, dataset) -> Future:
@@ -74,7 +75,7 @@ class FailuresScene:
 
     def frame_camera(self) -> None:
         if self.framing is not None:
-            framing.apply_to_camera(self.session.client.camera, self.framing)
+            self.placer.place(self.framing)
 
     # -- on the worker ---------------------------------------------------------------------------
     def _stale(self, row) -> bool:

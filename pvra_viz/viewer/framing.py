@@ -23,7 +23,22 @@ MIN_DISTANCE_M = 0.02    # never closer to the boxes' centre than this (a zero-s
 class Framing:
     T_world_camera: np.ndarray   # (4, 4), OpenCV camera axes (z forward, y down)
     look_at: np.ndarray          # (3,) the framed centre, on the camera's z axis
-    fov_y: float                 # radians, the vertical field of view it was computed for
+    fov_y: float | None          # radians, the vertical field of view it was computed for (None: keep the tab's)
+
+    @staticmethod
+    def looking_at(position, look_at, up, fov_y: float | None = None) -> "Framing":
+        """The camera at ``position`` looking at ``look_at`` with ``up`` up on screen (world frame)."""
+        position, look_at = np.asarray(position, float), np.asarray(look_at, float)
+        z = look_at - position
+        z /= np.linalg.norm(z)
+        down = -np.asarray(up, float)
+        down = down - z * (down @ z)
+        if np.linalg.norm(down) < 1e-9:  # looking along the up vector: any perpendicular will do
+            down = np.cross(z, [1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.cross(z, [0.0, 1.0, 0.0])
+        down /= np.linalg.norm(down)
+        T = np.eye(4)
+        T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = np.cross(down, z), down, z, position
+        return Framing(T, look_at, fov_y)
 
     @property
     def position(self) -> np.ndarray:
@@ -94,7 +109,8 @@ def project(framing: Framing, points_world: np.ndarray, width: int, height: int)
 def apply_to_camera(camera, framing: Framing) -> None:
     """Move a viser camera handle (anything with fov, up_direction, position, look_at) to a framing.
     viser's position setter drags look_at along with it: position first, then look_at."""
-    camera.fov = framing.fov_y
+    if framing.fov_y is not None:
+        camera.fov = framing.fov_y
     camera.up_direction = tuple(float(v) for v in framing.up)
     camera.position = tuple(float(v) for v in framing.position)
     camera.look_at = tuple(float(v) for v in framing.look_at)
@@ -144,20 +160,69 @@ def camera_framing(camera, sample) -> Framing | None:
     return sample_framing(sample, camera_aspect(camera, w / h), visible_width=visible_share(camera))
 
 
+def _near(position, framing: Framing, tol_m: float) -> bool:
+    return float(np.linalg.norm(np.asarray(position, float) - framing.position)) < tol_m
+
+
+class CameraPlacer:
+    """Puts a tab's camera where a view wants it and sees that the browser got there: one per
+    tab, shared by every view (the last placement wins).
+
+    The browser applies a camera message at once, converting it with the scene's up direction as
+    it stands, while an up-direction change (each view switch sends one) takes effect a frame
+    later: a camera sent with a switch lands rotated (seen: the position (x, y, z) reported back as
+    (x, -z, y) after +z -> -y up), and stays there. So until the browser reports the placed
+    camera, a report from elsewhere sends it again, a few times at most (a report from before the
+    placement costs one). :meth:`reported` goes on the camera's ``on_update``, which runs on the
+    browser's reports only."""
+
+    TOLERANCE_M = 1e-3
+    RESENDS = 3
+
+    def __init__(self, camera) -> None:
+        self.camera = camera
+        self.framing: Framing | None = None
+        self._confirmed = False
+        self._resends = 0
+
+    def confirmed(self, framing: Framing | None = None) -> bool:
+        """The browser has reported its camera at the last placement (and it is ``framing``, if given)."""
+        return self._confirmed and (framing is None or framing is self.framing)
+
+    def place(self, framing: Framing) -> None:
+        self.framing, self._confirmed, self._resends = framing, False, self.RESENDS
+        apply_to_camera(self.camera, framing)
+
+    def reported(self, camera) -> None:
+        """One camera report from the browser."""
+        f = self.framing
+        if f is None or self._confirmed:
+            return
+        if _near(camera.position, f, self.TOLERANCE_M):
+            self._confirmed = True
+        elif self._resends > 0:
+            self._resends -= 1
+            apply_to_camera(camera, f)
+
+
 class CameraFollower:
     """Frames each new sample's parts unless the user has moved the camera since the last framing.
 
     A browser reports its camera after every change, ours included: the first report at the framed
-    position confirms it; any later report elsewhere is the user's (orbit, zoom or pan all move the
-    position). Holds no lock while anything waits; its fields are single writes."""
+    position confirms it (the :class:`CameraPlacer` sends it again until then); a later report
+    elsewhere is the user's (orbit, zoom or pan all move the position), as is another view's or
+    button's placement. Holds no lock while anything waits; its fields are single writes."""
 
-    TOLERANCE_M = 1e-3
-
-    def __init__(self, camera) -> None:
-        self.camera = camera
+    def __init__(self, placer: CameraPlacer) -> None:
+        self.placer = placer
+        self.camera = placer.camera
         self.follow = True
         self.framing: Framing | None = None
-        self._confirmed = False
+
+    @property
+    def confirmed(self) -> bool:
+        """The browser has shown this follower's last framing (reported its camera there)."""
+        return self.placer.confirmed(self.framing)
 
     def frame(self, sample) -> Framing | None:
         """Frame ``sample``'s target and base now, and follow the next samples again."""
@@ -166,8 +231,8 @@ class CameraFollower:
         f = camera_framing(self.camera, sample)
         if f is None:
             return None
-        self.follow, self.framing, self._confirmed = True, f, False
-        apply_to_camera(self.camera, f)
+        self.follow, self.framing = True, f
+        self.placer.place(f)
         return f
 
     def sample_shown(self, sample) -> None:
@@ -175,11 +240,11 @@ class CameraFollower:
             self.frame(sample)
 
     def camera_moved(self, camera) -> None:
+        """The camera's ``on_update``: a report away from a confirmed framing is the user's move."""
         f = self.framing
         if f is None or not self.follow:
             return
-        at_framing = np.linalg.norm(np.asarray(camera.position, float) - f.position) < self.TOLERANCE_M
-        if at_framing:
-            self._confirmed = True
-        elif self._confirmed:
+        if self.placer.framing is not f:
+            self.follow = False  # another placement (View from camera, another view) took the camera
+        elif self.confirmed and not _near(camera.position, f, CameraPlacer.TOLERANCE_M):
             self.follow = False  # the user moved it: switches keep their camera until Frame target

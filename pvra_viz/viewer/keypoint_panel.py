@@ -497,7 +497,7 @@ class KeypointPanel:
             self._update_gui(kit, part, state, dirty, undo_label, redo_label, n_undo, n_redo, checks, notes,
                              mesh_changed, flagged)
             if not self._framed:
-                self.scene3d.frame_camera(self.client.camera, part)
+                self.scene3d.frame_camera(self.session.camera_placer, part)
                 self._framed = True
                 self.framed_part = part.name
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from pvra_viz.keypoints.annotation import ORIGIN_FPS, ORIGIN_MANUAL
 from pvra_viz.viewer import draw
+from pvra_viz.viewer.framing import Framing
 
 MESH_RGB = (190, 190, 196)
 FPS_RGB = (40, 120, 220)
@@ -135,12 +136,10 @@ class KeypointScene:
         if not np.allclose(self.gizmo.position, kp.position, atol=1e-12):
             self.gizmo.position = kp.position
 
-    def frame_camera(self, camera, part) -> None:
-        """Point a tab's camera at the part from a three-quarter view."""
+    def frame_camera(self, placer, part) -> None:
+        """Point a tab's camera (its :class:`~pvra_viz.viewer.framing.CameraPlacer`) at the part
+        from a three-quarter view."""
         centre = (part.bbox_min + part.bbox_max) / 2
-        d = part.diameter_m
-        camera.up_direction = (0.0, 0.0, 1.0)
         direction = np.array([1.0, -1.2, 0.8])
-        # viser moves look_at along with position: position first, then look_at.
-        camera.position = centre + direction / np.linalg.norm(direction) * d * 1.9
-        camera.look_at = centre
+        position = centre + direction / np.linalg.norm(direction) * part.diameter_m * 1.9
+        placer.place(Framing.looking_at(position, centre, up=(0.0, 0.0, 1.0)))

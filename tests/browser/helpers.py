@@ -59,6 +59,29 @@ def hue_mask(img: np.ndarray, rgb: tuple[int, int, int], hue_tol_deg: float = 10
     return (dh <= hue_tol_deg) & (hsv[..., 1] / 255 >= min_sat) & (hsv[..., 2] / 255 >= min_val)
 
 
+class BrowserCamera:
+    """Where the browser last said its camera is.
+
+    viser's ``client.camera`` takes a position the server sets at once, before the browser has
+    moved (or has even received it); its ``on_update`` callbacks run on the browser's own reports
+    only. A test that waits for the browser to show a framing waits on this, not on the handle.
+    Make one right after the page opens, before the camera is moved."""
+
+    def __init__(self, session) -> None:
+        self.position: np.ndarray | None = None
+        self.reports = 0
+        self.placer = session.camera_placer  # the app's own account of the same reports
+        session.client.camera.on_update(self._heard)
+
+    def _heard(self, camera) -> None:
+        self.position = np.array(camera.position, float)
+        self.reports += 1
+
+    def at(self, position, tol_m: float = 1e-3) -> bool:
+        p = self.position
+        return p is not None and position is not None and float(np.linalg.norm(p - np.asarray(position, float))) < tol_m
+
+
 def wait_until(predicate, timeout_s: float = 10.0, what: str = "condition"):
     deadline = time.time() + timeout_s
     while time.time() < deadline:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from pvra_viz import roles, triage
-from tests.browser.helpers import hue_mask, input_for, render, wait_until
+from tests.browser.helpers import BrowserCamera, hue_mask, input_for, render, wait_until
 from tests.viewer.perturbed_predictor import PerturbedPredictor
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -39,14 +39,19 @@ def open_page(open_page):
 
 
 class SlowPredictor(PerturbedPredictor):
-    """The perturbed predictor, slowed down until ``release`` is set (so a test sees the run)."""
+    """The perturbed predictor, held back: each prediction waits for a pass from
+    :meth:`let_through` (so a test sees the run, and a Stop lands while it is running)."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.release = threading.Event()
+        self._passes = threading.Semaphore(0)
+
+    def let_through(self, n: int) -> None:
+        for _ in range(n):
+            self._passes.release()
 
     def predict(self, sample):
-        self.release.wait(timeout=60)
+        self._passes.acquire(timeout=60)
         return super().predict(sample)
 
 
@@ -76,18 +81,21 @@ def _row_buttons(page) -> list[str]:
     return [t.strip() for t in page.get_by_role("button", name=re.compile(r"^\d+\. ")).all_inner_texts()]
 
 
-def _at_framing(cam, framer) -> bool:
+def _at_framing(browser_camera, framer) -> bool:
+    """The browser has reported its camera at the framing (the handle moves before the browser),
+    and the app knows it (its placer no longer sends the framing again)."""
     f = framer.framing
-    return f is not None and np.linalg.norm(np.asarray(cam.position) - f.position) < 1e-3
+    return f is not None and browser_camera.at(f.position) and browser_camera.placer.confirmed(f)
 
 
-def _scene_shows(session, scene, row) -> np.ndarray:
-    """Wait until the Failures view's 3D area has drawn ``row`` and return the tab's picture."""
+def _scene_shows(session, reported, scene, row) -> np.ndarray:
+    """Wait until the Failures view's 3D area has drawn ``row`` and the browser has moved its
+    camera there, and return the tab's picture."""
     wait_until(lambda: scene.row is row and scene.sample is not None and scene.sample.id == row.sample_id,
                timeout_s=60, what=f"{row.sample_id} in the Failures view's 3D area")
     f = scene.framing
-    wait_until(lambda: np.linalg.norm(np.asarray(session.client.camera.position) - f.position) < 1e-3,
-               timeout_s=60, what=f"the camera at the sample's framing {f.position} (it is at {session.client.camera.position})")
+    wait_until(lambda: reported.at(f.position) and reported.placer.confirmed(f),
+               timeout_s=60, what=f"the browser's camera at the sample's framing {f.position} (it said {reported.position})")
     cam = session.client.camera
     return render(session, RH, RW, (np.asarray(cam.wxyz), np.asarray(cam.position)), float(cam.fov))
 
@@ -101,9 +109,12 @@ def test_start_up_evaluation_says_its_progress_and_stops(app_factory, open_page,
     _pick(page, "View", "Failures")
     job = start_auto_evaluation(app, app.dataset(str(small_dataset)))
     page.get_by_text(re.compile(r"Evaluating perturbed on .* in the background")).wait_for()
-    slow.release.set()  # let two samples through, then stop
+    slow.let_through(2)  # two samples, then the run waits on the third until the Stop is in
     wait_until(lambda: job.done >= 2, timeout_s=120, what="two samples scored")
     page.get_by_role("button", name="Stop the background evaluation").click()
+    failures = session.panels["Failures"]
+    wait_until(lambda: failures.auto_stop.disabled, timeout_s=60, what="the Stop button pressed")  # after job.stop()
+    slow.let_through(job.total)  # the waiting sample goes on; the run ends after it
     job.thread.join(timeout=120)
     assert job.state == "stopped" and 2 <= job.done < job.total, (job.state, job.done, job.total)
     # What it scored is written and open: the Failures view lists those rows.
@@ -121,24 +132,25 @@ def test_next_and_previous_failure_walk_the_list_in_the_view(app_factory, open_p
     app = _app(app_factory, small_dataset, annotations, tmp_path)
     _evaluated(app, small_dataset)
     page, session = open_page(app)
+    reported = BrowserCamera(session)  # where the browser says its camera is
     _pick(page, "View", "Failures")
     panel = session.panels["Failures"]
     wait_until(lambda: panel.shown, timeout_s=60, what="the rows")
     failing = [r for r in panel.shown if not r.passed]
     assert len(failing) >= 2
     # The view opens on its worst row, drawn in its own 3D area: the target's points in view.
-    img = _scene_shows(session, panel.scene, failing[0])
+    img = _scene_shows(session, reported, panel.scene, failing[0])
     assert hue_mask(img, roles.TARGET_RGB, 8, 0.5, 0.6).sum() > 200
     assert hue_mask(img, roles.BASE_RGB, 8, 0.5, 0.6).sum() > 200
     assert panel.scene.label.visible and panel.scene.label.text.startswith("perturbed: e_step")
     page.get_by_role("button", name="Next failure").click()
     wait_until(lambda: panel.selected is failing[1], what="the second failure selected")
-    _scene_shows(session, panel.scene, failing[1])
+    _scene_shows(session, reported, panel.scene, failing[1])
     assert session.view.value == "Failures"  # walked without leaving the view
     page.get_by_text(f"**`{failing[1].sample_id}`**".strip("*`")).first.wait_for()
     page.get_by_role("button", name="Previous failure").click()
     wait_until(lambda: panel.selected is failing[0], what="back to the first failure")
-    _scene_shows(session, panel.scene, failing[0])
+    _scene_shows(session, reported, panel.scene, failing[0])
     assert panel.prev_failure.disabled  # nothing before the worst
     # The solid predicted boxes arrive beside the dashed ground truth.
     wait_until(lambda: (0, "target") in panel.scene.predictions.boxes, timeout_s=60, what="the method's boxes")
@@ -198,11 +210,12 @@ def test_dataset_view_frame_target_and_the_caption_label(app_factory, open_page,
 
     app = _app(app_factory, small_dataset, annotations, tmp_path)
     page, session = open_page(app)
+    reported = BrowserCamera(session)  # where the browser says its camera is
     _pick(page, "View", "Dataset")
     panel = session.panels["Dataset"]
     wait_until(lambda: panel.shown.sample is not None, timeout_s=60, what="the first sample")
     cam = session.client.camera
-    wait_until(lambda: _at_framing(cam, panel.framer),
+    wait_until(lambda: _at_framing(reported, panel.framer),
                timeout_s=60, what="the framed camera")
     first = panel.framer.framing
     # The method's caption as a scene label beside its boxes.
@@ -212,7 +225,7 @@ def test_dataset_view_frame_target_and_the_caption_label(app_factory, open_page,
     # Next without touching the camera: framed on the new sample's parts.
     page.get_by_role("button", name="Next", exact=True).click()
     wait_until(lambda: panel.shown.index == 1 and panel.framer.framing is not first, what="the next sample framed")
-    wait_until(lambda: _at_framing(cam, panel.framer),
+    wait_until(lambda: _at_framing(reported, panel.framer),
                timeout_s=60, what="the camera there")
     second = panel.framer.framing
     assert np.linalg.norm(second.position - first.position) > 1e-3  # another sample, another framing
@@ -225,7 +238,7 @@ def test_dataset_view_frame_target_and_the_caption_label(app_factory, open_page,
     time.sleep(0.5)
     assert np.linalg.norm(np.asarray(cam.position) - position) < 1e-3  # where the user put it
     page.get_by_role("button", name="Frame target").click()
-    wait_until(lambda: panel.framer.follow and _at_framing(cam, panel.framer),
+    wait_until(lambda: panel.framer.follow and _at_framing(reported, panel.framer),
                timeout_s=60, what="the camera framed on the third sample")
     assert np.linalg.norm(panel.framer.framing.position - second.position) > 1e-3
     assert panel.framer.follow

@@ -29,7 +29,8 @@ def _keypoints_view(session, part: str = PART):
     panel.select_part(part)
     # The view switch may run on viser's thread pool: wait until the panel has drawn the part
     # and pointed the camera at it, so that a camera set by the test is not overridden.
-    _wait(lambda: panel.framed_part == part and panel.scene3d.mesh_handle is not None, what="the Keypoints view")
+    _wait(lambda: panel.framed_part == part and panel.scene3d.mesh_handle is not None
+          and session.camera_placer.confirmed(), what="the Keypoints view, its camera reported by the browser")
     return panel
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pvra_viz import geometry, roles
-from tests.browser.helpers import hue_mask, project, render, wait_until
+from tests.browser.helpers import BrowserCamera, hue_mask, project, render, wait_until
 
 H, W = 760, 1100  # the test page's size: what the browser shows
 ROOT = Path(__file__).resolve().parents[2]
@@ -58,9 +58,11 @@ def _pieces(mask: np.ndarray) -> int:
     return cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)[0] - 1
 
 
-def _at_framing(session, framer) -> bool:
+def _at_framing(browser_camera, framer) -> bool:
+    """The browser has reported its camera at the framing (the handle moves before the browser),
+    and the app knows it (its placer no longer sends the framing again)."""
     f = framer.framing
-    return f is not None and np.linalg.norm(np.asarray(session.client.camera.position) - f.position) < 1e-3
+    return f is not None and browser_camera.at(f.position) and browser_camera.placer.confirmed(f)
 
 
 def test_dataset_view_untouched_defaults(app_factory, open_page):
@@ -68,6 +70,7 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
     camera frustum's photo (issue 12: the image at 0.06 m in front of the camera filled the view)."""
     app = app_factory(annotations_root=ROOT / "annotations")  # the checkout's keypoints, as `python app.py` reads them (read only)
     page, session = open_page(app)
+    reported = BrowserCamera(session)  # where the browser says its camera is
     page.get_by_label("View").click()
     page.get_by_role("option", name="Dataset", exact=True).click()
     panel = session.panels["Dataset"]
@@ -75,7 +78,7 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
     assert all(box.value for box in panel.toggles.values())  # every layer as shipped
     # The app frames the step's target and base (issue 17: from the sample's camera they were
     # about 50 px wide); wait until the browser reports the framed camera.
-    wait_until(lambda: _at_framing(session, panel.framer), timeout_s=60, what="the camera framed on the parts")
+    wait_until(lambda: _at_framing(reported, panel.framer), timeout_s=60, what="the camera framed on the parts")
     camera, fov = _tab_camera(session)
     img = render(session, H, W, camera, fov)
     _keep(img, "dataset_default")
@@ -137,11 +140,12 @@ def test_dataset_view_photo_shows_in_the_frustum_once_the_camera_moves_away(app_
 
     app = app_factory()
     page, session = open_page(app)
+    reported = BrowserCamera(session)  # where the browser says its camera is
     page.get_by_label("View").click()
     page.get_by_role("option", name="Dataset", exact=True).click()
     panel = session.panels["Dataset"]
     wait_until(lambda: panel.shown.sample is not None, timeout_s=120, what="the first sample")
-    wait_until(lambda: _at_framing(session, panel.framer), timeout_s=60, what="the camera framed on the parts")
+    wait_until(lambda: _at_framing(reported, panel.framer), timeout_s=60, what="the camera framed on the parts")
     # A person orbits out to look at the sample's camera from above and behind.
     wxyz, position = look_at((0.0, -0.25, -0.3), (0.0, 0.0, FRUSTUM_DEPTH_M), up=(0.0, -1.0, 0.0))
     cam = session.client.camera
@@ -248,6 +252,7 @@ def test_failures_view_untouched_defaults_opens_on_real_rows(app_factory, open_p
     app = app_factory(annotations_root=ROOT / "annotations")
     app.evaluations_root = tmp_path / "evaluations"
     page, session = open_page(app)
+    reported = BrowserCamera(session)  # where the browser says its camera is
     page.set_default_timeout(60_000)
     page.get_by_label("View").click()
     page.get_by_role("option", name="Failures", exact=True).click()
@@ -265,7 +270,7 @@ def test_failures_view_untouched_defaults_opens_on_real_rows(app_factory, open_p
     row = panel.selected
     assert row is panel.shown[0] or not panel.shown[0].passed
     scene = panel.scene
-    wait_until(lambda: scene.row is row and _at_framing(session, scene), timeout_s=120, what="the worst row drawn")
+    wait_until(lambda: scene.row is row and _at_framing(reported, scene), timeout_s=120, what="the worst row drawn")
     camera, fov = _tab_camera(session)
     img = render(session, H, W, camera, fov)
     _keep(img, "failures_default")

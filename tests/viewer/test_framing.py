@@ -73,3 +73,84 @@ def test_framed_into_the_part_left_of_the_control_panel():
     assert (np.abs(uv[:, 1] - height / 2) <= (1 - margin) * height / 2 + 1e-6).all()
     centre_uv = project(f, [(corners.min(0) + corners.max(0)) / 2], width, height)[0]
     assert abs(centre_uv[0] - right / 2) < 1.0  # the parts' centre in the middle of what is visible
+
+
+class _Camera:
+    """A viser camera handle as the placer sees it: setters record what is sent to the browser;
+    ``report`` is the browser's camera message (viser replaces the handle's state with it)."""
+
+    def __init__(self) -> None:
+        self.fov, self.up_direction, self.position, self.look_at = 0.8, (0.0, 0.0, 1.0), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)
+        self.sent: list[tuple] = []
+
+    def __setattr__(self, name, value) -> None:
+        if name == "position" and hasattr(self, "sent"):
+            self.sent.append(tuple(value))
+        object.__setattr__(self, name, value)
+
+    def report(self, position) -> None:
+        object.__setattr__(self, "position", tuple(position))
+
+
+def test_the_placer_sends_again_until_the_browser_reports_the_placed_camera():
+    from pvra_viz.viewer.framing import CameraPlacer, Framing
+
+    camera = _Camera()
+    placer = CameraPlacer(camera)
+    f = Framing.looking_at((0.03, 0.006, 0.094), (0.0, 0.0, 0.3), up=(0.0, -1.0, 0.0), fov_y=0.7)
+    np.testing.assert_allclose(f.T_world_camera[:3, 2], (np.array([0, 0, 0.3]) - f.position) / np.linalg.norm(np.array([0, 0, 0.3]) - f.position))
+    placer.place(f)
+    assert len(camera.sent) == 1 and not placer.confirmed()
+    # The browser converted it with the old up direction: (x, y, z) came back as (x, -z, y).
+    x, y, z = f.position
+    camera.report((x, -z, y))
+    placer.reported(camera)
+    assert len(camera.sent) == 2 and np.allclose(camera.sent[-1], f.position)  # sent again
+    camera.report(f.position)
+    placer.reported(camera)
+    assert placer.confirmed(f)
+    camera.report((0.5, 0.5, 0.5))  # the user's orbit afterwards: never fought
+    placer.reported(camera)
+    assert len(camera.sent) == 2 and placer.confirmed(f)
+
+
+def test_the_placer_gives_up_after_a_few_resends_and_a_new_placement_wins():
+    from pvra_viz.viewer.framing import CameraPlacer, Framing
+
+    camera = _Camera()
+    placer = CameraPlacer(camera)
+    first = Framing.looking_at((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), up=(0.0, -1.0, 0.0))
+    placer.place(first)
+    for i in range(10):
+        camera.report((1.0 + i, 0.0, 0.0))
+        placer.reported(camera)
+    assert len(camera.sent) == 1 + CameraPlacer.RESENDS and not placer.confirmed()
+    second = Framing.looking_at((0.0, 0.1, 0.0), (0.0, 0.0, 1.0), up=(0.0, -1.0, 0.0))
+    placer.place(second)
+    camera.report(second.position)
+    placer.reported(camera)
+    assert placer.confirmed(second) and not placer.confirmed(first)
+
+
+def test_the_follower_stops_following_on_a_users_move_or_another_placement():
+    from pvra_viz.viewer.framing import CameraFollower, CameraPlacer, Framing
+
+    camera = _Camera()
+    placer = CameraPlacer(camera)
+    follower = CameraFollower(placer)
+    f = Framing.looking_at((0.0, 0.0, 0.1), (0.0, 0.0, 0.5), up=(0.0, -1.0, 0.0))
+    follower.framing, follower.follow = f, True
+    placer.place(f)
+    camera.report((9.0, 9.0, 9.0))  # a report from before the framing arrived: not the user's
+    placer.reported(camera), follower.camera_moved(camera)
+    assert follower.follow and not follower.confirmed
+    camera.report(f.position)
+    placer.reported(camera), follower.camera_moved(camera)
+    assert follower.follow and follower.confirmed
+    camera.report((0.0, 0.05, 0.1))  # the user's move
+    placer.reported(camera), follower.camera_moved(camera)
+    assert not follower.follow
+    follower.follow = True  # Frame target again, then View from camera places elsewhere
+    placer.place(Framing.looking_at((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), up=(0.0, -1.0, 0.0)))
+    follower.camera_moved(camera)
+    assert not follower.follow

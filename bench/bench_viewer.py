@@ -14,7 +14,9 @@ Two conditions:
   connected browser, which no longer draws 300k points (a GPU browser would not use the CPU for
   that). ``--samples`` switches of each kind (default 24).
 
-Also measures how much of the picture changes at 1100 x 760 when only every second point is
+Also measures what one frame of the whole view costs the browser (``get_render`` at 1100 x 760),
+as shipped (default lights, no shadows) against the same view with viser's shadows on (the
+reference: viser's default), and how much of the picture changes at 1100 x 760 when only every second point is
 sent: the number of points the browser needs at that size.
 
 A frame (or the page) that does not come within ``--wait-s`` seconds, or a run longer than
@@ -54,6 +56,7 @@ def main() -> int:
     parser.add_argument("--samples", type=int, default=24, help="switches of each kind, server only")
     parser.add_argument("--drawn", type=int, default=8, help="switches of each kind with the browser drawing (0: none)")
     parser.add_argument("--no-points-needed", action="store_true", help="skip the half-points picture comparison")
+    parser.add_argument("--frames", type=int, default=3, help="frames timed per lighting for the frame cost (0: none)")
     add_budget_options(parser)
     args = parser.parse_args()
     budget = Budget(args.budget_s)
@@ -65,6 +68,8 @@ def main() -> int:
         with tempfile.TemporaryDirectory() as tmp:
             data = synth_dataset(Path(tmp) / "bench640", max(2, args.samples // 4), budget)
             with dataset_view(data, budget, args.wait_s, PAGE_W, PAGE_H) as (app, session, panel):
+                if args.frames:
+                    got["frame_ms"] = _frame_cost(budget, args.wait_s, session, args.frames)
                 switch_all(args, budget, session, panel, runs, got)
 
     def report() -> None:
@@ -79,6 +84,12 @@ def main() -> int:
         if "recolour_ms" in got:
             emit("dataset_view_toggle_layer_ms", got["toggle_ms"], "ms")
             emit("dataset_view_recolour_ms", got["recolour_ms"], "ms", digits=2, points=got["points_shown"])
+        if "frame_ms" in got:
+            shipped, shadows = got["frame_ms"]["shipped"], got["frame_ms"]["shadows"]
+            emit_timings("dataset_view_frame_ms", shipped, view=f"{PAGE_W}x{PAGE_H}", lights="default, no shadows")
+            emit_timings("dataset_view_frame_with_shadows_ms", shadows, view=f"{PAGE_W}x{PAGE_H}", lights="viser's default")
+            print(json.dumps({"name": "dataset_view_frame_ratio_to_shadows", "unit": "ratio",
+                              "value": round(float(np.median(shipped) / np.median(shadows)), 3)}), flush=True)
         if "points_needed" in got:
             print(json.dumps(got["points_needed"]), flush=True)
         emit("bench_viewer_wall_s", budget.elapsed(), "s", digits=1,
@@ -146,6 +157,27 @@ def switch_all(args, budget: Budget, session, panel, runs: dict, got: dict) -> N
     panel.colour_by.value = "rgb"
     got["recolour_ms"] = (time.perf_counter() - t0) * 1e3
     got["points_shown"] = len(panel.shown.cloud)
+
+
+def _frame_cost(budget: Budget, wait_s: float, session, n: int) -> dict[str, list[float]]:
+    """Milliseconds for the browser to draw and return one frame of the whole view, with the lights
+    as shipped and with viser's default shadows (alternating, so drift hits both alike)."""
+    scene = session.client.scene
+    times: dict[str, list[float]] = {"shipped": [], "shadows": []}
+
+    def one(label: str) -> None:
+        scene.configure_default_lights(enabled=True, cast_shadow=label == "shadows")
+        budget.call("a frame to settle the lights", wait_s, lambda timeout:
+                    session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=timeout))
+        t = time.perf_counter()
+        budget.call(f"a frame ({label})", wait_s, lambda timeout:
+                    session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=timeout))
+        times[label].append((time.perf_counter() - t) * 1e3)
+
+    for _ in range(n):
+        one("shadows")
+        one("shipped")
+    return times
 
 
 def _points_needed(budget: Budget, wait_s: float, session, panel) -> dict:

@@ -247,6 +247,9 @@ class ClientSession:
         self.client = client
         self.on_disconnect: list[Callable[[], None]] = []
         client.scene.set_up_direction("+z")
+        # No shadows: they show nothing a pose needs (the parts float in the camera's frame, no
+        # floor) and halve the frame rate of a software-rendered browser (bench_viewer.py).
+        client.scene.configure_default_lights(enabled=True, cast_shadow=False)
         client.gui.configure_theme(control_width="large")
         # Every view moves the tab's camera through this one placer (the last placement wins).
         self.camera_placer = CameraPlacer(client.camera)

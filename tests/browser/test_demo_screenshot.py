@@ -1,5 +1,6 @@
-"""`python app.py` with no options: the demo kit and the built-in demo dataset, as a newcomer
-sees them. Also makes the README's screenshot: PVRA_VIZ_SCREENSHOT=docs/screenshot.png."""
+"""`python app.py` with no options: the demo kit, the built-in demo dataset and the demo
+checkpoint, as a newcomer sees them. Also makes the README's screenshot:
+PVRA_VIZ_SCREENSHOT=docs/screenshot.png."""
 
 from __future__ import annotations
 
@@ -13,7 +14,10 @@ from tests.browser.helpers import hue_mask, wait_until
 
 
 def test_default_app_shows_the_demo_dataset(app_factory, open_page, tmp_path):
+    from pvra_viz.commands.app import load_methods
+
     app = app_factory()  # no --data: the built-in demo dataset, generated into the (test) cache
+    load_methods(app, [], app.dataset("demo"), default_demo=True)  # as `python app.py` does
     page, session = open_page(app, width=1280, height=800)
     page.set_default_timeout(90_000)  # a first software-rendered frame on a busy 2-core machine takes long
     page.get_by_label("View").click()
@@ -25,6 +29,9 @@ def test_default_app_shows_the_demo_dataset(app_factory, open_page, tmp_path):
     # The screenshot is the view as it opens: first sample, every layer as shipped, the camera at the sample's.
     assert all(box.value for box in panel.toggles.values())
     page.get_by_text("GT reprojection (target)").wait_for()
+    # The demo checkpoint's solid boxes beside the dashed ground truth.
+    wait_until(lambda: "pvra" in panel.predictions.results, timeout_s=120, what="the demo checkpoint's prediction")
+    assert panel.predictions.results["pvra"].prediction.has_pose
     close = page.locator("button.mantine-Notification-closeButton")
     for i in range(close.count()):
         close.nth(0).click()

@@ -19,6 +19,17 @@ CONTROL_PANEL_PX = 400   # viser's control panel (control_width="large") covers 
 MIN_DISTANCE_M = 0.02    # never closer to the boxes' centre than this (a zero-size set of points)
 
 
+def _right_down(z: np.ndarray, up) -> tuple[np.ndarray, np.ndarray]:
+    """The x (right) and y (down) axes of an OpenCV camera looking along the unit vector ``z`` with
+    ``up`` up on screen (any perpendicular when it looks straight along ``up``)."""
+    down = -np.asarray(up, float)
+    down = down - z * (down @ z)
+    if np.linalg.norm(down) < 1e-9:
+        down = np.cross(z, [1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.cross(z, [0.0, 1.0, 0.0])
+    down /= np.linalg.norm(down)
+    return np.cross(down, z), down  # x = y cross z: right-handed (x right, y down, z forward)
+
+
 @dataclass(frozen=True)
 class Framing:
     T_world_camera: np.ndarray   # (4, 4), OpenCV camera axes (z forward, y down)
@@ -30,14 +41,9 @@ class Framing:
         """The camera at ``position`` looking at ``look_at`` with ``up`` up on screen (world frame)."""
         position, look_at = np.asarray(position, float), np.asarray(look_at, float)
         z = look_at - position
-        z /= np.linalg.norm(z)
-        down = -np.asarray(up, float)
-        down = down - z * (down @ z)
-        if np.linalg.norm(down) < 1e-9:  # looking along the up vector: any perpendicular will do
-            down = np.cross(z, [1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.cross(z, [0.0, 1.0, 0.0])
-        down /= np.linalg.norm(down)
+        right, down = _right_down(z / np.linalg.norm(z), up)
         T = np.eye(4)
-        T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = np.cross(down, z), down, z, position
+        T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, down, z / np.linalg.norm(z), position
         return Framing(T, look_at, fov_y)
 
     @property
@@ -77,12 +83,7 @@ def frame_points(points_world: np.ndarray, fov_y: float, aspect: float, margin: 
     if np.linalg.norm(d) < 1e-9:
         d = np.array([0.0, 0.0, 1.0])
     d /= np.linalg.norm(d)
-    down = -np.asarray(up_hint, float)
-    down = down - d * (down @ d)
-    if np.linalg.norm(down) < 1e-9:  # looking straight along the up hint: any perpendicular will do
-        down = np.cross(d, [1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.cross(d, [0.0, 1.0, 0.0])
-    down /= np.linalg.norm(down)
-    right = np.cross(down, d)  # x = y cross z for a right-handed (x right, y down, z forward) frame
+    right, down = _right_down(d, up_hint)
     tan_y = np.tan(fov_y / 2) * (1 - margin)
     tan_x = np.tan(fov_y / 2) * aspect * visible_width * (1 - margin)
     o = pts - centre

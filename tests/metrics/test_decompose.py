@@ -41,7 +41,7 @@ def _n_fold(name: str, n: int) -> Part:
     return Part(name, mesh, symmetries_discrete=steps)
 
 
-def _check(parts, depth, lateral, tilt, twist):
+def _assert_split(parts, depth, lateral, tilt, twist):
     assert parts.depth_mm == pytest.approx(depth, abs=TOL_MM)
     assert parts.lateral_mm == pytest.approx(lateral, abs=TOL_MM)
     assert parts.tilt_deg == pytest.approx(tilt, abs=TOL_DEG)
@@ -60,7 +60,7 @@ def test_known_perturbation_of_each_real_nema17_part_is_reported(nema17_spec, na
     for depth, lateral, tilt, twist in ((1.5, 2.0, 3.0, 25.0), (-4.25, 0.0, 0.0, -170.0), (0.0, 7.5, 12.0, 0.0)):
         T_gt = _random_pose(rng)
         T_est = perturbed_pose(T_gt, part, depth, lateral, rng.normal(size=3), tilt, rng.normal(size=3), twist)
-        _check(decompose_pose_error(T_gt, T_est, part), depth, lateral, tilt, None)
+        _assert_split(decompose_pose_error(T_gt, T_est, part), depth, lateral, tilt, None)
 
 
 def test_centre_is_the_bounding_box_centre_on_the_symmetry_axis(nema17_spec):
@@ -83,11 +83,11 @@ def test_n_fold_part_twist_is_reduced_by_its_symmetry(name, n):
     for twist, reported in cases:
         T_gt = _random_pose(rng)
         T_est = perturbed_pose(T_gt, part, 0.8, 1.25, rng.normal(size=3), 5.0, rng.normal(size=3), twist)
-        _check(decompose_pose_error(T_gt, T_est, part), 0.8, 1.25, 5.0, reported)
+        _assert_split(decompose_pose_error(T_gt, T_est, part), 0.8, 1.25, 5.0, reported)
     # A pure twist of one symmetry step is the same pose: nothing at all is reported, and MSSD is 0.
     T_gt = _random_pose(rng)
     T_est = perturbed_pose(T_gt, part, twist_deg=step)
-    _check(decompose_pose_error(T_gt, T_est, part), 0.0, 0.0, 0.0, 0.0)
+    _assert_split(decompose_pose_error(T_gt, T_est, part), 0.0, 0.0, 0.0, 0.0)
     assert mssd_m(part, T_est, T_gt) < 1e-9
 
 
@@ -99,9 +99,9 @@ def test_declared_insertion_axis_is_the_one_errors_split_along():
     T_gt = _random_pose(np.random.default_rng(5))
     E = np.eye(4)
     E[:3, 3] = [0.003, 0.0, 0.0]  # 3 mm along x, about the centre (a pure translation)
-    _check(decompose_pose_error(T_gt, T_gt @ E, part), 3.0, 0.0, 0.0, 0.0)
+    _assert_split(decompose_pose_error(T_gt, T_gt @ E, part), 3.0, 0.0, 0.0, 0.0)
     T_est = perturbed_pose(T_gt, part, -2.0, 1.0, [0, 0, 1], 4.0, [0, 1, 0], 30.0)
-    _check(decompose_pose_error(T_gt, T_est, part), -2.0, 1.0, 4.0, 30.0)
+    _assert_split(decompose_pose_error(T_gt, T_est, part), -2.0, 1.0, 4.0, 30.0)
 
 
 def test_corrected_pose_removes_exactly_one_component():
@@ -111,7 +111,7 @@ def test_corrected_pose_removes_exactly_one_component():
     T_est = perturbed_pose(T_gt, part, 1.0, 2.0, None, 6.0, None, 8.0)
     for remove, left in (("translation", (0.0, 0.0, 6.0, 8.0)), ("tilt", (1.0, 2.0, 0.0, 8.0)),
                          ("twist", (1.0, 2.0, 6.0, 0.0))):
-        _check(decompose_pose_error(T_gt, corrected_pose(T_gt, T_est, part, remove), part), *left)
+        _assert_split(decompose_pose_error(T_gt, corrected_pose(T_gt, T_est, part, remove), part), *left)
     # Only a twist wrong: removing it gives the ground truth back (MSSD 0), removing the others does not.
     T_twisted = perturbed_pose(T_gt, part, twist_deg=8.0)
     assert mssd_m(part, corrected_pose(T_gt, T_twisted, part, "twist"), T_gt) < 1e-9

@@ -36,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-minutes", type=float, default=None, help="stop after the epoch that passes this time")
     parser.add_argument("--cnn-weights", default=None, metavar="FILE",
                         help="local state dict of pretrained RGB-stream weights (torchvision ResNet names)")
+    parser.add_argument("--init", default=None, metavar="CHECKPOINT",
+                        help="start from this checkpoint's weights (same kit and network; heads it lacks, such as "
+                             "the twist head, start fresh); the schedule and optimiser start anew")
     parser.add_argument("--threads", type=int, default=None, help="torch threads per process (default: cores / processes)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a model config field, e.g. --set n_points=4096 (repeatable)")
@@ -158,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
                             preset=args.preset, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
                             out=args.out, resume=args.resume, device=args.device, limit=args.limit,
                             val_limit=args.val_limit, max_minutes=args.max_minutes, cnn_weights=args.cnn_weights,
-                            threads=args.threads, overrides=_overrides(args.set), quiet=args.quiet)
+                            init=args.init, threads=args.threads, overrides=_overrides(args.set), quiet=args.quiet)
         out = train(opts)
     except (DatasetError, KeypointsMissingError, CheckpointError, ValueError) as e:
         print(f"pvra-viz train: {e}", file=sys.stderr)

@@ -50,6 +50,13 @@ class ModelConfig:
     # SEG focal-loss weight of a point by its true role (background, target, base): the target
     # and base are a small fraction of the N points.
     seg_role_weights: tuple[float, ...] = (1.0, 3.0, 2.0)
+    # A fourth head: per point, the target's twist about its symmetry axis as (cos n phi, sin n phi)
+    # (models/twist.py), supervised on the target's points and used to turn the keypoint pose.
+    # False here so that checkpoints from before it load as they were; the presets turn it on.
+    twist_code: bool = False
+    twist_loss_weight: float = 1.0
+    # Inference: the votes' mean code must be at least this long (1 = all points agree) to be used.
+    twist_min_resultant: float = 0.3
     # --- voting (mean-shift bandwidth = this fraction of the target's diameter)
     bandwidth_fraction: float = 0.2
     min_role_points: int = 8          # fewer target (base) points than this: no pose, a failure
@@ -97,11 +104,11 @@ def _same_kind(value, default) -> bool:
 
 PRESETS: dict[str, ModelConfig] = {
     # Trains on 2 CPU cores in well under an hour (see BENCHMARKS.md); about 0.9 M parameters.
-    "small": ModelConfig(preset="small"),
+    "small": ModelConfig(preset="small", twist_code=True),
     # PVN3D's sizes: N = 12288, a ResNet-34 RGB stream at full resolution (torchvision layout, so
     # ImageNet weights load with --cnn-weights), PointNet++ with 4 levels, 1792-wide fusion.
     "paper": ModelConfig(
-        preset="paper", n_points=12288, image_scale=1.0, cnn_stem_kernel=7,
+        preset="paper", twist_code=True, n_points=12288, image_scale=1.0, cnn_stem_kernel=7,
         cnn_channels=(64, 128, 256, 512), cnn_blocks=(3, 4, 6, 3), image_features=128,
         sa_npoints=(2048, 1024, 512, 128), sa_neighbours=(32, 32, 32, 16), sa_sampling=("fps",) * 4,
         sa_mlps=((32, 32, 64), (64, 96, 128), (128, 196, 256), (256, 384, 512)),

@@ -10,7 +10,7 @@ replaced by copies of others, as PointNet++ trains).
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -19,6 +19,7 @@ from pvra_viz.datasets.sample import Dataset, SampleError, role_lut
 from pvra_viz.models import preprocess
 from pvra_viz.models.config import ModelConfig
 from pvra_viz.models.targets import KitKeypoints, equivalent_keypoints, keypoint_targets
+from pvra_viz.models.twist import twist_code
 
 
 @dataclass
@@ -30,6 +31,8 @@ class View:
     diameter_m: float
     step: int
     sample_id: str
+    twist: np.ndarray = field(default_factory=lambda: np.zeros(2, np.float32))  # (cos n phi, sin n phi)
+    twist_weight: float = 0.0   # 0: the view has no twist target (models/twist.py)
 
 
 def make_view(sample, cfg: ModelConfig, keypoints: KitKeypoints, seed: int = 0) -> View:
@@ -44,7 +47,8 @@ def make_view(sample, cfg: ModelConfig, keypoints: KitKeypoints, seed: int = 0) 
         kp_t, kp_a = (k[None] for k in keypoint_targets(kit, keypoints, sample.target, T_t, T_b, sample.base))
     else:
         raise ValueError(f"model config offset_targets={cfg.offset_targets!r}: expected 'symmetric_min' or 'canonical'")
-    return View(c, role, kp_t, kp_a, kit.parts[sample.target].diameter_m, sample.step, sample.id)
+    code, weight = twist_code(kit.parts[sample.target], T_t)
+    return View(c, role, kp_t, kp_a, kit.parts[sample.target].diameter_m, sample.step, sample.id, code, weight)
 
 
 class TrainingViews(torch.utils.data.Dataset):
@@ -114,6 +118,8 @@ def example(v: View, cfg: ModelConfig, rng: np.random.Generator, augment: bool) 
         "kp_target": torch.from_numpy(v.kp_target.astype(np.float32)),
         "kp_assembled": torch.from_numpy(v.kp_assembled.astype(np.float32)),
         "diameter": torch.tensor(v.diameter_m, dtype=torch.float32),
+        "twist": torch.from_numpy(np.asarray(v.twist, np.float32)),
+        "twist_weight": torch.tensor(v.twist_weight, dtype=torch.float32),
     }
 
 

@@ -1,4 +1,4 @@
-"""PVRA's loss: ``L = (2 L_seg + L_kpof + L_akpof) / 4``.
+"""PVRA's loss: ``L = (2 L_seg + L_kpof + L_akpof + w L_twist) / 4``.
 
 - SEG: focal loss (gamma = 2), each point weighted by its true role (``ModelConfig
   .seg_role_weights``): the target and base are a few hundred of the N points, the background
@@ -10,6 +10,10 @@
   minimum is over whole sets, one per view, so all the points of a view agree on one equivalent
   and their votes meet; a prediction that picks another equivalent than the data's first is not
   punished. With one set per view (canonical targets) it is PVRA's plain L1.
+- Twist (only with ``ModelConfig.twist_code``; w = ``twist_loss_weight``): L1 of the per-point
+  ``(cos n phi, sin n phi)`` on the ground-truth target points of the views that have a twist
+  target (``models/twist.py``). The code is the same for every equivalent pose, so it needs no
+  minimum.
 """
 
 from __future__ import annotations
@@ -53,8 +57,17 @@ def symmetric_offset_l1(pred: torch.Tensor, xyz: torch.Tensor, keypoint_sets: to
     return (best * count).sum() / count.sum().clamp_min(1.0)
 
 
+def twist_l1(pred: torch.Tensor, code: torch.Tensor, weight: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean over the masked points of views with weight > 0 of the L1 (sum over the two entries)
+    of ``pred`` (B, N, 2) against each view's ``code`` (B, 2); 0 if there are none."""
+    per_point = (pred - code[:, None, :]).abs().sum(-1)                  # (B, N)
+    m = mask.to(per_point.dtype) * weight[:, None].to(per_point.dtype)
+    return (per_point * m).sum() / m.sum().clamp_min(1.0)
+
+
 def pvra_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
-              seg_role_weights: tuple[float, float, float] | None = None) -> dict[str, torch.Tensor]:
+              seg_role_weights: tuple[float, float, float] | None = None,
+              twist_weight: float = 1.0) -> dict[str, torch.Tensor]:
     role = batch["role"]
     weights = None if seg_role_weights is None else torch.tensor(seg_role_weights, dtype=torch.float32)
     seg = focal_loss(out["seg"], role, class_weights=weights)
@@ -62,4 +75,9 @@ def pvra_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
                              batch["diameter"], role == ROLE_TARGET)
     akp = symmetric_offset_l1(out["akpof"], batch["xyz"], batch["kp_assembled"], batch["kp_assembled_valid"],
                               batch["diameter"], role == ROLE_BASE)
-    return {"loss": (2 * seg + kp + akp) / 4, "seg": seg, "kpof": kp, "akpof": akp}
+    if "twist" in out:
+        twist = twist_l1(out["twist"], batch["twist"], batch["twist_weight"], role == ROLE_TARGET)
+    else:
+        twist = torch.zeros((), dtype=seg.dtype, device=seg.device)
+    return {"loss": (2 * seg + kp + akp + twist_weight * twist) / 4, "seg": seg, "kpof": kp, "akpof": akp,
+            "twist": twist}

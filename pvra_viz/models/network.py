@@ -9,7 +9,7 @@
   max-pooled over the points.
 - Heads: SEG (logits over background / target / base), KpOF and AKpOF (per point, K offsets
   ``(point - keypoint) / d``, d = the target's diameter, to the target's keypoints at its current
-  and its assembled pose).
+  and its assembled pose), and optionally the twist code (``models/twist.py``).
 """
 
 from __future__ import annotations
@@ -90,11 +90,14 @@ class PvraNet(nn.Module):
         self.seg = head(3)
         self.kpof = head(K * 3)
         self.akpof = head(K * 3)
+        # Made last, so that a seed gives the other heads the same initial weights with or without it.
+        self.twist = head(2) if cfg.twist_code else None
 
     def forward(self, xyz, features, uv, image, step) -> dict[str, torch.Tensor]:
         """xyz (B, N, 3) m, features (B, N, 6), uv (B, N, 2), image (B, 3, h, w), step (B,) 1-based.
 
-        Returns ``seg`` (B, N, 3) logits, ``kpof`` and ``akpof`` (B, N, K, 3) normalised offsets.
+        Returns ``seg`` (B, N, 3) logits, ``kpof`` and ``akpof`` (B, N, K, 3) normalised offsets,
+        and with ``cfg.twist_code`` ``twist`` (B, N, 2), the target's (cos n phi, sin n phi).
         """
         B, N, _ = xyz.shape
         # Centre the cloud: offsets are translation invariant, absolute position is not a cue.
@@ -106,11 +109,14 @@ class PvraNet(nn.Module):
         g = self.global_(local).max(dim=2, keepdim=True).values.expand(-1, -1, N)
         x = torch.cat([local, g], dim=1)
         K = self.cfg.k_keypoints
-        return {
+        out = {
             "seg": self.seg(x).transpose(1, 2),
             "kpof": self.kpof(x).transpose(1, 2).reshape(B, N, K, 3),
             "akpof": self.akpof(x).transpose(1, 2).reshape(B, N, K, 3),
         }
+        if self.twist is not None:
+            out["twist"] = self.twist(x).transpose(1, 2)
+        return out
 
 
 def count_parameters(model: nn.Module) -> int:

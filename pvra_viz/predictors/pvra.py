@@ -48,6 +48,8 @@ def decode(out: dict, xyz: np.ndarray, pixel: np.ndarray, sample, kit_keypoints,
             continue
         votes = xyz[voters, None, :].astype(np.float64) - out[head][voters].astype(np.float64) * d
         T, res = pose_from_votes(model_kp, votes, bandwidth)
+        if what == "target" and T is not None and "twist" in out:
+            T = _turn_by_twist_code(T, out["twist"][voters], kit.parts[sample.target], cfg, pred.info)
         if what == "target":
             pred.votes_target_cam, pred.voters_target, pred.inliers_target = votes, voters, res.inliers
             pred.keypoints_target_cam, pred.T_cam_target = res.keypoints, T
@@ -61,6 +63,24 @@ def decode(out: dict, xyz: np.ndarray, pixel: np.ndarray, sample, kit_keypoints,
     if reasons:
         pred.failure = "; ".join(reasons)
     return pred
+
+
+def _turn_by_twist_code(T_cam_target: np.ndarray, codes: np.ndarray, part, cfg, info: dict) -> np.ndarray:
+    """The keypoint pose turned about the target's axis to the twist its points vote for: the mean
+    of their (cos n phi, sin n phi), used where it is long enough (the points agree)."""
+    from pvra_viz.models.twist import apply_twist, twist_symmetry
+
+    if twist_symmetry(part) is None:
+        return T_cam_target
+    mean = codes.astype(np.float64).mean(axis=0)
+    resultant = float(np.linalg.norm(mean))
+    if resultant < cfg.twist_min_resultant:
+        info["twist"] = {"applied": False, "resultant": resultant,
+                         "reason": f"the points disagree (resultant {resultant:.2f} < {cfg.twist_min_resultant})"}
+        return T_cam_target
+    T, twist_info = apply_twist(part, T_cam_target, mean)
+    info["twist"] = {**twist_info, "resultant": resultant, "code": mean.tolist()}
+    return T
 
 
 class PvraPredictor:

@@ -12,8 +12,9 @@ gives only the assembled pose), on the points X labelled target and base:
    correspondence distance: the vectorised ICP of CAD-ICP-PCA);
 3. the refined pose is kept only where it improves the fit (the score of CAD-ICP-PCA: truncated
    distance of the observed points to the model plus the fraction of the model's visible points
-   that the depth image sees through) and moves the part less than ``max_move`` x d (a larger
-   jump is more likely a wrong basin than a correction).
+   that the depth image sees through) and moves the part's axis less than ``max_move`` x d (a
+   larger jump is more likely a wrong basin than a correction; the twist about the axis is free,
+   it is what step 1 searched).
 
 The assembled pose is then ``T_cam_base_refined @ kit.T_base_target(target)`` where the base
 was refined, X's own assembled pose where it was not. X's roles, votes and keypoints are kept,
@@ -29,6 +30,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from pvra_viz.geometry import rotation_about_axis
+from pvra_viz.kits.symmetry import symmetry_axis
 from pvra_viz.predictors import Prediction, failed
 from pvra_viz.predictors.batched_icp import batched_icp, invert_batch
 from pvra_viz.predictors.icp_pca import IcpPcaPredictor, assembled_pose, predicted_mask_points
@@ -49,7 +51,7 @@ class RefineSettings:
     search_iterations: int = 4
     schedule: tuple[float, ...] = (0.05, 0.02)  # refinement correspondence distances, x d
     iterations: int = 6             # per refinement level
-    max_move: float = 0.5           # x d, the furthest a kept refinement may move the part
+    max_move: float = 0.5           # x d, the furthest a kept refinement may move the part's axis (axis_move_m)
     min_gain: float = 0.03          # a kept refinement lowers the score by at least this fraction
     # Surface samples per CAD model: dense, so that the score's nearest-sample distance does not
     # prefer a pose that puts samples under the noisy points over the true one.
@@ -57,35 +59,16 @@ class RefineSettings:
     seed: int = 0
 
 
-def symmetry_axis(part) -> tuple[np.ndarray, np.ndarray, int] | None:
-    """(axis, a point on it, order n) of the part's rotational symmetry in the part frame:
-    n = 0 for a continuous symmetry, n >= 2 for an n-fold one; None without symmetry."""
-    if part.symmetries_continuous:
-        s = part.symmetries_continuous[0]
-        return np.asarray(s.axis, float) / np.linalg.norm(s.axis), np.asarray(s.offset_m, float), 0
-    best = None
-    for S in part.symmetries_discrete:
-        R, t = np.asarray(S, float)[:3, :3], np.asarray(S, float)[:3, 3]
-        angle = math.acos(max(-1.0, min(1.0, (np.trace(R) - 1) / 2)))
-        if angle < 1e-6:
-            continue
-        w, v = np.linalg.eig(R)
-        axis = np.real(v[:, np.argmin(np.abs(w - 1))])
-        point = np.linalg.lstsq(np.eye(3) - R, t, rcond=None)[0]
-        if best is None or angle < best[0]:
-            best = (angle, axis / np.linalg.norm(axis), point)
-    if best is None:
-        return None
-    return best[1], best[2], max(2, int(round(2 * math.pi / best[0])))
-
-
-def pose_change_m(T_a: np.ndarray, T_b: np.ndarray, corners: np.ndarray, symmetries: np.ndarray) -> float:
-    """How far a pose moved the part: the smallest, over the part's symmetries, of the largest
-    displacement of its bounding-box corners, metres."""
-    pa = corners @ T_a[:3, :3].T + T_a[:3, 3]
-    Tb = np.einsum("ij,sjk->sik", T_b, symmetries)
-    pb = np.einsum("kj,sij->ski", corners, Tb[:, :3, :3]) + Tb[:, None, :3, 3]
-    return float(np.linalg.norm(pb - pa[None], axis=-1).max(axis=1).min())
+def axis_move_m(T_a: np.ndarray, T_b: np.ndarray, axis: np.ndarray, point: np.ndarray, half_length_m: float) -> float:
+    """How far a pose moved the part's axis: the larger displacement of the two points
+    ``point +- half_length_m * axis`` (part frame) from ``T_b`` to ``T_a``, metres. Translation and
+    tilt count; the twist about the axis does not: the refinement searches it on purpose, and a
+    correct twist of a 4-fold part can be 45 degrees from the method's (0.53 d at the carrier's
+    lobes, which a corner-based guard would refuse)."""
+    ends = np.stack([point - half_length_m * axis, point + half_length_m * axis])
+    pa = ends @ T_a[:3, :3].T + T_a[:3, 3]
+    pb = ends @ T_b[:3, :3].T + T_b[:3, 3]
+    return float(np.linalg.norm(pa - pb, axis=1).max())
 
 
 class CadRefiner:
@@ -95,13 +78,7 @@ class CadRefiner:
         self.settings = settings or RefineSettings()
         # The model samples, their nearest-point grid and the scoring of CAD-ICP-PCA.
         self.icp = IcpPcaPredictor("gt", IcpSettings(model_points=self.settings.model_points, seed=self.settings.seed))
-        self._symmetries: dict[int, np.ndarray] = {}
 
-    def _part_symmetries(self, part) -> np.ndarray:
-        key = id(part)
-        if key not in self._symmetries:
-            self._symmetries[key] = part.symmetry_transforms(max_step_rad=math.radians(5.0) / 2)
-        return self._symmetries[key]
 
     def refine(self, sample, part_name: str, xyz: np.ndarray, T_cam_part: np.ndarray) -> tuple[np.ndarray, dict]:
         """(pose, info): the refined pose of ``part_name`` from ``T_cam_part`` on its observed
@@ -139,7 +116,7 @@ class CadRefiner:
             best = batched_icp(obs, model, best, max(dist * d, floor), s.iterations)
         T_ref = invert_batch(best)[0]
         before, after = batched_scores(np.stack([T0, T_ref]), obs, model, free, self.icp.settings)
-        move = pose_change_m(T_ref, T0, part.bbox_corners, self._part_symmetries(part))
+        move = axis_move_m(T_ref, T0, axis, point, d / 2)
         info.update(score_before=float(before), score_after=float(after), move_d=move / d,
                     yaw_candidates=int(len(angles)))
         if not np.all(np.isfinite(T_ref)):

@@ -44,6 +44,7 @@ class TrainOptions:
     val_limit: int | None = 100
     max_minutes: float | None = None  # stop after the epoch that passes this wall time
     cnn_weights: str | None = None    # a local state dict of pretrained RGB-stream weights
+    init: str | None = None           # a checkpoint whose weights the network starts from (fine-tuning)
     threads: int | None = None        # torch threads per process (default: cores / processes)
     overrides: dict = field(default_factory=dict)  # ModelConfig fields
     quiet: bool = False
@@ -79,6 +80,26 @@ def load_cnn_weights(net, path: str) -> tuple[int, int]:
                          f"such as conv1.weight, layer1.0.conv1.weight)")
     net.rgb.load_state_dict(usable, strict=False)
     return len(usable), len(state)
+
+
+def load_init_weights(net, path: str, kit) -> list[str]:
+    """Load the weights of checkpoint ``path`` into ``net``; returns the names of the network's
+    tensors the file lacks (a head added since, such as the twist head: they keep their fresh
+    initialisation). CheckpointError naming the file for another kit, tensors the network does
+    not have, or shapes that differ."""
+    from pvra_viz.models.checkpoint import CheckpointError, check_kit, load_checkpoint
+
+    ck = load_checkpoint(path, map_location="cpu")
+    check_kit(ck.config, kit, str(path))
+    own = net.state_dict()
+    unexpected = sorted(set(ck.model_state) - set(own))
+    shapes = [k for k in set(own) & set(ck.model_state) if tuple(own[k].shape) != tuple(ck.model_state[k].shape)]
+    if unexpected or shapes:
+        raise CheckpointError(f"--init {path}: its weights are not this network's (another preset or --set?): "
+                              f"{len(unexpected)} tensors the network lacks ({', '.join(unexpected[:6])}), "
+                              f"{len(shapes)} of other shapes ({', '.join(sorted(shapes)[:6])})")
+    net.load_state_dict(ck.model_state, strict=False)
+    return sorted(set(own) - set(ck.model_state))
 
 
 def data_summary(dataset) -> dict:
@@ -123,6 +144,13 @@ def train(opts: TrainOptions) -> Path:
         n, total = load_cnn_weights(net, opts.cnn_weights)
         if is_main:
             print(f"RGB stream: loaded {n} of {total} tensors from {opts.cnn_weights}")
+    if opts.init:
+        if opts.resume:
+            raise ValueError("--init and --resume: choose one (--resume continues OUT's own run)")
+        fresh = load_init_weights(net, opts.init, kit)
+        if is_main:
+            heads = sorted({k.split(".")[0] for k in fresh})
+            print(f"started from {opts.init}" + (f"; fresh: {', '.join(heads)} ({len(fresh)} tensors)" if fresh else ""))
     optimizer = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
     iters_per_epoch = math.ceil(len(views) / world / opts.batch)
     total_iters = max(1, opts.epochs * iters_per_epoch)
@@ -175,7 +203,7 @@ def train(opts: TrainOptions) -> Path:
         if sampler is not None:
             sampler.set_epoch(epoch)
         model.train()
-        sums = {"loss": 0.0, "seg": 0.0, "kpof": 0.0, "akpof": 0.0}
+        sums = {"loss": 0.0, "seg": 0.0, "kpof": 0.0, "akpof": 0.0, "twist": 0.0}
         n_batches = 0
         t_epoch = time.time()
         bar = None
@@ -190,7 +218,7 @@ def train(opts: TrainOptions) -> Path:
                 g["lr"] = lr_at(it)
             batch = {k: v.to(device) for k, v in batch.items()}
             outputs = model(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
-            losses = pvra_loss(outputs, batch, cfg.seg_role_weights)
+            losses = pvra_loss(outputs, batch, cfg.seg_role_weights, cfg.twist_loss_weight)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             optimizer.step()

@@ -278,7 +278,8 @@ class PredictionPanel:
             if model_kps is None:
                 self._refit_cache[key] = (scored.prediction, scored.scores, "no keypoints to refit with")
             else:
-                refitted = pv.refit(scored.prediction, model_kps, self.disabled)
+                refitted = pv.refit(scored.prediction, model_kps, self.disabled,
+                                    self.sample.kit.parts.get(self.sample.target))
                 try:
                     self._refit_cache[key] = (refitted, score(self.sample, refitted), None)
                 except Exception as e:

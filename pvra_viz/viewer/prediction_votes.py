@@ -64,10 +64,12 @@ def keypoint_errors_mm(voted: np.ndarray | None, truth: np.ndarray | None) -> np
     return np.linalg.norm(np.asarray(voted, float) - np.asarray(truth, float), axis=1) * 1000.0
 
 
-def refit(prediction: Prediction, model_kps: np.ndarray, disabled: dict[str, set[int]]) -> Prediction:
+def refit(prediction: Prediction, model_kps: np.ndarray, disabled: dict[str, set[int]], target_part=None) -> Prediction:
     """A copy of ``prediction`` whose poses are refitted without the ``disabled`` keypoints of each
     head ({'target': {2}, 'assembled': set()}). A head with nothing disabled keeps the method's
-    own pose; one left with fewer than 3 usable keypoints has no pose, and the failure says why."""
+    own pose; one left with fewer than 3 usable keypoints has no pose, and the failure says why.
+    Where the method turned its target pose by a twist code (``info['twist']``), the refitted
+    target pose is turned by the same code (``target_part``: the target's kit part)."""
     changes: dict = {}
     reasons = []
     for head in ("target", "assembled"):
@@ -78,6 +80,11 @@ def refit(prediction: Prediction, model_kps: np.ndarray, disabled: dict[str, set
         use = np.ones(len(voted), bool)
         use[[i for i in off if 0 <= i < len(voted)]] = False
         T = fit_pose(model_kps, voted, use)
+        twist = (prediction.info or {}).get("twist") or {}
+        if head == "target" and T is not None and twist.get("applied") and target_part is not None:
+            from pvra_viz.models.twist import apply_twist
+
+            T, _ = apply_twist(target_part, T, np.asarray(twist["code"], float))
         changes[f"T_cam_{head}"] = T
         if T is None:
             reasons.append(f"refit of the {head} pose: fewer than 3 usable keypoints left")

@@ -18,7 +18,8 @@ from pvra_viz.metrics.errors import score_sample
 from pvra_viz.predictors.method_types import MethodError
 from pvra_viz.predictors.methods import resolve_method, resolve_methods
 from pvra_viz.predictors.records import write_records
-from pvra_viz.predictors.refine import pose_change_m, symmetry_axis
+from pvra_viz.kits.symmetry import symmetry_axis
+from pvra_viz.predictors.refine import axis_move_m
 
 Z = np.array([0.0, 0.0, 1.0])
 
@@ -72,17 +73,45 @@ def test_refine_leaves_a_correct_pose_alone(demo_views):
             assert info["kept"] or "reason" in info  # a refinement it did not keep says why
 
 
-def test_symmetry_axis_and_pose_change_follow_the_part_symmetry():
+def test_symmetry_axis_and_the_move_guard_follow_the_part_symmetry():
     kit = demo_kit()
     axis, point, n = symmetry_axis(kit.parts["sun_gear"])
     assert n == 12 and abs(abs(axis @ Z) - 1) < 1e-9 and np.allclose(point, 0, atol=1e-9)
-    part = kit.parts["housing"]
-    S = part.symmetry_transforms()
     T = np.eye(4)
     T[:3, 3] = [0.1, 0, 0.4]
-    # A quarter turn of a 4-fold part moves nothing; a 10-degree twist moves its corners.
-    assert pose_change_m(T @ rotation_about_axis(Z, np.pi / 2), T, part.bbox_corners, S) < 1e-9
-    assert pose_change_m(T @ rotation_about_axis(Z, np.radians(10)), T, part.bbox_corners, S) > 1e-3
+    # A twist about the axis, however large, does not move the axis (the search is free to twist);
+    # a tilt moves its ends, a shift moves them by the shift.
+    assert axis_move_m(T @ rotation_about_axis(Z, np.radians(45)), T, Z, np.zeros(3), 0.02) < 1e-12
+    assert abs(axis_move_m(T @ rotation_about_axis(np.array([1.0, 0, 0]), np.radians(10)), T, Z, np.zeros(3), 0.02)
+               - 0.02 * 2 * np.sin(np.radians(5))) < 1e-9
+    shifted = T.copy()
+    shifted[:3, 3] += [0.003, 0, 0]
+    assert abs(axis_move_m(shifted, T, Z, np.zeros(3), 0.02) - 0.003) < 1e-12
+
+
+@pytest.fixture(scope="module")
+def carrier_views(tmp_path_factory):
+    """One view per step where the carrier (step 3) is well in sight (about 2,800 pixels)."""
+    out = tmp_path_factory.mktemp("refine") / "carrier"
+    generate(demo_kit(), out, SynthConfig(views_per_step=1, seed=22, noise=True, distractors=1), progress=False)
+    return open_dataset(out)
+
+
+def test_refine_recovers_a_carrier_twisted_by_40_degrees(carrier_views):
+    """The 4-fold carrier 40 degrees off (near the worst, 45): the twist search finds it, and the
+    guard, which counts the axis's move and not the twist, keeps it (a bounding-box guard moved
+    0.5 d here and refused it: 7 of refine-pvra's 18 misses on the demo test set)."""
+    gt = resolve_method("gt", carrier_views)
+    refine = resolve_method("refine-gt", carrier_views)
+    sample = carrier_views.sample(3, 0)
+    assert sample.target == "carrier"
+    bad = _perturbed(sample, gt.prediction(sample), 40.0, 0.002, 0.0)
+    before = score_sample(sample, bad)
+    fixed = refine.prediction_with_masks(sample, bad)
+    after = score_sample(sample, fixed)
+    assert before.e_target > 0.3, before
+    info = fixed.info["refine"]["target"]
+    assert info["kept"] and after.e_target < 0.05, (after, info)
 
 
 def test_refine_x_beside_x_is_rebuilt_from_its_spec_and_shares_x_prediction(demo_views, tmp_path):

@@ -55,6 +55,33 @@ def test_missing_keypoints_say_how_to_make_them(demo_small, tmp_path, capsys):
     assert rc == 2 and "no 8 keypoints for part 'Nema17'" in err and "pvra-viz keypoints" in err
 
 
+def test_init_starts_from_a_checkpoint_and_adds_the_twist_head_fresh(demo_small, tmp_path, capsys):
+    """Fine-tuning: --init loads a checkpoint from before the twist head into a network with it;
+    the loaded tensors start where the file left them, the twist head starts fresh; a checkpoint
+    of another network is refused with the file named."""
+    from pvra_viz.cli import main
+    from pvra_viz.models.checkpoint import load_checkpoint
+
+    common = ["train", "--data", str(demo_small), "--annotations", str(ANNOTATIONS), "--epochs", "1", "--batch", "4",
+              "--limit", "4", "--quiet", *tiny_set_args()]
+    assert main([*common, "--out", str(tmp_path / "old"), "--set", "twist_code=false"]) == 0
+    old = load_checkpoint(tmp_path / "old" / "last.pth.tar")
+    assert not any(k.startswith("twist.") for k in old.model_state)
+    capsys.readouterr()
+    assert main([*common, "--out", str(tmp_path / "new"), "--init", str(tmp_path / "old" / "last.pth.tar"),
+                 "--lr", "0"]) == 0
+    assert "fresh: twist" in capsys.readouterr().out
+    new = load_checkpoint(tmp_path / "new" / "last.pth.tar")
+    assert any(k.startswith("twist.") for k in new.model_state)
+    # With a zero learning rate the loaded weights are unchanged (batch-norm statistics aside).
+    conv = [k for k in old.model_state if k.endswith("conv1.weight")]
+    assert conv and all(torch.equal(old.model_state[k], new.model_state[k]) for k in conv)
+    rc = main([*common, "--out", str(tmp_path / "bad"), "--init", str(tmp_path / "old" / "last.pth.tar"),
+               "--set", "fusion_width=48"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--init" in err and "last.pth.tar" in err and "other shapes" in err
+
+
 def test_torchrun_with_gloo_on_two_cpu_processes_writes_one_checkpoint_that_loads(demo_small, tmp_path):
     from pvra_viz.models.checkpoint import load_checkpoint
     from pvra_viz.predictors.pvra import PvraPredictor

@@ -52,7 +52,8 @@ class ModelConfig:
     seg_role_weights: tuple[float, ...] = (1.0, 3.0, 2.0)
     # A fourth head: per point, the target's twist about its symmetry axis as (cos n phi, sin n phi)
     # (models/twist.py), supervised on the target's points and used to turn the keypoint pose.
-    # False here so that checkpoints from before it load as they were; the presets turn it on.
+    # Off: at equal budget it learned no twist and slowed the other heads (BENCHMARKS.md, the A/B
+    # of issue 16); `--set twist_code=true` trains it.
     twist_code: bool = False
     twist_loss_weight: float = 1.0
     # Inference: the votes' mean code must be at least this long (1 = all points agree) to be used.
@@ -104,11 +105,11 @@ def _same_kind(value, default) -> bool:
 
 PRESETS: dict[str, ModelConfig] = {
     # Trains on 2 CPU cores in well under an hour (see BENCHMARKS.md); about 0.9 M parameters.
-    "small": ModelConfig(preset="small", twist_code=True),
+    "small": ModelConfig(preset="small"),
     # PVN3D's sizes: N = 12288, a ResNet-34 RGB stream at full resolution (torchvision layout, so
     # ImageNet weights load with --cnn-weights), PointNet++ with 4 levels, 1792-wide fusion.
     "paper": ModelConfig(
-        preset="paper", twist_code=True, n_points=12288, image_scale=1.0, cnn_stem_kernel=7,
+        preset="paper", n_points=12288, image_scale=1.0, cnn_stem_kernel=7,
         cnn_channels=(64, 128, 256, 512), cnn_blocks=(3, 4, 6, 3), image_features=128,
         sa_npoints=(2048, 1024, 512, 128), sa_neighbours=(32, 32, 32, 16), sa_sampling=("fps",) * 4,
         sa_mlps=((32, 32, 64), (64, 96, 128), (128, 196, 256), (256, 384, 512)),

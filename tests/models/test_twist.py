@@ -96,12 +96,13 @@ def test_the_twist_loss_is_zero_at_the_code_and_counts_only_target_points_of_vie
     assert float(twist_l1(pred, code, torch.tensor([1.0, 0.0]), mask)) == 0.0   # view 1 has no code
 
 
-def test_the_twist_head_is_on_in_the_presets_and_off_for_configs_from_before_it():
-    assert ModelConfig.from_preset("small").twist_code and ModelConfig.from_preset("paper").twist_code
+def test_the_twist_head_is_an_option_off_by_default_and_for_configs_from_before_it():
+    # Off in the presets: the A/B of issue 16 measured it worse at equal budget (BENCHMARKS.md).
+    assert not ModelConfig.from_preset("small").twist_code and not ModelConfig.from_preset("paper").twist_code
     old = ModelConfig.from_preset("small").to_dict()
     del old["twist_code"], old["twist_loss_weight"], old["twist_min_resultant"]
     assert not ModelConfig.from_dict(old).twist_code   # a checkpoint written before the head: rebuilt without it
-    net = PvraNet(tiny_config()).eval()
+    net = PvraNet(tiny_config(twist_code=True)).eval()
     B, N = 2, 256
     with torch.no_grad():
         out = net(torch.randn(B, N, 3) * 0.05, torch.randn(B, N, 6), torch.rand(B, N, 2) * 60, torch.rand(B, 3, 60, 80),
@@ -115,7 +116,7 @@ def test_the_twist_head_is_on_in_the_presets_and_off_for_configs_from_before_it(
 def test_training_examples_carry_the_twist_target(demo_small_dataset, demo_keypoints):
     from pvra_viz.models.data import collate, example, make_view
 
-    cfg = tiny_config()
+    cfg = tiny_config(twist_code=True)
     sample = demo_small_dataset.sample(1, 0)   # the sun gear onto the motor
     view = make_view(sample, cfg, demo_keypoints)
     expected, weight = twist_code(sample.kit.parts[sample.target], sample.T_cam_part[sample.target])
@@ -138,7 +139,7 @@ def _decode_with(sample, keypoints, T_voted, codes):
     from pvra_viz.models.loss import offset_targets
     from pvra_viz.predictors.pvra import decode
 
-    cfg = tiny_config(n_points=1024, max_candidates=8192)
+    cfg = tiny_config(n_points=1024, max_candidates=8192, twist_code=True)
     view = make_view(sample, cfg, keypoints)
     ex = example(view, cfg, np.random.default_rng(0), augment=False)
     idx = preprocess.draw(view.cands, cfg.n_points, np.random.default_rng(0))

@@ -64,12 +64,12 @@ def test_init_starts_from_a_checkpoint_and_adds_the_twist_head_fresh(demo_small,
 
     common = ["train", "--data", str(demo_small), "--annotations", str(ANNOTATIONS), "--epochs", "1", "--batch", "4",
               "--limit", "4", "--quiet", *tiny_set_args()]
-    assert main([*common, "--out", str(tmp_path / "old"), "--set", "twist_code=false"]) == 0
+    assert main([*common, "--out", str(tmp_path / "old")]) == 0
     old = load_checkpoint(tmp_path / "old" / "last.pth.tar")
     assert not any(k.startswith("twist.") for k in old.model_state)
     capsys.readouterr()
     assert main([*common, "--out", str(tmp_path / "new"), "--init", str(tmp_path / "old" / "last.pth.tar"),
-                 "--lr", "0"]) == 0
+                 "--lr", "0", "--set", "twist_code=true"]) == 0
     assert "fresh: twist" in capsys.readouterr().out
     new = load_checkpoint(tmp_path / "new" / "last.pth.tar")
     assert any(k.startswith("twist.") for k in new.model_state)

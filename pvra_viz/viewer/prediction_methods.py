@@ -336,6 +336,31 @@ class PredictionRunner:
                 except Exception:
                     traceback.print_exc()
 
+    def fulfil(self, key: tuple, result: Scored) -> bool:
+        """Give ``key`` a result computed on the way by another job (refine-X running X): a queued
+        job for it is taken off the queue, and its future gets ``result``, scored here (the worker
+        calls this). False, and nothing changes, when ``key`` already ran or was cancelled."""
+        with self._lock:
+            future = self._futures.get(key)
+            if future is None:
+                future = Future()
+                self._futures[key] = future
+                while len(self._futures) > CACHE_KEEP:
+                    self._futures.popitem(last=False)
+            elif future.done() or future.running():
+                return False
+            job = self._queued.pop(key, None)
+            if job is not None:
+                job.run = None  # its heap entry is skipped
+        if not future.set_running_or_notify_cancel():
+            return False
+        future.set_result(result)
+        try:
+            result.complete()
+        except Exception:
+            traceback.print_exc()
+        return True
+
     def forget(self, match: Callable[[tuple], bool]) -> None:
         dropped = []
         with self._lock:
@@ -350,6 +375,10 @@ class PredictionRunner:
         with self._lock:
             self._stopped = True
             self._lock.notify_all()
+
+
+def _key(dataset, sample_id: str, method: LoadedMethod) -> tuple:
+    return (id(dataset), sample_id, method.name, id(method.predictor))
 
 
 class MethodRegistry:
@@ -419,8 +448,37 @@ class MethodRegistry:
         """Future[Scored] of ``method`` on ``sample``, run at most once per (dataset, sample, method).
         ``viewer`` (a tab) asking: its queued work for samples it no longer shows is dropped (the
         future is then cancelled); without one the request is kept until it runs or the queue is full."""
-        key = (id(dataset), sample.id, method.name, id(method.predictor))
-        return self.runner.get(key, lambda: run_predictor(method.predictor, method.name, sample), priority, viewer)
+        key = _key(dataset, sample.id, method)
+        source = self._shared_source(method)
+        if source is None:
+            return self.runner.get(key, lambda: run_predictor(method.predictor, method.name, sample), priority, viewer)
+        return self.runner.get(key, lambda: self._run_derived(dataset, sample, method, source), priority, viewer)
+
+    def _shared_source(self, method: LoadedMethod) -> LoadedMethod | None:
+        """The loaded method that ``method`` derives its prediction from (``refine-X`` or ``icp-X``
+        loaded beside X: the same spec), so X runs once per sample for both; None if there is none."""
+        derived = method.predictor
+        spec = getattr(getattr(derived, "masks", None), "spec", None)
+        if spec is None or not callable(getattr(derived, "prediction_with_masks", None)):
+            return None
+        for other in self.methods():
+            if other is not method and getattr(other.predictor, "spec", None) == spec:
+                return other
+        return None
+
+    def _run_derived(self, dataset, sample, method: LoadedMethod, source: LoadedMethod) -> Scored:
+        """On the worker: ``method`` from ``source``'s prediction of ``sample``, the one already made
+        if there is one, else made now and handed to ``source``'s own request (never waited for:
+        the worker is the one thread that could make it)."""
+        key = _key(dataset, sample.id, source)
+        given = self.runner.cached(key)
+        if given is None:
+            given = run_predictor(source.predictor, source.name, sample)
+            self.runner.fulfil(key, given)
+        t0 = time.perf_counter()
+        prediction = method.predictor.prediction_with_masks(sample, given.prediction)
+        prediction.method = method.name
+        return Scored(prediction, run_ms=given.run_ms + (time.perf_counter() - t0) * 1e3, sample=sample)
 
     def cached(self, dataset, sample_id: str, method: LoadedMethod) -> Scored | None:
         return self.runner.cached((id(dataset), sample_id, method.name, id(method.predictor)))

@@ -114,3 +114,45 @@ def test_runner_runs_once_per_key_and_the_shown_sample_first():
     finally:
         runner.stop()
         time.sleep(0.01)
+
+
+def test_refine_x_beside_x_runs_x_once_per_sample_in_either_order(tmp_path):
+    """refine-gt loaded beside gt: one gt prediction per sample serves both (the viewer asks for
+    every loaded method; before, refine-X ran its own X again), whichever runs first; the refined
+    prediction is the one refine-X makes from that prediction."""
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.datasets.synth import SynthConfig, generate
+    from pvra_viz.kits.demo import demo_kit
+
+    generate(demo_kit(), tmp_path / "d", SynthConfig(width=320, height=240, views_per_step=1, seed=5, noise=True),
+             progress=False)
+    dataset = open_dataset(tmp_path / "d")
+    registry = MethodRegistry()
+    try:
+        gt = registry.load("predictions", "gt", dataset=dataset)
+        refine = registry.load("predictions", "refine-gt", dataset=dataset)
+        runs = []
+        for predictor in (gt.predictor, refine.predictor.masks):  # the loaded gt and refine-gt's own gt
+            original = predictor._predict
+            predictor._predict = lambda sample, original=original, who=predictor: runs.append(who) or original(sample)
+        gate = threading.Event()
+        registry.runner.get(("block",), lambda: gate.wait(10) and "block")   # hold the worker while both are asked
+        first = dataset.sample(2, 0)
+        futures = [registry.prediction(dataset, first, gt), registry.prediction(dataset, first, refine)]
+        second = dataset.sample(4, 0)
+        futures += [registry.prediction(dataset, second, refine), registry.prediction(dataset, second, gt)]
+        gate.set()
+        scored = [f.result(60) for f in futures]
+        assert runs == [gt.predictor, gt.predictor], runs     # once per sample, and never refine-gt's own
+        for given, refined in ((scored[0], scored[1]), (scored[3], scored[2])):
+            assert given.prediction.method == "gt" and refined.prediction.method == "refine-gt"
+            assert "refine" in refined.prediction.info
+            for one in (given, refined):  # each is scored once handed over (gt's by the job that made it)
+                done = threading.Event()
+                one.when_scored(done.set)
+                assert done.wait(30) and one.scores is not None
+            sample = first if given.prediction.sample_id == first.id else second
+            again = refine.predictor.prediction_with_masks(sample, given.prediction)
+            np.testing.assert_allclose(refined.prediction.T_cam_target, again.T_cam_target, atol=1e-9)
+    finally:
+        registry.stop()

@@ -25,6 +25,7 @@ import math
 
 import numpy as np
 
+from pvra_viz.geometry import rotation_about_axis
 from pvra_viz.kits.symmetry import symmetry_axis
 
 DEGENERATE_DEG = 15.0
@@ -96,12 +97,7 @@ def apply_twist(part, T_cam_part: np.ndarray, code: np.ndarray) -> tuple[np.ndar
     period = 2 * math.pi / n
     phi_code = math.atan2(float(code[1]), float(code[0])) / n
     delta = (phi_code - phi_now + period / 2) % period - period / 2   # nearest equivalent
-    axis_cam = T[:3, :3] @ axis
-    from scipy.spatial.transform import Rotation
-
-    R_turn = Rotation.from_rotvec(axis_cam * delta).as_matrix()
-    out = np.eye(4)
-    out[:3, :3] = R_turn @ T[:3, :3]
-    centre_cam = T[:3, :3] @ point + T[:3, 3]
-    out[:3, 3] = centre_cam - out[:3, :3] @ point
+    # A turn about the part's own axis through its axis point: in the camera, the same turn about
+    # the axis as seen there, with the axis point kept where it was.
+    out = T @ rotation_about_axis(axis, delta, point)
     return out, {"applied": True, "turn_deg": math.degrees(delta)}

@@ -203,7 +203,7 @@ def train(opts: TrainOptions) -> Path:
         if sampler is not None:
             sampler.set_epoch(epoch)
         model.train()
-        sums = {"loss": 0.0, "seg": 0.0, "kpof": 0.0, "akpof": 0.0, "twist": 0.0}
+        sums = {"loss": 0.0, "seg": 0.0, "kpof": 0.0, "akpof": 0.0, **({"twist": 0.0} if cfg.twist_code else {})}
         n_batches = 0
         t_epoch = time.time()
         bar = None

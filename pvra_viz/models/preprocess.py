@@ -18,6 +18,7 @@ import numpy as np
 
 from pvra_viz.datasets.sample import _ray_images, backproject, depth_normals
 from pvra_viz.models.config import ModelConfig
+from pvra_viz.open3d_threads import single_threaded
 
 
 @dataclass
@@ -50,12 +51,8 @@ def find_table_plane(xyz: np.ndarray, distance_m: float, seed: int = 0) -> np.nd
     # RANSAC's iterations run in parallel and the best of tied hypotheses depends on thread order:
     # one thread makes the plane a function of the seed (training is reproducible; 4,000 points
     # x 200 iterations take about a millisecond).
-    threads = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
-    try:
+    with single_threaded():
         plane, inliers = pcd.segment_plane(distance_threshold=distance_m, ransac_n=3, num_iterations=200)
-    finally:
-        o3d.utility.set_max_threads(threads)
     if len(inliers) < 0.15 * len(xyz):
         return None
     plane = np.asarray(plane, np.float64)

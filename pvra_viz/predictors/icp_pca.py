@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pvra_viz import geometry
+from pvra_viz.open3d_threads import single_threaded
 from pvra_viz.predictors import Prediction, failed
 from pvra_viz.predictors.batched_icp import NearestGrid, batched_icp, invert_batch
 from pvra_viz.predictors.icp_types import IcpSettings, ModelSample
@@ -258,8 +259,10 @@ class IcpPcaPredictor:
                 estimation = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist))
             else:
                 estimation = reg.TransformationEstimationPointToPoint()
-            result = reg.registration_icp(source_pcd, model.pcd, dist, T_model_cam, estimation,
-                                          reg.ICPConvergenceCriteria(converged, converged, iterations))
+            # One thread: open3d's parallel sums change the pose's last bits from call to call.
+            with single_threaded():
+                result = reg.registration_icp(source_pcd, model.pcd, dist, T_model_cam, estimation,
+                                              reg.ICPConvergenceCriteria(converged, converged, iterations))
             if len(result.correspondence_set) >= 3:
                 T_model_cam = np.asarray(result.transformation)
         return geometry.invert_T(T_model_cam)

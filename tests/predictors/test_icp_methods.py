@@ -57,3 +57,48 @@ def test_bad_icp_specs_are_clear_errors(asym_dataset, tmp_path):
         resolve_method("icp-nope", asym_dataset)
     with pytest.raises(MethodError, match="no such prediction records file"):
         resolve_methods([f"seg={tmp_path / 'missing.jsonl'}", "icp-seg"], asym_dataset)
+
+
+def test_icp_gives_the_same_pose_to_the_last_bit_every_time(asym_dataset):
+    """open3d's ICP sums over its threads in an order that varies from call to call; run on one
+    thread, the same sample gives the same pose (before: 14 of 15 repeats differed in the last bits
+    on 640x480 demo views)."""
+    (method,) = resolve_methods(["icp-gt"], asym_dataset)
+    for key in asym_dataset.keys():
+        sample = asym_dataset.sample(*key)
+        poses = {method.prediction(sample).T_cam_target.tobytes() for _ in range(4)}
+        assert len(poses) == 1, sample.id
+
+
+def test_single_threaded_open3d_blocks_restore_the_setting_after_the_last_one_ends():
+    """Blocks overlap across Python threads (the prediction worker, an evaluation job): the
+    setting is 1 inside any of them and comes back only when the last one ends."""
+    import threading
+
+    import open3d as o3d
+
+    from pvra_viz.open3d_threads import single_threaded
+
+    before = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(2)
+    try:
+        entered, release = threading.Event(), threading.Event()
+        seen = []
+
+        def other():
+            with single_threaded():
+                entered.set()
+                release.wait(10)
+                seen.append(o3d.utility.get_max_threads())
+
+        t = threading.Thread(target=other)
+        t.start()
+        assert entered.wait(10)
+        with single_threaded():
+            assert o3d.utility.get_max_threads() == 1
+        assert o3d.utility.get_max_threads() == 1  # the other block is still open
+        release.set()
+        t.join(10)
+        assert seen == [1] and o3d.utility.get_max_threads() == 2
+    finally:
+        o3d.utility.set_max_threads(before)

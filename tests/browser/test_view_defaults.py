@@ -29,6 +29,19 @@ def _keep(img: np.ndarray, name: str) -> None:
         cv2.imwrite(str(Path(folder) / f"{name}.png"), img[..., ::-1])
 
 
+def _keep_page(page, name: str) -> None:
+    """The whole page as the browser shows it (panel and 3D area), kept like :func:`_keep`'s frames;
+    notifications closed first (the README's pictures)."""
+    folder = os.environ.get("PVRA_VIZ_DEFAULTS_DIR")
+    if folder:
+        close = page.locator("button.mantine-Notification-closeButton")
+        for _ in range(close.count()):
+            close.nth(0).click()
+        page.wait_for_timeout(500)
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(Path(folder) / f"{name}.png"))
+
+
 def _tab_camera(session):
     """The tab's camera as the browser reports it: (wxyz, position), vertical fov."""
     cam = session.client.camera
@@ -276,6 +289,8 @@ def test_failures_view_untouched_defaults_opens_on_real_rows(app_factory, open_p
     _keep(img, "failures_default")
     assert _points(img, roles.TARGET_RGB).sum() > 300 and _points(img, roles.BASE_RGB).sum() > 300
     assert scene.label is not None and scene.label.visible and scene.label.text.startswith("pvra: ")
+    page.get_by_role("button", name=re.compile(r"^1\. ")).scroll_into_view_if_needed()
+    _keep_page(page, "failures_page")  # the README's picture of the Failures view: its rows and the worst one
     assert session.panels["Evaluation"].result is not None  # the Evaluation view shows the same run
     # ...with its analysis of those rows: the histogram holds pvra's 24 samples, drawn in the page.
     analysis = session.panels["Evaluation"].analysis

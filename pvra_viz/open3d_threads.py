@@ -8,6 +8,8 @@ trained on, run it on one thread: the same input then gives the same bits.
 open3d's thread count is one global setting, and the app calls open3d from several Python threads
 (the prediction worker, the evaluation job). So the blocks are counted: the first to enter saves
 the setting, the last to leave restores it, and no block can restore a value another one set.
+The price of one global setting: while a block is open, open3d calls in other Python threads run
+on one thread too (slower, never different).
 """
 
 from __future__ import annotations

@@ -71,8 +71,10 @@ def test_icp_gives_the_same_pose_to_the_last_bit_every_time(asym_dataset):
 
 
 def test_single_threaded_open3d_blocks_restore_the_setting_after_the_last_one_ends():
-    """Blocks overlap across Python threads (the prediction worker, an evaluation job): the
-    setting is 1 inside any of them and comes back only when the last one ends."""
+    """Blocks overlap across Python threads (the prediction worker, an evaluation job) and need not
+    end in the order they began: the setting is 1 while any of them is open and comes back only
+    when the last one ends (a plain save-and-restore would give 2 back while the second block still
+    runs, then leave open3d stuck at 1)."""
     import threading
 
     import open3d as o3d
@@ -82,23 +84,22 @@ def test_single_threaded_open3d_blocks_restore_the_setting_after_the_last_one_en
     before = o3d.utility.get_max_threads()
     o3d.utility.set_max_threads(2)
     try:
-        entered, release = threading.Event(), threading.Event()
-        seen = []
+        entered, release, left = threading.Event(), threading.Event(), threading.Event()
 
-        def other():
+        def first():
             with single_threaded():
                 entered.set()
                 release.wait(10)
-                seen.append(o3d.utility.get_max_threads())
+            left.set()
 
-        t = threading.Thread(target=other)
+        t = threading.Thread(target=first)
         t.start()
         assert entered.wait(10)
-        with single_threaded():
+        with single_threaded():        # the second block begins while the first is open...
+            release.set()
+            assert left.wait(10)       # ...and the first ends while the second still runs
             assert o3d.utility.get_max_threads() == 1
-        assert o3d.utility.get_max_threads() == 1  # the other block is still open
-        release.set()
         t.join(10)
-        assert seen == [1] and o3d.utility.get_max_threads() == 2
+        assert o3d.utility.get_max_threads() == 2
     finally:
         o3d.utility.set_max_threads(before)

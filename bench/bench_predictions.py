@@ -9,7 +9,11 @@ longer draws 300k points in software on the same 2 cores), and times, in one run
 - ``next_cached_predictions``: the same switches with a method loaded whose predictions are all
   cached (what Next finds after the prefetch): goal no slower than the reference (ratio <= 1);
 - ``new_sample_until_boxes``: a jump to a sample neither loaded nor predicted, from the click
-  until the method's boxes are sent: goal <= 150 ms with the demo checkpoint.
+  until the method's boxes are sent: goal <= 150 ms with the demo checkpoint;
+- ``new_sample_until_boxes_during_startup_evaluation``: the same jumps while the start-up
+  evaluation (what ``python app.py`` runs in the background, ``viewer/auto_evaluate.py``) scores
+  the method on the dataset, with the ratio to the previous figure: what the first look costs the
+  first view a user opens. The jumps stop when the evaluation ends (the count is printed).
 
 A wait (the page, the loader, a prediction) longer than ``--wait-s`` seconds (twice that for
 the loader and the method), or a run longer than ``--budget-s``, stops the bench: it prints the
@@ -47,7 +51,8 @@ def main() -> int:
     budget = Budget(args.budget_s)
     checkpoint, which = demo_checkpoint_path(), "demo checkpoint"
     # Filled as they are measured, so that a bench that stops early still prints them.
-    got: dict[str, list[float]] = {"gt_only": [], "cached": [], "hook": [], "until_boxes": [], "run": []}
+    got: dict[str, list[float]] = {"gt_only": [], "cached": [], "hook": [], "until_boxes": [], "run": [],
+                                   "during_startup": [], "startup_s": [], "startup_samples": []}
 
     def measure() -> None:
         with tempfile.TemporaryDirectory() as tmp:
@@ -70,13 +75,24 @@ def main() -> int:
                      method=which, goal_ms=150)
         emit_timings("dataset_view_new_sample_predict_ms", got["run"], resolution="640x480", method=which,
                      note="of which predict() on the worker thread (scored after the boxes are sent)")
+        ratio = {}
+        if got["until_boxes"] and got["during_startup"]:
+            ratio = dict(ratio_to_new_sample_until_boxes=round(
+                float(np.median(got["during_startup"]) / np.median(got["until_boxes"])), 3))
+        emit_timings("dataset_view_new_sample_until_boxes_during_startup_evaluation_ms", got["during_startup"],
+                     resolution="640x480", method=which, **ratio,
+                     note="jumps while the start-up evaluation (lowest CPU priority) scores the method")
+        if got["startup_s"]:
+            emit("startup_evaluation_s", got["startup_s"][0], "s", digits=1, method=which,
+                 samples=int(got["startup_samples"][0]), note="the start-up evaluation's wall time, the jumps beside it")
         emit("bench_predictions_wall_s", budget.elapsed(), "s", digits=1)
 
     return run("bench_predictions", budget, measure, report)
 
 
 def switch_all(args, budget: Budget, app, panel, checkpoint: Path, got: dict) -> None:
-    """Next without a method, Next with cached predictions, jumps until the boxes: into ``got``."""
+    """Next without a method, Next with cached predictions, jumps until the boxes (alone, then
+    beside the start-up evaluation): into ``got``."""
     dataset = panel.dataset
     keys = [(s, i) for s in dataset.steps for i in range(dataset.count(s))][: args.samples + 1]
 
@@ -105,9 +121,10 @@ def switch_all(args, budget: Budget, app, panel, checkpoint: Path, got: dict) ->
         budget.call(f"the prediction of {s}/{i} to cache", 2 * args.wait_s, future.result)
     next_switches(got["cached"], got["hook"])
 
-    # A jump to a sample neither loaded nor predicted: from the click until its boxes are sent.
-    for s, i in keys[1:]:
-        settle()
+    def jump(s: int, i: int, into: list[float], settled: bool = True) -> None:
+        """A jump to a sample neither loaded nor predicted: from the click until its boxes are sent."""
+        if settled:
+            settle()
         with panel.prefetcher._lock:
             panel.prefetcher._futures.clear()
         app.methods.runner.forget(lambda key: True)
@@ -116,8 +133,32 @@ def switch_all(args, budget: Budget, app, panel, checkpoint: Path, got: dict) ->
         # The figure is the time stamp the panel took when it sent the boxes, not the end of this wait.
         budget.wait_until(lambda: method.name in panel.predictions.drawn_at, f"the boxes of {s}/{i}", 2 * args.wait_s,
                           poll_s=0.0005)
-        got["until_boxes"].append((panel.predictions.drawn_at[method.name] - t0) * 1e3)
+        into.append((panel.predictions.drawn_at[method.name] - t0) * 1e3)
+        if not settled:
+            return
         got["run"].append(panel.predictions.results[method.name].run_ms)
+
+    for s, i in keys[1:]:
+        jump(s, i, got["until_boxes"])
+
+    # The same jumps beside the start-up evaluation of every sample (python app.py's first look).
+    from pvra_viz.viewer.auto_evaluate import start_auto_evaluation
+
+    settle()
+    with tempfile.TemporaryDirectory() as evaluations:
+        app.evaluations_root = Path(evaluations)  # the bench writes nothing into the user's cache
+        t_start = time.perf_counter()
+        job = start_auto_evaluation(app, dataset)
+        n = 0
+        while not job.finished:
+            s, i = keys[1 + n % (len(keys) - 1)]
+            jump(s, i, got["during_startup"], settled=False)
+            n += 1
+        budget.wait_until(lambda: job.finished, "the start-up evaluation", 10 * args.wait_s)
+        got["startup_s"].append(time.perf_counter() - t_start)
+        got["startup_samples"].append(job.total)
+        if job.state != "done":
+            raise RuntimeError(f"the start-up evaluation ended '{job.state}': {job.error}")
 
 
 if __name__ == "__main__":

@@ -33,12 +33,6 @@ from pvra_viz import geometry
 UNITS_TO_M = {"m": 1.0, "mm": 1e-3}
 
 
-def _rotation_vector(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_rotvec()
-
-
 class KitError(ValueError):
     """A kit that cannot be loaded; the message names the file and the field."""
 
@@ -67,17 +61,20 @@ class Part:
     @cached_property
     def insertion_axis(self) -> np.ndarray:
         """Unit direction (part frame) along which the part is inserted onto its base: the spec's
-        ``insertion_axis``; else the axis of its continuous symmetry, else of its first discrete
-        rotation symmetry, else the part's z. Errors are split along it (metrics.decompose)."""
+        ``insertion_axis``; else the axis of its symmetry as
+        :func:`pvra_viz.kits.symmetry.symmetry_axis` derives it (the continuous one's, else the
+        smallest discrete rotation's), else the part's z. Errors are split along it (metrics.decompose)."""
         if self.insertion_axis_declared is not None:
             return np.asarray(self.insertion_axis_declared, dtype=float)
-        for sym in self.symmetries_continuous:
-            return np.asarray(sym.axis, dtype=float) / np.linalg.norm(sym.axis)
-        for S in self.symmetries_discrete:
-            rotvec = _rotation_vector(np.asarray(S, dtype=float)[:3, :3])
-            if np.linalg.norm(rotvec) > 1e-9:
-                axis = rotvec / np.linalg.norm(rotvec)
-                return axis if axis[int(np.argmax(np.abs(axis)))] > 0 else -axis  # sign: largest component positive
+        from pvra_viz.kits.symmetry import symmetry_axis  # the one derivation of the axis
+
+        sym = symmetry_axis(self)
+        if sym is not None:
+            axis, _, order = sym
+            if order == 0:  # continuous: the declared direction, sign included
+                return axis
+            # A discrete rotation's axis has no sign of its own: the largest component positive.
+            return axis if axis[int(np.argmax(np.abs(axis)))] > 0 else -axis
         return np.array([0.0, 0.0, 1.0])
 
     @cached_property

@@ -197,6 +197,26 @@ def test_insertion_axis_declared_defaults_and_round_trip(tmp_path):
     assert again.parts["housing"].insertion_axis_declared is None
 
 
+def test_insertion_axis_is_the_axis_refinement_and_the_twist_code_use(tmp_path):
+    """Errors are split along the axis that refine-X searches about: the smallest declared
+    rotation's (a 4-fold about z here), not the first one listed (a flip about x), sign positive."""
+    import math
+
+    from pvra_viz.kits.spec import Part
+    from pvra_viz.kits.symmetry import symmetry_axis
+
+    mesh = load_kit(_write(tmp_path, nema17_spec_dict())).parts["carrier"].mesh
+    flip_x = np.diag([1.0, -1.0, -1.0, 1.0])
+    quarter_about_minus_z = np.eye(4)
+    c, s = math.cos(math.pi / 2), math.sin(-math.pi / 2)  # 90 degrees about -z
+    quarter_about_minus_z[:2, :2] = [[c, -s], [s, c]]
+    part = Part("p", mesh, symmetries_discrete=[flip_x, quarter_about_minus_z])
+    np.testing.assert_allclose(part.insertion_axis, [0, 0, 1], atol=1e-12)
+    axis, _, order = symmetry_axis(part)
+    assert order == 4
+    np.testing.assert_allclose(abs(float(np.dot(axis, part.insertion_axis))), 1.0, atol=1e-12)
+
+
 @pytest.mark.parametrize("value, expected", [
     ([0, 0], "expected 3 finite numbers"),
     ([0, "up", 1], "expected 3 finite numbers"),

@@ -121,10 +121,8 @@ def switch_all(args, budget: Budget, app, panel, checkpoint: Path, got: dict) ->
         budget.call(f"the prediction of {s}/{i} to cache", 2 * args.wait_s, future.result)
     next_switches(got["cached"], got["hook"])
 
-    def jump(s: int, i: int, into: list[float], settled: bool = True) -> None:
-        """A jump to a sample neither loaded nor predicted: from the click until its boxes are sent."""
-        if settled:
-            settle()
+    def jump(s: int, i: int) -> float:
+        """A jump to a sample neither loaded nor predicted: ms from the click until its boxes are sent."""
         with panel.prefetcher._lock:
             panel.prefetcher._futures.clear()
         app.methods.runner.forget(lambda key: True)
@@ -133,13 +131,12 @@ def switch_all(args, budget: Budget, app, panel, checkpoint: Path, got: dict) ->
         # The figure is the time stamp the panel took when it sent the boxes, not the end of this wait.
         budget.wait_until(lambda: method.name in panel.predictions.drawn_at, f"the boxes of {s}/{i}", 2 * args.wait_s,
                           poll_s=0.0005)
-        into.append((panel.predictions.drawn_at[method.name] - t0) * 1e3)
-        if not settled:
-            return
-        got["run"].append(panel.predictions.results[method.name].run_ms)
+        return (panel.predictions.drawn_at[method.name] - t0) * 1e3
 
     for s, i in keys[1:]:
-        jump(s, i, got["until_boxes"])
+        settle()
+        got["until_boxes"].append(jump(s, i))
+        got["run"].append(panel.predictions.results[method.name].run_ms)
 
     # The same jumps beside the start-up evaluation of every sample (python app.py's first look).
     from pvra_viz.viewer.auto_evaluate import start_auto_evaluation
@@ -152,7 +149,7 @@ def switch_all(args, budget: Budget, app, panel, checkpoint: Path, got: dict) ->
         n = 0
         while not job.finished:
             s, i = keys[1 + n % (len(keys) - 1)]
-            jump(s, i, got["during_startup"], settled=False)
+            got["during_startup"].append(jump(s, i))  # no settling: a user clicks on
             n += 1
         budget.wait_until(lambda: job.finished, "the start-up evaluation", 10 * args.wait_s)
         got["startup_s"].append(time.perf_counter() - t_start)

@@ -29,6 +29,7 @@ import numpy as np
 import trimesh
 
 from pvra_viz import geometry
+from pvra_viz.kits.symmetry import symmetry_axis  # the one derivation of a part's axis
 
 UNITS_TO_M = {"m": 1.0, "mm": 1e-3}
 
@@ -66,8 +67,6 @@ class Part:
         smallest discrete rotation's), else the part's z. Errors are split along it (metrics.decompose)."""
         if self.insertion_axis_declared is not None:
             return np.asarray(self.insertion_axis_declared, dtype=float)
-        from pvra_viz.kits.symmetry import symmetry_axis  # the one derivation of the axis
-
         sym = symmetry_axis(self)
         if sym is not None:
             axis, _, order = sym

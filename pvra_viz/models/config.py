@@ -22,6 +22,11 @@ class ModelConfig:
     xyz_unit_m: float = 0.1         # point coordinates are fed in units of this many metres
     # --- RGB stream (a ResNet: conv1 / maxpool / layer1..n, torchvision's names and layout)
     cnn_stem_kernel: int = 5
+    # How the image enters conv1: "resize" (the image at image_scale, as above), or
+    # "space_to_depth" (each 2x2 block of the image at image_scale folded into 12 channels, so
+    # conv1 and everything after it run at half that resolution: with image_scale=1.0, every
+    # pixel of the full image reaches the network at about the cost of the half-size image).
+    cnn_stem_input: str = "resize"
     cnn_channels: tuple[int, ...] = (32, 64, 128)
     cnn_blocks: tuple[int, ...] = (1, 1, 1)
     image_features: int = 64        # per-point RGB embedding gathered at each point's pixel

@@ -40,13 +40,32 @@ class BasicBlock(nn.Module):
         return self.relu(self.bn2(self.conv2(out)) + identity)
 
 
+# conv1's input channels for each way the image enters it (ModelConfig.cnn_stem_input).
+STEM_INPUT_CHANNELS = {"resize": 3, "space_to_depth": 12}
+
+
+def fold_stem_weights(conv1_weight: torch.Tensor) -> torch.Tensor:
+    """conv1's weights for a resized (half-size) image, (C, 3, k, k), turned into weights for the
+    full image folded 2x2 into channels, (C, 12, k, k), that compute the same features.
+
+    The half-size image (INTER_AREA) is the mean of each 2x2 block, and pixel_unshuffle puts the
+    block's 4 pixels of colour c at channels 4c..4c+3: each weight spread over them, divided by 4.
+    A network trained on the half-size image starts from exactly what it computed, and can then
+    learn to use the detail inside each block."""
+    return conv1_weight.repeat_interleave(4, dim=1) / 4
+
+
 class ResNetStream(nn.Module):
     """conv1 (stride 2) / bn1 / maxpool (stride 2) / layer1 (stride 1) / layer2.. (stride 2)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         c0 = cfg.cnn_channels[0]
-        self.conv1 = nn.Conv2d(3, c0, cfg.cnn_stem_kernel, 2, cfg.cnn_stem_kernel // 2, bias=False)
+        if cfg.cnn_stem_input not in STEM_INPUT_CHANNELS:
+            raise ValueError(f"cnn_stem_input must be one of {', '.join(STEM_INPUT_CHANNELS)}, got {cfg.cnn_stem_input!r}")
+        self.space_to_depth = cfg.cnn_stem_input == "space_to_depth"
+        self.conv1 = nn.Conv2d(STEM_INPUT_CHANNELS[cfg.cnn_stem_input], c0, cfg.cnn_stem_kernel, 2,
+                               cfg.cnn_stem_kernel // 2, bias=False)
         self.bn1 = nn.BatchNorm2d(c0)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
@@ -64,6 +83,11 @@ class ResNetStream(nn.Module):
         # grid_sample's coordinates with align_corners=False: -1 and 1 are the image's outer edges,
         # the same for every stage's resolution.
         grid = torch.stack([(uv[..., 0] + 0.5) / w * 2 - 1, (uv[..., 1] + 0.5) / h * 2 - 1], dim=-1)[:, None]
+        if self.space_to_depth:
+            # Fold each 2x2 block into channels (pad an odd edge by repeating it); the grid above
+            # is in fractions of the image, so it holds for the folded one.
+            image = F.pad(image, (0, w % 2, 0, h % 2), mode="replicate") if (h % 2 or w % 2) else image
+            image = F.pixel_unshuffle(image, 2)
         x = self.maxpool(self.relu(self.bn1(self.conv1(image))))
         gathered = []
         for i in range(self.n_layers):

@@ -89,9 +89,16 @@ def load_init_weights(net, path: str, kit) -> list[str]:
     not have, or shapes that differ."""
     from pvra_viz.models.checkpoint import CheckpointError, check_kit, load_checkpoint
 
+    from pvra_viz.models.network import fold_stem_weights
+
     ck = load_checkpoint(path, map_location="cpu")
     check_kit(ck.config, kit, str(path))
     own = net.state_dict()
+    stem = "rgb.conv1.weight"
+    if (stem in own and stem in ck.model_state and own[stem].shape[1] == 12 and ck.model_state[stem].shape[1] == 3
+            and own[stem].shape[0] == ck.model_state[stem].shape[0]):
+        # A resized-image checkpoint into a space-to-depth network: the same features to start from.
+        ck.model_state[stem] = fold_stem_weights(ck.model_state[stem])
     unexpected = sorted(set(ck.model_state) - set(own))
     shapes = [k for k in set(own) & set(ck.model_state) if tuple(own[k].shape) != tuple(ck.model_state[k].shape)]
     if unexpected or shapes:

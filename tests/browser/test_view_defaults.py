@@ -217,6 +217,16 @@ def test_assembly_view_untouched_defaults(app_factory, open_page):
         return _box_px(geometry.transform_points(part.T_root_part, part.bbox_corners), camera, fov)
 
     target, base = hue_mask(img, roles.TARGET_RGB), hue_mask(img, roles.BASE_RGB)
+    # Every face of the base is lit, the sides away from the lights too: the app replaces viser's
+    # environment map with a hemisphere light (without either those sides are black). The base's
+    # silhouette is the hull of its projected mesh (a convex prism); the target stands in front of it.
+    base_part = kit.parts[step.base]
+    hull = cv2.convexHull(project(geometry.transform_points(base_part.T_root_part, base_part.mesh.vertices),
+                                  *camera, fov, H, W).astype(np.int32))
+    silhouette = cv2.fillConvexPoly(np.zeros((H, W), np.uint8), hull, 1).astype(bool)
+    lit = hue_mask(img, roles.BASE_RGB, min_val=0.3) | target
+    assert silhouette.sum() > 2000 and (lit & silhouette).sum() / silhouette.sum() > 0.85, \
+        f"only {(lit & silhouette).sum() / silhouette.sum():.0%} of the base is visibly lit"
     assert target.mean() > 0.002 and base.mean() > 0.01, (target.mean(), base.mean())
     assert _inside(target, box(step.target)) > 0.97
     assert _inside(base, box(step.base)) > 0.97

@@ -82,6 +82,26 @@ def test_init_starts_from_a_checkpoint_and_adds_the_twist_head_fresh(demo_small,
     assert rc == 2 and "--init" in err and "last.pth.tar" in err and "other shapes" in err
 
 
+def test_init_folds_a_resized_image_stem_into_a_space_to_depth_network(demo_small, tmp_path, capsys):
+    """--init from a checkpoint trained on the half-size image into a network with the
+    space-to-depth stem at full resolution: conv1 starts folded (the same features), every other
+    tensor as the file has it."""
+    from pvra_viz.cli import main
+    from pvra_viz.models.checkpoint import load_checkpoint
+    from pvra_viz.models.network import fold_stem_weights
+
+    common = ["train", "--data", str(demo_small), "--annotations", str(ANNOTATIONS), "--epochs", "1", "--batch", "4",
+              "--limit", "4", "--quiet", *tiny_set_args()]
+    assert main([*common, "--out", str(tmp_path / "half")]) == 0
+    old = load_checkpoint(tmp_path / "half" / "last.pth.tar")
+    assert main([*common, "--out", str(tmp_path / "s2d"), "--init", str(tmp_path / "half" / "last.pth.tar"),
+                 "--lr", "0", "--set", "image_scale=1.0", "--set", "cnn_stem_input=space_to_depth"]) == 0
+    new = load_checkpoint(tmp_path / "s2d" / "last.pth.tar")
+    assert new.config["model"]["cnn_stem_input"] == "space_to_depth"
+    assert torch.equal(new.model_state["rgb.conv1.weight"], fold_stem_weights(old.model_state["rgb.conv1.weight"]))
+    assert torch.equal(new.model_state["rgb.layer1.0.conv1.weight"], old.model_state["rgb.layer1.0.conv1.weight"])
+
+
 def test_torchrun_with_gloo_on_two_cpu_processes_writes_one_checkpoint_that_loads(demo_small, tmp_path):
     from pvra_viz.models.checkpoint import load_checkpoint
     from pvra_viz.predictors.pvra import PvraPredictor

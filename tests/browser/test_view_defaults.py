@@ -256,7 +256,10 @@ def test_keypoints_view_untouched_defaults(app_factory, open_page):
     _keep(img, "keypoints_default")
     lo, hi = _box_px(part.bbox_corners, camera, fov)
     assert (lo > 0).all() and (hi < (W, H)).all(), "the part is not wholly in view"
-    grey = np.all(np.abs(img.astype(int) - MESH_RGB) < 60, axis=2) & (img.std(axis=2) < 12)  # the shaded mesh
+    # The shaded mesh: grey (MESH_RGB's hue-less colour) from its lit top to its sides in the
+    # hemisphere light, set apart from the black behind it.
+    assert np.ptp(MESH_RGB) < 10
+    grey = (img.std(axis=2) < 12) & (img.mean(axis=2) > 70) & (img.mean(axis=2) < 250)
     assert _inside(grey, (lo, hi), margin=2) > 0.97 and grey.sum() > 0.02 * H * W
     spheres = hue_mask(img, FPS_RGB, hue_tol_deg=10, min_sat=0.5)
     n_keypoints = panel.store.get(app.kit, panel.part_name).state.k

@@ -15,13 +15,16 @@ Figures, on the demo dataset's noisy 640x480 frames (6 per step), the demo check
   labels at the sampled pixels), median over the samples (how well plane removal concentrates the
   points on the parts).
 - pvra_train_views_per_s: training throughput (forward, loss, backward, AdamW step) on batches of
-  8 views of the same preset, the views' candidates cached as the trainer caches them.
+  8 views of the same preset, the views' candidates cached as the trainer caches them; beside it
+  the same for the full image (``image_scale=1.0``) through the same stem (``_full_image``) and
+  folded 2x2 into conv1's channels (``_space_to_depth``, ``cnn_stem_input``), with their ratios.
 The load average is printed with each figure: other work on the 2 cores shows there.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -39,9 +42,6 @@ def main() -> None:
 
     from pvra_viz.datasets import open_dataset
     from pvra_viz.datasets.demo_data import demo_dataset_path
-    from pvra_viz.models.data import TrainingViews, collate
-    from pvra_viz.models.loss import pvra_loss
-    from pvra_viz.models.network import PvraNet
     from pvra_viz.models.targets import KitKeypoints
     from pvra_viz.predictors.pvra import PvraPredictor, demo_checkpoint_path
     from pvra_viz.roles import ROLE_TARGET
@@ -98,14 +98,37 @@ def main() -> None:
 
     cfg = predictor.cfg
     keypoints = KitKeypoints.from_config(predictor.checkpoint.config["keypoints"])
+    shipped = train_views_per_s(dataset, cfg, keypoints, args.train_batches)
+    emit("pvra_train_views_per_s", shipped, "views/s", batch=8, preset=cfg.preset,
+         image=f"{cfg.cnn_stem_input} at {cfg.image_scale}", load=round(os.getloadavg()[0], 1))
+    # The RGB stream's other ways to see the full image (the twist needed full resolution, BENCHMARKS.md):
+    # the image at full size through the same stem, and folded 2x2 into conv1's channels.
+    for name, stem in (("full_image", "resize"), ("space_to_depth", "space_to_depth")):
+        other = dataclasses.replace(cfg, image_scale=1.0, cnn_stem_input=stem)
+        value = train_views_per_s(dataset, other, keypoints, args.train_batches)
+        emit(f"pvra_train_views_per_s_{name}", value, "views/s", batch=8, preset=cfg.preset,
+             image=f"{stem} at 1.0", reference="pvra_train_views_per_s", reference_value=round(shipped, 3),
+             ratio=round(value / shipped, 3), load=round(os.getloadavg()[0], 1))
+
+
+def train_views_per_s(dataset, cfg, keypoints, batches: int) -> float:
+    """Training throughput of a fresh network of ``cfg``: forward, loss, backward and AdamW step on
+    batches of 8 views, the views' candidates cached first as the trainer caches them."""
+    import torch
+
+    from pvra_viz.models.data import TrainingViews, collate
+    from pvra_viz.models.loss import pvra_loss
+    from pvra_viz.models.network import PvraNet
+
     views = TrainingViews(dataset, cfg, keypoints, augment=True, seed=0)
     for i in range(len(views)):
         views.view(i)  # cache, as the trainer does in its first epoch
+    torch.manual_seed(0)
     net = PvraNet(cfg)
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
     rng = np.random.default_rng(0)
     times = []
-    for b in range(args.train_batches + 1):
+    for b in range(batches + 1):
         t = time.perf_counter()
         batch = collate([views[int(i)] for i in rng.choice(len(views), 8, replace=False)])
         out = net(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
@@ -113,11 +136,9 @@ def main() -> None:
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if b:
+        if b:  # the first batch warms the allocator up
             times.append(time.perf_counter() - t)
-    emit("pvra_train_views_per_s", 8 / float(np.median(times)), "views/s", batch=8, preset=cfg.preset,
-         load=round(os.getloadavg()[0], 1))
-
+    return 8 / float(np.median(times))
 
 if __name__ == "__main__":
     main()

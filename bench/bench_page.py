@@ -1,5 +1,5 @@
 """What a software-rendered tab costs the machine: opening the app's page, sitting idle, and one
-frame, as shipped (default lights, no shadows, no environment map, a hemisphere light) against
+frame, as shipped (default lights, no shadows, no environment map, an ambient light) against
 viser's default environment map (the reference: the app's calls that replace it patched out).
 
 Prints one JSON line per figure. Opens ``python app.py``'s first view (Assembly, the demo kit) in
@@ -55,13 +55,13 @@ def viser_default_environment():
     """Tabs opened inside keep viser's default environment map: the app's replacement is skipped."""
     from viser._scene_api import SceneApi
 
-    saved = SceneApi.configure_environment_map, SceneApi.add_light_hemisphere
+    saved = SceneApi.configure_environment_map, SceneApi.add_light_ambient
     SceneApi.configure_environment_map = lambda self, *a, **k: None
-    SceneApi.add_light_hemisphere = lambda self, *a, **k: None
+    SceneApi.add_light_ambient = lambda self, *a, **k: None
     try:
         yield
     finally:
-        SceneApi.configure_environment_map, SceneApi.add_light_hemisphere = saved
+        SceneApi.configure_environment_map, SceneApi.add_light_ambient = saved
 
 
 def main() -> int:

@@ -109,6 +109,14 @@ def load_init_weights(net, path: str, kit) -> list[str]:
     return sorted(set(own) - set(ck.model_state))
 
 
+def plan_epochs(done: int, planned: int, left_s: float, last_epoch_s: float) -> int:
+    """The epochs a run under --max-minutes ends with, after ``done`` of them: as many more as the
+    last one's time fits in ``left_s``, never more than ``planned`` (the plan so far). Never more:
+    the cosine decay was re-planned to end with the plan, and a longer plan would raise the
+    learning rate again (a first epoch that also fills the cache is slower than the next ones)."""
+    return min(planned, done + max(0, int(left_s // max(last_epoch_s, 1e-9))))
+
+
 def data_summary(dataset) -> dict:
     return {"path": str(dataset.root), "layout": dataset.layout, "kit": dataset.kit.name,
             "samples": {str(s): dataset.count(s) for s in dataset.steps}}
@@ -205,6 +213,7 @@ def train(opts: TrainOptions) -> Path:
 
     t_start = time.time()
     log_path = out / "log.jsonl"
+    planned = opts.epochs  # --max-minutes can only shorten this
     for epoch in range(start_epoch, opts.epochs):
         views.set_epoch(epoch)
         if sampler is not None:
@@ -265,8 +274,7 @@ def train(opts: TrainOptions) -> Path:
             # Fit the schedule to the time budget: as many epochs as the last one's time allows,
             # and the cosine decay re-planned to end with them (so a cut run still anneals).
             left_s = opts.max_minutes * 60 - (time.time() - t_start)
-            fit = epoch + 1 + max(0, int(left_s // max(time.time() - t_epoch, 1e-9)))
-            planned = min(opts.epochs, fit)
+            planned = plan_epochs(epoch + 1, planned, left_s, time.time() - t_epoch)
             total_iters = max(it, planned * iters_per_epoch)
             if epoch + 1 >= planned:
                 if planned < opts.epochs:

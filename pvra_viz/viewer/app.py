@@ -26,7 +26,8 @@ from pvra_viz.kits.spec import Kit, KitError
 RECENT_FILE = "recent_datasets.json"
 RECENT_MAX = 8
 REPROJECTION_PIXELS = 1500  # enough for a mean to 0.01 mm, cheap enough for every sample switch
-HEMISPHERE_LIGHT_NAME = "/lights/hemisphere"  # the sky-and-ground light every tab gets (no environment map)
+AMBIENT_LIGHT_NAME = "/lights/ambient"  # every tab's fill light, in place of the environment map
+AMBIENT_LIGHT_INTENSITY = 0.87  # the side faces as light as the map left them, the tops not washed out
 
 
 class PortBusyError(RuntimeError):
@@ -253,11 +254,10 @@ class ClientSession:
         client.scene.configure_default_lights(enabled=True, cast_shadow=False)
         # No environment map either: with viser's default HDRI a software-rendered tab (a machine
         # without a GPU, the browser tests) spends 2.6x the CPU opening the page (the map's
-        # prefiltering), 1.4x per frame and 2x idle (bench/bench_page.py). A hemisphere light lights
-        # the faces that turn away from the two default lights, as the map did.
+        # prefiltering), 1.4x per frame and 2x idle (bench/bench_page.py). An ambient light fills
+        # in for it: without one, the faces turned away from the two default lights are black.
         client.scene.configure_environment_map(hdri=None)
-        client.scene.add_light_hemisphere(HEMISPHERE_LIGHT_NAME, sky_color=(255, 255, 255), ground_color=(110, 110, 110),
-                                          intensity=1.5)
+        client.scene.add_light_ambient(AMBIENT_LIGHT_NAME, color=(255, 255, 255), intensity=AMBIENT_LIGHT_INTENSITY)
         client.gui.configure_theme(control_width="large")
         # Every view moves the tab's camera through this one placer (the last placement wins).
         self.camera_placer = CameraPlacer(client.camera)

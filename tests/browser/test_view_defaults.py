@@ -218,7 +218,7 @@ def test_assembly_view_untouched_defaults(app_factory, open_page):
 
     target, base = hue_mask(img, roles.TARGET_RGB), hue_mask(img, roles.BASE_RGB)
     # Every face of the base is lit, the sides away from the lights too: the app replaces viser's
-    # environment map with a hemisphere light (without either those sides are black). The base's
+    # environment map with an ambient light (without either those sides are black). The base's
     # silhouette is the hull of its projected mesh (a convex prism); the target stands in front of it.
     base_part = kit.parts[step.base]
     hull = cv2.convexHull(project(geometry.transform_points(base_part.T_root_part, base_part.mesh.vertices),
@@ -257,7 +257,7 @@ def test_keypoints_view_untouched_defaults(app_factory, open_page):
     lo, hi = _box_px(part.bbox_corners, camera, fov)
     assert (lo > 0).all() and (hi < (W, H)).all(), "the part is not wholly in view"
     # The shaded mesh: grey (MESH_RGB's hue-less colour) from its lit top to its sides in the
-    # hemisphere light, set apart from the black behind it.
+    # ambient light, set apart from the black behind it.
     assert np.ptp(MESH_RGB) < 10
     grey = (img.std(axis=2) < 12) & (img.mean(axis=2) > 70) & (img.mean(axis=2) < 250)
     assert _inside(grey, (lo, hi), margin=2) > 0.97 and grey.sum() > 0.02 * H * W

@@ -118,3 +118,16 @@ def test_torchrun_with_gloo_on_two_cpu_processes_writes_one_checkpoint_that_load
     ck = load_checkpoint(out / "last.pth.tar")
     assert ck.config["training"]["world_size"] == 2
     PvraPredictor(ck)  # the DDP-trained weights load into a plain network
+
+
+def test_max_minutes_shortens_the_plan_and_never_lengthens_it_again():
+    """The run of BENCHMARKS.md's sixth session: a first epoch of 1026 s (the cache filled too) in a
+    50-minute budget plans 2 epochs; a faster second one (884 s) must not plan a third from the
+    learning rate's floor."""
+    from pvra_viz.training.trainer import plan_epochs
+
+    planned = plan_epochs(1, 3, 3000 - 1041, 1041)
+    assert planned == 2
+    assert plan_epochs(2, planned, 3000 - 1937, 896) == 2
+    assert plan_epochs(1, 3, 3000 - 600, 600) == 3  # time for all: the plan stands
+    assert plan_epochs(1, 3, 10, 600) == 1  # no time for another

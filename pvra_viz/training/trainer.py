@@ -88,7 +88,6 @@ def load_init_weights(net, path: str, kit) -> list[str]:
     initialisation). CheckpointError naming the file for another kit, tensors the network does
     not have, or shapes that differ."""
     from pvra_viz.models.checkpoint import CheckpointError, check_kit, load_checkpoint
-
     from pvra_viz.models.network import fold_stem_weights
 
     ck = load_checkpoint(path, map_location="cpu")

@@ -27,7 +27,7 @@ RECENT_FILE = "recent_datasets.json"
 RECENT_MAX = 8
 REPROJECTION_PIXELS = 1500  # enough for a mean to 0.01 mm, cheap enough for every sample switch
 AMBIENT_LIGHT_NAME = "/lights/ambient"  # every tab's fill light, in place of the environment map
-AMBIENT_LIGHT_INTENSITY = 0.87  # the side faces as light as the map left them, the tops not washed out
+AMBIENT_LIGHT_INTENSITY = 0.87  # of white: the faces away from the default lights readable, the tops not washed out
 
 
 class PortBusyError(RuntimeError):

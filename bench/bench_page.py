@@ -22,7 +22,7 @@ import glob
 import os
 import sys
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,7 +78,7 @@ def main() -> int:
     def one(browser, app, condition: str) -> None:
         c0 = chromium_cpu_s()
         t0 = time.perf_counter()
-        with viser_default_environment() if condition == "environment_map" else _nothing():
+        with viser_default_environment() if condition == "environment_map" else nullcontext():
             page, session = open_page(browser, app, budget, args.wait_s, PAGE_W, PAGE_H)
             time.sleep(max(0.0, args.open_s - (time.perf_counter() - t0)))
         got[condition]["open"].append(chromium_cpu_s() - c0)
@@ -126,11 +126,6 @@ def main() -> int:
         emit("bench_page_wall_s", budget.elapsed(), "s", digits=1, load_average_1min=os.getloadavg()[0])
 
     return run("bench_page", budget, measure, report)
-
-
-@contextmanager
-def _nothing():
-    yield
 
 
 if __name__ == "__main__":

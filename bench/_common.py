@@ -12,6 +12,7 @@ success: its figures are partial).
 from __future__ import annotations
 
 import concurrent.futures
+import glob
 import json
 import os
 import shutil
@@ -146,6 +147,22 @@ def run(bench: str, budget: Budget, measure, report) -> int:
 def chromium_path() -> str | None:
     """Debian's Chromium (the tests and benches download no browser)."""
     return shutil.which("chromium") or (os.path.exists("/usr/bin/chromium") and "/usr/bin/chromium") or None
+
+
+def chromium_cpu_s() -> float:
+    """CPU seconds (user + system) of every running Chromium process."""
+    total = 0
+    for proc in glob.glob("/proc/[0-9]*"):
+        try:
+            with open(f"{proc}/cmdline", "rb") as f:
+                if b"chromium" not in f.read():
+                    continue
+            with open(f"{proc}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])
+        except (OSError, IndexError, ValueError):  # a process that ended meanwhile
+            continue
+    return total / os.sysconf("SC_CLK_TCK")
 
 
 @contextmanager

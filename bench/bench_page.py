@@ -18,7 +18,6 @@ machine without a GPU) at 1100 x 760, ``--rounds`` times per condition, alternat
 from __future__ import annotations
 
 import argparse
-import glob
 import os
 import sys
 import time
@@ -28,26 +27,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench._common import Budget, add_budget_options, chromium, emit, open_page, run, viser_to_stderr  # noqa: E402
+from bench._common import (Budget, add_budget_options, chromium, chromium_cpu_s, emit, open_page, run,  # noqa: E402
+                           viser_to_stderr)
 
 PAGE_W, PAGE_H = 1100, 760
 CONDITIONS = ("shipped", "environment_map")
-
-
-def chromium_cpu_s() -> float:
-    """CPU seconds (user + system) of every running Chromium process."""
-    total = 0
-    for proc in glob.glob("/proc/[0-9]*"):
-        try:
-            with open(f"{proc}/cmdline", "rb") as f:
-                if b"chromium" not in f.read():
-                    continue
-            with open(f"{proc}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-            total += int(fields[11]) + int(fields[12])
-        except (OSError, IndexError, ValueError):  # a process that ended meanwhile
-            continue
-    return total / os.sysconf("SC_CLK_TCK")
 
 
 @contextmanager

@@ -14,10 +14,14 @@ Two conditions:
   connected browser, which no longer draws 300k points (a GPU browser would not use the CPU for
   that). ``--samples`` switches of each kind (default 24).
 
-Also measures what one frame of the whole view costs the browser (``get_render`` at 1100 x 760),
-as shipped (default lights, no shadows) against the same view with viser's shadows on (the
-reference: viser's default), and how much of the picture changes at 1100 x 760 when only every second point is
-sent: the number of points the browser needs at that size.
+Also measures what the browser spends on the view, as shipped ("Points shown" at its default, a
+grid of at most 120k of the image's pixels: every 2nd row and column of these 640x480 frames)
+against every pixel's point (the reference: "all", what the view showed before): one frame of the
+whole view (``get_render`` at 1100 x 760), and the CPU seconds per second of every Chromium
+process while the tab sits idle (viser draws a frame a second); and how much of the picture at
+1100 x 760 differs between the two (``--no-points-needed`` skips it). ``--layers``: the same frame
+and idle figures with each of the view's layers switched off in turn, and with all of them off
+(where the browser's time goes).
 
 A frame (or the page) that does not come within ``--wait-s`` seconds, or a run longer than
 ``--budget-s``, stops the bench: it prints the figures measured so far, then a line
@@ -42,8 +46,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench._common import (Budget, add_budget_options, dataset_view, emit, emit_timings, run,  # noqa: E402
-                           synth_dataset)
+from bench._common import (Budget, add_budget_options, chromium_cpu_s, dataset_view, emit, emit_timings,  # noqa: E402
+                           run, synth_dataset)
 
 KEYS = ("total", "load", "points", "ground_truth", "images", "info")
 PAGE_W, PAGE_H = 1100, 760
@@ -55,8 +59,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, default=24, help="switches of each kind, server only")
     parser.add_argument("--drawn", type=int, default=8, help="switches of each kind with the browser drawing (0: none)")
-    parser.add_argument("--no-points-needed", action="store_true", help="skip the half-points picture comparison")
-    parser.add_argument("--frames", type=int, default=3, help="frames timed per lighting for the frame cost (0: none)")
+    parser.add_argument("--no-points-needed", action="store_true", help="skip the grid-against-all picture comparison")
+    parser.add_argument("--frames", type=int, default=3, help="frames timed per condition for the frame cost (0: none)")
+    parser.add_argument("--idle-s", type=float, default=8.0, help="seconds of idle tab measured per condition")
+    parser.add_argument("--layers", action="store_true", help="also the frame and idle cost without each layer")
     add_budget_options(parser)
     args = parser.parse_args()
     budget = Budget(args.budget_s)
@@ -69,7 +75,10 @@ def main() -> int:
             data = synth_dataset(Path(tmp) / "bench640", max(2, args.samples // 4), budget)
             with dataset_view(data, budget, args.wait_s, PAGE_W, PAGE_H) as (app, session, panel):
                 if args.frames:
-                    got["frame_ms"] = _frame_cost(budget, args.wait_s, session, args.frames)
+                    got["frame_ms"], got["idle_cpu"], got["frame_points"] = _frame_cost(budget, args.wait_s, session, panel, args.frames,
+                                                                   args.idle_s)
+                if args.layers:
+                    got["layers"] = _layer_costs(budget, args.wait_s, session, panel, args.idle_s)
                 switch_all(args, budget, session, panel, runs, got)
 
     def report() -> None:
@@ -84,12 +93,20 @@ def main() -> int:
         if "recolour_ms" in got:
             emit("dataset_view_toggle_layer_ms", got["toggle_ms"], "ms")
             emit("dataset_view_recolour_ms", got["recolour_ms"], "ms", digits=2, points=got["points_shown"])
-        if "frame_ms" in got:
-            shipped, shadows = got["frame_ms"]["shipped"], got["frame_ms"]["shadows"]
-            emit_timings("dataset_view_frame_ms", shipped, view=f"{PAGE_W}x{PAGE_H}", lights="default, no shadows")
-            emit_timings("dataset_view_frame_with_shadows_ms", shadows, view=f"{PAGE_W}x{PAGE_H}", lights="viser's default")
-            print(json.dumps({"name": "dataset_view_frame_ratio_to_shadows", "unit": "ratio",
-                              "value": round(float(np.median(shipped) / np.median(shadows)), 3)}), flush=True)
+        if got.get("frame_ms"):
+            frames, idle, points = got["frame_ms"], got["idle_cpu"], got["frame_points"]
+            for label, name in (("shipped", "dataset_view_frame_ms"), ("all", "dataset_view_frame_all_points_ms")):
+                emit_timings(name, frames[label], view=f"{PAGE_W}x{PAGE_H}", points=points[label])
+            if frames["shipped"] and frames["all"]:
+                emit("dataset_view_frame_ratio_to_all_points", float(np.median(frames["shipped"]) / np.median(frames["all"])),
+                     "ratio")
+            for label, name in (("shipped", "dataset_view_idle_chromium_cpu_s_per_s"),
+                                ("all", "dataset_view_idle_all_points_chromium_cpu_s_per_s")):
+                if idle[label]:
+                    emit(name, float(np.median(idle[label])), "CPU s / s", points=points[label])
+        for label, (frame_ms, idle_cpu) in got.get("layers", {}).items():
+            emit("dataset_view_frame_ms", frame_ms, "ms", digits=0, layers=label)
+            emit("dataset_view_idle_chromium_cpu_s_per_s", idle_cpu, "CPU s / s", layers=label)
         if "points_needed" in got:
             print(json.dumps(got["points_needed"]), flush=True)
         emit("bench_viewer_wall_s", budget.elapsed(), "s", digits=1,
@@ -159,30 +176,78 @@ def switch_all(args, budget: Budget, session, panel, runs: dict, got: dict) -> N
     got["points_shown"] = len(panel.shown.cloud)
 
 
-def _frame_cost(budget: Budget, wait_s: float, session, n: int) -> dict[str, list[float]]:
-    """Milliseconds for the browser to draw and return one frame of the whole view, with the lights
-    as shipped and with viser's default shadows (alternating, so drift hits both alike)."""
-    scene = session.client.scene
-    times: dict[str, list[float]] = {"shipped": [], "shadows": []}
+def _frame_cost(budget: Budget, wait_s: float, session, panel, n: int, idle_s: float):
+    """({condition: frame ms}, {condition: idle Chromium CPU s / s}) with "Points shown" as shipped
+    and at "all" (alternating, so drift hits both alike): a frame is the browser drawing and
+    returning the whole view; idle is ``idle_s`` seconds of the tab left alone after it."""
+    default = panel.point_count.value
+    times: dict[str, list[float]] = {"shipped": [], "all": []}
+    idle: dict[str, list[float]] = {"shipped": [], "all": []}
+    points: dict[str, int] = {}
+
+    def frame() -> None:
+        budget.call("a frame of the whole view", wait_s, lambda timeout:
+                    session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=timeout))
 
     def one(label: str) -> None:
-        scene.configure_default_lights(enabled=True, cast_shadow=label == "shadows")
-        budget.call("a frame to settle the lights", wait_s, lambda timeout:
-                    session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=timeout))
+        panel.point_count.value = default if label == "shipped" else "all"  # redraws the points
+        points[label] = len(panel.shown.cloud)
+        frame()  # the new points sent and drawn once
         t = time.perf_counter()
-        budget.call(f"a frame ({label})", wait_s, lambda timeout:
-                    session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=timeout))
+        frame()
         times[label].append((time.perf_counter() - t) * 1e3)
+        if idle_s > 0:
+            c0, t0 = chromium_cpu_s(), time.perf_counter()
+            time.sleep(min(idle_s, budget.left()))
+            idle[label].append((chromium_cpu_s() - c0) / (time.perf_counter() - t0))
 
-    for _ in range(n):
-        one("shadows")
-        one("shipped")
-    return times
+    try:
+        for _ in range(n):
+            one("all")
+            one("shipped")
+    finally:
+        panel.point_count.value = default
+    return times, idle, points
+
+
+def _layer_costs(budget: Budget, wait_s: float, session, panel, idle_s: float) -> dict[str, tuple[float, float]]:
+    """{"all on" | "without <layer>" | "all off": (frame ms, idle Chromium CPU s / s)}, "Points shown"
+    as shipped; one frame and ``idle_s`` idle seconds each, after a frame that draws the change."""
+    got: dict[str, tuple[float, float]] = {}
+
+    def measure(label: str) -> None:
+        def frame() -> float:
+            t = time.perf_counter()
+            budget.call(f"a frame ({label})", wait_s, lambda timeout:
+                        session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=timeout))
+            return (time.perf_counter() - t) * 1e3
+
+        frame()
+        frame_ms = frame()
+        c0, t0 = chromium_cpu_s(), time.perf_counter()
+        time.sleep(min(idle_s, budget.left()))
+        got[label] = (frame_ms, (chromium_cpu_s() - c0) / (time.perf_counter() - t0))
+
+    measure("all on")
+    try:
+        for label, box in panel.toggles.items():
+            box.value = False
+            try:
+                measure(f"without {label}")
+            finally:
+                box.value = True
+        for box in panel.toggles.values():
+            box.value = False
+        measure("all off")
+    finally:
+        for box in panel.toggles.values():
+            box.value = True
+    return got
 
 
 def _points_needed(budget: Budget, wait_s: float, session, panel) -> dict:
-    """Pixels of the browser's own 1100 x 760 view (camera at the sample's) that change when only
-    every second point (a checkerboard of pixels) is sent, the point size unchanged."""
+    """Pixels of the browser's own 1100 x 760 view (camera at the sample's) that differ between
+    "Points shown" as shipped (a pixel grid, its points drawn larger) and every pixel's point."""
     cam = session.client.camera
 
     def frame():
@@ -199,18 +264,17 @@ def _points_needed(budget: Budget, wait_s: float, session, panel) -> dict:
             time.sleep(0.3)
         return last
 
-    cloud = panel.shown.cloud
-    full = frame()
-    v, u = np.divmod(cloud.pixel, panel.shown.sample.width)
-    half = (u + v) % 2 == 0
-    colours = panel._colours(panel.colour_by.value)
-    panel.layers.set_cloud(cloud.xyz[half], colours[half], panel.point_size_mm.value / 1000)
-    halved = frame()
-    panel.layers.set_cloud(cloud.xyz, colours, panel.point_size_mm.value / 1000)
-    changed = np.abs(full - halved).sum(2) > 30
-    scene = full.sum(2) > 0
-    return {"name": "dataset_view_half_points_pixels_changed", "value": round(float(changed[scene].mean()), 4),
-            "unit": "fraction of drawn pixels", "points": int(len(cloud)), "points_half": int(half.sum()),
+    default = panel.point_count.value
+    shipped, shipped_points = frame(), len(panel.shown.cloud)
+    panel.point_count.value = "all"
+    try:
+        every, every_points = frame(), len(panel.shown.cloud)
+    finally:
+        panel.point_count.value = default
+    changed = np.abs(shipped - every).sum(2) > 30
+    scene = every.sum(2) > 0
+    return {"name": "dataset_view_grid_pixels_changed", "value": round(float(changed[scene].mean()), 4),
+            "unit": "fraction of drawn pixels", "points": shipped_points, "points_all": every_points,
             "view": f"{PAGE_W}x{PAGE_H}", "image": f"{panel.shown.sample.width}x{panel.shown.sample.height}"}
 
 

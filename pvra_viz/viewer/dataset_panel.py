@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from pvra_viz import roles
+from pvra_viz.datasets.sample import grid_stride
 from pvra_viz.viewer import draw
 from pvra_viz.viewer.applier import Applier
 from pvra_viz.viewer.framing import CameraFollower, Framing
@@ -25,8 +26,20 @@ from pvra_viz.viewer.prediction_layers import PREDICTION_COLOURINGS
 from pvra_viz.viewer.prediction_panel import PredictionPanel
 from pvra_viz.viewer.sample_layers import POINT_COLOURINGS, SampleLayers, box_corners_cam, depth_colour_image, point_colours
 
-MAX_POINTS_SHOWN = 500_000  # what a software-rendered browser still draws at ~19 fps
-POINT_COUNT_CHOICES = {"all": None, "12288 (network input)": 12288, "4096": 4096}
+# A browser without a GPU draws WebGL in software (SwiftShader, on the same CPU cores), and viser
+# draws a frame every second even when nothing moves. On 2 cores a frame of this view took 3.7 s
+# with every point of a 640x480 frame (306k) and 2.2 s with every 2nd row and column (76k); the idle
+# tab took 1.39 against 1.10 CPU s per second (BENCHMARKS.md, "Dataset view"). So the view shows, by
+# default, an even grid of the image's pixels of at most this many, each point drawn as many times
+# larger as the grid's stride so that surfaces stay closed; "all" is one click away.
+DISPLAY_GRID_POINTS = 120_000
+DEFAULT_POINTS_CHOICE = "up to 120k (pixel grid)"
+# label -> (n_points, max_grid_points) of the displayed cloud (Sample.point_cloud).
+POINT_CHOICES = {DEFAULT_POINTS_CHOICE: (None, DISPLAY_GRID_POINTS), "all": (None, None),
+                 "12288 (network input)": (12288, None), "4096": (4096, None)}
+# "all" of a very large image is a random draw of this many: a frame of 306k points took 3.7 s in
+# software; the millions of a large depth image would freeze the tab.
+MAX_POINTS_SHOWN = 500_000
 LAYER_TOGGLES = {"Points": "points", "Target box": "target_box", "Assembly box": "assembly_box",
                  "CAD models": "cad", "Target ghost (assembled)": "ghost", "Keypoints": "keypoints", "Camera": "camera"}
 PANEL_IMAGE_WIDTH = 320
@@ -36,10 +49,17 @@ PREFETCH_KEEP = 6  # samples kept loaded per tab (about 10 MB each): the current
 CAMERA_IMAGE_MAX_COVER = 0.3
 
 
-def load_for_display(dataset, step: int, index: int, n_points):
-    """A sample and its cloud as the view draws it: no normals (a display needs none; the points
-    are the same float32 values)."""
-    return dataset.sample_with_cloud(step, index, n_points=n_points, seed=0, normals=False)
+def load_for_display(dataset, step: int, index: int, points: tuple[int | None, int | None]):
+    """A sample and its cloud as the view draws it, ``points`` = (n_points, max_grid_points) (a
+    value of POINT_CHOICES): no normals (a display needs none; the points are the same float32
+    values)."""
+    n_points, max_grid_points = points
+    return dataset.sample_with_cloud(step, index, n_points=n_points, seed=0, normals=False,
+                                     max_grid_points=max_grid_points)
+
+
+def _ordinal(n: int) -> str:
+    return f"{n}{'th' if 10 <= n % 100 <= 20 else {1: 'st', 2: 'nd', 3: 'rd'}.get(n % 10, 'th')}"
 
 
 class SamplePrefetcher:
@@ -54,15 +74,15 @@ class SamplePrefetcher:
         self._futures: OrderedDict[tuple, Future] = OrderedDict()
         self._lock = threading.Lock()
 
-    def _load(self, dataset, step: int, index: int, n_points):
-        sample, cloud = load_for_display(dataset, step, index, n_points)
+    def _load(self, dataset, step: int, index: int, points):
+        sample, cloud = load_for_display(dataset, step, index, points)
         return sample, cloud, self._sanity(sample)
 
-    def get(self, dataset, step: int, index: int, n_points) -> tuple[object, object, Future]:
+    def get(self, dataset, step: int, index: int, points) -> tuple[object, object, Future]:
         """(sample, cloud, sanity future) for a key: from the loaded ones if there, else loaded
         now, its sanity figures then computed in the background. Raises what the reader raises.
         The sample stays loaded (Previous after Next decodes nothing again)."""
-        key = (id(dataset), step, index, n_points)
+        key = (id(dataset), step, index, points)
         with self._lock:
             future = self._futures.get(key)
             if future is not None:
@@ -79,7 +99,7 @@ class SamplePrefetcher:
             done: Future = Future()
             done.set_result(sanity)
             return sample, cloud, done
-        sample, cloud = load_for_display(dataset, step, index, n_points)
+        sample, cloud = load_for_display(dataset, step, index, points)
         sanity = self._pool.submit(self._sanity, sample)
 
         def keep(f: Future) -> None:  # once its figures are there, like a prefetched one
@@ -94,20 +114,20 @@ class SamplePrefetcher:
         sanity.add_done_callback(keep)
         return sample, cloud, sanity
 
-    def prefetch(self, dataset, keys: list[tuple[int, int]], n_points) -> None:
+    def prefetch(self, dataset, keys: list[tuple[int, int]], points) -> None:
         with self._lock:
             for step, index in keys:
-                key = (id(dataset), step, index, n_points)
+                key = (id(dataset), step, index, points)
                 if key not in self._futures:
-                    self._futures[key] = self._pool.submit(self._load, dataset, step, index, n_points)
+                    self._futures[key] = self._pool.submit(self._load, dataset, step, index, points)
                 self._futures.move_to_end(key)
             while len(self._futures) > PREFETCH_KEEP:
                 self._futures.popitem(last=False)[1].cancel()
 
-    def pending(self, dataset, step: int, index: int, n_points) -> Future | None:
+    def pending(self, dataset, step: int, index: int, points) -> Future | None:
         """The prefetch of a key, if one is queued or done (predictions chain on it)."""
         with self._lock:
-            return self._futures.get((id(dataset), step, index, n_points))
+            return self._futures.get((id(dataset), step, index, points))
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
@@ -121,6 +141,7 @@ class Shown:
     index: int = 0
     sample: object | None = None
     cloud: object | None = None          # the displayed PointCloud
+    pixel_stride: int = 1                # its pixel grid's stride (1: every pixel, or a random draw)
     colours: dict = field(default_factory=dict)  # colouring mode -> (N, 3) uint8
     error: str | None = None
     sanity: dict | None = None  # part -> mean GT reprojection error (mm); None while computing
@@ -168,7 +189,7 @@ class DatasetPanel:
             self.depth_image = gui.add_image(np.zeros((12, 16, 3), np.uint8), label="Depth", format="jpeg")
             self.colour_by = gui.add_dropdown("Colour points by", [*POINT_COLOURINGS, *PREDICTION_COLOURINGS],
                                               initial_value="role")
-            self.point_count = gui.add_dropdown("Points shown", list(POINT_COUNT_CHOICES), initial_value="all")
+            self.point_count = gui.add_dropdown("Points shown", list(POINT_CHOICES), initial_value=DEFAULT_POINTS_CHOICE)
             self.point_size_mm = gui.add_slider("Point size (mm)", min=0.3, max=5.0, step=0.1, initial_value=1.2)
             self.toggles = {label: gui.add_checkbox(label, initial_value=True) for label in LAYER_TOGGLES}
             self.view_from_camera = gui.add_button("View from camera")
@@ -198,7 +219,7 @@ class DatasetPanel:
         self.go_button.on_click(lambda _e: self.go_to_id(self.global_id.value))
         self.colour_by.on_update(lambda _e: self._recolour())
         self.point_count.on_update(lambda _e: self._redraw_points())
-        self.point_size_mm.on_update(lambda _e: self.layers.set_point_size(self.point_size_mm.value / 1000))
+        self.point_size_mm.on_update(lambda _e: self.layers.set_point_size(self.cloud_point_size_m()))
         for label, group in LAYER_TOGGLES.items():
             self.toggles[label].on_update(lambda _e, label=label, group=group:
                                           self.layers.set_visible(group, bool(self.toggles[label].value)))
@@ -321,11 +342,11 @@ class DatasetPanel:
             self._generation += 1
             generation = self._generation
             self.shown = Shown(step=step, index=index)
-            dataset, n_points = self.dataset, self._n_points()
+            dataset, points = self.dataset, self._points_choice()
         error = None
         try:
             # The reader back-projects while the RGB image decodes on another thread.
-            sample, cloud, sanity = self.prefetcher.get(dataset, step, index, n_points)
+            sample, cloud, sanity = self.prefetcher.get(dataset, step, index, points)
         except Exception as e:  # SampleError for bad files; anything else is shown too, never raised
             error = e
         with self._lock:
@@ -368,7 +389,7 @@ class DatasetPanel:
     def _prefetch_neighbours(self, step: int, index: int) -> None:
         count = self.dataset.count(step)
         keys = [(step, i) for i in (index + 1, index - 1) if 0 <= i < count]
-        self.prefetcher.prefetch(self.dataset, keys, self._n_points())
+        self.prefetcher.prefetch(self.dataset, keys, self._points_choice())
         self.predictions.prefetch(keys)
 
     def _show_error(self, step: int, index: int, error: Exception) -> None:
@@ -379,24 +400,35 @@ class DatasetPanel:
         for group in ("points", "target_box", "assembly_box", "cad", "ghost", "keypoints"):
             self.layers.set_visible(group, False)
 
-    def _n_points(self) -> int | None:
-        return POINT_COUNT_CHOICES[self.point_count.value]
+    def _points_choice(self) -> tuple[int | None, int | None]:
+        """(n_points, max_grid_points) of the cloud to show: the "Points shown" choice."""
+        return POINT_CHOICES[self.point_count.value]
 
     def _draw_points(self, cloud=None) -> None:
         """Send the points; ``cloud`` is the back-projection at the chosen count, if already made."""
         sample = self.shown.sample
+        n_points, max_grid_points = self._points_choice()
         if cloud is None:
-            cloud = sample.point_cloud(n_points=self._n_points(), seed=0, normals=False)
-        if len(cloud) > MAX_POINTS_SHOWN:  # more than a software-rendered browser draws smoothly
+            cloud = sample.point_cloud(n_points=n_points, seed=0, normals=False, max_grid_points=max_grid_points)
+        if len(cloud) > MAX_POINTS_SHOWN:  # more than a software-rendered browser draws without freezing
             cloud = sample.point_cloud(n_points=MAX_POINTS_SHOWN, seed=0, normals=False)
         self.shown.cloud = cloud
+        self.shown.pixel_stride = 1 if max_grid_points is None else grid_stride(sample.height, sample.width,
+                                                                                max_grid_points)
         self.shown.colours = {}
         if self.predictions.draws_points(self.colour_by.value):  # a method's own labelled points
             self.predictions.draw_points(self.colour_by.value)
             return
         self.predictions.points_drawn = False
-        self.layers.set_cloud(cloud.xyz, self._colours(self.colour_by.value), self.point_size_mm.value / 1000)
+        self.layers.set_cloud(cloud.xyz, self._colours(self.colour_by.value), self.cloud_point_size_m())
         self.layers.set_visible("points", bool(self.toggles["Points"].value))
+
+    def cloud_point_size_m(self) -> float:
+        """The drawn size of the sample's points: the slider's, times the pixel grid's stride (a
+        grid of every 2nd pixel is drawn with points twice as large, so surfaces stay closed). A
+        method's labelled points are drawn at the slider's size."""
+        scale = 1 if self.predictions.points_drawn else self.shown.pixel_stride
+        return self.point_size_mm.value / 1000 * scale
 
     def _colours(self, mode: str) -> np.ndarray:
         if mode not in self.shown.colours:
@@ -454,7 +486,10 @@ class DatasetPanel:
         sanity = self.shown.sanity
         lines = [f"**`{sample.id}`**: step {sample.step}, target `{step.target}`, base `{step.base}`",
                  f"points shown: {len(cloud):,} (target {n_target:,}, base {n_base:,})"
-                 + (f", sampled down from more than {MAX_POINTS_SHOWN:,}" if len(cloud) == MAX_POINTS_SHOWN else ""),
+                 + (f", sampled down from more than {MAX_POINTS_SHOWN:,}" if len(cloud) == MAX_POINTS_SHOWN else "")
+                 + (f", every {_ordinal(self.shown.pixel_stride)} pixel of each row and column, drawn "
+                    f"{self.shown.pixel_stride}x as large (Points shown: all, for every pixel)"
+                    if self.shown.pixel_stride > 1 else ""),
                  f"visible target pixels: {visible_target_px:,}"]
         for part_name, label in ((step.target, "target"), (step.base, "base")):
             err = None if sanity is None else sanity.get(part_name)

@@ -199,7 +199,7 @@ class PredictionPanel:
             return
         shown = self.sample
         for step, index in keys:
-            future = self.dp.prefetcher.pending(dataset, step, index, self.dp._n_points())
+            future = self.dp.prefetcher.pending(dataset, step, index, self.dp._points_choice())
             if future is None:
                 continue
 

@@ -145,6 +145,25 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
         # Dashed: 12 edges of 6 dashes, merged where edges meet or cross on screen; solid would be 1-2 pieces.
         assert _pieces(mask) >= 8, (rgb, _pieces(mask))
 
+    # The 640x480 frame is shown as a grid of every 2nd pixel (300k points would take a software-
+    # rendered tab a second a frame), and the panel says so; its points are drawn twice as large,
+    # so the parts' surfaces look as closed as with every pixel: "all" adds few role pixels.
+    assert panel.point_count.value == "up to 120k (pixel grid)"
+    v_px, u_px = np.divmod(panel.shown.cloud.pixel, sample.width)
+    assert len(panel.shown.cloud) <= 120_000 and (v_px % 2 == 0).all() and (u_px % 2 == 0).all()
+    assert len(panel.shown.cloud) == (sample.depth_m[::2, ::2] > 0).sum()
+    page.get_by_text("every 2nd pixel of each row and column").first.wait_for(timeout=15000)
+    page.get_by_label("Points shown").click()
+    page.get_by_role("option", name="all", exact=True).click()
+    wait_until(lambda: len(panel.shown.cloud) == (sample.depth_m > 0).sum(), what="every pixel's point")
+    page.get_by_text(f"points shown: {len(panel.shown.cloud):,} ").first.wait_for(timeout=15000)
+    every_pixel = render(session, H, W, camera, fov)
+    _keep(every_pixel, "dataset_all_points")
+    for rgb in (roles.TARGET_RGB, roles.BASE_RGB):
+        # (Drawn at the slider's size, the grid left holes: 0.87 of the target's pixels, 0.95 of the base's.)
+        grid_px, all_px = _points(img, rgb).sum(), _points(every_pixel, rgb).sum()
+        assert 0.97 * all_px < grid_px < 1.3 * all_px, (rgb, grid_px, all_px)
+
 
 def test_dataset_view_photo_shows_in_the_frustum_once_the_camera_moves_away(app_factory, open_page):
     """The frustum keeps its photo for views from elsewhere; View from camera hides it again."""

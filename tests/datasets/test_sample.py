@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pvra_viz.datasets.sample import PointCloud, Sample, depth_normals, normal_image
+from pvra_viz.datasets.sample import PointCloud, Sample, depth_normals, grid_stride, normal_image
 from pvra_viz.kits.demo import demo_kit
 from pvra_viz.roles import ROLE_BACKGROUND, ROLE_BASE, ROLE_TARGET
 
@@ -139,3 +139,34 @@ def test_a_cloud_without_normals_has_the_same_points(n_points):
     assert bare.xyz.dtype == np.float32
     for field in ("xyz", "rgb", "role", "part", "pixel"):
         assert np.array_equal(getattr(full, field), getattr(bare, field)), field
+
+
+def test_grid_stride_is_the_smallest_that_fits():
+    assert grid_stride(480, 640, 120_000) == 2  # 240 x 320 = 76,800 (every pixel is 307,200)
+    assert grid_stride(240, 320, 120_000) == 1  # 76,800 fit as they are
+    assert grid_stride(720, 1280, 120_000) == 3  # 240 x 427 = 102,480
+    assert grid_stride(720, 1280, 100_000) == 4  # 180 x 320 = 57,600
+    assert grid_stride(7, 7, 16) == 2  # rows and columns 0, 2, 4, 6: 4 x 4
+    with pytest.raises(ValueError, match="max_points"):
+        grid_stride(10, 10, 0)
+
+
+def test_a_grid_cloud_is_every_sth_pixel_of_the_full_one():
+    """A display's thinning: the full cloud's points at every s-th row and column (the same pixels
+    and labels; positions within float32 rounding, the two back-projection paths order their
+    arithmetic differently)."""
+    rng = np.random.default_rng(4)
+    depth = np.full((H, W), 0.5, np.float32)
+    depth[10:20, 5:30] = 0  # some pixels without depth: the grid skips them too
+    labels = rng.integers(0, 4, depth.shape).astype(np.uint8)
+    s = make_sample(depth, labels, rgb=rng.integers(0, 255, depth.shape + (3,)).astype(np.uint8))
+    full = s.point_cloud(normals=False)
+    for budget, stride in ((H * W, 1), (1000, 2), (400, 3)):  # 48 x 64; 24 x 32 = 768; 16 x 22 = 352
+        grid = s.point_cloud(normals=False, max_grid_points=budget)
+        v, u = np.divmod(full.pixel, W)
+        keep = (v % stride == 0) & (u % stride == 0)
+        np.testing.assert_array_equal(grid.pixel, full.pixel[keep])
+        for field in ("rgb", "role", "part"):
+            np.testing.assert_array_equal(getattr(grid, field), getattr(full, field)[keep])
+        np.testing.assert_allclose(grid.xyz, full.xyz[keep], atol=1e-7)
+        assert len(grid) <= budget

@@ -7,7 +7,9 @@ import threading
 import time
 from collections import Counter
 
-from pvra_viz.viewer.dataset_panel import PREFETCH_KEEP, SamplePrefetcher
+from pvra_viz.viewer.dataset_panel import POINT_CHOICES, PREFETCH_KEEP, SamplePrefetcher
+
+ALL = POINT_CHOICES["all"]  # (n_points, max_grid_points): every pixel
 
 
 class CountingDataset:
@@ -18,7 +20,7 @@ class CountingDataset:
         self.normals_asked: set = set()
         self.lock = threading.Lock()
 
-    def sample_with_cloud(self, step, index, n_points=None, seed=0, normals=True):
+    def sample_with_cloud(self, step, index, n_points=None, seed=0, normals=True, max_grid_points=None):
         with self.lock:
             self.loads[(step, index)] += 1
             self.normals_asked.add(normals)
@@ -40,10 +42,10 @@ def test_next_then_previous_decodes_each_sample_once():
     try:
         shown = []
         for index in (5, 6, 7, 6, 5, 6):  # Next, Next, Previous, Previous, Next
-            sample, cloud, sanity = pf.get(ds, 1, index, None)
+            sample, cloud, sanity = pf.get(ds, 1, index, ALL)
             shown.append((sample, cloud, sanity.result(timeout=10)))
             _settle(pf)
-            pf.prefetch(ds, [(1, index + 1), (1, index - 1)], None)
+            pf.prefetch(ds, [(1, index + 1), (1, index - 1)], ALL)
             _settle(pf)
         assert shown[3] == ("sample 1/6", "cloud 1/6", {"sanity of": "sample 1/6"})
         assert max(ds.loads.values()) == 1, ds.loads  # nothing read twice
@@ -59,15 +61,15 @@ def test_a_jump_loads_now_and_is_kept_for_coming_back():
     ds = CountingDataset()
     pf = SamplePrefetcher(sanity=lambda sample: {})
     try:
-        pf.get(ds, 2, 10, None)
+        pf.get(ds, 2, 10, ALL)
         _settle(pf)
-        pf.prefetch(ds, [(2, 11), (2, 9)], None)
+        pf.prefetch(ds, [(2, 11), (2, 9)], ALL)
         _settle(pf)
-        pf.get(ds, 2, 11, None)  # Next: prefetched
+        pf.get(ds, 2, 11, ALL)  # Next: prefetched
         _settle(pf)
-        pf.prefetch(ds, [(2, 12), (2, 10)], None)  # the jumped-to sample is still loaded
+        pf.prefetch(ds, [(2, 12), (2, 10)], ALL)  # the jumped-to sample is still loaded
         _settle(pf)
-        pf.get(ds, 2, 10, None)
+        pf.get(ds, 2, 10, ALL)
         assert ds.loads == Counter({(2, 10): 1, (2, 11): 1, (2, 9): 1, (2, 12): 1})
     finally:
         pf.close()

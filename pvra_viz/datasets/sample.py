@@ -103,20 +103,21 @@ class Sample:
         return self._role_lut()[self.labels]
 
     def point_cloud(self, n_points: int | None = None, seed: int = 0, normals: bool = True,
-                    max_grid_points: int | None = None) -> PointCloud:
+                    background_grid_points: int | None = None) -> PointCloud:
         """Back-project the pixels with a depth: all of them (``n_points=None``) or ``n_points`` drawn
         at random (seeded; with replacement only when fewer valid pixels exist, as PVN3D pads).
 
-        ``max_grid_points``: only the pixels of every s-th row and column, s the smallest stride
-        whose grid has at most that many pixels (:func:`grid_stride`): a display's thinning, even
-        over the image, where a random draw leaves holes and clumps.
+        ``background_grid_points``: a display's thinning. The background (pixels neither target nor
+        base) keeps only the pixels of every s-th row and column, s the smallest stride whose grid
+        of the whole image has at most that many pixels (:func:`grid_stride`); the target's and the
+        base's pixels all stay. Even over the image, where a random draw leaves holes and clumps.
 
         Normals come from the depth image (central differences, one-sided at depth edges) and
         point towards the camera (``normals=False``: None, for a display). A frame with no valid
         depth gives an empty cloud.
         """
         return cloud_geometry(self.depth_m, self.K, self.labels, self._role_lut(), n_points, seed,
-                              normals, max_grid_points).finish(self.rgb)
+                              normals, background_grid_points).finish(self.rgb)
 
 
 def role_lut(kit, step: int) -> np.ndarray:
@@ -160,16 +161,16 @@ def grid_stride(height: int, width: int, max_points: int) -> int:
 
 def cloud_geometry(depth: np.ndarray, K: np.ndarray, labels: np.ndarray, lut: np.ndarray,
                    n_points: int | None = None, seed: int = 0, normals: bool = True,
-                   max_grid_points: int | None = None) -> CloudGeometry:
+                   background_grid_points: int | None = None) -> CloudGeometry:
     """Everything of :meth:`Sample.point_cloud` but the colours. ``normals=False`` skips them
     (``normals`` is then None): a display needs none, and they are a third of the work."""
     H, W = depth.shape
     z_img = np.ascontiguousarray(depth, dtype=np.float32)
     z_flat = z_img.reshape(-1)
-    if max_grid_points is not None and (s := grid_stride(H, W, max_grid_points)) > 1:
-        on_grid = np.zeros((H, W), bool)
-        on_grid[::s, ::s] = True
-        idx = np.flatnonzero((z_img > 0) & on_grid)
+    if background_grid_points is not None and (s := grid_stride(H, W, background_grid_points)) > 1:
+        keep = lut[labels] != ROLE_BACKGROUND  # the step's target and base: every pixel
+        keep[::s, ::s] = True
+        idx = np.flatnonzero((z_img > 0) & keep)
     else:
         idx = np.flatnonzero(z_flat > 0)  # readers never give NaN or inf
     if n_points is not None:
@@ -466,7 +467,7 @@ class Dataset(ABC):
     @abstractmethod
     def _sample(self, step: int, index: int,
                 cloud: tuple[int | None, int, bool, int | None] | None) -> tuple[Sample, PointCloud | None]:
-        """Read one sample and, if ``cloud`` = (n_points, seed, normals, max_grid_points), its point
+        """Read one sample and, if ``cloud`` = (n_points, seed, normals, background_grid_points), its point
         cloud too (``cloud_geometry(depth, K, labels, lut, *cloud)``)."""
 
     def __len__(self) -> int:
@@ -474,12 +475,12 @@ class Dataset(ABC):
 
     def sample_with_cloud(self, step: int, index: int, n_points: int | None = None,
                           seed: int = 0, normals: bool = True,
-                          max_grid_points: int | None = None) -> tuple[Sample, PointCloud]:
-        """``sample(step, index)`` and its ``point_cloud(n_points, seed, normals, max_grid_points)``
+                          background_grid_points: int | None = None) -> tuple[Sample, PointCloud]:
+        """``sample(step, index)`` and its ``point_cloud(n_points, seed, normals, background_grid_points)``
         in one call; readers overlap the back-projection with the decoding of the RGB image (the
         same result, faster). ``normals=False``: the cloud's ``normals`` is None (a display path;
         the points are the same)."""
-        return self._sample(step, index, (n_points, seed, normals, max_grid_points))
+        return self._sample(step, index, (n_points, seed, normals, background_grid_points))
 
     def keys(self) -> Iterator[tuple[int, int]]:
         """Every (step, index), step by step."""

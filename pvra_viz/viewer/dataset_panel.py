@@ -27,14 +27,15 @@ from pvra_viz.viewer.prediction_panel import PredictionPanel
 from pvra_viz.viewer.sample_layers import POINT_COLOURINGS, SampleLayers, box_corners_cam, depth_colour_image, point_colours
 
 # A browser without a GPU draws WebGL in software (SwiftShader, on the same CPU cores), and viser
-# draws a frame every second even when nothing moves. On 2 cores a frame of this view took 3.7 s
-# with every point of a 640x480 frame (306k) and 2.2 s with every 2nd row and column (76k); the idle
-# tab took 1.39 against 1.10 CPU s per second (BENCHMARKS.md, "Dataset view"). So the view shows, by
-# default, an even grid of the image's pixels of at most this many, each point drawn as many times
-# larger as the grid's stride so that surfaces stay closed; "all" is one click away.
+# draws a frame every second even when nothing moves. On 2 cores, with every point of a 640x480
+# frame (306k) a frame of this view took 3.2 s and the idle tab 1.44 CPU s per second; with every
+# 2nd row and column of the background (79k), 2.7 s and 1.13 (BENCHMARKS.md, "Dataset view"). So
+# the view shows, by default, every pixel of the step's target and base and, of the rest, an even
+# grid of the image's pixels of at most this many, those drawn as many times larger as the grid's
+# stride so that surfaces stay closed; "all" is one click away.
 DISPLAY_GRID_POINTS = 120_000
-DEFAULT_POINTS_CHOICE = "up to 120k (pixel grid)"
-# label -> (n_points, max_grid_points) of the displayed cloud (Sample.point_cloud).
+DEFAULT_POINTS_CHOICE = "target and base, the rest on a grid"
+# label -> (n_points, background_grid_points) of the displayed cloud (Sample.point_cloud).
 POINT_CHOICES = {DEFAULT_POINTS_CHOICE: (None, DISPLAY_GRID_POINTS), "all": (None, None),
                  "12288 (network input)": (12288, None), "4096": (4096, None)}
 # "all" of a very large image is a random draw of this many: a frame of 306k points took 3.7 s in
@@ -50,12 +51,12 @@ CAMERA_IMAGE_MAX_COVER = 0.3
 
 
 def load_for_display(dataset, step: int, index: int, points: tuple[int | None, int | None]):
-    """A sample and its cloud as the view draws it, ``points`` = (n_points, max_grid_points) (a
-    value of POINT_CHOICES): no normals (a display needs none; the points are the same float32
+    """A sample and its cloud as the view draws it, ``points`` = (n_points, background_grid_points)
+    (a value of POINT_CHOICES): no normals (a display needs none; the points are the same float32
     values)."""
-    n_points, max_grid_points = points
+    n_points, background_grid_points = points
     return dataset.sample_with_cloud(step, index, n_points=n_points, seed=0, normals=False,
-                                     max_grid_points=max_grid_points)
+                                     background_grid_points=background_grid_points)
 
 
 def _ordinal(n: int) -> str:
@@ -141,7 +142,7 @@ class Shown:
     index: int = 0
     sample: object | None = None
     cloud: object | None = None          # the displayed PointCloud
-    pixel_stride: int = 1                # its pixel grid's stride (1: every pixel, or a random draw)
+    pixel_stride: int = 1                # its background grid's stride (1: every pixel, or a random draw)
     colours: dict = field(default_factory=dict)  # colouring mode -> (N, 3) uint8
     error: str | None = None
     sanity: dict | None = None  # part -> mean GT reprojection error (mm); None while computing
@@ -219,7 +220,7 @@ class DatasetPanel:
         self.go_button.on_click(lambda _e: self.go_to_id(self.global_id.value))
         self.colour_by.on_update(lambda _e: self._recolour())
         self.point_count.on_update(lambda _e: self._redraw_points())
-        self.point_size_mm.on_update(lambda _e: self.layers.set_point_size(self.cloud_point_size_m()))
+        self.point_size_mm.on_update(lambda _e: self.layers.set_point_size(self.point_size_mm.value / 1000))
         for label, group in LAYER_TOGGLES.items():
             self.toggles[label].on_update(lambda _e, label=label, group=group:
                                           self.layers.set_visible(group, bool(self.toggles[label].value)))
@@ -401,34 +402,28 @@ class DatasetPanel:
             self.layers.set_visible(group, False)
 
     def _points_choice(self) -> tuple[int | None, int | None]:
-        """(n_points, max_grid_points) of the cloud to show: the "Points shown" choice."""
+        """(n_points, background_grid_points) of the cloud to show: the "Points shown" choice."""
         return POINT_CHOICES[self.point_count.value]
 
     def _draw_points(self, cloud=None) -> None:
         """Send the points; ``cloud`` is the back-projection at the chosen count, if already made."""
         sample = self.shown.sample
-        n_points, max_grid_points = self._points_choice()
+        n_points, grid_points = self._points_choice()
         if cloud is None:
-            cloud = sample.point_cloud(n_points=n_points, seed=0, normals=False, max_grid_points=max_grid_points)
+            cloud = sample.point_cloud(n_points=n_points, seed=0, normals=False, background_grid_points=grid_points)
         if len(cloud) > MAX_POINTS_SHOWN:  # more than a software-rendered browser draws without freezing
             cloud = sample.point_cloud(n_points=MAX_POINTS_SHOWN, seed=0, normals=False)
         self.shown.cloud = cloud
-        self.shown.pixel_stride = 1 if max_grid_points is None else grid_stride(sample.height, sample.width,
-                                                                                max_grid_points)
+        self.shown.pixel_stride = 1 if grid_points is None else grid_stride(sample.height, sample.width, grid_points)
         self.shown.colours = {}
         if self.predictions.draws_points(self.colour_by.value):  # a method's own labelled points
             self.predictions.draw_points(self.colour_by.value)
             return
         self.predictions.points_drawn = False
-        self.layers.set_cloud(cloud.xyz, self._colours(self.colour_by.value), self.cloud_point_size_m())
+        stride = self.shown.pixel_stride
+        self.layers.set_cloud(cloud.xyz, self._colours(self.colour_by.value), self.point_size_mm.value / 1000,
+                              on_grid=cloud.role == roles.ROLE_BACKGROUND if stride > 1 else None, grid_scale=stride)
         self.layers.set_visible("points", bool(self.toggles["Points"].value))
-
-    def cloud_point_size_m(self) -> float:
-        """The drawn size of the sample's points: the slider's, times the pixel grid's stride (a
-        grid of every 2nd pixel is drawn with points twice as large, so surfaces stay closed). A
-        method's labelled points are drawn at the slider's size."""
-        scale = 1 if self.predictions.points_drawn else self.shown.pixel_stride
-        return self.point_size_mm.value / 1000 * scale
 
     def _colours(self, mode: str) -> np.ndarray:
         if mode not in self.shown.colours:
@@ -487,8 +482,8 @@ class DatasetPanel:
         lines = [f"**`{sample.id}`**: step {sample.step}, target `{step.target}`, base `{step.base}`",
                  f"points shown: {len(cloud):,} (target {n_target:,}, base {n_base:,})"
                  + (f", sampled down from more than {MAX_POINTS_SHOWN:,}" if len(cloud) == MAX_POINTS_SHOWN else "")
-                 + (f", every {_ordinal(self.shown.pixel_stride)} pixel of each row and column, drawn "
-                    f"{self.shown.pixel_stride}x as large (Points shown: all, for every pixel)"
+                 + (f"; of the rest every {_ordinal(self.shown.pixel_stride)} pixel of each row and column, "
+                    f"drawn {self.shown.pixel_stride}x as large (Points shown: all, for every pixel)"
                     if self.shown.pixel_stride > 1 else ""),
                  f"visible target pixels: {visible_target_px:,}"]
         for part_name, label in ((step.target, "target"), (step.base, "base")):

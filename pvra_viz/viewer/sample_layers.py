@@ -83,6 +83,9 @@ class SampleLayers:
         self.root = root
         self.groups = {g: scene.add_frame(f"{root}/{g}", show_axes=False) for g in self.GROUPS}
         self.cloud_handle = None
+        self.grid_handle = None  # the points drawn larger (a thinned background grid), if any
+        self._on_grid: np.ndarray | None = None  # (N,) bool of set_cloud's points: those in grid_handle
+        self._grid_scale = 1.0
         self.box_handles: dict[str, object] = {}
         self.meshes: dict[str, object] = {}
         self.ghosts: dict[str, object] = {}
@@ -109,19 +112,45 @@ class SampleLayers:
         self.ghosts = {}
 
     # -- per sample ---------------------------------------------------------------------------
-    def set_cloud(self, xyz: np.ndarray, colours: np.ndarray, point_size_m: float) -> None:
+    def set_cloud(self, xyz: np.ndarray, colours: np.ndarray, point_size_m: float,
+                  on_grid: np.ndarray | None = None, grid_scale: float = 1.0) -> None:
+        """The Points layer. ``on_grid`` (N,) bool: the points of a thinned grid, drawn ``grid_scale``
+        times larger so that the grid stays a closed surface (a viser cloud has one point size, so
+        they are a second cloud)."""
+        xyz = np.asarray(xyz, np.float32)
+        colours = np.asarray(colours)
+        self._on_grid = None if on_grid is None or not on_grid.any() else np.asarray(on_grid, bool)
+        self._grid_scale = grid_scale
+        dense = slice(None) if self._on_grid is None else ~self._on_grid
+        self.cloud_handle = self._add_cloud("cloud", xyz[dense], colours[dense], point_size_m)
+        if self._on_grid is not None:
+            self.grid_handle = self._add_cloud("grid", xyz[self._on_grid], colours[self._on_grid],
+                                               point_size_m * grid_scale)
+        elif self.grid_handle is not None:
+            self.grid_handle.remove()
+            self.grid_handle = None
+
+    def _add_cloud(self, name: str, xyz: np.ndarray, colours: np.ndarray, point_size_m: float):
         # float32: float16 would round sensor coordinates to ~0.1 mm steps at 0.5 m.
-        name = f"{self.root}/points/cloud"
-        self.cloud_handle = self.scene.add_point_cloud(name, np.asarray(xyz, np.float32), colours, precision="float32",
-                                                       point_size=point_size_m, point_shape="square", point_shading="flat")
+        return self.scene.add_point_cloud(f"{self.root}/points/{name}", xyz, colours, precision="float32",
+                                          point_size=point_size_m, point_shape="square", point_shading="flat")
 
     def set_colours(self, colours: np.ndarray) -> None:
-        if self.cloud_handle is not None:
+        """New colours for set_cloud's points (same order)."""
+        if self.cloud_handle is None:
+            return
+        if self._on_grid is None:
             self.cloud_handle.colors = colours
+        else:
+            self.cloud_handle.colors = colours[~self._on_grid]
+            self.grid_handle.colors = colours[self._on_grid]
 
     def set_point_size(self, point_size_m: float) -> None:
+        """The size of a pixel's point; a grid's are drawn set_cloud's ``grid_scale`` times larger."""
         if self.cloud_handle is not None:
             self.cloud_handle.point_size = point_size_m
+        if self.grid_handle is not None:
+            self.grid_handle.point_size = point_size_m * self._grid_scale
 
     def set_boxes(self, prefix: str, corners_target_cam: np.ndarray | None, corners_assembly_cam: np.ndarray | None,
                   dashed: bool) -> None:

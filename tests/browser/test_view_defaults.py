@@ -145,24 +145,31 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
         # Dashed: 12 edges of 6 dashes, merged where edges meet or cross on screen; solid would be 1-2 pieces.
         assert _pieces(mask) >= 8, (rgb, _pieces(mask))
 
-    # The 640x480 frame is shown as a grid of every 2nd pixel (300k points would take a software-
-    # rendered tab a second a frame), and the panel says so; its points are drawn twice as large,
-    # so the parts' surfaces look as closed as with every pixel: "all" adds few role pixels.
-    assert panel.point_count.value == "up to 120k (pixel grid)"
-    v_px, u_px = np.divmod(panel.shown.cloud.pixel, sample.width)
-    assert len(panel.shown.cloud) <= 120_000 and (v_px % 2 == 0).all() and (u_px % 2 == 0).all()
-    assert len(panel.shown.cloud) == (sample.depth_m[::2, ::2] > 0).sum()
-    page.get_by_text("every 2nd pixel of each row and column").first.wait_for(timeout=15000)
+    # Of the 640x480 frame, every pixel of the target and the base is shown, and of the rest every
+    # 2nd row and column (300k points would take a software-rendered tab a second a frame); the
+    # panel says so. The points are drawn twice as large, so the parts' surfaces look as closed as
+    # with every pixel: "all" adds few role pixels to the picture.
+    assert panel.point_count.value == "target and base, the rest on a grid"
+    cloud, valid = panel.shown.cloud, sample.depth_m > 0
+    v_px, u_px = np.divmod(cloud.pixel, sample.width)
+    rest = cloud.role == roles.ROLE_BACKGROUND
+    assert (v_px[rest] % 2 == 0).all() and (u_px[rest] % 2 == 0).all()
+    parts = np.isin(sample.roles(), (roles.ROLE_TARGET, roles.ROLE_BASE)) & valid
+    assert (~rest).sum() == parts.sum() and rest.sum() == (valid & ~parts)[::2, ::2].sum()
+    page.get_by_text("of the rest every 2nd pixel of each row and column").first.wait_for(timeout=15000)
     page.get_by_label("Points shown").click()
     page.get_by_role("option", name="all", exact=True).click()
     wait_until(lambda: len(panel.shown.cloud) == (sample.depth_m > 0).sum(), what="every pixel's point")
     page.get_by_text(f"points shown: {len(panel.shown.cloud):,} ").first.wait_for(timeout=15000)
     every_pixel = render(session, H, W, camera, fov)
     _keep(every_pixel, "dataset_all_points")
-    for rgb in (roles.TARGET_RGB, roles.BASE_RGB):
-        # (Drawn at the slider's size, the grid left holes: 0.87 of the target's pixels, 0.95 of the base's.)
+    for rgb in (roles.TARGET_RGB, roles.BASE_RGB):  # every pixel of the parts either way
         grid_px, all_px = _points(img, rgb).sum(), _points(every_pixel, rgb).sum()
-        assert 0.97 * all_px < grid_px < 1.3 * all_px, (rgb, grid_px, all_px)
+        assert 0.97 * all_px < grid_px < 1.1 * all_px, (rgb, grid_px, all_px)
+    # Holes: pixels nothing is drawn on (transparent in the frame, so black here): 3.7 % of the
+    # view with the grid drawn at the slider's size, 0.1-0.2 % with it drawn larger and with all.
+    holes_grid, holes_all = (img.sum(2) == 0).mean(), (every_pixel.sum(2) == 0).mean()
+    assert holes_grid < holes_all + 0.005, (holes_grid, holes_all)
 
 
 def test_dataset_view_photo_shows_in_the_frustum_once_the_camera_moves_away(app_factory, open_page):

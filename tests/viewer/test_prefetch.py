@@ -9,7 +9,7 @@ from collections import Counter
 
 from pvra_viz.viewer.dataset_panel import POINT_CHOICES, PREFETCH_KEEP, SamplePrefetcher
 
-ALL = POINT_CHOICES["all"]  # (n_points, max_grid_points): every pixel
+ALL = POINT_CHOICES["all"]  # (n_points, background_grid_points): every pixel
 
 
 class CountingDataset:
@@ -20,7 +20,7 @@ class CountingDataset:
         self.normals_asked: set = set()
         self.lock = threading.Lock()
 
-    def sample_with_cloud(self, step, index, n_points=None, seed=0, normals=True, max_grid_points=None):
+    def sample_with_cloud(self, step, index, n_points=None, seed=0, normals=True, background_grid_points=None):
         with self.lock:
             self.loads[(step, index)] += 1
             self.normals_asked.add(normals)

@@ -8,20 +8,20 @@ back-project, colour, send).
 Two conditions:
 - *drawn*: the Dataset view is shown in the browser, which draws every switch in software
   (SwiftShader, on the same 2 cores). Before each switch the script waits for the browser's
-  frame, as a person clicking would; such a frame of 300k points takes seconds, so this runs
+  frame, as a person clicking would; such a frame takes seconds, so this runs
   ``--drawn`` switches of each kind (default 8).
 - *server only*: the view hidden in the browser: every message is still built and sent to the
-  connected browser, which no longer draws 300k points (a GPU browser would not use the CPU for
+  connected browser, which no longer draws the points (a GPU browser would not use the CPU for
   that). ``--samples`` switches of each kind (default 24).
 
-Also measures what the browser spends on the view, as shipped ("Points shown" at its default, a
-grid of at most 120k of the image's pixels: every 2nd row and column of these 640x480 frames)
-against every pixel's point (the reference: "all", what the view showed before): one frame of the
-whole view (``get_render`` at 1100 x 760), and the CPU seconds per second of every Chromium
-process while the tab sits idle (viser draws a frame a second); and how much of the picture at
-1100 x 760 differs between the two (``--no-points-needed`` skips it). ``--layers``: the same frame
-and idle figures with each of the view's layers switched off in turn, and with all of them off
-(where the browser's time goes).
+Also measures what the browser spends on the view, as shipped ("Points shown" at its default: every
+pixel of the step's target and base, and of the rest a grid of at most 120k of the image's pixels,
+every 2nd row and column of these 640x480 frames) against every pixel's point (the reference:
+"all", what the view showed before): one frame of the whole view (``get_render`` at 1100 x 760),
+and the CPU seconds per second of every Chromium process while the tab sits idle (viser draws a
+frame a second); and how much of the picture at 1100 x 760 differs between the two
+(``--no-points-needed`` skips it). ``--layers``: the same frame and idle figures with each of the
+view's layers switched off in turn, and with all of them off (where the browser's time goes).
 
 A frame (or the page) that does not come within ``--wait-s`` seconds, or a run longer than
 ``--budget-s``, stops the bench: it prints the figures measured so far, then a line
@@ -75,8 +75,8 @@ def main() -> int:
             data = synth_dataset(Path(tmp) / "bench640", max(2, args.samples // 4), budget)
             with dataset_view(data, budget, args.wait_s, PAGE_W, PAGE_H) as (app, session, panel):
                 if args.frames:
-                    got["frame_ms"], got["idle_cpu"], got["frame_points"] = _frame_cost(budget, args.wait_s, session, panel, args.frames,
-                                                                   args.idle_s)
+                    got["frame_ms"], got["idle_cpu"], got["frame_points"] = _frame_cost(
+                        budget, args.wait_s, session, panel, args.frames, args.idle_s)
                 if args.layers:
                     got["layers"] = _layer_costs(budget, args.wait_s, session, panel, args.idle_s)
                 switch_all(args, budget, session, panel, runs, got)
@@ -98,8 +98,8 @@ def main() -> int:
             for label, name in (("shipped", "dataset_view_frame_ms"), ("all", "dataset_view_frame_all_points_ms")):
                 emit_timings(name, frames[label], view=f"{PAGE_W}x{PAGE_H}", points=points[label])
             if frames["shipped"] and frames["all"]:
-                emit("dataset_view_frame_ratio_to_all_points", float(np.median(frames["shipped"]) / np.median(frames["all"])),
-                     "ratio")
+                ratio = float(np.median(frames["shipped"]) / np.median(frames["all"]))
+                emit("dataset_view_frame_ratio_to_all_points", ratio, "ratio")
             for label, name in (("shipped", "dataset_view_idle_chromium_cpu_s_per_s"),
                                 ("all", "dataset_view_idle_all_points_chromium_cpu_s_per_s")):
                 if idle[label]:

@@ -38,8 +38,8 @@ DEFAULT_POINTS_CHOICE = "target and base, the rest on a grid"
 # label -> (n_points, background_grid_points) of the displayed cloud (Sample.point_cloud).
 POINT_CHOICES = {DEFAULT_POINTS_CHOICE: (None, DISPLAY_GRID_POINTS), "all": (None, None),
                  "12288 (network input)": (12288, None), "4096": (4096, None)}
-# "all" of a very large image is a random draw of this many: a frame of 306k points took 3.7 s in
-# software; the millions of a large depth image would freeze the tab.
+# "all" of a very large image is a random draw of this many: a frame of 306k points took 3.2-3.7 s
+# in software; the millions of a large depth image would freeze the tab.
 MAX_POINTS_SHOWN = 500_000
 LAYER_TOGGLES = {"Points": "points", "Target box": "target_box", "Assembly box": "assembly_box",
                  "CAD models": "cad", "Target ghost (assembled)": "ghost", "Keypoints": "keypoints", "Camera": "camera"}
@@ -190,7 +190,8 @@ class DatasetPanel:
             self.depth_image = gui.add_image(np.zeros((12, 16, 3), np.uint8), label="Depth", format="jpeg")
             self.colour_by = gui.add_dropdown("Colour points by", [*POINT_COLOURINGS, *PREDICTION_COLOURINGS],
                                               initial_value="role")
-            self.point_count = gui.add_dropdown("Points shown", list(POINT_CHOICES), initial_value=DEFAULT_POINTS_CHOICE)
+            self.point_count = gui.add_dropdown("Points shown", list(POINT_CHOICES),
+                                                initial_value=DEFAULT_POINTS_CHOICE)
             self.point_size_mm = gui.add_slider("Point size (mm)", min=0.3, max=5.0, step=0.1, initial_value=1.2)
             self.toggles = {label: gui.add_checkbox(label, initial_value=True) for label in LAYER_TOGGLES}
             self.view_from_camera = gui.add_button("View from camera")
@@ -413,14 +414,16 @@ class DatasetPanel:
             cloud = sample.point_cloud(n_points=n_points, seed=0, normals=False, background_grid_points=grid_points)
         if len(cloud) > MAX_POINTS_SHOWN:  # more than a software-rendered browser draws without freezing
             cloud = sample.point_cloud(n_points=MAX_POINTS_SHOWN, seed=0, normals=False)
+        # (A random draw of MAX_POINTS_SHOWN, this one or the one shown, has no grid.)
+        stride = (1 if grid_points is None or len(cloud) >= MAX_POINTS_SHOWN
+                  else grid_stride(sample.height, sample.width, grid_points))
         self.shown.cloud = cloud
-        self.shown.pixel_stride = 1 if grid_points is None else grid_stride(sample.height, sample.width, grid_points)
+        self.shown.pixel_stride = stride
         self.shown.colours = {}
         if self.predictions.draws_points(self.colour_by.value):  # a method's own labelled points
             self.predictions.draw_points(self.colour_by.value)
             return
         self.predictions.points_drawn = False
-        stride = self.shown.pixel_stride
         self.layers.set_cloud(cloud.xyz, self._colours(self.colour_by.value), self.point_size_mm.value / 1000,
                               on_grid=cloud.role == roles.ROLE_BACKGROUND if stride > 1 else None, grid_scale=stride)
         self.layers.set_visible("points", bool(self.toggles["Points"].value))

@@ -29,10 +29,10 @@ from pvra_viz.viewer.sample_layers import POINT_COLOURINGS, SampleLayers, box_co
 # A browser without a GPU draws WebGL in software (SwiftShader, on the same CPU cores), and viser
 # draws a frame every second even when nothing moves. On 2 cores, with every point of a 640x480
 # frame (306k) a frame of this view took 3.2 s and the idle tab 1.44 CPU s per second; with every
-# 2nd row and column of the background (79k), 2.7 s and 1.13 (BENCHMARKS.md, "Dataset view"). So
-# the view shows, by default, every pixel of the step's target and base and, of the rest, an even
-# grid of the image's pixels of at most this many, those drawn as many times larger as the grid's
-# stride so that surfaces stay closed; "all" is one click away.
+# 2nd row and column of the background (79k), 2.7 s and 1.13 (BENCHMARKS.md, "The Dataset view's
+# points in software WebGL"). So the view shows, by default, every pixel of the step's target and
+# base and, of the rest, an even grid of the image's pixels of at most this many, those drawn as
+# many times larger as the grid's stride so that surfaces stay closed; "all" is one click away.
 DISPLAY_GRID_POINTS = 120_000
 DEFAULT_POINTS_CHOICE = "target and base, the rest on a grid"
 # label -> (n_points, background_grid_points) of the displayed cloud (Sample.point_cloud).

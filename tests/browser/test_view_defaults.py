@@ -53,6 +53,16 @@ def _box_px(corners_world, camera, fov) -> tuple[np.ndarray, np.ndarray]:
     return uv.min(0), uv.max(0)
 
 
+def _box_mask(*boxes, margin: int = 0) -> np.ndarray:
+    """(H, W) bool: the pixels inside any of the (lo, hi) pixel boxes, grown by ``margin``."""
+    mask = np.zeros((H, W), bool)
+    for lo, hi in boxes:
+        u0, v0 = np.maximum(np.floor(lo) - margin, 0).astype(int)
+        u1, v1 = np.ceil(hi + margin).astype(int)
+        mask[v0:v1 + 1, u0:u1 + 1] = True
+    return mask
+
+
 def _inside(mask, box, margin=4) -> float:
     v, u = np.nonzero(mask)
     lo, hi = box
@@ -157,6 +167,21 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
     parts = np.isin(sample.roles(), (roles.ROLE_TARGET, roles.ROLE_BASE)) & valid
     assert (~rest).sum() == parts.sum() and rest.sum() == (valid & ~parts)[::2, ::2].sum()
     page.get_by_text("of the rest every 2nd pixel of each row and column").first.wait_for(timeout=15000)
+    # Colour by RGB in the page: both clouds take the new colours. The parts lose their role
+    # colours, and the table, dimmed as the background of role colouring, comes out brighter.
+    table = ~_box_mask(target_box, base_box, margin=30) & (img.sum(2) > 0)
+    page.get_by_label("Colour points by").click()
+    page.get_by_role("option", name="rgb", exact=True).click()
+    wait_until(lambda: panel.colour_by.value == "rgb", what="the colouring switch")
+    rgb_img = render(session, H, W, camera, fov)
+    # (The demo's sun gear is painted orange-ish itself: fewer of its pixels keep the role's hue.)
+    assert _points(rgb_img, roles.BASE_RGB).sum() < 5
+    assert _points(rgb_img, roles.TARGET_RGB).sum() < 0.5 * _points(img, roles.TARGET_RGB).sum()
+    dim, bright = img[table].astype(float).mean(), rgb_img[table].astype(float).mean()
+    assert bright > 1.3 * dim, (dim, bright)
+    page.get_by_label("Colour points by").click()
+    page.get_by_role("option", name="role", exact=True).click()
+    wait_until(lambda: panel.colour_by.value == "role", what="the colouring switch back")
     page.get_by_label("Points shown").click()
     page.get_by_role("option", name="all", exact=True).click()
     wait_until(lambda: len(panel.shown.cloud) == (sample.depth_m > 0).sum(), what="every pixel's point")

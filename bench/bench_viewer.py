@@ -106,9 +106,10 @@ def main() -> int:
                     emit(name, float(np.median(idle[label])), "CPU s / s", points=points[label])
         for label, (frame_ms, idle_cpu) in got.get("layers", {}).items():
             emit("dataset_view_frame_ms", frame_ms, "ms", digits=0, layers=label)
-            emit("dataset_view_idle_chromium_cpu_s_per_s", idle_cpu, "CPU s / s", layers=label)
-        if "points_needed" in got:
-            print(json.dumps(got["points_needed"]), flush=True)
+            if idle_cpu is not None:
+                emit("dataset_view_idle_chromium_cpu_s_per_s", idle_cpu, "CPU s / s", layers=label)
+        if "grid_pixels_changed" in got:
+            print(json.dumps(got["grid_pixels_changed"]), flush=True)
         emit("bench_viewer_wall_s", budget.elapsed(), "s", digits=1,
              switches=sum(len(r) for r in runs.values()), load_average_1min=os.getloadavg()[0])
 
@@ -156,7 +157,7 @@ def switch_all(args, budget: Budget, session, panel, runs: dict, got: dict) -> N
     panel.show(*keys[0])  # warm-up (imports, first mesh scenes)
     got["points_shown"] = len(panel.shown.cloud)
     if not args.no_points_needed:
-        got["points_needed"] = _points_needed(budget, args.wait_s, session, panel)
+        got["grid_pixels_changed"] = _grid_pixels_changed(budget, args.wait_s, session, panel)
     if args.drawn:
         switch_times("next", keys[1: args.drawn + 1], 0.2, jump=False)
         switch_times("jump", jumps[: args.drawn], 0.2, jump=True)
@@ -176,35 +177,41 @@ def switch_all(args, budget: Budget, session, panel, runs: dict, got: dict) -> N
     got["points_shown"] = len(panel.shown.cloud)
 
 
+def _frame_and_idle(budget: Budget, wait_s: float, session, what: str, idle_s: float) -> tuple[float, float | None]:
+    """(frame ms, idle Chromium CPU s / s or None) of the view as it is now: a frame that draws the
+    last change, then one timed frame of the whole view (the browser drawing and returning it),
+    then ``idle_s`` seconds of the tab left alone (0: not measured)."""
+    def frame() -> float:
+        t = time.perf_counter()
+        budget.call(f"a frame ({what})", wait_s, lambda timeout:
+                    session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=timeout))
+        return (time.perf_counter() - t) * 1e3
+
+    frame()
+    frame_ms = frame()
+    if idle_s <= 0:
+        return frame_ms, None
+    c0, t0 = chromium_cpu_s(), time.perf_counter()
+    time.sleep(min(idle_s, budget.left()))
+    return frame_ms, (chromium_cpu_s() - c0) / (time.perf_counter() - t0)
+
+
 def _frame_cost(budget: Budget, wait_s: float, session, panel, n: int, idle_s: float):
-    """({condition: frame ms}, {condition: idle Chromium CPU s / s}) with "Points shown" as shipped
-    and at "all" (alternating, so drift hits both alike): a frame is the browser drawing and
-    returning the whole view; idle is ``idle_s`` seconds of the tab left alone after it."""
+    """({condition: frame ms}, {condition: idle Chromium CPU s / s}, {condition: points}) with
+    "Points shown" as shipped and at "all", alternating so that drift hits both alike."""
     default = panel.point_count.value
     times: dict[str, list[float]] = {"shipped": [], "all": []}
     idle: dict[str, list[float]] = {"shipped": [], "all": []}
     points: dict[str, int] = {}
-
-    def frame() -> None:
-        budget.call("a frame of the whole view", wait_s, lambda timeout:
-                    session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=timeout))
-
-    def one(label: str) -> None:
-        panel.point_count.value = default if label == "shipped" else "all"  # redraws the points
-        points[label] = len(panel.shown.cloud)
-        frame()  # the new points sent and drawn once
-        t = time.perf_counter()
-        frame()
-        times[label].append((time.perf_counter() - t) * 1e3)
-        if idle_s > 0:
-            c0, t0 = chromium_cpu_s(), time.perf_counter()
-            time.sleep(min(idle_s, budget.left()))
-            idle[label].append((chromium_cpu_s() - c0) / (time.perf_counter() - t0))
-
     try:
         for _ in range(n):
-            one("all")
-            one("shipped")
+            for label in ("all", "shipped"):
+                panel.point_count.value = default if label == "shipped" else "all"  # redraws the points
+                points[label] = len(panel.shown.cloud)
+                frame_ms, idle_cpu = _frame_and_idle(budget, wait_s, session, f"points {label}", idle_s)
+                times[label].append(frame_ms)
+                if idle_cpu is not None:
+                    idle[label].append(idle_cpu)
     finally:
         panel.point_count.value = default
     return times, idle, points
@@ -212,40 +219,25 @@ def _frame_cost(budget: Budget, wait_s: float, session, panel, n: int, idle_s: f
 
 def _layer_costs(budget: Budget, wait_s: float, session, panel, idle_s: float) -> dict[str, tuple[float, float]]:
     """{"all on" | "without <layer>" | "all off": (frame ms, idle Chromium CPU s / s)}, "Points shown"
-    as shipped; one frame and ``idle_s`` idle seconds each, after a frame that draws the change."""
-    got: dict[str, tuple[float, float]] = {}
-
-    def measure(label: str) -> None:
-        def frame() -> float:
-            t = time.perf_counter()
-            budget.call(f"a frame ({label})", wait_s, lambda timeout:
-                        session.client.get_render(PAGE_H, PAGE_W, transport_format="png", timeout=timeout))
-            return (time.perf_counter() - t) * 1e3
-
-        frame()
-        frame_ms = frame()
-        c0, t0 = chromium_cpu_s(), time.perf_counter()
-        time.sleep(min(idle_s, budget.left()))
-        got[label] = (frame_ms, (chromium_cpu_s() - c0) / (time.perf_counter() - t0))
-
-    measure("all on")
+    as shipped."""
+    got = {"all on": _frame_and_idle(budget, wait_s, session, "all on", idle_s)}
     try:
         for label, box in panel.toggles.items():
             box.value = False
             try:
-                measure(f"without {label}")
+                got[f"without {label}"] = _frame_and_idle(budget, wait_s, session, f"without {label}", idle_s)
             finally:
                 box.value = True
         for box in panel.toggles.values():
             box.value = False
-        measure("all off")
+        got["all off"] = _frame_and_idle(budget, wait_s, session, "all off", idle_s)
     finally:
         for box in panel.toggles.values():
             box.value = True
     return got
 
 
-def _points_needed(budget: Budget, wait_s: float, session, panel) -> dict:
+def _grid_pixels_changed(budget: Budget, wait_s: float, session, panel) -> dict:
     """Pixels of the browser's own 1100 x 760 view (camera at the sample's) that differ between
     "Points shown" as shipped (a pixel grid, its points drawn larger) and every pixel's point."""
     cam = session.client.camera

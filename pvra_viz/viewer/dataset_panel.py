@@ -403,8 +403,10 @@ class DatasetPanel:
             self.layers.set_visible(group, False)
 
     def _points_choice(self) -> tuple[int | None, int | None]:
-        """(n_points, background_grid_points) of the cloud to show: the "Points shown" choice."""
-        return POINT_CHOICES[self.point_count.value]
+        """(n_points, background_grid_points) of the cloud to show: the "Points shown" choice (the
+        default for a value a page sent that is not one of the choices: a bad message from one tab
+        must not break that tab's every later switch)."""
+        return POINT_CHOICES.get(self.point_count.value, POINT_CHOICES[DEFAULT_POINTS_CHOICE])
 
     def _draw_points(self, cloud=None) -> None:
         """Send the points; ``cloud`` is the back-projection at the chosen count, if already made."""

@@ -15,6 +15,7 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
+from pvra_viz.markup import md_text
 from pvra_viz.metrics.accuracy import HEADLINE_THRESHOLD
 from pvra_viz.triage import Row
 
@@ -110,12 +111,12 @@ class PartTable:
     def markdown(self) -> str:
         if not self.groups:
             return "*No samples.*"
-        head = "| step | target | " + " | ".join(self.methods) + " |"
+        head = "| step | target | " + " | ".join(md_text(m) for m in self.methods) + " |"
         lines = [head, "|---|---|" + "---|" * len(self.methods)]
         for step, target in self.groups:
             cells = [self.cells[(step, target, m)].text() if (step, target, m) in self.cells else "-"
                      for m in self.methods]
-            lines.append(f"| {step} | {target or '-'} | " + " | ".join(cells) + " |")
+            lines.append(f"| {step} | {md_text(target or '-')} | " + " | ".join(cells) + " |")
         return "\n".join(lines)
 
 
@@ -171,7 +172,7 @@ class Confusion:
 
     def markdown(self) -> str:
         f = self.fractions()
-        lines = [f"**{self.method}** ({self.n_samples} samples; rows: true role, columns: predicted)", "",
+        lines = [f"**{md_text(self.method)}** ({self.n_samples} samples; rows: true role, columns: predicted)", "",
                  "| true \\ predicted | " + " | ".join(ROLES) + " |", "|---|" + "---|" * 3]
         for i, truth in enumerate(ROLES):
             cells = [f"{self.counts[i, j]:,} ({_fmt(f[i, j])})" for j in range(3)]
@@ -305,7 +306,7 @@ class WhatIf:
     def markdown(self) -> str:
         from pvra_viz.metrics.whatif import VARIANTS, variant_label
 
-        lines = ["| estimate | " + " | ".join(f"{m}: Acc@0.15d / SLA-AUC (fixes)" for m in self.methods) + " |",
+        lines = ["| estimate | " + " | ".join(f"{md_text(m)}: Acc@0.15d / SLA-AUC (fixes)" for m in self.methods) + " |",
                  "|---|" + "---|" * len(self.methods)]
         for v in VARIANTS:
             cells = []

@@ -179,3 +179,13 @@ def user_cache_dir() -> Path:
         return Path(os.environ["PVRA_VIZ_CACHE"])
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "pvra-viz"
+
+
+def remove_if_empty(folder: str | Path) -> bool:
+    """Remove ``folder`` if it is an empty folder (what a failed run made and never wrote into);
+    anything in it, or any error, keeps it. True when it was removed."""
+    try:
+        Path(folder).rmdir()  # rmdir refuses a folder with anything in it
+    except OSError:
+        return False
+    return True

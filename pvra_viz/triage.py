@@ -293,14 +293,27 @@ def disagreements(rows: Sequence[Row], method_a: str, method_b: str) -> tuple[li
     return sorted(a_only, key=key), sorted(b_only, key=key)
 
 
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")  # what a spreadsheet reads as a formula (OWASP CSV injection)
+
+
+def spreadsheet_safe(cell: object) -> str:
+    """A text cell that a spreadsheet shows as text: one starting like a formula (``=HYPERLINK(...)``)
+    gets a leading ``'``, as OWASP's CSV-injection guidance says."""
+    text = "" if cell is None else str(cell)
+    return "'" + text if text.startswith(FORMULA_STARTS) else text
+
+
 def ids_csv(rows: Sequence[Row], tags: dict[str, Sequence[str]] | None = None) -> str:
-    """The rows as CSV, sample ids first (one per line, in the shown order), for retraining or sharing."""
+    """The rows as CSV, sample ids first (one per line, in the shown order), for retraining or sharing.
+    Text cells from files (ids, methods, parts, failures, tags) are spreadsheet-safe."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["sample_id", "method", "step", "target", "e_step", "outcome", "failure", "tags"])
+    safe = spreadsheet_safe
     for r in rows:
-        w.writerow([r.sample_id, r.method, r.step, r.target, "" if r.e_step is None else f"{r.e_step:.6f}",
-                    r.outcome, r.failure, ";".join((tags or {}).get(r.sample_id, ()))])
+        w.writerow([safe(r.sample_id), safe(r.method), r.step, safe(r.target),
+                    "" if r.e_step is None else f"{r.e_step:.6f}", r.outcome, safe(r.failure),
+                    safe(";".join((tags or {}).get(r.sample_id, ())))])
     return buf.getvalue()
 
 

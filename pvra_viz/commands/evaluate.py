@@ -103,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
             bar.update(done - bar.n)
 
     try:
-        result = evaluate(dataset, methods, steps=args.steps, limit=args.limit, jobs=args.jobs, progress=progress)
+        result = evaluate(dataset, methods, steps=args.steps, limit=args.limit, jobs=args.jobs, progress=progress,
+                          allow_plugins=True)  # the user typed these --pred on the command line
         tiles = worst_tiles(result, dataset, methods)  # report.html's images, drawn while the methods are open
     except KeyboardInterrupt:
         return fail("interrupted; nothing written")

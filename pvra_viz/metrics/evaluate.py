@@ -136,7 +136,7 @@ def score_key(dataset, methods, key: tuple[int, int]) -> tuple[list[SampleScore]
 
 def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, limit: int | None = None,
              jobs: int = 1, progress: ProgressFn | None = None, stop=None, kit=None,
-             split: str | None = None) -> EvaluationResult:
+             split: str | None = None, allow_plugins: bool = False) -> EvaluationResult:
     """Score every method on the dataset's samples.
 
     ``dataset``: a Dataset or a folder (opened with ``kit`` and ``split``). ``methods``: Method
@@ -145,6 +145,9 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
     them. ``jobs``: worker processes (needs methods with a spec). ``progress(done, total)`` is
     called after every sample; ``stop`` (a callable, or an object with ``is_set()`` such as a
     threading.Event) ends the run early: the result holds what was scored and ``stopped`` is True.
+    ``allow_plugins``: whether a spec may import code (``package.module:factory``), the caller's
+    decision (True only for what a user typed on a command line); the worker processes of
+    ``jobs`` resolve the specs under the same decision, never a wider one.
     """
     from pvra_viz.datasets import open_dataset
     from pvra_viz.predictors.method_types import Method
@@ -154,7 +157,7 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
     if isinstance(dataset, (str, os.PathLike)):
         dataset = open_dataset(dataset, kit=kit, split=split)
     specs = [m for m in methods if isinstance(m, str)]
-    resolved = resolve_methods(specs, dataset) if specs else []
+    resolved = resolve_methods(specs, dataset, allow_plugins=allow_plugins) if specs else []
     it = iter(resolved)
     method_objs: list[Method] = [next(it) if isinstance(m, str) else method_from_predictor(m) for m in methods]
     names = [m.name for m in method_objs]
@@ -171,7 +174,7 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
             if missing:
                 raise ValueError(f"jobs > 1 rebuilds each method in a worker process from its --pred spec; "
                                  f"{', '.join(missing)} has none (run it with jobs=1)")
-            _run_parallel(dataset, [m.spec for m in method_objs], keys, jobs, result, progress, stop)
+            _run_parallel(dataset, [m.spec for m in method_objs], keys, jobs, result, progress, stop, allow_plugins)
         else:
             for done, key in enumerate(keys, start=1):
                 if _stop_requested(stop):
@@ -196,15 +199,15 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
 _WORKER: dict = {}
 
 
-def _worker_init(root: str, kit, split: str | None, specs: list[str]) -> None:
+def _worker_init(root: str, kit, split: str | None, specs: list[str], allow_plugins: bool) -> None:
     from pvra_viz.datasets import open_dataset
     from pvra_viz.predictors.methods import resolve_methods
 
     dataset = open_dataset(root, kit=kit, split=split)
     _WORKER["dataset"] = dataset
-    # Every spec here was resolved in the parent first, under its caller's permission (a plugin
-    # only from a command line), so a worker may import what the parent did.
-    _WORKER["methods"] = resolve_methods(specs, dataset, allow_plugins=True)
+    # The parent's caller decided whether a spec may import code; the decision travels here with
+    # the specs (a worker never widens it).
+    _WORKER["methods"] = resolve_methods(specs, dataset, allow_plugins=allow_plugins)
 
 
 def _worker_run(keys: list[tuple[int, int]]) -> list[tuple[tuple[int, int], list[SampleScore], str | None, str | None]]:
@@ -212,7 +215,8 @@ def _worker_run(keys: list[tuple[int, int]]) -> list[tuple[tuple[int, int], list
     return [(key, *score_key(dataset, methods, key)) for key in keys]
 
 
-def _run_parallel(dataset, specs: list[str], keys, jobs: int, result: EvaluationResult, progress, stop) -> None:
+def _run_parallel(dataset, specs: list[str], keys, jobs: int, result: EvaluationResult, progress, stop,
+                  allow_plugins: bool) -> None:
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
@@ -222,7 +226,8 @@ def _run_parallel(dataset, specs: list[str], keys, jobs: int, result: Evaluation
     by_key: dict[tuple[int, int], list[SampleScore]] = {}
     done = 0
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(chunks)), mp_context=ctx, initializer=_worker_init,
-                               initargs=(str(dataset.root), dataset.kit, getattr(dataset, "split", None), specs))
+                               initargs=(str(dataset.root), dataset.kit, getattr(dataset, "split", None), specs,
+                                         allow_plugins))
     try:
         pending = {pool.submit(_worker_run, c) for c in chunks}
         while pending:

@@ -21,6 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
+from pvra_viz.markup import md_code, md_text
 from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, AUC_ROWS, BOP_AUC_THRESHOLDS, HEADLINE_THRESHOLD
 
 N_RESAMPLES = 1000
@@ -198,12 +199,13 @@ def comparison_markdown(pairs: Sequence[dict], max_ids: int = 10) -> list[str]:
     lines = ["| A -> B | samples | Step Acc@0.15d: B - A [95 %] | SLA-AUC: B - A [95 %] | fixed by B | broken by B |",
              "|---|---|---|---|---|---|"]
     for p in pairs:
-        lines.append(f"| {p['a']} -> {p['b']} | {p['samples']} | {cell(p[acc])} | {cell(p['sla_auc'])} | "
+        lines.append(f"| {md_text(p['a'])} -> {md_text(p['b'])} | {p['samples']} | {cell(p[acc])} | {cell(p['sla_auc'])} | "
                      f"{len(p['fixed_by_b'])} | {len(p['broken_by_b'])} |")
     for p in pairs:
         for key, label in (("fixed_by_b", "fixed"), ("broken_by_b", "broken")):
             ids = p[key]
             if ids:
                 more = f" and {len(ids) - max_ids} more" if len(ids) > max_ids else ""
-                lines.append(f"- {label} by {p['b']} (against {p['a']}): " + ", ".join(f"`{i}`" for i in ids[:max_ids]) + more)
+                lines.append(f"- {label} by {md_text(p['b'])} (against {md_text(p['a'])}): "
+                             + ", ".join(md_code(i) for i in ids[:max_ids]) + more)
     return lines

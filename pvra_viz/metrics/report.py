@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from pvra_viz import manifest
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.io import atomic_write_bytes, atomic_write_text
 from pvra_viz.metrics.accuracy import AUC_MAX, HEADLINE_THRESHOLD, accuracy_curve
 from pvra_viz.metrics.errors import DECOMPOSITION_FIELDS, ROLE_FIELDS, WHATIF_FIELDS, SampleScore
@@ -218,35 +219,36 @@ def non_finite_rows_markdown(result: EvaluationResult, limit: int = 50) -> list[
         return []
     lines = ["", f"{len(bad)} prediction row(s) held a NaN or inf and were not scored (each counts as that "
                  "sample's failure):", ""]
-    lines += [f"- `{s.sample_id}` ({s.method}): {s.failure}" for s in bad[:limit]]
+    lines += [f"- {md_code(s.sample_id)} ({md_text(s.method)}): {md_text(s.failure, MAX_MESSAGE_CHARS)}" for s in bad[:limit]]
     if len(bad) > limit:
         lines.append(f"- ... and {len(bad) - limit} more (samples.csv, column 'failure')")
     return lines
 
 
 def report_markdown(result: EvaluationResult, overall: dict, per_step: dict) -> str:
-    lines = [f"# Evaluation: {Path(result.dataset).name}", "",
-             f"Dataset `{result.dataset}` ({result.layout}{', split ' + result.split if result.split else ''}), "
-             f"kit `{result.kit}`, steps {', '.join(map(str, result.steps)) or '-'}; "
+    split = f", split {result.split}" if result.split else ""
+    lines = [f"# Evaluation: {md_text(Path(result.dataset).name)}", "",
+             f"Dataset {md_code(result.dataset)} ({md_text(result.layout + split)}), "
+             f"kit {md_code(result.kit)}, steps {', '.join(map(str, result.steps)) or '-'}; "
              f"{result.n_done} of {result.n_samples} samples scored"
              + (" (stopped early)" if result.stopped else "") + f" in {result.elapsed_s:.1f} s.", ""]
     lines += ["| method | given as |", "|---|---|"]
-    lines += [f"| {m.name} | `{m.spec or m.source}` ({m.kind}) |" for m in result.methods]
+    lines += [f"| {md_text(m.name)} | {md_code(m.spec or m.source)} ({md_text(m.kind)}) |" for m in result.methods]
     lines += ["", "## All steps", ""] + format_table(overall) + ["", TABLE_LEGEND, ""]
     if result.unreadable:
         lines += [f"{len(result.unreadable)} sample(s) could not be read and count for no method:", ""]
-        lines += [f"- `{sid}`: {err}" for sid, err in list(result.unreadable.items())[:20]]
+        lines += [f"- {md_code(sid)}: {md_text(err, MAX_MESSAGE_CHARS)}" for sid, err in list(result.unreadable.items())[:20]]
         lines += [""]
     lines += ["## Failures", ""]
     for m, summ in overall.items():
         fails = summ["failures"]
         n = sum(fails.values())
-        lines.append(f"- **{m}**: {n} sample(s) without a step error" + (":" if n else ""))
-        lines += [f"  - {count} x {reason}" for reason, count in list(fails.items())[:10]]
+        lines.append(f"- **{md_text(m)}**: {n} sample(s) without a step error" + (":" if n else ""))
+        lines += [f"  - {count} x {md_text(reason, MAX_MESSAGE_CHARS)}" for reason, count in list(fails.items())[:10]]
         roles = summ["roles_failures"]
         if summ["evaluated_roles"] and roles:  # a method with roles that lacks them somewhere
             lines.append(f"  - roles not scored on {sum(roles.values())} sample(s): "
-                         + "; ".join(f"{count} x {reason}" for reason, count in list(roles.items())[:5]))
+                         + "; ".join(f"{count} x {md_text(reason)}" for reason, count in list(roles.items())[:5]))
     lines += non_finite_rows_markdown(result)
     for t, summaries in per_step.items():
         lines += ["", f"## Step {t}", ""] + format_table(summaries)

@@ -8,6 +8,7 @@ report.html included) and :mod:`~pvra_viz.metrics.report_html` import them from 
 
 from __future__ import annotations
 
+from pvra_viz.markup import md_text
 from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_ROWS, HEADLINE_THRESHOLD
 from pvra_viz.metrics.evaluate import EvaluationResult
 from pvra_viz.metrics.intervals import N_RESAMPLES, pairwise_comparisons
@@ -48,7 +49,7 @@ def table_rows(summaries: dict[str, dict]) -> list[tuple[str, list[str]]]:
 
 def format_table(summaries: dict[str, dict]) -> list[str]:
     """Table 2 as markdown lines (one column per method)."""
-    lines = ["| metric | " + " | ".join(summaries) + " |", "|---|" + "---|" * len(summaries)]
+    lines = ["| metric | " + " | ".join(md_text(m) for m in summaries) + " |", "|---|" + "---|" * len(summaries)]
     lines += [f"| {label} | " + " | ".join(cells) + " |" for label, cells in table_rows(summaries)]
     return lines
 

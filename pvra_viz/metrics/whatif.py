@@ -14,6 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
+from pvra_viz.markup import md_text
 from pvra_viz.metrics.accuracy import HEADLINE_THRESHOLD, accuracy, auc_bop
 from pvra_viz.metrics.decompose import COMPONENTS
 from pvra_viz.metrics.errors import WHATIF_SCOPES
@@ -61,7 +62,7 @@ def whatif_markdown(table: dict) -> list[str]:
     lines = []
     for scope_name, by_method in [("All steps", table["overall"])] + [(f"Step {t}", v) for t, v in table["per_step"].items()]:
         names = list(by_method)
-        lines += [f"### {scope_name}", "", "| estimate | " + " | ".join(f"{m}: Acc@0.15d / SLA-AUC" for m in names) + " |",
+        lines += [f"### {scope_name}", "", "| estimate | " + " | ".join(f"{md_text(m)}: Acc@0.15d / SLA-AUC" for m in names) + " |",
                   "|---|" + "---|" * len(names)]
         for variant in VARIANTS:
             cells = [f"{_f(by_method[m][variant][ACC_KEY])} / {_f(by_method[m][variant]['sla_auc'])}" for m in names]

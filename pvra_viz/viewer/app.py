@@ -245,9 +245,13 @@ class ClientSession:
         from pvra_viz.viewer.framing import CameraPlacer
         from pvra_viz.viewer.keypoint_panel import KeypointPanel
 
+        from pvra_viz.viewer.gui_checks import install as check_gui_values
+
         self.app = app
         self.client = client
         self.on_disconnect: list[Callable[[], None]] = []
+        # Before any element exists: no value a browser sends reaches a handler unchecked.
+        check_gui_values(client.gui, lambda reason: self.notify("Value refused", reason, error=True))
         client.scene.set_up_direction("+z")
         # No shadows: they show nothing a pose needs (the parts float in the camera's frame, no
         # floor) and halve the frame rate of a software-rendered browser (bench_viewer.py).

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from pvra_viz import roles
+from pvra_viz.markup import md_code, md_text
 from pvra_viz.viewer import draw
 from pvra_viz.viewer.framing import Framing
 
@@ -59,7 +60,8 @@ class AssemblyPanel:
         for name in kit.order:  # placed beside their part by update()
             self.labels[name] = scene.add_label(f"{self.root}/labels/{name}", name, anchor="center-left",
                                                 font_screen_scale=0.9)
-        self.kit_info.content = f"**{kit.name}**: {len(kit.parts)} parts, {kit.n_steps} steps  \nsource: `{kit.source or 'built in'}`"
+        self.kit_info.content = (f"**{md_text(kit.name)}**: {len(kit.parts)} parts, {kit.n_steps} steps  \n"
+                                 f"source: {md_code(kit.source or 'built in')}")
         # A slider's max must exceed its min; a one-step kit keeps max 2 and clamps the value.
         self.step.max = max(2, kit.n_steps)
         if self.step.value > kit.n_steps:
@@ -105,8 +107,8 @@ class AssemblyPanel:
         for i, name in enumerate(kit.order):
             state = ("target" if name == step.target else "base" if name == step.base
                      else "assembled" if i < t else "later")
-            rows.append(f"| {i} | {name} | {state} | {kit.parts[name].diameter_mm:.1f} |")
-        self.step_info.content = (f"**Step {t} of {kit.n_steps}**: `{step.target}` onto `{step.base}`\n\n"
+            rows.append(f"| {i} | {md_text(name)} | {state} | {kit.parts[name].diameter_mm:.1f} |")
+        self.step_info.content = (f"**Step {t} of {kit.n_steps}**: {md_code(step.target)} onto {md_code(step.base)}\n\n"
                                   "| # | part | role | diameter (mm) |\n|---|---|---|---|\n" + "\n".join(rows))
         self.legend.content = draw.legend_html([
             (roles.TARGET_HEX, f"target: {step.target}", "fill"),

@@ -17,6 +17,9 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from pvra_viz.io import remove_if_empty
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
+
 PROGRESS_MIN_INTERVAL_S = 0.25
 LOWEST_PRIORITY = 19
 
@@ -60,14 +63,14 @@ class AutoEvaluation:
         self._stop.set()
 
     def status_text(self) -> str:
-        what = f"{', '.join(self.names)} on `{Path(str(self.dataset.root)).name}`"
+        what = f"{md_text(', '.join(self.names))} on {md_code(Path(str(self.dataset.root)).name)}"
         if self.state in ("starting", "running"):
             return (f"Evaluating {what} in the background: **{self.done} / {self.total or '?'}** samples "
                     "(the rows appear here when it is done)")
         if self.state == "failed":
-            return f"**The background evaluation failed**: {self.error}"
+            return f"**The background evaluation failed**: {md_text(self.error, MAX_MESSAGE_CHARS)}"
         stopped = "stopped early, " if self.state == "stopped" else ""
-        return f"Background evaluation of {what}: {stopped}{self.done} / {self.total} samples, `{self.out_dir}`"
+        return f"Background evaluation of {what}: {stopped}{self.done} / {self.total} samples, {md_code(self.out_dir)}"
 
     # -- the worker --------------------------------------------------------------------------------
     def start(self) -> "AutoEvaluation":
@@ -107,6 +110,7 @@ class AutoEvaluation:
         except Exception as e:  # said in the Failures view; the app runs on
             self.error = f"{type(e).__name__}: {e}"
             self.state = "failed"
+            remove_if_empty(self.out_dir)  # the folder start_auto_evaluation made, if nothing was written
         else:
             self.result = result
             self.state = "stopped" if result.stopped else "done"

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from pvra_viz import roles
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_block, md_code, md_text
 from pvra_viz.datasets.sample import grid_stride
 from pvra_viz.viewer import draw
 from pvra_viz.viewer.applier import Applier
@@ -182,7 +183,7 @@ class DatasetPanel:
             self.index = gui.add_slider("Sample", min=0, max=1, step=1, initial_value=0)
             self.prev_button = gui.add_button("Previous")
             self.next_button = gui.add_button("Next")
-            self.index_box = gui.add_number("Index", initial_value=0, min=0, step=1)
+            self.index_box = gui.add_number("Index", initial_value=0, min=0, max=0, step=1)  # max: the step's last
             self.global_id = gui.add_text("Global id", initial_value="", hint="e.g. stage_2/17; Enter or 'Go to id'")
             self.go_button = gui.add_button("Go to id")
             self.sample_info = gui.add_markdown("")
@@ -263,13 +264,13 @@ class DatasetPanel:
             dataset = self.app.dataset(path.strip() or "demo", progress=self._progress)
         except Exception as e:  # DatasetError, KitError, OSError: all reported the same way
             self.session.notify("Cannot open dataset", str(e), error=True)
-            self.dataset_info.content = f"**Cannot open** `{path}`: {e}"
+            self.dataset_info.content = f"**Cannot open** {md_code(path)}: {md_text(e, MAX_MESSAGE_CHARS)}"
             return False
         with self._lock:
             self.dataset = dataset
             counts = ", ".join(f"step {s}: {dataset.count(s)}" for s in dataset.steps)
-            self.dataset_info.content = (f"**{dataset.layout}** dataset, kit **{dataset.kit.name}**, "
-                                         f"{len(dataset)} samples ({counts})  \n`{dataset.root}`")
+            self.dataset_info.content = (f"**{dataset.layout}** dataset, kit **{md_text(dataset.kit.name)}**, "
+                                         f"{len(dataset)} samples ({counts})  \n{md_code(dataset.root)}")
             self.layers.set_kit(dataset.kit)
             self._syncing = True
             try:
@@ -282,7 +283,7 @@ class DatasetPanel:
         return True
 
     def _progress(self, text: str) -> None:
-        self.dataset_info.content = text
+        self.dataset_info.content = md_text(text, MAX_MESSAGE_CHARS)
 
     def _refresh_recent(self) -> None:
         options = ["-", *self.app.recent_datasets()]
@@ -398,7 +399,7 @@ class DatasetPanel:
         self.shown.error = str(error)
         self.predictions.sample_shown(None)
         gid = self.dataset.global_id(step, index) if self.dataset.count(step) else f"step {step}"
-        self.sample_info.content = f"**Sample `{gid}` failed to load**\n\n```\n{error}\n```\n\nUse Next to go on."
+        self.sample_info.content = f"**Sample {md_code(gid)} failed to load**\n\n{md_block(error)}\n\nUse Next to go on."
         for group in ("points", "target_box", "assembly_box", "cad", "ghost", "keypoints"):
             self.layers.set_visible(group, False)
 
@@ -484,7 +485,7 @@ class DatasetPanel:
         n_base = int((cloud.role == roles.ROLE_BASE).sum())
         visible_target_px = int((sample.labels == kit.order.index(step.target) + 1).sum())
         sanity = self.shown.sanity
-        lines = [f"**`{sample.id}`**: step {sample.step}, target `{step.target}`, base `{step.base}`",
+        lines = [f"**{md_code(sample.id)}**: step {sample.step}, target {md_code(step.target)}, base {md_code(step.base)}",
                  f"points shown: {len(cloud):,} (target {n_target:,}, base {n_base:,})"
                  + (f", sampled down from more than {MAX_POINTS_SHOWN:,}" if len(cloud) == MAX_POINTS_SHOWN else "")
                  + (f"; of the rest every {_ordinal(self.shown.pixel_stride)} pixel of each row and column, "
@@ -496,7 +497,7 @@ class DatasetPanel:
             lines.append(f"GT reprojection ({label}): " + ("computing..." if sanity is None else
                                                           "not visible" if err is None else f"{err:.2f} mm mean"))
         if visible_target_px == 0:
-            lines.insert(1, f"\n> **The target `{step.target}` is fully occluded in this view.** "
+            lines.insert(1, f"\n> **The target {md_code(step.target)} is fully occluded in this view.** "
                          "Its boxes and CAD model are still drawn from the ground truth.\n")
         self.sample_info.content = "  \n".join(lines)
         self.legend.content = self._legend()

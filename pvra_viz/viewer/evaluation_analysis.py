@@ -12,12 +12,14 @@ Failures view filtered to exactly those samples (``FailuresPanel.filter_to``). T
 
 from __future__ import annotations
 
+import html
 import threading
 from pathlib import Path
 
 import numpy as np
 
 from pvra_viz import analysis, triage
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.analysis import Cell
 from pvra_viz.metrics.whatif import variant_label
 
@@ -41,7 +43,7 @@ def histogram_figure(hist: analysis.Histogram):
 
     fig = go.Figure()
     for i, (method, counts) in enumerate(hist.counts.items()):
-        fig.add_trace(go.Bar(x=hist.bin_labels, y=counts, name=method, opacity=0.55,
+        fig.add_trace(go.Bar(x=hist.bin_labels, y=counts, name=html.escape(method), opacity=0.55,
                              marker_color=PALETTE[i % len(PALETTE)]))
     threshold_at = int(round(analysis.HEADLINE_THRESHOLD / analysis.BIN_WIDTH)) - 0.5  # between two categories
     fig.add_shape(type="line", x0=threshold_at, x1=threshold_at, y0=0, y1=1, yref="paper",
@@ -60,7 +62,7 @@ def scatter_figure(comparison: analysis.Comparison):
 
     top = max([analysis.HIST_MAX, *comparison.e_a.tolist(), *comparison.e_b.tolist()])
     t = analysis.HEADLINE_THRESHOLD
-    fig = go.Figure(go.Scatter(x=comparison.e_a, y=comparison.e_b, mode="markers", text=comparison.sample_ids,
+    fig = go.Figure(go.Scatter(x=comparison.e_a, y=comparison.e_b, mode="markers", text=[html.escape(i) for i in comparison.sample_ids],
                                marker=dict(size=6, color=PALETTE[0], opacity=0.7), name="samples"))
     fig.add_shape(type="line", x0=0, y0=0, x1=top, y1=top, line=dict(color="#999", width=1))
     fig.add_shape(type="line", x0=t, x1=t, y0=0, y1=top, line=dict(dash="dash", color="#444", width=1))
@@ -68,7 +70,8 @@ def scatter_figure(comparison: analysis.Comparison):
     fig.update_layout(title=dict(text="e_step per sample: A (x) against B (y); below the diagonal B is better",
                                  font=dict(size=12)),
                       margin=dict(l=50, r=10, t=40, b=40), showlegend=False,
-                      xaxis=dict(title=f"A: {comparison.label_a}"), yaxis=dict(title=f"B: {comparison.label_b}"))
+                      xaxis=dict(title=f"A: {html.escape(comparison.label_a)}"),
+                      yaxis=dict(title=f"B: {html.escape(comparison.label_b)}"))
     return fig
 
 
@@ -164,7 +167,7 @@ class EvaluationAnalysis:
             self.parts = analysis.part_table(rows, bootstrap_interval)
             self.confusion = analysis.confusions(rows)
             self._draw_histogram()
-            self.intro.content = (f"{len(rows)} rows of `{folder.name}/samples.csv`. Choose a bin or cell below a plot "
+            self.intro.content = (f"{len(rows)} rows of {md_code(folder.name + '/samples.csv')}. Choose a bin or cell below a plot "
                                   "or table and open exactly its samples in the *Failures* view.")
             self.parts_md.content = ("#### Per step and target part\n\nCells: evaluated / samples · Step Acc@0.15d "
                                      "[95 % bootstrap interval] over the evaluated samples · median e_step\n\n"
@@ -229,7 +232,8 @@ class EvaluationAnalysis:
             self._set_choices(self.paired_list, {})
             return
         lines = ["#### Paired comparison (B - A on the samples both scored, failures as misses)", ""]
-        lines += [f"- **{c.label_a} -> {c.label_b}**: {c.summary()}" for c in pairs]
+        lines += [f"- **{md_text(c.label_a)} -> {md_text(c.label_b)}**: {c.summary()}"
+                  for c in pairs]
         self.paired_md.content = "\n".join(lines)
         options = {}
         for c in pairs:
@@ -306,7 +310,7 @@ class EvaluationAnalysis:
             rows = triage.read_samples_csv(path / "samples.csv")
         except triage.TriageError as e:
             self.session.notify("Cannot compare", str(e), error=True)
-            self.compare_md.content = f"**Cannot compare with** `{path}`: {e}"
+            self.compare_md.content = f"**Cannot compare with** {md_code(path)}: {md_text(e, MAX_MESSAGE_CHARS)}"
             return False
         with self._lock:
             self.other_path, self.other_rows = path.resolve(), rows
@@ -327,7 +331,7 @@ class EvaluationAnalysis:
                                  label_b=f"{self.other_path.name} {b}")
             self.comparison = c
             self._plot("scatter", scatter_figure(c))
-            self.compare_md.content = (f"A: `{self.folder_path}` ({a})  \nB: `{self.other_path}` ({b})  \n"
+            self.compare_md.content = (f"A: {md_code(self.folder_path)} ({md_text(a)})  \nB: {md_code(self.other_path)} ({md_text(b)})  \n"
                                        + c.markdown())
             self._set_choices(self.compare_list, {
                 f"{LIST_FIXED} ({len(c.fixed)})": (self.folder_path, c.fixed),

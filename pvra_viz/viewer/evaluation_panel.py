@@ -20,12 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
+from pvra_viz.io import remove_if_empty
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.viewer.evaluation_analysis import EvaluationAnalysis
 
 ALL = "all"
 GT_LABEL = "gt (ground-truth oracle)"
 CURVE_POINTS = 101                 # thresholds 0 .. 0.50 d
 PROGRESS_MIN_INTERVAL_S = 0.1      # GUI updates at most this often during a run
+MAX_SAMPLE_LIMIT = 10_000_000      # far past any dataset: the bound the server checks a typed limit against
 PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#7f7f7f")
 
 
@@ -99,7 +102,7 @@ class EvaluationPanel:
                 self.more = gui.add_text("More methods", initial_value="",
                                          hint="--pred specs, comma-separated: NAME=FILE.csv (BOP results), NAME=FILE (records)")
             self.steps = gui.add_dropdown("Steps", [ALL], initial_value=ALL)
-            self.limit = gui.add_number("Sample limit", initial_value=0, min=0, step=1,
+            self.limit = gui.add_number("Sample limit", initial_value=0, min=0, max=MAX_SAMPLE_LIMIT, step=1,
                                         hint="0 = every sample; N = N samples spread over the steps")
             self.out_text = gui.add_text("Output folder", initial_value="",
                                          hint="empty = a new folder in the evaluations folder (user cache or --evaluations); "
@@ -164,11 +167,11 @@ class EvaluationPanel:
         panel = self.session.panels.get("Dataset")
         dataset = getattr(panel, "dataset", None)
         if dataset is None:
-            self.dataset_info.content = ("Evaluates the dataset of the *Dataset* view (`"
-                                         f"{getattr(getattr(panel, 'path', None), 'value', 'demo')}`, opened on Run).")
+            typed = getattr(getattr(panel, "path", None), "value", "demo")
+            self.dataset_info.content = f"Evaluates the dataset of the *Dataset* view ({md_code(typed)}, opened on Run)."
             return
         self.dataset_info.content = (f"Evaluates the dataset of the *Dataset* view: **{dataset.layout}**, "
-                                     f"{len(dataset)} samples  \n`{dataset.root}`")
+                                     f"{len(dataset)} samples  \n{md_code(dataset.root)}")
         options = [ALL, *[str(s) for s in dataset.steps]]
         if list(self.steps.options) != options:
             keep = self.steps.value if self.steps.value in options else ALL
@@ -230,6 +233,7 @@ class EvaluationPanel:
 
             root, typed = self.app.evaluations_root, self.out_text.value.strip()
             out = (root / Path(typed).expanduser()) if typed else default_output_dir(dataset.root, root)
+            made = not typed or not out.exists()  # a folder this run makes goes again if it fails before writing
             try:
                 out = self.app.write_roots.check(out, "Output folder")  # a browser writes only where the app was told
                 check_output_dir(out)
@@ -245,8 +249,8 @@ class EvaluationPanel:
             self.stop_button.disabled = False
             self.progress.value = 0.0
             self.progress.visible = True
-            self.status.content = f"Starting: {len(methods)} method(s), writing to `{out}`..."
-            self._thread = threading.Thread(target=self._run, args=(dataset, methods, steps, limit, out),
+            self.status.content = f"Starting: {len(methods)} method(s), writing to {md_code(out)}..."
+            self._thread = threading.Thread(target=self._run, args=(dataset, methods, steps, limit, out, made),
                                             name="pvra-evaluate", daemon=True)
             self._thread.start()
             return True
@@ -267,7 +271,7 @@ class EvaluationPanel:
         self.progress.value = 100.0 * done / max(total, 1)
         self.status.content = f"Scored **{done} / {total}** samples in {elapsed:.1f} s (about {eta:.0f} s left)."
 
-    def _run(self, dataset, methods, steps, limit, out: Path) -> None:
+    def _run(self, dataset, methods, steps, limit, out: Path, made: bool = False) -> None:
         from pvra_viz.metrics.evaluate import evaluate
         from pvra_viz.metrics.report import write_report
         from pvra_viz.metrics.report_html import worst_tiles
@@ -279,13 +283,15 @@ class EvaluationPanel:
             write_report(result, out, tiles=worst_tiles(result, dataset, methods))  # report.html's images
         except Exception as e:  # a bad --pred spec, an unwritable folder: said in the panel, the app runs on
             self.error = f"{type(e).__name__}: {e}" if not isinstance(e, ValueError) else str(e)
-            self.status.content = f"**Evaluation failed**: {self.error}"
+            if made:
+                remove_if_empty(out)  # a failed run leaves no empty folder behind
+            self.status.content = f"**Evaluation failed**: {md_text(self.error, MAX_MESSAGE_CHARS)}"
             self.session.notify("Evaluation failed", self.error, error=True)
         else:
             self._show(result, out)
             done = "stopped early: " if result.stopped else ""
             self.status.content = (f"**Done** ({done}{result.n_done} of {result.n_samples} samples, "
-                                   f"{result.elapsed_s:.1f} s). Files in `{out}`.")
+                                   f"{result.elapsed_s:.1f} s). Files in {md_code(out)}.")
         finally:
             self.run_button.disabled = False
             self.load_button.disabled = False
@@ -304,10 +310,10 @@ class EvaluationPanel:
             result = load_evaluation(path)
         except (ValueError, OSError, KeyError, TypeError) as e:
             self.session.notify("Cannot load evaluation", str(e), error=True)
-            self.status.content = f"**Cannot load** `{path}`: {e}"
+            self.status.content = f"**Cannot load** {md_code(path)}: {md_text(e, MAX_MESSAGE_CHARS)}"
             return False
         self._show(result, path)
-        self.status.content = f"Loaded `{path}` ({result.n_done} samples x {len(result.methods)} method(s))."
+        self.status.content = f"Loaded {md_code(path)} ({result.n_done} samples x {len(result.methods)} method(s))."
         return True
 
     def _show(self, result, out: Path) -> None:

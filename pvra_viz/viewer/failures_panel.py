@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Sequence
 
 from pvra_viz import triage
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.triage import Filter, Row, TriageError
 from pvra_viz.viewer.failures_scene import FailuresScene
 from pvra_viz.viewer.failures_text import (DECOMPOSITION_COLUMNS, column_value, details_markdown, evaluation_dataset,
@@ -190,7 +191,7 @@ class FailuresPanel:
             notes = triage.notes_for(folder, owner=self.app)
         except TriageError as e:
             self.session.notify("Cannot open evaluation", str(e), error=True)
-            self.eval_info.content = f"**Cannot open** `{folder}`: {e}"
+            self.eval_info.content = f"**Cannot open** {md_code(folder)}: {md_text(e, MAX_MESSAGE_CHARS)}"
             return False
         with self._lock:
             if self.notes is not None and self._notes_changed in self.notes.listeners:
@@ -223,8 +224,8 @@ class FailuresPanel:
             dataset = evaluation_dataset(self.info)
             n_samples = len({r.sample_id for r in rows})
             self.eval_info.content = (f"**{len(rows)} rows**: {n_samples} samples x {len(methods)} method(s) "
-                                      f"({', '.join(methods)})  \n`{self.folder_path}`"
-                                      + (f"  \ndataset `{dataset}`" if dataset else ""))
+                                      f"({md_text(', '.join(methods))})  \n{md_code(self.folder_path)}"
+                                      + (f"  \ndataset {md_code(dataset)}" if dataset else ""))
             self._refresh_method_choices()
             self.refresh()
             self._show_selected(None)
@@ -280,7 +281,7 @@ class FailuresPanel:
             try:
                 f = self.current_filter()
             except ValueError as e:
-                self.summary.content = f"**{e}**"
+                self.summary.content = f"**{md_text(e, MAX_MESSAGE_CHARS)}**"
                 return
             tags = self.notes.tags() if self.notes else {}
             compare = self.compare.value
@@ -295,7 +296,7 @@ class FailuresPanel:
                 try:
                     lo, hi = parse_range(self.column_range.value, what=self.range_column.value)
                 except ValueError as e:
-                    self.summary.content = f"**{e}**"
+                    self.summary.content = f"**{md_text(e, MAX_MESSAGE_CHARS)}**"
                     return
                 rows = triage.in_column_range(rows, self.range_column.value, lo, hi)
             self.shown = rows
@@ -337,10 +338,11 @@ class FailuresPanel:
         self.prev_page.disabled = self.page == 0
         self.next_page.disabled = self.page >= n_pages - 1
         self.export_button.disabled = n == 0
-        scope = f"method **{self.method.value}**" if self.compare.value == OFF else f"**{self.compare.value}**"
+        scope = (f"method **{md_text(self.method.value)}**" if self.compare.value == OFF
+                 else f"**{md_text(self.compare.value)}**")
         total = sum(1 for r in self.rows if r.method == self.method.value)
         if self.only is not None:
-            scope, total = f"the chosen rows ({self.only[1]})", len(self.only[0])
+            scope, total = f"the chosen rows ({md_text(self.only[1])})", len(self.only[0])
         order = "worst first (no pose, then e_step from high to low)"
         self.summary.content = (f"{n} of {total} samples of {scope}, {order}"
                                 + (f"; page {self.page + 1} of {n_pages}" if n_pages > 1 else "")
@@ -364,11 +366,11 @@ class FailuresPanel:
         dataset = self._dataset()
         if dataset is None:
             return None
-        self.scene_status.content = f"Loading `{row.sample_id}`..."
+        self.scene_status.content = f"Loading {md_code(row.sample_id)}..."
         return self.scene.show(row, dataset)
 
     def _scene_drawn(self, text: str) -> None:
-        self.scene_status.content = text
+        self.scene_status.content = text  # markdown made by FailuresScene, its file-borne text escaped there
 
     def _dataset(self):
         """The evaluation's dataset (report.json's), shared with the Dataset view when it is the same."""
@@ -383,7 +385,7 @@ class FailuresPanel:
         try:
             return self.app.dataset(wanted or (dataset_panel.path.value if dataset_panel else "demo"))
         except Exception as e:  # DatasetError and friends name the folder
-            self.scene_status.content = f"**Cannot open the evaluation's dataset**: {e}"
+            self.scene_status.content = f"**Cannot open the evaluation's dataset**: {md_text(e, MAX_MESSAGE_CHARS)}"
             return None
 
     def _failure_index(self, direction: int) -> int | None:
@@ -427,7 +429,7 @@ class FailuresPanel:
         self.only = only
         self.only_info.visible = self.clear_only.visible = only is not None
         if only is not None:
-            self.only_info.content = f"**Showing {len(only[0])} chosen rows**: {only[1]}  \n(the filters above are set aside)"
+            self.only_info.content = f"**Showing {len(only[0])} chosen rows**: {md_text(only[1])}  \n(the filters above are set aside)"
 
     def _show_selected(self, row: Row | None) -> None:
         self.selected = row

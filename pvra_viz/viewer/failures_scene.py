@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from pvra_viz import roles
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.viewer import framing
 from pvra_viz.viewer.failures_text import scene_caption
 from pvra_viz.viewer.prediction_layers import PredictionLayers
@@ -90,7 +91,7 @@ class FailuresScene:
             sample, cloud = dataset.sample_with_cloud(step, index, n_points=POINTS_SHOWN, seed=0, normals=False)
         except Exception as e:  # a missing or broken sample is said in the panel, the view goes on
             self.frame.visible = False
-            self.on_drawn(f"**Cannot show `{row.sample_id}`**: {e}")
+            self.on_drawn(f"**Cannot show {md_code(row.sample_id)}**: {md_text(e, MAX_MESSAGE_CHARS)}")
             return
         if self._stale(row):
             return
@@ -120,13 +121,14 @@ class FailuresScene:
         if self.active:
             self.frame_camera()
         if method is None:
-            self.on_drawn(f"`{row.sample_id}`: ground truth only (method **{row.method}** is not loaded in the app)")
+            self.on_drawn(f"{md_code(row.sample_id)}: ground truth only (method **{md_text(row.method)}** is not loaded in the app)")
             return
-        self.on_drawn(f"`{row.sample_id}`: running **{row.method}**...")
+        self.on_drawn(f"{md_code(row.sample_id)}: running **{md_text(row.method)}**...")
         try:
             scored = self.app.methods.prediction(dataset, sample, method).result(timeout=PREDICTION_WAIT_S)
         except Exception as e:  # a timeout or a failed run: the ground truth stays drawn
-            self.on_drawn(f"`{row.sample_id}`: **{row.method}** gave no prediction ({type(e).__name__}: {e})")
+            self.on_drawn(f"{md_code(row.sample_id)}: **{md_text(row.method)}** gave no prediction "
+                         f"({type(e).__name__}: {md_text(e, MAX_MESSAGE_CHARS)})")
             return
         if self._stale(row):
             return
@@ -135,7 +137,7 @@ class FailuresScene:
             self.predictions.set_prediction(0, target, prediction.T_cam_target, prediction.T_cam_assembled)
             if prediction.T_cam_target is not None:
                 self._set_label(row, box_corners_cam(target, prediction.T_cam_target))
-        self.on_drawn(f"`{row.sample_id}`: **{row.method}** (solid boxes) beside the ground truth (dashed)")
+        self.on_drawn(f"{md_code(row.sample_id)}: **{md_text(row.method)}** (solid boxes) beside the ground truth (dashed)")
 
     def _set_label(self, row, corners: np.ndarray | None) -> None:
         """The caption just above the box (image up is -y), at its centre."""

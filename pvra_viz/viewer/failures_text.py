@@ -7,6 +7,7 @@ import json
 import re
 from pathlib import Path
 
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.triage import Row
 
 _RANGE = re.compile(r"^\s*([0-9.eE+-]*)\s*(?:-|to|\.\.)\s*([0-9.eE+-]*)\s*$")
@@ -88,11 +89,12 @@ def _num(v, fmt: str) -> str:
 def details_markdown(row: Row, rows: list[Row]) -> str:
     """The selected row's figures as a markdown table, with the other methods' e_step on the sample."""
     others = [r for r in rows if r.sample_id == row.sample_id and r.method != row.method]
-    lines = [f"**`{row.sample_id}`** (step {row.step}, target `{row.target}`, base `{row.base}`), method **{row.method}**",
+    lines = [f"**{md_code(row.sample_id)}** (step {row.step}, target {md_code(row.target)}, base {md_code(row.base)}), "
+             f"method **{md_text(row.method)}**",
              "", "| figure | value |", "|---|---|",
              f"| T/A MSSD | {_num(row.mssd_target_mm, '.2f')} / {_num(row.mssd_assembly_mm, '.2f')} mm |",
              f"| e_target / e_assembly | {_num(row.e_target, '.4f')} / {_num(row.e_assembly, '.4f')} |",
-             f"| e_step | {_num(row.e_step, '.4f')} ({row.outcome}) |",
+             f"| e_step | {_num(row.e_step, '.4f')} ({md_text(row.outcome)}) |",
              f"| IoU target / base | {_num(row.iou_target, '.3f')} / {_num(row.iou_base, '.3f')} |",
              f"| time | {'-' if row.time_s is None else format(row.time_s * 1e3, '.0f') + ' ms'} |"]
     if any(hasattr(row, c) for c in DECOMPOSITION_COLUMNS):
@@ -100,9 +102,10 @@ def details_markdown(row: Row, rows: list[Row]) -> str:
             t, a = column_value(row, f"target_{key}"), column_value(row, f"assembly_{key}")
             lines.append(f"| {name} T / A | {_num(t, fmt)} / {_num(a, fmt)} {unit} |")
     if row.failure:
-        lines.append(f"| failure | {row.failure} |")
+        lines.append(f"| failure | {md_text(row.failure, MAX_MESSAGE_CHARS)} |")
     for o in others:
-        lines.append(f"| {o.method}: e_step | {_num(o.e_step, '.4f')} ({o.outcome}{', ' + o.failure if o.failure else ''}) |")
+        failure = ", " + o.failure if o.failure else ""
+        lines.append(f"| {md_text(o.method)}: e_step | {_num(o.e_step, '.4f')} ({md_text(o.outcome + failure)}) |")
     return "\n".join(lines)
 
 

@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 
 from pvra_viz.io import UnsafePathError
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.keypoints.annotation import KeypointEditError, ManualOverwriteError
 from pvra_viz.keypoints.files import KeypointFileError
 from pvra_viz.keypoints.fps import SOURCES, FPSSettings
@@ -143,7 +144,7 @@ class KeypointPanel:
             return self.store.edit(self.kit, part, fn, client_id=self.client.client_id)
         except ManualOverwriteError as e:
             if force_retry is not None:
-                self._confirm_overwrite(str(e), force_retry)
+                self._confirm_overwrite(md_text(e, MAX_MESSAGE_CHARS), force_retry)
             else:
                 self._error(f"Cannot {what}", e)
         except EDIT_ERRORS as e:
@@ -351,7 +352,7 @@ class KeypointPanel:
                                                 client_id=self.client.client_id)
         except UnsavedEditsError as e:
             self._confirm_overwrite(
-                f"The upload **{zip_name}** would replace unsaved edits of **{', '.join(e.parts)}** "
+                f"The upload **{md_text(zip_name)}** would replace unsaved edits of **{md_text(', '.join(e.parts))}** "
                 "(never exported). The upload can be undone per part.",
                 lambda: self.upload_zip(zip_name, data, replace_unsaved=True),
                 title="Replace unsaved edits?", ok_label="Replace")
@@ -392,7 +393,7 @@ class KeypointPanel:
         name = f"{kit.name}_keypoints.zip" if all_parts else f"{kit.name}_{part}_keypoints.zip"
         self.client.send_file_download(name, data, save_immediately=True)
 
-    def _confirm_overwrite(self, message: str, retry: Callable[[], None], title: str = "Overwrite manual keypoints?",
+    def _confirm_overwrite(self, message_md: str, retry: Callable[[], None], title: str = "Overwrite manual keypoints?",
                            ok_label: str = "Overwrite") -> None:
         gui = self.client.gui
         with self._lock:
@@ -401,7 +402,7 @@ class KeypointPanel:
             modal = gui.add_modal(title)
             self._modal = modal
         with modal:
-            gui.add_markdown(message)
+            gui.add_markdown(message_md)  # markdown whose file-borne text the caller escaped
             ok = gui.add_button(ok_label, color="red")
             cancel = gui.add_button("Cancel")
 
@@ -487,7 +488,7 @@ class KeypointPanel:
                     mesh_changed = ann.mesh_changed
                     part = ann.part
             except EDIT_ERRORS as e:
-                self.status.content = f"**cannot load the keypoints of `{part_name}`**: {e}"
+                self.status.content = f"**cannot load the keypoints of {md_code(part_name)}**: {md_text(e, MAX_MESSAGE_CHARS)}"
                 return
             uids = [kp.uid for kp in state.keypoints]
             if self.selected_uid not in uids:
@@ -539,26 +540,26 @@ class KeypointPanel:
         self.redo_button.disabled = n_redo == 0
 
         mark = "**● unsaved changes**" if dirty else "saved"
-        lines = [f"**{kit.name} / {part.name}**: {state.k} keypoints, diameter {part.diameter_mm:.1f} mm — {mark}"]
+        lines = [f"**{md_text(kit.name)} / {md_text(part.name)}**: {state.k} keypoints, diameter {part.diameter_mm:.1f} mm — {mark}"]
         if mesh_changed:
             lines.append("⚠ the mesh changed since these keypoints were made (its geometry hash differs): check them")
-        lines.extend(f"⚠ {n}" for n in notes)
+        lines.extend(f"⚠ {md_text(n, MAX_MESSAGE_CHARS)}" for n in notes)
         self.status.content = "  \n".join(lines)
-        self.history.content = (f"undo: {undo_label or '—'} ({n_undo}) · redo: {redo_label or '—'} ({n_redo})")
+        self.history.content = (f"undo: {md_text(undo_label or '—')} ({n_undo}) · redo: {md_text(redo_label or '—')} ({n_redo})")
         rows = ["| # | x | y | z (mm) | origin | fixed |", "|---|---|---|---|---|---|"]
         for i, kp in enumerate(state.keypoints):
             x, y, z = (np.array(kp.position) * 1000.0)
             mark_i = " ⚠" if i in flagged else ""
             name = f"**#{i}**" if kp.uid == self.selected_uid else f"#{i}"
-            rows.append(f"| {name}{mark_i} | {x:.3f} | {y:.3f} | {z:.3f} | {kp.origin} | {'yes' if kp.fixed else ''} |")
+            rows.append(f"| {name}{mark_i} | {x:.3f} | {y:.3f} | {z:.3f} | {md_text(kp.origin)} | {'yes' if kp.fixed else ''} |")
         self.table.content = "\n".join(rows)
         if checks:
-            items = [("⚠ " if c.severity == "warning" else "ℹ ") + c.message for c in checks]
+            items = [("⚠ " if c.severity == "warning" else "ℹ ") + md_text(c.message, MAX_MESSAGE_CHARS) for c in checks]
             self.checks_md.content = "**Checks**\n\n" + "\n".join(f"- {t}" for t in items)
         else:
             self.checks_md.content = "**Checks**: all pass"
         try:
             folder = self.store.folder(kit.name, part.name)
-            self.files_md.content = f"export folder: `{folder}`"
+            self.files_md.content = f"export folder: {md_code(folder)}"
         except UnsafePathError as e:
-            self.files_md.content = f"⚠ cannot export: {e}"
+            self.files_md.content = f"⚠ cannot export: {md_text(e, MAX_MESSAGE_CHARS)}"

@@ -20,6 +20,7 @@ from concurrent.futures import Future
 import numpy as np
 
 from pvra_viz import roles
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.viewer import draw
 from pvra_viz.viewer.prediction_layers import (CONFUSION_HEX, CONFUSION_NAMES, GT_KEYPOINT_HEX, MODE_HEX,
                                                PREDICTION_COLOURINGS, VOTE_INLIER_HEX, VOTE_OUTLIER_HEX,
@@ -103,7 +104,7 @@ class PredictionPanel:
         """Load a method typed in the panel. A bad file is a red notification naming it; nothing else changes."""
         dataset = self.dp.dataset
         kit = dataset.kit if dataset is not None else self.app.kit
-        self.status.content = f"Loading `{text.strip()}`..."
+        self.status.content = f"Loading {md_code(text.strip())}..."
         try:
             method = self.registry.load("auto", text, dataset=dataset, kit=kit)
         except MethodLoadError as e:
@@ -308,10 +309,10 @@ class PredictionPanel:
         methods = self.registry.methods()
         if not methods:
             note = getattr(self.registry, "default_note", None) or "No method loaded."
-            self.status.content = (f"{note}  \nType a checkpoint file, `package.module:factory` or `NAME=FILE` "
+            self.status.content = (f"{md_text(note, MAX_MESSAGE_CHARS)}  \nType a checkpoint file, `package.module:factory` or `NAME=FILE` "
                                    "of predictions, then *Load method*.")
         elif self.running and self.sample is not None:
-            self.status.content = f"Running {', '.join(sorted(self.running))} on `{self.sample.id}`..."
+            self.status.content = f"Running {md_text(', '.join(sorted(self.running)))} on {md_code(self.sample.id)}..."
         else:
             self.status.content = f"{len(methods)} method{'s' if len(methods) > 1 else ''} loaded."
 
@@ -319,13 +320,13 @@ class PredictionPanel:
         lines = []
         for method in self.registry.methods():
             if method.name in self.running:
-                lines.append(f"**{method.name}**: running...")
+                lines.append(f"**{md_text(method.name)}**: running...")
                 continue
             prediction, scores, error = self.shown_prediction(method)
             if prediction is None:
                 continue
             if not self.results[method.name].is_scored:
-                lines.append(f"**{method.name}**: scoring...")
+                lines.append(f"**{md_text(method.name)}**: scoring...")
                 continue
             lines.append(caption_line(method.name, prediction, scores, error))
             self._label_boxes(method, prediction, scores)
@@ -335,7 +336,7 @@ class PredictionPanel:
             points = predicted_points(self.sample, scored.prediction)
             if points is not None:
                 counts = np.bincount(role_confusion(points[1], points[2]), minlength=4)
-                lines.append(f"roles of {method.name}'s {len(points[1]):,} points: "
+                lines.append(f"roles of {md_text(method.name)}'s {len(points[1]):,} points: "
                              + ", ".join(f"{CONFUSION_NAMES[i].split(' (')[0]} {counts[i]:,}" for i in range(4)))
         self.caption.content = "  \n".join(lines)
 
@@ -474,22 +475,22 @@ def caption_line(name: str, prediction, scores, error: str | None) -> str:
 
     if scores is None:
         if not prediction.has_pose:
-            return f"**{name}**: no pose: {prediction.failure or 'no reason given'}"
-        return f"**{name}**: pose drawn; metrics unavailable ({error})"
+            return f"**{md_text(name)}**: no pose: {md_text(prediction.failure or 'no reason given', MAX_MESSAGE_CHARS)}"
+        return f"**{md_text(name)}**: pose drawn; metrics unavailable ({md_text(error, MAX_MESSAGE_CHARS)})"
 
     def mm(value):
         return "-" if value is None else f"{value:.1f}"
 
-    parts = [f"**{name}**: T/A: {mm(scores.mssd_target_mm)}/{mm(scores.mssd_assembly_mm)} mm"]
+    parts = [f"**{md_text(name)}**: T/A: {mm(scores.mssd_target_mm)}/{mm(scores.mssd_assembly_mm)} mm"]
     if scores.e_step is not None:
         verdict = "**pass**" if scores.passed else "**fail**"
         parts.append(f"e_step = {scores.e_step:.3f}, {verdict} at {HEADLINE_THRESHOLD:g} d")
     else:
-        parts.append(f"no pose: {scores.failure or prediction.failure or 'no reason given'}")
+        parts.append(f"no pose: {md_text(scores.failure or prediction.failure or 'no reason given', MAX_MESSAGE_CHARS)}")
     parts.append("SSA -" if scores.ssa is None else f"SSA {scores.ssa:.3f}")
     text = ", ".join(parts)
     if prediction.info and prediction.info.get("refit_disabled"):
-        off = "; ".join(f"{'KpOF' if h == 'target' else 'AKpOF'} {', '.join(map(str, v))}"
+        off = "; ".join(f"{'KpOF' if h == 'target' else 'AKpOF'} {md_text(', '.join(map(str, v)))}"
                         for h, v in prediction.info["refit_disabled"].items())
         text += f" (refit without keypoints {off})"
     return text

@@ -22,6 +22,14 @@ from websockets.sync.client import connect
 @contextlib.contextmanager
 def headless_tab(app, timeout_s: float = 60.0) -> Iterator[object]:
     """The ClientSession of a new websocket connection to ``app``, closed on exit."""
+    with headless_socket_tab(app, timeout_s) as (session, _send):
+        yield session
+
+
+@contextlib.contextmanager
+def headless_socket_tab(app, timeout_s: float = 60.0):
+    """(ClientSession, send): ``send(message)`` puts a viser message on the wire as this tab, as a
+    page (or any program on loopback) can."""
     before = set(app.sessions)
     port = app.server.get_port()
     ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
@@ -47,7 +55,10 @@ def headless_tab(app, timeout_s: float = 60.0) -> Iterator[object]:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no client session appeared for port {port} within {timeout_s} s")
             time.sleep(0.02)
-        yield app.sessions[(set(app.sessions) - before).pop()]
+        def send(message) -> None:  # a viser Message, or the raw dict a hostile client may put on the wire
+            ws.send(msgspec.msgpack.encode(message if isinstance(message, dict) else message.as_serializable_dict()))
+
+        yield app.sessions[(set(app.sessions) - before).pop()], send
     finally:
         ws.close()
         reader.join(timeout=10)

@@ -60,8 +60,10 @@ def snapshot(handle) -> tuple:
             tuple(getattr(handle, "options", ()) or ()), getattr(handle, "disabled", False))
 
 
-def test_every_input_of_every_view_refuses_what_it_was_not_made_for(tiny_dataset):
-    app = ViewerApp(load_kit("demo"), port=0, data=str(tiny_dataset))
+def test_every_input_of_every_view_refuses_what_it_was_not_made_for(tiny_dataset, tmp_path):
+    # Its own annotations folder: a click that got through would write keypoints there, never in the repo's.
+    app = ViewerApp(load_kit("demo"), port=0, data=str(tiny_dataset), annotations_root=tmp_path / "annotations",
+                    evaluations_root=tmp_path / "evaluations")
     try:
         with headless_socket_tab(app) as (session, send):
             told: list[str] = []

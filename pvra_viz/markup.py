@@ -8,13 +8,16 @@ itself (sample ids, method names and specs, failure reasons, tags, notes, kit an
 paths, checkpoint fields, error messages that quote any of them) goes through one of these before
 it is put into markdown:
 
-- :func:`md_text`: running text or a table cell. Every ASCII punctuation character becomes a
-  numeric character reference (``<`` -> ``&#60;``), which markdown decodes to a plain character
-  of a text node; with no literal punctuation left, no markdown or HTML construct can start
-  (tags, links, images, autolinks, emphasis, table pipes, code spans). Line breaks and control
-  characters become spaces (a table row stays one row).
-- :func:`md_code`: the same text in monospace (raw ``<code>`` around :func:`md_text`: inside a
-  backtick code span references are not decoded, and a backtick in the text would end it).
+- :func:`md_text`: running text or a table cell. ``<``, ``>`` and ``&`` become ``&lt;``, ``&gt;``,
+  ``&amp;`` (no tag, no entity); the characters that open a markdown construct inside a line
+  (`` ` * ~ [ ] | \\ ``, ``_`` unless inside a word) get a backslash; the starts of an autolink
+  (``://``, ``www.``, ``@``) and of a block (``#``, ``>``, ``-``, ``1.`` first in a line) are
+  broken the same way. What is left can only be text, and report.md stays readable as a file
+  (``icp-gt``, ``stage_2/0`` unchanged). Line breaks and control characters become spaces (a
+  table row stays one row).
+- :func:`md_code`: the same text in monospace (a backtick code span, whose content markdown never
+  parses, or raw ``<code>`` around :func:`md_text` when a backtick or ``|`` in the text would end
+  the span or split a table cell).
 - :func:`md_block`: a multi-line message (a traceback) as a fenced code block whose fence is
   longer than any run of backticks in it.
 
@@ -26,13 +29,14 @@ functions; report.html escapes with ``html.escape`` (it writes HTML, not markdow
 from __future__ import annotations
 
 import re
-import string
 import unicodedata
 
 MAX_CHARS = 300
 MAX_BLOCK_CHARS = 4000
 MAX_MESSAGE_CHARS = 1000  # an error message quoting a file: longer than a name, still bounded
-_PUNCTUATION = frozenset(string.punctuation)
+_HTML = {"<": "&lt;", ">": "&gt;", "&": "&amp;"}
+_BACKSLASHED = frozenset("\\`*~[]|")
+_BLOCK_START = re.compile(r"^(\s*)(?=[#>+=-]|\d+[.)])")
 _BACKTICKS = re.compile(r"`+")
 
 
@@ -43,28 +47,54 @@ def _clip(value: object, max_chars: int) -> str:
     return text
 
 
-def _char(c: str) -> str:
-    if c in _PUNCTUATION:
-        return f"&#{ord(c)};"
-    if c.isspace() or unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp"):
-        return " "
-    return c
+def _is_control(c: str) -> bool:
+    return unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp")
 
 
 def md_text(value: object, max_chars: int = MAX_CHARS) -> str:
     """``value`` as markdown that renders as exactly its text (one line, at most ``max_chars``)."""
-    return "".join(_char(c) for c in _clip(value, max_chars))
+    text = "".join(" " if c.isspace() or _is_control(c) else c for c in _clip(value, max_chars))
+    out = []
+    for i, c in enumerate(text):
+        if c in _HTML:
+            out.append(_HTML[c])
+        elif c in _BACKSLASHED:
+            out.append("\\" + c)
+        elif c == "_" and not (0 < i < len(text) - 1 and text[i - 1].isalnum() and text[i + 1].isalnum()):
+            out.append("\\_")  # inside a word (stage_2) an underscore cannot start emphasis
+        elif c == ":" and text.startswith("//", i + 1):
+            out.append("\\:")  # http:// : no autolink
+        elif c == "." and i >= 3 and text[i - 3:i].lower() == "www":
+            out.append("\\.")  # www. : no autolink
+        elif c == "@":
+            out.append("\\@")  # an e-mail address: no mailto link
+        else:
+            out.append(c)
+    escaped = "".join(out)
+    match = _BLOCK_START.match(escaped)
+    if match:  # a heading, quote, list item or rule if this text starts a line: its first mark escaped
+        head = match.end()
+        digits = re.match(r"\d+", escaped[head:])
+        at = head + (digits.end() if digits else 0)
+        escaped = escaped[:at] + "\\" + escaped[at:]
+    if escaped.startswith(" "):
+        escaped = "&#32;" + escaped[1:]  # four leading spaces would make a code block
+    return escaped
 
 
 def md_code(value: object, max_chars: int = MAX_CHARS) -> str:
-    """``value`` in monospace, as markdown that renders as exactly its text."""
-    return f"<code>{md_text(value, max_chars)}</code>"
+    """``value`` in monospace, as markdown that renders as exactly its text: a backtick code span
+    (its content is never parsed: no tag, link or emphasis) when the text holds no backtick to end
+    it and no ``|`` to split a table cell; else raw ``<code>`` around :func:`md_text`."""
+    text = "".join(" " if c.isspace() or _is_control(c) else c for c in _clip(value, max_chars))
+    if "`" not in text and "|" not in text and text.strip():
+        return f"`{text}`"
+    return f"<code>{md_text(text, max_chars=len(text))}</code>"
 
 
 def md_block(value: object, max_chars: int = MAX_BLOCK_CHARS) -> str:
     """A multi-line ``value`` as a fenced code block (its lines kept, nothing in it interpreted)."""
-    text = "".join(c if c == "\n" or not (unicodedata.category(c) in ("Cc", "Cf") or c in "\u2028\u2029") else " "
-                   for c in _clip(value, max_chars).replace("\r\n", "\n"))
+    text = "".join(c if c == "\n" or not _is_control(c) else " " for c in _clip(value, max_chars).replace("\r\n", "\n"))
     longest = max((len(m.group()) for m in _BACKTICKS.finditer(text)), default=0)
     fence = "`" * max(3, longest + 1)
     return f"{fence}\n{text}\n{fence}"

@@ -1,13 +1,14 @@
 """pvra_viz.markup: untrusted text in markdown renders as exactly that text, and nothing else.
 
 The browser half (no element made, no script run, in every view) is
-tests/browser/test_hostile_text_browser.py; this file checks the strings themselves, and that
-a CommonMark + GFM parser (markdown-it, as react-markdown parses the same grammar) makes only text
-of them."""
+tests/browser/test_hostile_text_browser.py; this file renders the helpers' output with a
+CommonMark + GFM-tables parser that passes raw HTML through (markdown-it, the grammar
+react-markdown parses in viser) and checks that only text comes out, the very text given."""
 
 from __future__ import annotations
 
 import html
+import re
 
 import pytest
 
@@ -20,38 +21,19 @@ HOSTILE = [
     '<img src=x onerror="window.__pvra_xss=1">',
     "[click](javascript:alert(1))",
     "![pixel](http://127.0.0.1:1/track.png)",
-    "www.example.com and http://example.com/x and someone@example.com",
+    "<http://example.com/auto>",
     "a | b | c",
-    "`code` ``two`` *em* _em_ **strong** ~~del~~ # heading",
+    "`code` ``two`` *em* _em_ **strong** ~~del~~ \\*not\\* x_y_z",
+    "# heading",
+    "- item",
+    "12. item",
+    "> quote",
+    "    four spaces",
     "line one\nline two\r\n- a list\n> quote",
-    "{alert(1)} &amp; &#60;script&#62;",
+    "&amp; &#60;script&#62; &lt;b&gt;",
     "x" * 10_000,
 ]
-
-
-@pytest.mark.parametrize("value", HOSTILE)
-def test_md_text_leaves_no_markdown_or_html_syntax_and_reads_back_as_the_text(value):
-    out = md_text(value, max_chars=len(value))
-    assert not any(c in out for c in "<>[]()!`*_~|{}\n\r:@") or set(value) <= {"x"}
-    expected = value.replace("\n", " ").replace("\r", " ")
-    assert html.unescape(out) == expected
-
-
-def test_a_long_string_is_cut_and_says_how_much_was_left_out():
-    out = html.unescape(md_text("x" * 10_000))
-    assert out.startswith("x" * MAX_CHARS) and "9,700 more characters" in out
-
-
-def test_md_code_is_monospace_around_the_escaped_text():
-    out = md_code("a_b <c>")
-    assert out == "<code>a&#95;b &#60;c&#62;</code>"
-
-
-def test_md_block_keeps_lines_and_fences_past_any_backtick_run():
-    out = md_block("Traceback:\n  ```\n  ````x\nend")
-    fence = out.splitlines()[0]
-    assert fence == "`````" and out.endswith("\n`````")
-    assert out.splitlines()[1:-1] == ["Traceback:", "  ```", "  ````x", "end"]
+PLAIN = ["icp-gt", "refine-pvra", "stage_2/0", "sun_gear", "/tmp/evals/demo-2026", "T/A 1.5 mm, e_step 0.101 (pass)"]
 
 
 def _markdown_it():
@@ -59,13 +41,42 @@ def _markdown_it():
     return markdown_it.MarkdownIt("commonmark", {"html": True}).enable("table").enable("strikethrough")
 
 
-@pytest.mark.parametrize("value", HOSTILE)
-def test_a_gfm_parser_with_raw_html_makes_only_text_of_it(value):
+def _text_of(rendered: str) -> str:
+    return html.unescape(re.sub(r"<[^>]+>", "", rendered))
+
+
+@pytest.mark.parametrize("value", HOSTILE + PLAIN)
+def test_md_text_renders_as_exactly_the_text_in_a_paragraph_and_in_a_table_cell(value):
     md = _markdown_it()
-    for source in (f"before {md_text(value)} after", f"| a | b |\n|---|---|\n| {md_text(value)} | {md_code(value)} |"):
-        rendered = md.render(source)
-        tags = {t for t in ("<iframe", "<img", "<a ", "<script", "<em", "<strong", "<del", "<h1", "<li", "<blockquote")
-                if t in rendered}
-        assert not tags, (value, rendered)
-        if "|" in source.splitlines()[0]:
-            assert rendered.count("<td>") == 2, rendered  # one row, two cells: no pipe split a cell
+    expected = " ".join(value.replace("\r", " ").split(" ")).replace("\n", " ")[:MAX_CHARS]
+    rendered = md.render(md_text(value))
+    assert re.findall(r"<(\w+)", rendered) == ["p"], rendered  # one paragraph, no other element
+    assert _text_of(rendered).strip().startswith(expected.strip()), rendered
+    table = md.render(f"| a | b |\n|---|---|\n| {md_text(value)} | {md_code(value)} |")
+    assert table.count("<td>") == 2 and table.count("<tr>") == 2, table  # no pipe or newline split the row
+    tags = set(re.findall(r"<(\w+)", table)) - {"table", "thead", "tbody", "tr", "th", "td", "code"}
+    assert not tags, table
+
+
+@pytest.mark.parametrize("value", PLAIN)
+def test_plain_names_stay_readable_in_a_markdown_file(value):
+    assert md_text(value) == value  # report.md read in a terminal: no entities for ordinary names
+
+
+def test_a_long_string_is_cut_and_says_how_much_was_left_out():
+    out = md_text("x" * 10_000)
+    assert out.startswith("x" * MAX_CHARS) and out.endswith("(9,700 more characters)")
+
+
+def test_md_code_is_a_code_span_unless_a_backtick_or_pipe_would_break_out():
+    assert md_code("a_b <c>") == "`a_b <c>`"
+    assert md_code("a`b | c") == "<code>a\\`b \\| c</code>"
+
+
+def test_md_block_keeps_lines_and_fences_past_any_backtick_run():
+    out = md_block("Traceback:\n  ```\n  ````x\nend <b>")
+    fence = out.splitlines()[0]
+    assert fence == "`````" and out.endswith("\n`````")
+    assert out.splitlines()[1:-1] == ["Traceback:", "  ```", "  ````x", "end <b>"]
+    rendered = _markdown_it().render(out)
+    assert re.findall(r"<(\w+)", rendered) == ["pre", "code"] and "&lt;b&gt;" in rendered

@@ -317,4 +317,5 @@ def test_a_nan_or_inf_in_a_records_file_is_that_samples_failure_and_the_rest_is_
     assert bad2["e_step"] == "" and f"{records}: line 4: field 'T_cam_assembled'.R: non-finite number" in bad2["failure"]
     assert sum(r["e_step"] != "" for r in rows.values()) == 6
     md = (out / "report.md").read_text()
-    assert "2 prediction row(s) held a NaN or inf and were not scored" in md and bad2["failure"] in md
+    # As markdown text: the brackets of the quoted row escaped, so that it renders as the file's text.
+    assert "2 prediction row(s) held a NaN or inf and were not scored" in md and md_text(bad2["failure"], 1000) in md

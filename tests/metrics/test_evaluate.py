@@ -14,6 +14,7 @@ import pytest
 from pvra_viz.cli import main
 from pvra_viz.datasets import open_dataset
 from pvra_viz.datasets.bop import bop_obj_ids
+from pvra_viz.markup import md_text
 from pvra_viz.metrics import evaluate as evaluate_module
 from pvra_viz.metrics.evaluate import evaluate
 from pvra_viz.metrics.report import OUTPUT_FILES, load_evaluation, write_report

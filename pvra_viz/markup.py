@@ -10,9 +10,9 @@ it is put into markdown:
 
 - :func:`md_text`: running text or a table cell. ``<``, ``>`` and ``&`` become ``&lt;``, ``&gt;``,
   ``&amp;`` (no tag, no entity); the characters that open a markdown construct inside a line
-  (`` ` * ~ [ ] | \\ ``, ``_`` unless inside a word) get a backslash; the starts of an autolink
-  (``://``, ``www.``, ``@``) and of a block (``#``, ``>``, ``-``, ``1.`` first in a line) are
-  broken the same way. What is left can only be text, and report.md stays readable as a file
+  (`` ` * ~ [ ] | \\ ``, ``_`` unless inside a word) get a backslash, and so do the starts of a
+  block (``#``, ``>``, ``-``, ``1.`` first in a line); an invisible word joiner breaks the
+  patterns GFM links with no syntax at all (``://``, ``www.``, ``@``). What is left can only be text, and report.md stays readable as a file
   (``icp-gt``, ``stage_2/0`` unchanged). Line breaks and control characters become spaces (a
   table row stays one row).
 - :func:`md_code`: the same text in monospace (a backtick code span, whose content markdown never
@@ -35,6 +35,7 @@ MAX_CHARS = 300
 MAX_BLOCK_CHARS = 4000
 MAX_MESSAGE_CHARS = 1000  # an error message quoting a file: longer than a name, still bounded
 _HTML = {"<": "&lt;", ">": "&gt;", "&": "&amp;"}
+WORD_JOINER = "\u2060"
 _BACKSLASHED = frozenset("\\`*~[]|")
 _BLOCK_START = re.compile(r"^(\s*)(?=[#>+=-]|\d+[.)])")
 _BACKTICKS = re.compile(r"`+")
@@ -62,12 +63,12 @@ def md_text(value: object, max_chars: int = MAX_CHARS) -> str:
             out.append("\\" + c)
         elif c == "_" and not (0 < i < len(text) - 1 and text[i - 1].isalnum() and text[i + 1].isalnum()):
             out.append("\\_")  # inside a word (stage_2) an underscore cannot start emphasis
-        elif c == ":" and text.startswith("//", i + 1):
-            out.append("\\:")  # http:// : no autolink
-        elif c == "." and i >= 3 and text[i - 3:i].lower() == "www":
-            out.append("\\.")  # www. : no autolink
-        elif c == "@":
-            out.append("\\@")  # an e-mail address: no mailto link
+        elif (c == ":" and text.startswith("//", i + 1)) or (c == "." and text[max(0, i - 3):i].lower() == "www") \
+                or c == "@":
+            # GFM links bare URLs and addresses in the decoded text (remark's autolink literal is a
+            # find-and-replace over text nodes), so no escape stops it: an invisible word joiner
+            # before the mark breaks the pattern, and the text reads the same.
+            out.append(WORD_JOINER + c)
         else:
             out.append(c)
     escaped = "".join(out)

@@ -12,7 +12,7 @@ import re
 
 import pytest
 
-from pvra_viz.markup import MAX_CHARS, md_block, md_code, md_text
+from pvra_viz.markup import MAX_CHARS, WORD_JOINER, md_block, md_code, md_text
 
 # The strings of issue 27: each would make an element, a link, a load or a broken table if
 # interpolated as it is.
@@ -22,6 +22,7 @@ HOSTILE = [
     "[click](javascript:alert(1))",
     "![pixel](http://127.0.0.1:1/track.png)",
     "<http://example.com/auto>",
+    "www.example.com and http://example.com/x and someone@example.com",
     "a | b | c",
     "`code` ``two`` *em* _em_ **strong** ~~del~~ \\*not\\* x_y_z",
     "# heading",
@@ -38,11 +39,14 @@ PLAIN = ["icp-gt", "refine-pvra", "stage_2/0", "sun_gear", "/tmp/evals/demo-2026
 
 def _markdown_it():
     markdown_it = pytest.importorskip("markdown_it")  # markdown-it-py: a test dependency
-    return markdown_it.MarkdownIt("commonmark", {"html": True}).enable("table").enable("strikethrough")
+    md = (markdown_it.MarkdownIt("commonmark", {"html": True, "linkify": True})
+          .enable("table").enable("strikethrough").enable("linkify"))
+    md.linkify.set({"fuzzy_link": False, "fuzzy_email": True})  # as GFM: links www., scheme:// and addresses
+    return md
 
 
 def _text_of(rendered: str) -> str:
-    return html.unescape(re.sub(r"<[^>]+>", "", rendered))
+    return html.unescape(re.sub(r"<[^>]+>", "", rendered)).replace(WORD_JOINER, "")
 
 
 @pytest.mark.parametrize("value", HOSTILE + PLAIN)

@@ -160,3 +160,11 @@ def test_two_processes_tagging_one_evaluation_lose_no_edit(tmp_path):
         assert not missing, f"process {who}'s tags of samples {missing} were lost"
     assert sorted(stored["shared/0"]) == sorted(f"tag {w} {i}" for w in ("a", "b") for i in range(n))
     assert not [p.name for p in tmp_path.iterdir() if p.name.endswith(".pvra-tmp")]
+
+
+def test_exported_cells_that_a_spreadsheet_would_run_are_quoted():
+    from pvra_viz.triage import spreadsheet_safe
+
+    for formula in ("=HYPERLINK(\"http://x\",\"y\")", "+1+1", "-2+3", "@SUM(A1)", "\tx", "\rx"):
+        assert spreadsheet_safe(formula) == "'" + formula
+    assert spreadsheet_safe("stage_2/0") == "stage_2/0" and spreadsheet_safe(None) == ""

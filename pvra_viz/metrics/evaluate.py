@@ -150,7 +150,7 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
     ``jobs`` resolve the specs under the same decision, never a wider one.
     """
     from pvra_viz.datasets import open_dataset
-    from pvra_viz.predictors.method_types import Method
+    from pvra_viz.predictors.method_types import Method, MethodError
     from pvra_viz.predictors.methods import method_from_predictor, resolve_methods
 
     t0 = time.perf_counter()
@@ -174,6 +174,10 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
             if missing:
                 raise ValueError(f"jobs > 1 rebuilds each method in a worker process from its --pred spec; "
                                  f"{', '.join(missing)} has none (run it with jobs=1)")
+            plugins = [m.name for m in method_objs if m.kind == "plugin"]
+            if plugins and not allow_plugins:
+                raise MethodError(f"jobs > 1 imports the code of {', '.join(plugins)} again in each worker process, "
+                                  "and this caller did not allow plugins (allow_plugins); run it with jobs=1")
             _run_parallel(dataset, [m.spec for m in method_objs], keys, jobs, result, progress, stop, allow_plugins)
         else:
             for done, key in enumerate(keys, start=1):
@@ -229,7 +233,11 @@ def _run_parallel(dataset, specs: list[str], keys, jobs: int, result: Evaluation
                                initargs=(str(dataset.root), dataset.kit, getattr(dataset, "split", None), specs,
                                          allow_plugins))
     try:
-        pending = {pool.submit(_worker_run, c) for c in chunks}
+        try:
+            pending = {pool.submit(_worker_run, c) for c in chunks}
+        except BrokenProcessPool as e:  # a worker could not start (its initialiser failed)
+            raise EvaluationError(f"the worker processes of --jobs {jobs} could not start: {e}; "
+                                  "run with --jobs 1 to see the error") from None
         while pending:
             if _stop_requested(stop):
                 result.stopped = True

@@ -126,15 +126,21 @@ _TRUE = {"1", "true", "yes", "pass", "True"}
 
 
 def _float(text: str, where, column: str) -> float | None:
-    """A number cell; '' (and nan/none) = missing. ``where()`` names the line, built only on error."""
-    if not text or text in ("nan", "NaN", "none", "None", "null"):
+    """A number cell; '' (and none / null) = missing. ``where()`` names the line, built only on error.
+    NaN or inf is refused with the line: evaluate writes an empty cell for a missing figure, so a
+    non-finite one is a hand edit that would otherwise skew every figure of its column."""
+    if not text or text in ("none", "None", "null"):
         return None
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         if text.strip() == "":
             return None
         raise TriageError(f"{where()}: column {column!r} must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise TriageError(f"{where()}: column {column!r} is {text!r}; leave the cell empty where there is no figure "
+                          "(a sample without a pose)")
+    return value
 
 
 def read_samples_csv(path: str | Path) -> list[Row]:

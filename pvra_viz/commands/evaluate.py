@@ -49,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="score N samples spread over the (chosen) steps")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (new, empty, or a previous evaluate output)")
     parser.add_argument("--jobs", type=_positive, default=1, metavar="N", help="worker processes (default 1)")
+    parser.add_argument("--accuracy-interval", choices=("wilson", "clopper-pearson"), default="wilson",
+                        help="the 95 %% interval of each accuracy: Wilson's score interval (default) or "
+                             "Clopper-Pearson's exact one (wider, never below 95 %% coverage)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -115,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
             bar.close()
         for m in methods:
             m.close()
+    result.accuracy_interval = args.accuracy_interval
     try:
         paths = write_report(result, args.out, tiles=tiles)
     except (OutputDirError, OSError) as e:

@@ -52,6 +52,7 @@ class EvaluationResult:
     unreadable: dict[str, str] = field(default_factory=dict)  # sample id -> why it could not be read
     stopped: bool = False           # stopped before every sample was scored
     elapsed_s: float = 0.0
+    accuracy_interval: str = "wilson"  # the accuracies' 95 % interval: 'wilson' or 'clopper-pearson' (exact)
 
     @property
     def method_names(self) -> list[str]:
@@ -67,12 +68,13 @@ class EvaluationResult:
 
     def overall(self) -> dict[str, dict]:
         """Table 2's figures per method over every scored sample."""
-        return {m: summarise(self.scores_of(m)) for m in self.method_names}
+        return {m: summarise(self.scores_of(m), accuracy_interval=self.accuracy_interval) for m in self.method_names}
 
     def per_step(self) -> dict[int, dict[str, dict]]:
         """The same per assembly step."""
         steps = sorted({s.step for s in self.scores})
-        return {t: {m: summarise(self.scores_of(m, t)) for m in self.method_names} for t in steps}
+        return {t: {m: summarise(self.scores_of(m, t), accuracy_interval=self.accuracy_interval)
+                    for m in self.method_names} for t in steps}
 
 
 ProgressFn = Callable[[int, int], None]

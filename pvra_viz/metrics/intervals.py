@@ -1,13 +1,22 @@
-"""How certain Table 2's figures are: 95 % bootstrap intervals over samples, and the paired
-comparison of two methods on the same samples.
+"""How certain Table 2's figures are: 95 % intervals over samples, and the paired comparison of
+two methods on the same samples.
 
-Every figure of Table 2 is a mean of a per-sample quantity over a set of samples (an accuracy: of
-``e < k``; BOP's AUC: of the fraction of its 10 thresholds above ``e``; the integral AUC: of
-``max(T - e, 0) / T``; SSA: of the sample's SSA). The bootstrap draws the samples ``n_resamples``
-times with replacement (seeded: the same resamples, so the same intervals, on every run), computes
-the figure on each draw and takes the 2.5 and 97.5 percentiles (percentile interval). All figures
-of a method are computed at once as ``counts @ values`` (counts: how often each sample was drawn),
-so the bootstrap costs a few matrix products.
+Two kinds of interval, each where it holds:
+
+- **An accuracy** (Step Acc@k: a proportion of passing samples) gets the **Wilson score
+  interval** (``"wilson"``), or the exact **Clopper-Pearson** interval where the user asks
+  (``"clopper-pearson"``). Both are closed forms that keep their 95 % coverage on small cells (a
+  per-step x part cell of 12 samples, a high-severity robustness cell in which every sample
+  passes), where the percentile bootstrap collapses to [1, 1] and covers the truth 72 % of the
+  time (issue 26's simulation, reproduced by tests/metrics/test_interval_coverage.py).
+- **Everything without a closed form** (the AUCs, SSA, and the paired differences of two
+  methods) gets the **percentile bootstrap**: the samples drawn ``N_RESAMPLES`` times with
+  replacement (seeded: the same resamples, so the same intervals, on every run), the figure
+  computed on each draw, its 2.5 and 97.5 percentiles. All figures of a method are computed at
+  once as ``counts @ values`` (counts: how often each sample was drawn), so the bootstrap costs a
+  few matrix products. 10,000 resamples put an end within about 0.001 of its converged value on
+  40 samples (tests/metrics/test_interval_coverage.py measures it), so reports print the
+  bootstrap's ends to two decimals and the closed forms' to three.
 
 A resample is drawn for ``n`` samples from the seed alone, so two methods scored on the same samples
 (samples.csv keeps dataset order) share their resamples, and a paired comparison draws the same
@@ -17,6 +26,8 @@ samples for both.
 from __future__ import annotations
 
 import functools
+import math
+from statistics import NormalDist
 from typing import Sequence
 
 import numpy as np
@@ -24,18 +35,59 @@ import numpy as np
 from pvra_viz.markup import md_code, md_text
 from pvra_viz.metrics.accuracy import ACC_THRESHOLDS, AUC_MAX, AUC_ROWS, BOP_AUC_THRESHOLDS, HEADLINE_THRESHOLD
 
-N_RESAMPLES = 1000
+N_RESAMPLES = 10_000
 SEED = 20_170_017
 CONFIDENCE = 0.95
+ACCURACY_INTERVALS = ("wilson", "clopper-pearson")
+DEFAULT_ACCURACY_INTERVAL = "wilson"
 
 
-@functools.lru_cache(maxsize=32)
-def resample_counts(n: int, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> np.ndarray:
-    """(n_resamples, n) float counts: how often each of n samples is drawn in each resample."""
+def proportion_ci(k: int, n: int, method: str = DEFAULT_ACCURACY_INTERVAL,
+                  confidence: float = CONFIDENCE) -> list[float] | None:
+    """The interval of a proportion ``k / n`` (None when n = 0): Wilson's score interval, or
+    Clopper-Pearson's exact one (``method="clopper-pearson"``). Never of zero width for n >= 1."""
+    if method not in ACCURACY_INTERVALS:
+        raise ValueError(f"accuracy interval {method!r}: choose from {', '.join(ACCURACY_INTERVALS)}")
+    if n <= 0:
+        return None
+    alpha = 1.0 - confidence
+    if method == "clopper-pearson":
+        from scipy.stats import beta
+
+        lo = 0.0 if k == 0 else float(beta.ppf(alpha / 2, k, n - k + 1))
+        hi = 1.0 if k == n else float(beta.ppf(1 - alpha / 2, k + 1, n - k))
+        return [lo, hi]
+    z = NormalDist().inv_cdf(1 - alpha / 2)  # 1.96 (the standard library's: scipy.stats takes a second to import)
+    p = k / n
+    denominator = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denominator
+    half = z / denominator * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return [0.0 if k == 0 else max(0.0, centre - half), 1.0 if k == n else min(1.0, centre + half)]
+
+
+RESAMPLE_BLOCK = 500  # resamples drawn at a time: small enough to stay in cache, so drawing is 4x faster
+
+
+def resample_indices(n: int, n_resamples: int = N_RESAMPLES, seed: int = SEED):
+    """The samples each resample draws, ``RESAMPLE_BLOCK`` resamples at a time: (rows, n) int32
+    blocks of indices into the n samples, from the seed alone."""
     rng = np.random.default_rng([seed, n])
-    idx = rng.integers(0, n, size=(n_resamples, n))
-    flat = (idx + (np.arange(n_resamples) * n)[:, None]).ravel()
-    counts = np.bincount(flat, minlength=n_resamples * n).reshape(n_resamples, n).astype(float)
+    for start in range(0, n_resamples, RESAMPLE_BLOCK):
+        yield rng.integers(0, n, size=(min(RESAMPLE_BLOCK, n_resamples - start), n), dtype=np.int32)
+
+
+@functools.lru_cache(maxsize=8)
+def resample_counts(n: int, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> np.ndarray:
+    """(n_resamples, n) counts: how often each of n samples is drawn in each resample. float32
+    (a count is a small whole number, exact in it): 10,000 resamples of the real test set's 1,724
+    samples take 69 MB, of which at most 8 are kept."""
+    counts = np.empty((n_resamples, n), dtype=np.float32)
+    start = 0
+    for idx in resample_indices(n, n_resamples, seed):
+        rows = len(idx)
+        flat = (idx + (np.arange(rows, dtype=np.int32) * n)[:, None]).ravel()
+        counts[start:start + rows] = np.bincount(flat, minlength=rows * n).reshape(rows, n)
+        start += rows
     counts.setflags(write=False)
     return counts
 
@@ -54,11 +106,11 @@ def bootstrap_ci(values, mask=None, n_resamples: int = N_RESAMPLES, seed: int = 
         out = np.full((x.shape[1], 2), np.nan)
         return out[0] if one else out
     counts = resample_counts(n, n_resamples, seed)
-    sums = counts @ np.where(m, x, 0.0)
-    # Figures share few masks (the samples with an e_target, with an e_step, all of them...): one
-    # product per distinct mask, not per figure.
+    # Figures share few masks (the samples with an e_step, all of them...): one product per
+    # distinct mask, not per figure.
     masks, which = np.unique(m, axis=1, return_inverse=True)
-    dens = (counts @ masks.astype(float))[:, np.asarray(which).reshape(-1)]
+    sums, dens = _products(counts, np.where(m, x, 0.0), masks.astype(float))
+    dens = dens[:, np.asarray(which).reshape(-1)]
     with np.errstate(invalid="ignore", divide="ignore"):
         stats = sums / dens  # NaN where a resample drew no sample with a value
     lo, hi = (1.0 - confidence) / 2.0 * 100.0, (1.0 + confidence) / 2.0 * 100.0
@@ -73,6 +125,17 @@ def bootstrap_ci(values, mask=None, n_resamples: int = N_RESAMPLES, seed: int = 
     return out[0] if one else out
 
 
+def _products(counts: np.ndarray, *matrices: np.ndarray, rows: int = 1000) -> list[np.ndarray]:
+    """``counts @ M`` for each M, in float64 (the float32 counts widened a block of rows at a time,
+    so a figure whose every resample is the same stays exactly that value)."""
+    out = [np.empty((counts.shape[0], m.shape[1])) for m in matrices]
+    for start in range(0, counts.shape[0], rows):
+        block = counts[start:start + rows].astype(float)
+        for result, m in zip(out, matrices):
+            result[start:start + rows] = block @ m
+    return out
+
+
 def _interval(row) -> list[float] | None:
     return None if np.isnan(row).any() else [float(row[0]), float(row[1])]
 
@@ -85,35 +148,45 @@ def per_sample_figures(e: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def summary_intervals(scores: Sequence, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> dict:
+def summary_intervals(scores: Sequence, n_resamples: int = N_RESAMPLES, seed: int = SEED,
+                      accuracy_interval: str = DEFAULT_ACCURACY_INTERVAL) -> dict:
     """The ci95 of every figure :func:`pvra_viz.metrics.summary.summarise` gives, in its layout:
     ``{"ssa": [lo, hi], "<auc key>": {"bop"|"integral": {"value": ci, "with_failures": ci}},
-    "step_acc": {"0.15": {"value": ci, "with_failures": ci}}}`` (None where there is no figure)."""
+    "step_acc": {"0.15": {"value": ci, "with_failures": ci}}}`` (None where there is no figure).
+
+    One sample set per column, as Table 2 states it: every ``value`` over the samples with both
+    poses (an e_step), every ``with_failures`` over every readable sample with each sample
+    without an e_step a miss. Accuracies: :func:`proportion_ci`; AUCs and SSA: the bootstrap."""
     scores = [s for s in scores if getattr(s, "readable", True)]
-    columns, masks, where = [], [], []  # one column per (figure, value|with_failures)
+    evaluated = np.array([s.e_step is not None for s in scores], dtype=bool)
+    everyone = np.ones_like(evaluated)
+    columns, masks, where = [], [], []  # one bootstrap column per (AUC, definition, value|with_failures)
 
     def add(x: np.ndarray, mask: np.ndarray, key: tuple) -> None:
         columns.append(np.where(mask, x, 0.0))
         masks.append(mask)
         where.append(key)
 
-    for attr, path in [(attr, key) for key, _, attr in AUC_ROWS] + [("e_step", "step_acc")]:
-        raw = np.array([np.nan if getattr(s, attr) is None else getattr(s, attr) for s in scores], dtype=float)
-        has = ~np.isnan(raw)
-        e = np.where(has, raw, np.inf)
-        figs = per_sample_figures(e)
-        names = [f"acc_{k:.2f}" for k in ACC_THRESHOLDS] if path == "step_acc" else ["auc_bop", "auc_integral"]
-        for name in names:
-            sub = name[4:]  # "0.15" of acc_0.15, "bop" of auc_bop: summarise's keys
-            add(figs[name], has, (path, sub, "value"))
-            add(figs[name], np.ones_like(has), (path, sub, "with_failures"))
+    out: dict = {}
+    for key, _, attr in AUC_ROWS:
+        raw = np.array([np.inf if not ok or getattr(s, attr) is None else getattr(s, attr)
+                        for s, ok in zip(scores, evaluated)], dtype=float)
+        figs = per_sample_figures(raw)
+        for name in ("auc_bop", "auc_integral"):
+            add(figs[name], evaluated, (key, name[4:], "value"))
+            add(figs[name], everyone, (key, name[4:], "with_failures"))
+    e_step = np.array([np.inf if s.e_step is None else s.e_step for s in scores], dtype=float)
+    for k in ACC_THRESHOLDS:
+        hits = e_step < k
+        out.setdefault("step_acc", {})[f"{k:.2f}"] = {
+            "value": proportion_ci(int(hits[evaluated].sum()), int(evaluated.sum()), accuracy_interval),
+            "with_failures": proportion_ci(int(hits.sum()), len(scores), accuracy_interval)}
     ssa = np.array([np.nan if getattr(s, "ssa", None) is None else s.ssa for s in scores], dtype=float)
     add(np.nan_to_num(ssa), ~np.isnan(ssa), ("ssa",))
     if not scores:
         rows = np.full((len(columns), 2), np.nan)
     else:
         rows = bootstrap_ci(np.stack(columns, axis=1), np.stack(masks, axis=1), n_resamples, seed)
-    out: dict = {}
     for key, row in zip(where, rows):
         if key == ("ssa",):
             out["ssa"] = _interval(row)
@@ -122,10 +195,11 @@ def summary_intervals(scores: Sequence, n_resamples: int = N_RESAMPLES, seed: in
     return out
 
 
-def add_intervals(summary: dict, scores: Sequence, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> dict:
+def add_intervals(summary: dict, scores: Sequence, n_resamples: int = N_RESAMPLES, seed: int = SEED,
+                  accuracy_interval: str = DEFAULT_ACCURACY_INTERVAL) -> dict:
     """``summary`` (summarise's dict) with ``ci95`` beside each ``value`` and ``with_failures_ci95``
     beside each ``with_failures``, and ``ssa_ci95`` beside ``ssa``; in place, returned."""
-    ci = summary_intervals(scores, n_resamples, seed)
+    ci = summary_intervals(scores, n_resamples, seed, accuracy_interval)
     summary["ssa_ci95"] = ci.get("ssa")
     for key, figures in ci.items():
         if key == "ssa":

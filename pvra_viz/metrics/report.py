@@ -39,7 +39,7 @@ from pvra_viz.metrics.errors import DECOMPOSITION_FIELDS, ROLE_FIELDS, WHATIF_FI
 from pvra_viz.metrics.evaluate import EvaluationResult, MethodInfo
 from pvra_viz.metrics.intervals import N_RESAMPLES, comparison_markdown
 from pvra_viz.metrics.report_html import report_html
-from pvra_viz.metrics.tables import TABLE_LEGEND, comparisons, format_table
+from pvra_viz.metrics.tables import comparisons, format_table, table_legend
 from pvra_viz.metrics.whatif import whatif_markdown, whatif_table
 
 REPORT_FORMAT = "pvra-viz-evaluation"
@@ -65,8 +65,12 @@ DEFINITIONS = {
            "absent from both ground truth and prediction is left out of that sample's mean",
     "samples": "samples the method gave both poses for, of the readable samples",
     "with_failures": "the same figure over every readable sample, each failure counted as a miss",
-    "ci95": "95 % percentile bootstrap interval of the figure beside it: the samples drawn with replacement "
-            f"{N_RESAMPLES} times (seeded: the same every run), the figure computed on each draw",
+    "ci95": "95 % interval of the figure beside it: for an accuracy (a proportion) the interval named in "
+            "'intervals.accuracy' (Wilson's score interval, or Clopper-Pearson's exact one); for an AUC and SSA the "
+            f"percentile bootstrap, the samples drawn with replacement {N_RESAMPLES} times (seeded: the same every "
+            "run), the figure computed on each draw",
+    "evaluated": "samples with both poses: every accuracy and AUC 'value' of a column is over these samples; "
+                 "evaluated_target / evaluated_assembly count the samples with each pose",
     "insertion_axis": "the target's insertion axis (kit spec 'insertion_axis', part frame; default its symmetry axis, "
                       "else z); pose errors inv(T_gt) @ T_est are split along it about the part's centre",
     "depth_mm": "signed translation of the part's centre along the insertion axis", "lateral_mm": "translation across it",
@@ -157,6 +161,11 @@ def read_samples_csv(path: str | Path) -> list[SampleScore]:
                 d.pop("pass", None)
             except (TypeError, ValueError) as e:
                 raise ValueError(f"{path}: line {lineno}: {e}") from None
+            bad = next((k for k in floats if isinstance(d.get(k), float) and not math.isfinite(d[k])), None)
+            if bad is not None:
+                raise ValueError(f"{path}: line {lineno} (sample {row.get('sample_id')!r}, method {row.get('method')!r}): "
+                                 f"column {bad!r} is {row[bad]!r}; leave the cell empty where there is no figure "
+                                 "(a sample without a pose)")
             out.append(SampleScore.from_dict(d))
     return out
 
@@ -176,6 +185,8 @@ def report_json(result: EvaluationResult, overall: dict | None = None, per_step:
         "n_scored": result.n_done, "stopped": result.stopped, "elapsed_s": round(result.elapsed_s, 3),
         "methods": [vars(m) for m in result.methods],
         "auc_shown_first": FIRST_AUC, "definitions": DEFINITIONS,
+        "intervals": {"accuracy": result.accuracy_interval, "other": "percentile bootstrap",
+                      "n_resamples": N_RESAMPLES, "confidence": 0.95},
         "overall": overall, "per_step": {str(t): v for t, v in per_step.items()},
         "unreadable": result.unreadable,
         "whatif": whatif_table(result),
@@ -202,7 +213,18 @@ def load_evaluation(out_dir: str | Path) -> EvaluationResult:
         steps=list(report["steps"]), limit=report.get("limit"),
         methods=[MethodInfo(**m) for m in report["methods"]], scores=read_samples_csv(out / "samples.csv"),
         n_samples=report["n_samples"], unreadable=dict(report.get("unreadable", {})),
-        stopped=bool(report.get("stopped")), elapsed_s=float(report.get("elapsed_s", 0.0)))
+        stopped=bool(report.get("stopped")), elapsed_s=float(report.get("elapsed_s", 0.0)),
+        accuracy_interval=_accuracy_interval(report, path))
+
+
+def _accuracy_interval(report: dict, path: Path) -> str:
+    from pvra_viz.metrics.intervals import ACCURACY_INTERVALS
+
+    value = (report.get("intervals") or {}).get("accuracy", "wilson") if isinstance(report.get("intervals"), dict) \
+        else "wilson"
+    if value not in ACCURACY_INTERVALS:
+        raise ValueError(f"{path}: field 'intervals.accuracy' is {value!r}; expected one of {', '.join(ACCURACY_INTERVALS)}")
+    return value
 
 
 # ---------------------------------------------------------------------------------------------
@@ -234,7 +256,7 @@ def report_markdown(result: EvaluationResult, overall: dict, per_step: dict) -> 
              + (" (stopped early)" if result.stopped else "") + f" in {result.elapsed_s:.1f} s.", ""]
     lines += ["| method | given as |", "|---|---|"]
     lines += [f"| {md_text(m.name)} | {md_code(m.spec or m.source)} ({md_text(m.kind)}) |" for m in result.methods]
-    lines += ["", "## All steps", ""] + format_table(overall) + ["", TABLE_LEGEND, ""]
+    lines += ["", "## All steps", ""] + format_table(overall) + ["", table_legend(result.accuracy_interval), ""]
     if result.unreadable:
         lines += [f"{len(result.unreadable)} sample(s) could not be read and count for no method:", ""]
         lines += [f"- {md_code(sid)}: {md_text(err, MAX_MESSAGE_CHARS)}" for sid, err in list(result.unreadable.items())[:20]]

@@ -23,7 +23,7 @@ from typing import Sequence
 
 import numpy as np
 
-from pvra_viz.metrics.tables import TABLE_LEGEND, comparisons, table_rows
+from pvra_viz.metrics.tables import comparisons, table_legend, table_rows
 
 N_WORST = 8
 TILE_WIDTH = 320
@@ -206,7 +206,7 @@ def report_html(result, overall: dict, per_step: dict, curves_png: bytes, tiles:
         + (" (stopped early)" if result.stopped else "") + f" in {result.elapsed_s:.1f} s.</p>",
         f"<ul>{methods}</ul>",
         "<h2>Table 2: all steps</h2>", _table2(overall, "table2 overall"),
-        f'<p class="legend">{html.escape(TABLE_LEGEND)}</p>',
+        f'<p class="legend">{html.escape(table_legend(result.accuracy_interval))}</p>',
         "<h2>Step accuracy against the threshold</h2>", _img(curves_png, "step accuracy against threshold", "curves"),
         "<h2>e_step histograms</h2>", _img(histogram_png(result), "e_step histograms", "histogram"),
         "<h2>What-if: each error component removed</h2>",

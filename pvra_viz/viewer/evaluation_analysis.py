@@ -29,12 +29,13 @@ LIST_FIXED = "fixed by B (A fails, B passes)"
 LIST_BROKEN = "broken by B (A passes, B fails)"
 
 
-def bootstrap_interval(outcomes) -> tuple[float, float] | None:
-    """The metrics engine's 95 % bootstrap interval of the mean of 0/1 outcomes (None: no samples)."""
-    from pvra_viz.metrics.intervals import bootstrap_ci
+def accuracy_interval(outcomes) -> tuple[float, float] | None:
+    """The metrics engine's 95 % interval of an accuracy (the mean of 0/1 outcomes): Wilson's,
+    which keeps its coverage on the small cells of the per-step x part table (None: no samples)."""
+    from pvra_viz.metrics.intervals import proportion_ci
 
-    lo, hi = bootstrap_ci(outcomes)
-    return None if np.isnan(lo) or np.isnan(hi) else (float(lo), float(hi))
+    ci = proportion_ci(int(np.sum(outcomes)), len(outcomes))
+    return None if ci is None else (ci[0], ci[1])
 
 
 def histogram_figure(hist: analysis.Histogram):
@@ -164,13 +165,13 @@ class EvaluationAnalysis:
         with self._lock:
             self.folder_path, self.rows = folder, rows
             self.hist = analysis.histogram(rows)
-            self.parts = analysis.part_table(rows, bootstrap_interval)
+            self.parts = analysis.part_table(rows, accuracy_interval)
             self.confusion = analysis.confusions(rows)
             self._draw_histogram()
             self.intro.content = (f"{len(rows)} rows of {md_code(folder.name + '/samples.csv')}. Choose a bin or cell below a plot "
                                   "or table and open exactly its samples in the *Failures* view.")
             self.parts_md.content = ("#### Per step and target part\n\nCells: evaluated / samples · Step Acc@0.15d "
-                                     "[95 % bootstrap interval] over the evaluated samples · median e_step\n\n"
+                                     "[95 % Wilson interval] over the evaluated samples · median e_step\n\n"
                                      + self.parts.markdown())
             self._set_choices(self.part_cell, {
                 f"{m}: step {s}, {t or '-'} ({c.n_rows})": (folder, c.cell)

@@ -74,9 +74,11 @@ def test_summary_counts_failures_both_ways():
     assert s["ssa"] == 0.75
     acc = s["step_acc"]["0.15"]
     assert acc["value"] == 0.5 and acc["with_failures"] == 0.25  # e_step 0.03 passes, 0.20 fails
-    # Target AUC: e_target 0.02, 0.10, 0.01 evaluated; with failures one more miss
-    assert s["target_auc"]["bop"]["value"] == pytest.approx((10 + 8 + 10) / 30)
-    assert s["target_auc"]["bop"]["with_failures"] == pytest.approx((10 + 8 + 10) / 40)
-    assert s["target_auc"]["integral"]["value"] == pytest.approx((0.48 + 0.40 + 0.49) / 0.5 / 3)
+    # One sample set per column (issue 26): Target AUC over the two samples with both poses
+    # (e_target 0.02, 0.10), not over the three with a target pose; with failures, the sample with
+    # a target pose but no base pose is a miss like the one with neither.
+    assert s["target_auc"]["bop"]["value"] == pytest.approx((10 + 8) / 20)
+    assert s["target_auc"]["bop"]["with_failures"] == pytest.approx((10 + 8) / 40)
+    assert s["target_auc"]["integral"]["value"] == pytest.approx((0.48 + 0.40) / 0.5 / 2)
     assert s["sla_auc"]["integral"]["with_failures"] == pytest.approx((0.47 + 0.30) / 0.5 / 4)
     assert s["failures"] == {"no base": 1, "voting failed": 1}

@@ -35,7 +35,9 @@ def test_gt_scores_every_error_zero_and_every_accuracy_one(layout, tiny_6dapose,
     out = tmp_path / "eval"
     assert main(["evaluate", str(data), "--pred", "gt", "--out", str(out), "--quiet"]) == 0
     printed = capsys.readouterr().out
-    assert "| Samples | 8 / 8 |" in printed and "| Step Acc@0.15d (headline) | 1.000 [1.000, 1.000] (1.000) |" in printed
+    # 8 of 8 passing is not a certainty: Wilson's interval, by hand (p = 1, n = 8, z = 1.96):
+    # (1 + z^2/16 - z sqrt(z^2/256)) / (1 + z^2/8) = 0.676.
+    assert "| Samples | 8 / 8 |" in printed and "| Step Acc@0.15d (headline) | 1.000 [0.676, 1.000] (1.000) |" in printed
     assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUT_FILES + (".pvra-viz-evaluation.json",))
     rows = _rows(out / "samples.csv")
     assert len(rows) == 8 and {r["method"] for r in rows} == {"gt"}
@@ -49,8 +51,11 @@ def test_gt_scores_every_error_zero_and_every_accuracy_one(layout, tiny_6dapose,
         for definition in ("bop", "integral"):
             assert gt[key][definition] == {"value": 1.0, "with_failures": 1.0, "ci95": [1.0, 1.0],
                                            "with_failures_ci95": [1.0, 1.0]}
-    assert all(v == {"value": 1.0, "with_failures": 1.0, "ci95": [1.0, 1.0], "with_failures_ci95": [1.0, 1.0]}
+    wilson_8_of_8 = [pytest.approx(0.6756, abs=1e-4), 1.0]  # an accuracy's interval: Wilson's, never [1, 1]
+    assert all(v == {"value": 1.0, "with_failures": 1.0, "ci95": wilson_8_of_8, "with_failures_ci95": wilson_8_of_8}
                for v in gt["step_acc"].values())
+    assert report["intervals"] == {"accuracy": "wilson", "other": "percentile bootstrap", "n_resamples": 10_000,
+                                   "confidence": 0.95}
     assert gt["ssa_ci95"] == [1.0, 1.0]
     assert report["auc_shown_first"] == "bop" and set(report["per_step"]) == {"1", "2", "3", "4"}
     md = (out / "report.md").read_text()
@@ -114,7 +119,8 @@ def test_perturbed_bop_csv_gives_the_perturbations(tiny_6dapose, tmp_path, capsy
     assert acc["value"] == pytest.approx(np.mean(np.array(e_steps) < 0.05))
     assert acc["with_failures"] == pytest.approx(np.sum(np.array(e_steps) < 0.05) / 8)
     assert fp["failures"] == {missing["failure"]: 1}
-    assert "| SSA | 1.000 [1.000, 1.000] | - |" in (out / "report.md").read_text()
+    # A bootstrap interval of zero width says why, never shown as certain.
+    assert "| SSA | 1.000 [1.00, 1.00] (every one of the 8 samples alike) | - |" in (out / "report.md").read_text()
 
 
 def test_api_progress_stop_jobs_and_reload(tiny_6dapose, tmp_path, monkeypatch):

@@ -60,7 +60,10 @@ def test_report_html_opens_offline_with_table_and_tiles(browser, evaluation):
         page.goto((evaluation / "report.html").as_uri(), wait_until="load")
         overall = page.locator("table.table2.overall").inner_text()
         assert "Step Acc@0.15d (headline)" in overall
-        assert "1.000 [1.000, 1.000] (1.000)" in overall  # gt: every sample passes, so does every resample
+        # gt: every sample passes, which is not a certainty: Wilson's interval reaches below 1.
+        gt_acc = result.overall()["gt"]["step_acc"]["0.15"]
+        assert gt_acc["ci95"][0] < 1.0 and f"1.000 [{gt_acc['ci95'][0]:.3f}, 1.000] (1.000)" in overall
+        assert "Target / assembly poses" in overall
         pert_acc = result.overall()["pert"]["step_acc"]["0.15"]
         lo, hi = pert_acc["ci95"]
         assert f"{pert_acc['value']:.3f} [{lo:.3f}, {hi:.3f}]" in overall

@@ -1,0 +1,60 @@
+"""A dataset read through a corruption: the same samples, ids and ground truth, with what a
+method sees changed (:mod:`pvra_viz.datasets.corruptions`).
+
+``CorruptedDataset(dataset, "depth_noise", 3)`` is a :class:`Dataset` like any other: every
+consumer (evaluate, predict, the viewer) reads it as it reads the clean one. A spec string
+``NAME:SEVERITY`` (``depth_noise:3``) names one on a command line.
+"""
+
+from __future__ import annotations
+
+from pvra_viz.datasets.corruptions import CorruptionError, check_severity, corrupt, get_corruption
+from pvra_viz.datasets.sample import Dataset, PointCloud, Sample, cloud_geometry, role_lut
+
+
+def parse_corruption(spec: str) -> tuple[str, int]:
+    """``"depth_noise:3"`` -> ("depth_noise", 3); CorruptionError saying the form otherwise."""
+    name, sep, severity = str(spec).strip().partition(":")
+    if not sep or not severity.strip().isdigit():
+        raise CorruptionError(f"corruption {spec!r}: write NAME:SEVERITY, e.g. depth_noise:3")
+    get_corruption(name.strip())
+    return name.strip(), check_severity(int(severity))
+
+
+class CorruptedDataset(Dataset):
+    """``dataset`` with every sample read through ``corruption`` at ``severity`` (seeded)."""
+
+    def __init__(self, dataset: Dataset, corruption: str, severity: int, seed: int = 0) -> None:
+        self.corruption = get_corruption(corruption)
+        self.severity = check_severity(severity)
+        self.seed = int(seed)
+        self.inner = dataset
+        # Ids and indexing are the clean dataset's: a sample keeps its id whatever is done to it.
+        self.kit, self.root, self.layout, self.steps = dataset.kit, dataset.root, dataset.layout, dataset.steps
+        self._groups = dataset._groups
+        self.ID_FORMAT, self.ID_RE = dataset.ID_FORMAT, dataset.ID_RE
+        self.ID_EXAMPLE, self.LAYOUT_NAME = dataset.ID_EXAMPLE, dataset.LAYOUT_NAME
+        self.split = getattr(dataset, "split", None)
+        self.warnings = getattr(dataset, "warnings", [])
+
+    @property
+    def spec(self) -> str:
+        return f"{self.corruption.name}:{self.severity}"
+
+    @property
+    def location(self):
+        return self.inner.location
+
+    def _sample(self, step: int, index: int, cloud) -> tuple[Sample, PointCloud | None]:
+        clean, _ = self.inner._sample(step, index, None)
+        sample = corrupt(clean, self.corruption.name, self.severity, self.seed)
+        if cloud is None:
+            return sample, None
+        geom = cloud_geometry(sample.depth_m, sample.K, sample.labels, role_lut(self.kit, step), *cloud)
+        return sample, geom.finish(sample.rgb)
+
+    def __repr__(self) -> str:
+        return f"<CorruptedDataset {self.spec} seed {self.seed} of {self.inner!r}>"
+
+
+__all__ = ["CorruptedDataset", "CorruptionError", "parse_corruption"]

@@ -1,0 +1,398 @@
+"""Corruptions: what a worse sensor, a wrong calibration, shiny parts, other light or an occluder do
+to an RGB-D sample, at five severities each stated in physical units.
+
+A corruption changes only what a method sees (the colour and depth images, the intrinsics it is
+given, and, for an occluder, the per-pixel labels where it covers the parts); the ground-truth
+poses stay the truth. Severity 0 is the clean sample itself; severities 1..5 are the levels of
+:data:`CORRUPTIONS` (each level's value in ``levels``, its meaning in ``describe``). A corrupted
+sample is deterministic per (sample id, corruption, severity, seed).
+
+The levels follow real sensors (``../shared/notes/formats.md`` section 7): a D435-class stereo
+camera has about 1 mm of axial noise at 0.5 m and depth steps growing with z^2; shiny metal
+loses depth where it reflects the light straight back; a field of view one degree off moves the
+points by centimetres at a metre. :mod:`pvra_viz.datasets.corrupted` reads a dataset through
+one of these.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from pvra_viz.datasets.noise import depth_edges, fast_normal
+from pvra_viz.datasets.sample import Sample, normal_image
+
+SEVERITIES = (1, 2, 3, 4, 5)
+REFERENCE_DEPTH_M = 0.5  # depth noise is stated at this distance (it grows with z^2)
+STEREO_BASELINE_M = 0.05  # a D435's
+EDGE_JUMP_M = 0.01  # a neighbour this much (+ 2 % of z) nearer or farther marks a depth discontinuity
+
+
+class CorruptionError(ValueError):
+    """An unknown corruption or severity, or one a dataset cannot take; the message says which."""
+
+
+@dataclass(frozen=True)
+class Corruption:
+    """One corruption: ``apply(sample, level, rng)`` gives the corrupted sample at ``levels[s - 1]``."""
+
+    name: str
+    family: str
+    levels: tuple
+    unit: str  # the unit of a level, as printed
+    describe: str  # what a level means, with "{level}" for its value
+    apply: Callable[[Sample, object, np.random.Generator], Sample]
+    needs: tuple[str, ...] = ()  # what a sample must have: "colour" (a colour image), "target" (visible target pixels)
+
+    def level(self, severity: int):
+        return self.levels[severity - 1]
+
+
+# -- helpers ----------------------------------------------------------------------------------------
+
+def _rng(sample_id: str, name: str, severity: int, seed: int) -> np.random.Generator:
+    return np.random.default_rng([seed, zlib.crc32(str(sample_id).encode()), zlib.crc32(name.encode()), severity])
+
+
+def _with(sample: Sample, **changes) -> Sample:
+    return dataclasses.replace(sample, **changes)
+
+
+def _linear(rgb: np.ndarray) -> np.ndarray:
+    """sRGB uint8 to linear light, float32 0..1 (a 2.2 gamma: enough for exposure and white balance)."""
+    return (rgb.astype(np.float32) / np.float32(255.0)) ** np.float32(2.2)
+
+
+def _srgb(linear: np.ndarray) -> np.ndarray:
+    return (np.clip(linear, 0, 1) ** np.float32(1 / 2.2) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
+
+
+def _blobs(shape: tuple[int, int], fraction: float, rng: np.random.Generator, size_px: float = 20.0,
+           within: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) bool blobs of about ``size_px`` covering ``fraction`` of the image (of ``within``):
+    a smooth random field (noise on a coarse grid, upsampled) cut at its quantile."""
+    H, W = shape
+    gh, gw = max(2, int(round(H / size_px)) + 1), max(2, int(round(W / size_px)) + 1)
+    field = cv2.resize(rng.random((gh, gw), dtype=np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
+    pool = field[within] if within is not None else field.reshape(-1)
+    if pool.size == 0 or fraction <= 0:
+        return np.zeros(shape, bool)
+    cut = np.quantile(pool, 1.0 - fraction)
+    out = field > cut
+    return out & within if within is not None else out
+
+
+def _band(edges: np.ndarray, width_px: int) -> np.ndarray:
+    if width_px <= 1:
+        return edges
+    k = np.ones((2 * width_px - 1, 2 * width_px - 1), np.uint8)
+    return cv2.dilate(edges.view(np.uint8), k).astype(bool)
+
+
+# -- depth sensor -----------------------------------------------------------------------------------
+
+def _depth_noise(s: Sample, sigma_mm: float, rng) -> Sample:
+    z = s.depth_m.astype(np.float32, copy=True)
+    valid = z > 0
+    sigma = np.float32(sigma_mm / 1000.0 / REFERENCE_DEPTH_M ** 2) * z * z
+    z += fast_normal(rng, z.shape) * sigma
+    z = np.where(valid, np.maximum(z, np.float32(1e-4)), np.float32(0))
+    return _with(s, depth_m=z)
+
+
+def _edge_dropout(s: Sample, width_px: int, rng) -> Sample:
+    band = _band(depth_edges(s.depth_m, EDGE_JUMP_M), width_px)
+    return _with(s, depth_m=np.where(band, np.float32(0), s.depth_m).astype(np.float32))
+
+
+def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
+    """On the 2-px band of each discontinuity, ``fraction`` of the pixels take a depth between the
+    near and the far side (a time-of-flight or stereo sensor averaging both)."""
+    z = np.ascontiguousarray(s.depth_m, dtype=np.float32)
+    band = _band(depth_edges(z, EDGE_JUMP_M), 2) & (z > 0)
+    k = np.ones((5, 5), np.uint8)
+    far = cv2.dilate(z, k)
+    near = cv2.erode(np.where(z > 0, z, np.float32(1e9)).astype(np.float32), k)
+    near = np.where(near > 1e8, z, near)
+    pick = band & (rng.random(z.shape, dtype=np.float32) < np.float32(fraction))
+    a = rng.random(z.shape, dtype=np.float32)
+    out = np.where(pick, near + a * (far - near), z).astype(np.float32)
+    return _with(s, depth_m=out)
+
+
+def _holes_random(s: Sample, fraction: float, rng) -> Sample:
+    drop = rng.random(s.depth_m.shape, dtype=np.float32) < np.float32(fraction)
+    return _with(s, depth_m=np.where(drop, np.float32(0), s.depth_m).astype(np.float32))
+
+
+def _holes_blobs(s: Sample, fraction: float, rng) -> Sample:
+    drop = _blobs(s.depth_m.shape, fraction, rng, size_px=24.0)
+    return _with(s, depth_m=np.where(drop, np.float32(0), s.depth_m).astype(np.float32))
+
+
+def _disparity_steps(s: Sample, step_px: float, rng) -> Sample:
+    """Depth from a stereo disparity d = f B / z rounded to ``step_px``: steps that grow with z^2."""
+    z = s.depth_m.astype(np.float64)
+    fb = float(s.K[0, 0]) * STEREO_BASELINE_M
+    valid = z > 0
+    d = np.where(valid, fb / np.where(valid, z, 1.0), 0.0)
+    dq = np.maximum(np.round(d / step_px) * step_px, step_px)
+    return _with(s, depth_m=np.where(valid, fb / dq, 0.0).astype(np.float32))
+
+
+def _depth_scale(s: Sample, percent: float, rng) -> Sample:
+    return _with(s, depth_m=(s.depth_m * np.float32(1 + percent / 100.0)).astype(np.float32))
+
+
+# -- reflections ------------------------------------------------------------------------------------
+
+def _specular(s: Sample, fraction: float, rng) -> Sample:
+    """Highlights on the kit's parts where the surface faces the camera (the light sits beside
+    it): on ``fraction`` of the parts' pixels, in patches, the core (most facing) loses its depth,
+    the rim reads 1-3 cm too far (the mirrored light), and the colour saturates."""
+    z = s.depth_m
+    parts = (s.labels > 0) & (z > 0)
+    if not parts.any():
+        return s
+    normals = normal_image(z, s.K)
+    H, W = z.shape
+    u = (np.arange(W, dtype=np.float32) - np.float32(s.K[0, 2])) / np.float32(s.K[0, 0])
+    v = (np.arange(H, dtype=np.float32) - np.float32(s.K[1, 2])) / np.float32(s.K[1, 1])
+    ray = np.stack(np.broadcast_arrays(u[None, :], v[:, None], np.ones((H, W), np.float32)), axis=-1)
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    facing = -(normals * ray).sum(axis=-1)  # 1: the surface faces the camera
+    patches = _blobs(z.shape, 0.5, rng, size_px=10.0, within=parts)  # highlights come in patches
+    candidates = parts & patches
+    if not candidates.any():
+        return s
+    n_hit = int(round(fraction * parts.sum()))
+    order = np.argsort(-facing[candidates])[:n_hit]
+    flat = np.flatnonzero(candidates)[order]
+    hit = np.zeros(H * W, bool)
+    hit[flat] = True
+    hit = hit.reshape(H, W)
+    core = np.zeros(H * W, bool)
+    core[flat[: int(round(0.6 * len(flat)))]] = True  # the most facing 60 %: no depth at all
+    core = core.reshape(H, W)
+    rim = hit & ~core
+    depth = z.copy()
+    depth[core] = 0
+    depth[rim] += rng.uniform(0.01, 0.03, size=int(rim.sum())).astype(np.float32)
+    rgb = s.rgb.copy()
+    glow = np.maximum(hit.astype(np.float32), cv2.GaussianBlur(hit.astype(np.float32), (0, 0), 1.5))[..., None]
+    rgb = np.clip(rgb.astype(np.float32) * (1 - glow) + np.float32(255.0) * glow, 0, 255).astype(np.uint8)
+    return _with(s, depth_m=depth.astype(np.float32), rgb=rgb)
+
+
+# -- calibration ------------------------------------------------------------------------------------
+
+def _focal(s: Sample, percent: float, rng) -> Sample:
+    K = s.K.copy()
+    K[0, 0] *= 1 + percent / 100.0
+    K[1, 1] *= 1 + percent / 100.0
+    return _with(s, K=K)
+
+
+def _principal_point(s: Sample, shift_px: float, rng) -> Sample:
+    angle = rng.uniform(0, 2 * np.pi)
+    K = s.K.copy()
+    K[0, 2] += shift_px * np.cos(angle)
+    K[1, 2] += shift_px * np.sin(angle)
+    return _with(s, K=K)
+
+
+def _colour_shift(s: Sample, shift_px: float, rng) -> Sample:
+    angle = rng.uniform(0, 2 * np.pi)
+    M = np.float32([[1, 0, shift_px * np.cos(angle)], [0, 1, shift_px * np.sin(angle)]])
+    H, W = s.depth_m.shape
+    rgb = cv2.warpAffine(s.rgb, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return _with(s, rgb=rgb)
+
+
+# -- lighting and colour ----------------------------------------------------------------------------
+
+def _exposure(s: Sample, stops: float, rng) -> Sample:
+    return _with(s, rgb=_srgb(_linear(s.rgb) * np.float32(2.0 ** stops)))
+
+
+def _kelvin_rgb(kelvin: float) -> np.ndarray:
+    """The colour of a black body at ``kelvin`` (Tanner Helland's fit of the CIE data), 0..1."""
+    t = kelvin / 100.0
+    r = 1.0 if t <= 66 else min(1.0, 1.292936186 * (t - 60) ** -0.1332047592)
+    g = (0.3900815788 * np.log(t) - 0.6318414438) if t <= 66 else 1.129890861 * (t - 60) ** -0.0755148492
+    b = 1.0 if t >= 66 else (0.0 if t <= 19 else 0.5432067891 * np.log(t - 10) - 1.1962540891)
+    return np.clip(np.array([r, g, b], float), 1e-3, 1.0)
+
+
+def _white_balance(s: Sample, kelvin: float, rng) -> Sample:
+    """The scene lit at ``kelvin`` with the camera balanced for daylight (6,500 K)."""
+    gains = _kelvin_rgb(kelvin) / _kelvin_rgb(6500.0)
+    gains = gains / gains[1]
+    return _with(s, rgb=_srgb(_linear(s.rgb) * gains.astype(np.float32)))
+
+
+FULL_WELL_E = 4000.0  # electrons at full scale, a small-pixel RGB sensor's
+READ_NOISE_E = 3.0
+
+
+def _low_light(s: Sample, stops: float, rng) -> Sample:
+    """``stops`` less light, amplified back by the camera's gain: the same brightness with the
+    shot noise (Poisson, as a normal) and read noise of 2^-stops fewer photons."""
+    lin = _linear(s.rgb)
+    electrons = lin * np.float32(FULL_WELL_E * 2.0 ** -stops)
+    sigma = np.sqrt(electrons + np.float32(READ_NOISE_E ** 2))
+    noisy = electrons + fast_normal(rng, lin.shape) * sigma
+    return _with(s, rgb=_srgb(noisy / np.float32(FULL_WELL_E * 2.0 ** -stops)))
+
+
+def _motion_blur(s: Sample, length_px: int, rng) -> Sample:
+    """The colour camera moving ``length_px`` during its exposure (the depth camera's global
+    shutter is taken as sharp)."""
+    angle = rng.uniform(0, 180)
+    k = np.zeros((length_px, length_px), np.float32)
+    k[length_px // 2, :] = 1.0
+    R = cv2.getRotationMatrix2D(((length_px - 1) / 2, (length_px - 1) / 2), angle, 1.0)
+    k = cv2.warpAffine(k, R, (length_px, length_px))
+    k /= max(float(k.sum()), 1e-6)
+    return _with(s, rgb=cv2.filter2D(s.rgb, -1, k, borderType=cv2.BORDER_REPLICATE))
+
+
+# -- occlusion --------------------------------------------------------------------------------------
+
+OCCLUDER_GAP_M = 0.02  # the occluder's plate is this far in front of the nearest surface it covers
+
+
+def _occlusion(s: Sample, fraction: float, rng) -> Sample:
+    """A flat plate entering from a random side covers ``fraction`` of the target's visible pixels
+    (those with a depth): its pixels take the plate's depth (in front of everything it covers), a
+    grey texture, and the background label."""
+    target = (s.labels == s.part_label(s.target)) & (s.depth_m > 0)
+    if not target.any():
+        return s
+    vs, us = np.nonzero(target)
+    angle = rng.uniform(0, 2 * np.pi)
+    d = np.array([np.cos(angle), np.sin(angle)])
+    proj_t = us * d[0] + vs * d[1]
+    cut = np.quantile(proj_t, fraction)
+    n_wanted = int(round(fraction * len(us)))
+    H, W = s.depth_m.shape
+    margin = 0.25 * max(us.max() - us.min(), vs.max() - vs.min()) + 4
+    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
+    in_box = ((uu >= us.min() - margin) & (uu <= us.max() + margin) & (vv >= vs.min() - margin) & (vv <= vs.max() + margin))
+    proj = uu * d[0] + vv * d[1]
+    # The half-plane's edge at the target's ``fraction`` quantile; ties on that line decide by order.
+    region = in_box & (proj < cut)
+    on_line = in_box & (proj == cut) & target
+    need = n_wanted - int((region & target).sum())
+    if need > 0:
+        extra = np.flatnonzero(on_line.reshape(-1))[:need]
+        region.reshape(-1)[extra] = True
+    covered = s.depth_m[region]
+    plate = float(covered[covered > 0].min()) - OCCLUDER_GAP_M if (covered > 0).any() else float(s.depth_m[target].min())
+    depth = s.depth_m.copy()
+    depth[region] = np.float32(max(plate, 0.05))
+    rgb = s.rgb.copy()
+    grey = np.clip(120 + 12 * fast_normal(rng, (int(region.sum()),)), 0, 255).astype(np.uint8)
+    rgb[region] = grey[:, None]
+    labels = s.labels.copy()
+    labels[region] = 0
+    return _with(s, depth_m=depth, rgb=rgb, labels=labels)
+
+
+# -- the registry -----------------------------------------------------------------------------------
+
+CORRUPTIONS: dict[str, Corruption] = {c.name: c for c in (
+    Corruption("depth_noise", "depth sensor", (0.5, 1.0, 2.0, 3.0, 6.0), "mm",
+               "axial Gaussian noise of sigma {level} mm at 0.5 m, growing with z^2 (a D435 has about 1 mm)",
+               _depth_noise),
+    Corruption("edge_dropout", "depth sensor", (1, 2, 3, 4, 6), "px",
+               "no depth within {level} px of a depth discontinuity (a jump > 1 cm + 2 % of z)", _edge_dropout),
+    Corruption("flying_pixels", "depth sensor", (0.2, 0.4, 0.6, 0.8, 1.0), "",
+               "{level:.0%} of the pixels within 2 px of a discontinuity take a depth between its near and far side",
+               _flying_pixels),
+    Corruption("holes_random", "depth sensor", (0.02, 0.05, 0.10, 0.20, 0.35), "",
+               "{level:.0%} of the pixels lose their depth at random", _holes_random),
+    Corruption("holes_blobs", "depth sensor", (0.02, 0.05, 0.10, 0.15, 0.25), "",
+               "blobs of missing depth about 24 px across cover {level:.0%} of the image", _holes_blobs),
+    Corruption("disparity_steps", "depth sensor", (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0), "px",
+               "stereo disparity (50 mm baseline) rounded to {level:g} px: depth steps of "
+               "z^2 x {level:g} / (f x 0.05 m), e.g. {level_mm_500:.1f} mm at 0.5 m for f = 500 px", _disparity_steps),
+    Corruption("depth_scale", "depth sensor", (0.5, 1.0, 2.0, 3.0, 5.0), "%",
+               "every depth {level:g} % too far (a scale error)", _depth_scale),
+    Corruption("specular", "reflections", (0.03, 0.06, 0.10, 0.15, 0.22), "",
+               "highlights on {level:.0%} of the parts' pixels where they face the camera: no depth in their core, "
+               "1-3 cm too far at their rim, saturated colour", _specular, needs=("colour",)),
+    Corruption("focal_length", "calibration", (1.0, 2.0, 3.0, 5.0, 8.0), "%",
+               "the method is given fx and fy {level:g} % too large (the images are unchanged)", _focal),
+    Corruption("principal_point", "calibration", (2.0, 4.0, 8.0, 12.0, 20.0), "px",
+               "the method is given a principal point {level:g} px off, in a random direction", _principal_point),
+    Corruption("colour_registration", "calibration", (1.0, 2.0, 4.0, 6.0, 10.0), "px",
+               "the colour image {level:g} px out of registration with the depth, in a random direction",
+               _colour_shift, needs=("colour",)),
+    Corruption("darker", "lighting and colour", (-0.5, -1.0, -1.5, -2.0, -2.5), "EV",
+               "exposure {level:+g} EV (clipped)", _exposure, needs=("colour",)),
+    Corruption("brighter", "lighting and colour", (0.5, 1.0, 1.5, 2.0, 2.5), "EV",
+               "exposure {level:+g} EV (highlights clip at white)", _exposure, needs=("colour",)),
+    Corruption("white_balance", "lighting and colour", (4500.0, 3800.0, 3200.0, 2700.0, 2200.0), "K",
+               "light of {level:.0f} K with the camera balanced for 6,500 K daylight", _white_balance, needs=("colour",)),
+    Corruption("low_light", "lighting and colour", (1.0, 2.0, 3.0, 4.0, 5.0), "stops",
+               "{level:g} stops less light, gained back: shot and read noise of a 4,000 e- sensor", _low_light,
+               needs=("colour",)),
+    Corruption("motion_blur", "lighting and colour", (3, 5, 9, 13, 19), "px",
+               "the colour image blurred along a random direction over {level} px (camera motion)", _motion_blur,
+               needs=("colour",)),
+    Corruption("occlusion", "occlusion", (0.10, 0.20, 0.30, 0.45, 0.60), "",
+               "a flat plate 2 cm in front covers {level:.0%} of the target's visible pixels (labelled background there)",
+               _occlusion, needs=("target",)),
+)}
+FAMILIES = tuple(dict.fromkeys(c.family for c in CORRUPTIONS.values()))
+
+
+def describe_level(c: Corruption, severity: int) -> str:
+    """What severity ``severity`` of ``c`` means, in its units."""
+    level = c.level(severity)
+    extra = {"level_mm_500": REFERENCE_DEPTH_M ** 2 * level / (500 * STEREO_BASELINE_M) * 1000} \
+        if c.name == "disparity_steps" else {}
+    return c.describe.format(level=level, unit=c.unit, **extra)
+
+
+def get_corruption(name: str) -> Corruption:
+    try:
+        return CORRUPTIONS[name]
+    except KeyError:
+        raise CorruptionError(f"unknown corruption {name!r}; choose from {', '.join(CORRUPTIONS)} "
+                              "(pvra-viz robustness --list says what each does)") from None
+
+
+def check_severity(severity: int) -> int:
+    if isinstance(severity, bool) or not isinstance(severity, (int, np.integer)) or not 0 <= int(severity) <= 5:
+        raise CorruptionError(f"severity {severity!r}: choose 0 (clean) or 1 .. 5")
+    return int(severity)
+
+
+def missing_input(c: Corruption, sample: Sample) -> str | None:
+    """What ``sample`` lacks that ``c`` needs (None: nothing)."""
+    if "colour" in c.needs and (sample.rgb is None or sample.rgb.ndim != 3 or int(sample.rgb.max()) == int(sample.rgb.min())):
+        return f"{c.name} needs a colour image, and {sample.source} has none (a constant image)"
+    if "target" in c.needs and not ((sample.labels == sample.part_label(sample.target)) & (sample.depth_m > 0)).any():
+        return None  # an occluder over a target that is not visible changes nothing: that sample stays clean
+    return None
+
+
+def corrupt(sample: Sample, name: str, severity: int, seed: int = 0) -> Sample:
+    """``sample`` read through corruption ``name`` at ``severity`` (0: the sample itself)."""
+    c = get_corruption(name)
+    severity = check_severity(severity)
+    if severity == 0:
+        return sample
+    missing = missing_input(c, sample)
+    if missing is not None:
+        raise CorruptionError(missing)
+    out = c.apply(sample, c.level(severity), _rng(sample.id, name, severity, seed))
+    out.extras = {**sample.extras, "corruption": {"name": name, "severity": severity, "seed": seed}}
+    return out

@@ -1,0 +1,240 @@
+"""Issue 28.1: every corruption does what its level says, in its units, on frames built so that the
+answer is known (a flat table at 0.5 m, a box-shaped target in front of it); severity 0 is the
+clean sample; a seed gives the same bytes; the ground truth never changes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pvra_viz.datasets.corrupted import CorruptedDataset, parse_corruption
+from pvra_viz.datasets.corruptions import (CORRUPTIONS, FAMILIES, CorruptionError, corrupt, describe_level,
+                                           get_corruption)
+from pvra_viz.datasets.sample import Sample
+from pvra_viz.kits.demo import demo_kit
+
+H, W = 240, 320
+FX = 500.0
+TABLE_M, TARGET_M = 0.5, 0.45
+BOX = (slice(80, 160), slice(110, 210))  # the target's pixels
+
+
+@pytest.fixture(scope="module")
+def kit():
+    return demo_kit()
+
+
+def frame(kit, depth_m: float = TABLE_M, target: bool = True) -> Sample:
+    rng = np.random.default_rng(0)
+    rgb = (rng.random((H, W, 3)) * 180 + 40).astype(np.uint8)  # mid-tones: nothing clips by itself
+    depth = np.full((H, W), depth_m, np.float32)
+    labels = np.zeros((H, W), np.uint8)
+    if target:
+        depth[BOX] = TARGET_M
+        labels[BOX] = kit.order.index(kit.step(1).target) + 1
+    K = np.array([[FX, 0, W / 2], [0, FX, H / 2], [0, 0, 1]])
+    T = {n: np.eye(4) for n in kit.order[:2]}
+    return Sample(id="stage_1/7", step=1, index=0, kit=kit, rgb=rgb, depth_m=depth, K=K, T_cam_part=T,
+                  labels=labels, source="a test frame")
+
+
+def test_every_corruption_has_five_levels_a_family_and_a_physical_description():
+    assert len(CORRUPTIONS) >= 15 and set(FAMILIES) == {"depth sensor", "reflections", "calibration",
+                                                         "lighting and colour", "occlusion"}
+    for c in CORRUPTIONS.values():
+        assert len(c.levels) == 5
+        texts = [describe_level(c, s) for s in range(1, 6)]
+        assert len(set(texts)) == 5, c.name  # each level says something else
+
+
+@pytest.mark.parametrize("name", list(CORRUPTIONS))
+def test_severity_zero_is_the_clean_sample_and_a_seed_gives_the_same_bytes(kit, name):
+    s = frame(kit)
+    assert corrupt(s, name, 0) is s
+    a, b = corrupt(s, name, 3, seed=5), corrupt(s, name, 3, seed=5)
+    for attr in ("rgb", "depth_m", "K", "labels"):
+        np.testing.assert_array_equal(getattr(a, attr), getattr(b, attr))
+    changed = [attr for attr in ("rgb", "depth_m", "K", "labels")
+               if not np.array_equal(getattr(a, attr), getattr(s, attr))]
+    assert changed, f"{name} at severity 3 changed nothing"
+    # The ground truth stays the truth; the clean sample is not modified in place.
+    assert a.T_cam_part is s.T_cam_part or all(np.array_equal(a.T_cam_part[k], s.T_cam_part[k]) for k in s.T_cam_part)
+    clean = frame(kit)
+    for attr in ("rgb", "depth_m", "K", "labels"):
+        np.testing.assert_array_equal(getattr(s, attr), getattr(clean, attr))
+    assert a.extras["corruption"] == {"name": name, "severity": 3, "seed": 5}
+
+
+@pytest.mark.parametrize("severity", [1, 3, 5])
+def test_depth_noise_has_the_stated_sigma_on_a_flat_patch_and_grows_with_z_squared(kit, severity):
+    level_mm = get_corruption("depth_noise").level(severity)
+    for z in (0.5, 1.0):
+        s = frame(kit, depth_m=z, target=False)
+        noisy = corrupt(s, "depth_noise", severity, seed=1)
+        sigma_mm = float(np.std(noisy.depth_m - s.depth_m)) * 1000
+        assert sigma_mm == pytest.approx(level_mm * (z / 0.5) ** 2, rel=0.03)
+
+
+@pytest.mark.parametrize("name", ["holes_random", "holes_blobs"])
+def test_holes_take_the_stated_fraction(kit, name):
+    for severity in (1, 3, 5):
+        out = corrupt(frame(kit), name, severity, seed=2)
+        assert float((out.depth_m == 0).mean()) == pytest.approx(get_corruption(name).level(severity), rel=0.1, abs=0.005)
+
+
+def test_edge_dropout_empties_a_band_of_the_stated_width_around_the_target(kit):
+    s = frame(kit)
+    for severity in (1, 4):
+        w = get_corruption("edge_dropout").level(severity)
+        out = corrupt(s, "edge_dropout", severity)
+        empty = out.depth_m == 0
+        row = empty[120]  # across the target's left edge at u = 110 (the jump lies between 109 and 110)
+        assert row[110 - w: 110 + w].all() and not row[:110 - w - 1].any() and not row[110 + w + 1:200].any()
+
+
+def test_flying_pixels_lie_between_the_near_and_the_far_side(kit):
+    s = frame(kit)
+    out = corrupt(s, "flying_pixels", 5)
+    moved = out.depth_m != s.depth_m
+    assert moved.sum() > 100
+    assert ((out.depth_m[moved] >= TARGET_M - 1e-6) & (out.depth_m[moved] <= TABLE_M + 1e-6)).all()
+    assert not moved[:, :100].any()  # far from any discontinuity nothing moves
+
+
+def test_disparity_steps_grow_with_the_stated_disparity_step(kit):
+    s = frame(kit, target=False)
+    ramp = np.linspace(0.45, 0.55, W, dtype=np.float32)[None, :].repeat(H, 0)
+    s.depth_m = ramp
+    for severity in (2, 5):
+        q = get_corruption("disparity_steps").level(severity)
+        out = corrupt(s, "disparity_steps", severity)
+        levels = np.unique(out.depth_m[0])
+        steps = np.diff(levels)
+        expected = 0.5 ** 2 * q / (FX * 0.05)  # z^2 q / (f B) at 0.5 m
+        near = np.abs(levels[:-1] - 0.5) < 0.01
+        assert np.median(steps[near]) == pytest.approx(expected, rel=0.05)
+
+
+def test_depth_scale_focal_length_and_principal_point_are_the_stated_amounts(kit):
+    s = frame(kit)
+    for severity in (1, 5):
+        pct = get_corruption("depth_scale").level(severity)
+        out = corrupt(s, "depth_scale", severity)
+        np.testing.assert_allclose(out.depth_m, s.depth_m * (1 + pct / 100), rtol=1e-6)
+        f = get_corruption("focal_length").level(severity)
+        out = corrupt(s, "focal_length", severity)
+        assert out.K[0, 0] == pytest.approx(FX * (1 + f / 100)) and out.K[1, 1] == pytest.approx(FX * (1 + f / 100))
+        np.testing.assert_array_equal(out.depth_m, s.depth_m)
+        shift = get_corruption("principal_point").level(severity)
+        out = corrupt(s, "principal_point", severity, seed=severity)
+        assert float(np.hypot(out.K[0, 2] - s.K[0, 2], out.K[1, 2] - s.K[1, 2])) == pytest.approx(shift)
+
+
+def test_colour_registration_moves_the_colour_by_the_stated_pixels(kit):
+    import cv2
+
+    s = frame(kit)
+    for severity in (2, 5):
+        out = corrupt(s, "colour_registration", severity, seed=3)
+        a, b = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY).astype(np.float32) for x in (s.rgb, out.rgb))
+        (dx, dy), _ = cv2.phaseCorrelate(a, b)
+        assert float(np.hypot(dx, dy)) == pytest.approx(get_corruption("colour_registration").level(severity), abs=0.3)
+        np.testing.assert_array_equal(out.depth_m, s.depth_m)
+
+
+def test_exposure_changes_linear_light_by_the_stated_stops_and_white_balance_warms(kit):
+    s = frame(kit)
+    lin = (s.rgb.astype(float) / 255) ** 2.2
+    for severity in (1, 3):
+        stops = get_corruption("darker").level(severity)
+        out = (corrupt(s, "darker", severity).rgb.astype(float) / 255) ** 2.2
+        assert out.mean() / lin.mean() == pytest.approx(2 ** stops, rel=0.03)
+    brighter = corrupt(s, "brighter", 5).rgb
+    assert (brighter == 255).mean() > 0.3  # highlights clip, as a sensor's do
+    warm = corrupt(s, "white_balance", 4).rgb.astype(float)
+    assert warm[..., 0].mean() / warm[..., 2].mean() > 1.5 * s.rgb[..., 0].mean() / s.rgb[..., 2].mean()
+
+
+def test_low_light_keeps_the_brightness_and_adds_noise_that_grows_with_the_stops(kit):
+    s = frame(kit)
+    flat = s.rgb.copy()
+    flat[:] = 128
+    flat[0] = 0  # not a constant image (that has no colour to corrupt): one dark row
+    s.rgb = flat
+    noise = []
+    for severity in (1, 3, 5):
+        out = corrupt(s, "low_light", severity, seed=4).rgb[1:].astype(float)
+        assert abs(out.mean() - 128) < 3
+        noise.append(out.std())
+    assert noise[0] < noise[1] < noise[2] and noise[2] > 4 * noise[0] / 2
+
+
+def test_motion_blur_smooths_the_colour_only(kit):
+    s = frame(kit)
+    out = corrupt(s, "motion_blur", 5, seed=1)
+    assert out.rgb.astype(float).std() < 0.6 * s.rgb.astype(float).std()  # the random texture averages out
+    np.testing.assert_array_equal(out.depth_m, s.depth_m)
+
+
+def test_specular_highlights_take_the_stated_share_of_the_parts_pixels(kit):
+    s = frame(kit)
+    parts = s.labels > 0
+    for severity in (2, 5):
+        out = corrupt(s, "specular", severity, seed=1)
+        hit = parts & (out.depth_m != s.depth_m)
+        assert hit.sum() / parts.sum() == pytest.approx(get_corruption("specular").level(severity), abs=0.01)
+        assert ((out.depth_m == 0) & parts).sum() > 0.5 * hit.sum()  # the core: no depth
+        assert out.rgb[hit].mean() > 230  # saturated colour where it shines
+        assert not (out.depth_m != s.depth_m)[~parts].any()  # only on the kit's parts
+
+
+def test_occlusion_covers_the_stated_share_of_the_target_in_front_and_relabels_it(kit):
+    s = frame(kit)
+    target = s.labels == s.part_label(s.target)
+    for severity in (1, 3, 5):
+        out = corrupt(s, "occlusion", severity, seed=severity)
+        covered = target & (out.labels == 0)
+        assert covered.sum() / target.sum() == pytest.approx(get_corruption("occlusion").level(severity), abs=0.01)
+        region = out.labels != s.labels
+        assert (out.depth_m[covered] < s.depth_m[covered]).all()  # in front of what it covers
+        assert not (out.labels[~covered] != s.labels[~covered]).any()  # labels change only under it
+        assert region.sum() == covered.sum()
+
+
+def test_bad_names_and_severities_are_one_clear_line(kit):
+    with pytest.raises(CorruptionError, match="unknown corruption 'fog'; choose from depth_noise"):
+        corrupt(frame(kit), "fog", 1)
+    with pytest.raises(CorruptionError, match="severity 6: choose 0 \\(clean\\) or 1 .. 5"):
+        corrupt(frame(kit), "depth_noise", 6)
+    with pytest.raises(CorruptionError, match="write NAME:SEVERITY"):
+        parse_corruption("depth_noise")
+    assert parse_corruption("occlusion:4") == ("occlusion", 4)
+    grey = frame(kit)
+    grey.rgb = np.zeros_like(grey.rgb)
+    with pytest.raises(CorruptionError, match="white_balance needs a colour image"):
+        corrupt(grey, "white_balance", 2)
+
+
+def test_a_corrupted_dataset_keeps_ids_and_ground_truth_and_gives_the_corrupted_cloud(tiny_dataset):
+    ds = tiny_dataset
+    cd = CorruptedDataset(ds, "holes_random", 5, seed=0)
+    assert list(cd.keys()) == list(ds.keys()) and len(cd) == len(ds)
+    key = next(iter(ds.keys()))
+    clean, corrupted = ds.sample(*key), cd.sample(*key)
+    assert corrupted.id == clean.id == cd.global_id(*key) and cd.locate(clean.id) == key
+    for part, T in clean.T_cam_part.items():
+        np.testing.assert_array_equal(corrupted.T_cam_part[part], T)
+    _, cloud = cd.sample_with_cloud(*key)
+    _, clean_cloud = ds.sample_with_cloud(*key)
+    assert len(cloud) == int((corrupted.depth_m > 0).sum()) < 0.7 * len(clean_cloud)
+    assert cd.spec == "holes_random:5" and "holes_random:5" in repr(cd)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.datasets.synth import SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("corrupt") / "demo"
+    generate(demo_kit(), out, SynthConfig(views_per_step=1, width=160, height=120, seed=3), progress=False)
+    return open_dataset(out)

@@ -22,6 +22,7 @@ COMMANDS = {
     "evaluate": "evaluate",
     "export-bop": "export_bop",
     "figure": "figure",
+    "robustness": "robustness",
 }
 
 _HELP = {
@@ -34,6 +35,7 @@ _HELP = {
     "evaluate": "Score methods (prediction files, BOP CSV, gt) with the paper's metrics: Table 2, curves, per-sample table.",
     "export-bop": "Export a method's predictions (records, gt, ...) to a BOP results CSV.",
     "figure": "Write the qualitative figure: chosen samples x methods, predicted boxes solid, ground truth dashed.",
+    "robustness": "Measure how methods degrade under corruptions (sensor noise, calibration, reflections, light, occlusion).",
 }
 
 

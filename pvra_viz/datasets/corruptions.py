@@ -17,6 +17,7 @@ one of these.
 from __future__ import annotations
 
 import dataclasses
+import re
 import zlib
 from dataclasses import dataclass
 from typing import Callable
@@ -359,6 +360,28 @@ def describe_level(c: Corruption, severity: int) -> str:
     extra = {"level_mm_500": REFERENCE_DEPTH_M ** 2 * level / (500 * STEREO_BASELINE_M) * 1000} \
         if c.name == "disparity_steps" else {}
     return c.describe.format(level=level, unit=c.unit, **extra)
+
+
+def level_label(c: Corruption, severity: int) -> str:
+    """The level of ``severity`` alone, with its unit: '0.5 mm', '20%', '1/16 px', '-1.5 EV'."""
+    level = c.level(severity)
+    if c.name == "disparity_steps":
+        step_mm = REFERENCE_DEPTH_M ** 2 * level / (500 * STEREO_BASELINE_M) * 1000
+        text = f"1/{round(1 / level)} px" if level < 1 else f"{level:g} px"
+        return f"{text} ({step_mm:.1f} mm steps at 0.5 m, f = 500 px)"
+    if c.unit == "":
+        return f"{level:.0%}"
+    if c.unit == "EV":
+        return f"{level:+g} EV"
+    if c.unit == "K":
+        return f"{level:,.0f} K"
+    return f"{level:g} {c.unit}"
+
+
+def summary_line(c: Corruption) -> str:
+    """What the corruption does with X for its level, then every severity's level."""
+    what = re.sub(r"\{level[^}]*\}", "X", c.describe.split(", e.g.")[0])
+    return f"{what}; X = " + ", ".join(f"{s}: {level_label(c, s)}" for s in SEVERITIES)
 
 
 def get_corruption(name: str) -> Corruption:

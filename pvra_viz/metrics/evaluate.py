@@ -53,6 +53,7 @@ class EvaluationResult:
     stopped: bool = False           # stopped before every sample was scored
     elapsed_s: float = 0.0
     accuracy_interval: str = "wilson"  # the accuracies' 95 % interval: 'wilson' or 'clopper-pearson' (exact)
+    corruption: dict | None = None  # {"name", "severity", "seed"} when the dataset was read through a corruption
 
     @property
     def method_names(self) -> list[str]:
@@ -169,7 +170,8 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
     result = EvaluationResult(
         dataset=str(dataset.root), layout=dataset.layout, split=getattr(dataset, "split", None), kit=dataset.kit.name,
         steps=sorted({k[0] for k in keys}), limit=limit,
-        methods=[MethodInfo(m.name, m.spec, m.kind, m.source) for m in method_objs], scores=[], n_samples=len(keys))
+        methods=[MethodInfo(m.name, m.spec, m.kind, m.source) for m in method_objs], scores=[], n_samples=len(keys),
+        corruption=None if corruption_of(dataset) is None else dict(zip(("name", "severity", "seed"), corruption_of(dataset))))
     try:
         if jobs > 1 and len(keys) > CHUNK:
             missing = [m.name for m in method_objs if not m.spec]
@@ -205,15 +207,26 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
 _WORKER: dict = {}
 
 
-def _worker_init(root: str, kit, split: str | None, specs: list[str], allow_plugins: bool) -> None:
+def _worker_init(root: str, kit, split: str | None, specs: list[str], allow_plugins: bool,
+                 corruption: tuple[str, int, int] | None = None) -> None:
     from pvra_viz.datasets import open_dataset
     from pvra_viz.predictors.methods import resolve_methods
 
     dataset = open_dataset(root, kit=kit, split=split)
+    if corruption is not None:  # the parent's dataset was read through a corruption: so is the worker's
+        from pvra_viz.datasets.corrupted import CorruptedDataset
+
+        dataset = CorruptedDataset(dataset, *corruption)
     _WORKER["dataset"] = dataset
     # The parent's caller decided whether a spec may import code; the decision travels here with
     # the specs (a worker never widens it).
     _WORKER["methods"] = resolve_methods(specs, dataset, allow_plugins=allow_plugins)
+
+
+def corruption_of(dataset) -> tuple[str, int, int] | None:
+    """(name, severity, seed) of a dataset read through a corruption, None for a clean one."""
+    c = getattr(dataset, "corruption", None)
+    return None if c is None else (c.name, dataset.severity, dataset.seed)
 
 
 def _worker_run(keys: list[tuple[int, int]]) -> list[tuple[tuple[int, int], list[SampleScore], str | None, str | None]]:
@@ -233,7 +246,7 @@ def _run_parallel(dataset, specs: list[str], keys, jobs: int, result: Evaluation
     done = 0
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(chunks)), mp_context=ctx, initializer=_worker_init,
                                initargs=(str(dataset.root), dataset.kit, getattr(dataset, "split", None), specs,
-                                         allow_plugins))
+                                         allow_plugins, corruption_of(dataset)))
     try:
         try:
             pending = {pool.submit(_worker_run, c) for c in chunks}

@@ -185,6 +185,7 @@ def report_json(result: EvaluationResult, overall: dict | None = None, per_step:
         "n_scored": result.n_done, "stopped": result.stopped, "elapsed_s": round(result.elapsed_s, 3),
         "methods": [vars(m) for m in result.methods],
         "auc_shown_first": FIRST_AUC, "definitions": DEFINITIONS,
+        "corruption": result.corruption,
         "intervals": {"accuracy": result.accuracy_interval, "other": "percentile bootstrap",
                       "n_resamples": N_RESAMPLES, "confidence": 0.95},
         "overall": overall, "per_step": {str(t): v for t, v in per_step.items()},
@@ -214,7 +215,8 @@ def load_evaluation(out_dir: str | Path) -> EvaluationResult:
         methods=[MethodInfo(**m) for m in report["methods"]], scores=read_samples_csv(out / "samples.csv"),
         n_samples=report["n_samples"], unreadable=dict(report.get("unreadable", {})),
         stopped=bool(report.get("stopped")), elapsed_s=float(report.get("elapsed_s", 0.0)),
-        accuracy_interval=_accuracy_interval(report, path))
+        accuracy_interval=_accuracy_interval(report, path),
+        corruption=report.get("corruption") if isinstance(report.get("corruption"), dict) else None)
 
 
 def _accuracy_interval(report: dict, path: Path) -> str:
@@ -249,8 +251,11 @@ def non_finite_rows_markdown(result: EvaluationResult, limit: int = 50) -> list[
 
 def report_markdown(result: EvaluationResult, overall: dict, per_step: dict) -> str:
     split = f", split {result.split}" if result.split else ""
+    corrupted = (f" read through the corruption {md_code(result.corruption['name'])} at severity "
+                 f"{int(result.corruption['severity'])} (seed {int(result.corruption.get('seed', 0))})"
+                 if result.corruption else "")
     lines = [f"# Evaluation: {md_text(Path(result.dataset).name)}", "",
-             f"Dataset {md_code(result.dataset)} ({md_text(result.layout + split)}), "
+             f"Dataset {md_code(result.dataset)} ({md_text(result.layout + split)}){corrupted}, "
              f"kit {md_code(result.kit)}, steps {', '.join(map(str, result.steps)) or '-'}; "
              f"{result.n_done} of {result.n_samples} samples scored"
              + (" (stopped early)" if result.stopped else "") + f" in {result.elapsed_s:.1f} s.", ""]

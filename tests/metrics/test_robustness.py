@@ -1,0 +1,118 @@
+"""Issue 28.2: ``pvra-viz robustness`` sweeps every method over corruptions and severities through
+the evaluate engine: one evaluation folder per cell (read back as any evaluation, the corruption
+named in it), robustness.json / .md / .html with the figures of the definitions (checked by hand
+here), a stopped sweep keeps its cells and resumes without running them again, and bad input is
+one line."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from pvra_viz.cli import main
+from pvra_viz.datasets import open_dataset
+from pvra_viz.datasets.corruptions import CORRUPTIONS, summary_line
+from pvra_viz.metrics import evaluate as evaluate_module
+from pvra_viz.metrics.report import load_evaluation
+from pvra_viz.metrics.robustness import load_robustness, parse_severities, sweep
+from pvra_viz.predictors.methods import resolve_methods
+from tests.tiny_data import tiny_6dapose  # noqa: F401  (fixture)
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_sweep_writes_a_cell_per_corruption_and_severity_with_the_defined_figures(tiny_6dapose, tmp_path, capsys):
+    out = tmp_path / "rob"
+    assert main(["robustness", str(tiny_6dapose), "--pred", "gt", "--pred", "icp-gt", "--corruptions",
+                 "depth_noise,occlusion", "--severities", "1,5", "--reference", "icp-gt", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "mCE" in printed and "wrote" in printed
+    names = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert names == ["clean", "depth_noise-1", "depth_noise-5", "occlusion-1", "occlusion-5"]
+    cell = load_evaluation(out / "occlusion-5")  # an ordinary evaluation folder, for the Failures view
+    assert cell.corruption == {"name": "occlusion", "severity": 5, "seed": 0} and cell.method_names == ["gt", "icp-gt"]
+    assert "read through the corruption `occlusion` at severity 5" in (out / "occlusion-5" / "report.md").read_text()
+    assert load_evaluation(out / "clean").corruption is None
+
+    r = load_robustness(out)
+    data = json.loads((out / "robustness.json").read_text())
+    assert data["reference"] == "icp-gt" and data["severities"] == [1, 5]
+    # The figures, by hand from the cells' own reports: with-failures Step Acc@0.15d.
+    acc = {name: {m: load_evaluation(out / name).overall()[m]["step_acc"]["0.15"]["with_failures"] for m in ("gt", "icp-gt")}
+           for name in names}
+    for name in names:
+        for m in ("gt", "icp-gt"):
+            assert data["cells"][name][m]["step_acc"] == pytest.approx(acc[name][m])
+    assert acc["clean"]["gt"] == 1.0 and all(acc[n]["gt"] == 1.0 for n in names)  # the oracle ignores its input
+    mca = sum(acc[n]["icp-gt"] for n in names if n != "clean") / 4
+    assert data["summary"]["icp-gt"]["mean_corruption_accuracy"] == pytest.approx(mca)
+    assert r.drop("icp-gt", "occlusion", 5) == pytest.approx(acc["occlusion-5"]["icp-gt"] - acc["clean"]["icp-gt"])
+    for c in ("depth_noise", "occlusion"):
+        ref_err = sum(1 - acc[f"{c}-{s}"]["icp-gt"] for s in (1, 5))
+        if ref_err > 0:  # gt never errs: its CE against icp-gt is 0
+            assert data["summary"]["gt"]["ce"][c] == pytest.approx(0.0)
+            assert data["summary"]["icp-gt"]["ce"][c] == pytest.approx(1.0)
+    md = (out / "robustness.md").read_text()
+    assert "| icp-gt |" in md and "## What each severity means" in md and "60% of the target's visible pixels" in md
+    page = (out / "robustness.html").read_text()
+    assert "robustness summary" in page and "data:image/png;base64," in page and "<script" not in page
+    assert (out / "robustness_curves.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_stopped_sweep_keeps_its_cells_and_resumes_without_running_them_again(tiny_6dapose, tmp_path, monkeypatch):
+    ds = open_dataset(tiny_6dapose)
+    methods = resolve_methods(["icp-gt"], ds)
+    out = tmp_path / "rob"
+    seen = []
+    stop_after = {"n": 2}
+    result = sweep(ds, methods, out, ["holes_random"], [2, 4, 5], stop=lambda: len(seen) >= stop_after["n"],
+                   on_cell=lambda r: seen.append(len(r.cells)))
+    assert result.stopped and sorted(result.cells) == ["clean", "holes_random-2"]
+    assert load_robustness(out).stopped and "stopped early" in (out / "robustness.md").read_text()
+    before = {p.name: (p / "samples.csv").stat().st_mtime_ns for p in out.iterdir() if p.is_dir()}
+    runs = []
+    real = evaluate_module.evaluate
+    monkeypatch.setattr(evaluate_module, "evaluate", lambda *a, **k: runs.append(1) or real(*a, **k))
+    again = sweep(ds, methods, out, ["holes_random"], [2, 4, 5])
+    assert not again.stopped and sorted(again.cells) == ["clean", "holes_random-2", "holes_random-4", "holes_random-5"]
+    assert len(runs) == 2  # only the two cells not finished before
+    assert all((out / name / "samples.csv").stat().st_mtime_ns == t for name, t in before.items())
+    assert again.cells["holes_random-2"]["icp-gt"].acc == result.cells["holes_random-2"]["icp-gt"].acc
+
+
+def test_bad_input_is_one_line_naming_it(tiny_6dapose, tmp_path, capsys):
+    cases = [(["--corruptions", "fog"], "unknown corruption 'fog'"),
+             (["--severities", "0-7"], "severities are 1 .. 5"),
+             (["--severities", "x"], "write a range (1-5) or a list (1,3,5)"),
+             (["--reference", "nobody"], "--reference 'nobody' is not one of the methods")]
+    for extra, message in cases:
+        assert main(["robustness", str(tiny_6dapose), "--pred", "gt", "--out", str(tmp_path / "o"), "--quiet", *extra]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert main(["robustness", str(tiny_6dapose), "--out", str(tmp_path / "o")]) == 2
+    assert "at least one --pred" in capsys.readouterr().err
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("the user's")
+    assert main(["robustness", str(tiny_6dapose), "--pred", "gt", "--corruptions", "depth_scale", "--severities", "1",
+                 "--out", str(tmp_path / "mine"), "--quiet"]) == 2
+    assert "notes.txt" in capsys.readouterr().err and (tmp_path / "mine" / "notes.txt").read_text() == "the user's"
+
+
+def test_list_prints_every_corruption_and_the_docs_table_is_the_same(capsys):
+    assert main(["robustness", "--list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in lines] == list(CORRUPTIONS)
+    docs = (ROOT / "docs" / "robustness.md").read_text()
+    for c in CORRUPTIONS.values():  # docs/robustness.md keeps the table the code has
+        assert f"| `{c.name}` | {c.family} | {summary_line(c)} |" in docs, c.name
+
+
+def test_severities_parse():
+    assert parse_severities("1-5") == [1, 2, 3, 4, 5] and parse_severities("1,3,5") == [1, 3, 5]
+    assert parse_severities("5,1") == [1, 5]
+    with pytest.raises(ValueError):
+        parse_severities("0")
+    assert re.fullmatch(r"\d+", "1")

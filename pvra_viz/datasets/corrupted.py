@@ -8,6 +8,8 @@ consumer (evaluate, predict, the viewer) reads it as it reads the clean one. A s
 
 from __future__ import annotations
 
+import numpy as np
+
 from pvra_viz.datasets.corruptions import CorruptionError, check_severity, corrupt, get_corruption
 from pvra_viz.datasets.sample import Dataset, PointCloud, Sample, cloud_geometry, role_lut
 
@@ -46,6 +48,13 @@ class CorruptedDataset(Dataset):
         return self.inner.location
 
     def _sample(self, step: int, index: int, cloud) -> tuple[Sample, PointCloud | None]:
+        if self.corruption.colour_only and cloud is not None:
+            # Depth, K and labels are the clean ones: keep the reader's cloud (made while it decoded
+            # the colour image) and give it the corrupted colours.
+            clean, clean_cloud = self.inner._sample(step, index, cloud)
+            sample = corrupt(clean, self.corruption.name, self.severity, self.seed)
+            clean_cloud.rgb = np.take(sample.rgb.reshape(-1, 3), clean_cloud.pixel, axis=0)
+            return sample, clean_cloud
         clean, _ = self.inner._sample(step, index, None)
         sample = corrupt(clean, self.corruption.name, self.severity, self.seed)
         if cloud is None:

@@ -49,6 +49,7 @@ class Corruption:
     describe: str  # what a level means, with "{level}" for its value
     apply: Callable[[Sample, object, np.random.Generator], Sample]
     needs: tuple[str, ...] = ()  # what a sample must have: "colour" (a colour image), "target" (visible target pixels)
+    colour_only: bool = False  # changes the colour image alone: a reader's cloud stays valid, recoloured
 
     def level(self, severity: int):
         return self.levels[severity - 1]
@@ -64,15 +65,6 @@ def _with(sample: Sample, **changes) -> Sample:
     return dataclasses.replace(sample, **changes)
 
 
-def _linear(rgb: np.ndarray) -> np.ndarray:
-    """sRGB uint8 to linear light, float32 0..1 (a 2.2 gamma: enough for exposure and white balance)."""
-    return (rgb.astype(np.float32) / np.float32(255.0)) ** np.float32(2.2)
-
-
-def _srgb(linear: np.ndarray) -> np.ndarray:
-    return (np.clip(linear, 0, 1) ** np.float32(1 / 2.2) * np.float32(255.0) + np.float32(0.5)).astype(np.uint8)
-
-
 def _blobs(shape: tuple[int, int], fraction: float, rng: np.random.Generator, size_px: float = 20.0,
            within: np.ndarray | None = None) -> np.ndarray:
     """(H, W) bool blobs of about ``size_px`` covering ``fraction`` of the image (of ``within``):
@@ -83,9 +75,25 @@ def _blobs(shape: tuple[int, int], fraction: float, rng: np.random.Generator, si
     pool = field[within] if within is not None else field.reshape(-1)
     if pool.size == 0 or fraction <= 0:
         return np.zeros(shape, bool)
-    cut = np.quantile(pool, 1.0 - fraction)
+    cut = _quantile(pool, 1.0 - fraction)
     out = field > cut
     return out & within if within is not None else out
+
+
+def _quantile(values: np.ndarray, q: float) -> float:
+    """The q-quantile of ``values`` (the lower one), in linear time (a sort of 300k pixels is not)."""
+    k = min(max(int(q * (values.size - 1)), 0), values.size - 1)
+    return float(np.partition(values.reshape(-1), k)[k])
+
+
+def _lut(table: np.ndarray) -> np.ndarray:
+    """A (256,) or (256, 3) table of output values as cv2.LUT takes it for a colour image."""
+    t = np.clip(np.rint(table), 0, 255).astype(np.uint8)
+    return (t[:, None].repeat(3, 1) if t.ndim == 1 else t).reshape(1, 256, 3)
+
+
+_LEVELS = np.arange(256, dtype=np.float64)
+_LINEAR = (_LEVELS / 255.0) ** 2.2  # sRGB level -> linear light (a 2.2 gamma)
 
 
 def _band(edges: np.ndarray, width_px: int) -> np.ndarray:
@@ -98,12 +106,15 @@ def _band(edges: np.ndarray, width_px: int) -> np.ndarray:
 # -- depth sensor -----------------------------------------------------------------------------------
 
 def _depth_noise(s: Sample, sigma_mm: float, rng) -> Sample:
-    z = s.depth_m.astype(np.float32, copy=True)
-    valid = z > 0
-    sigma = np.float32(sigma_mm / 1000.0 / REFERENCE_DEPTH_M ** 2) * z * z
-    z += fast_normal(rng, z.shape) * sigma
-    z = np.where(valid, np.maximum(z, np.float32(1e-4)), np.float32(0))
-    return _with(s, depth_m=z)
+    z = np.ascontiguousarray(s.depth_m, dtype=np.float32)
+    noise = fast_normal(rng, z.shape)
+    noise *= z
+    noise *= z
+    noise *= np.float32(sigma_mm / 1000.0 / REFERENCE_DEPTH_M ** 2)  # sigma = k z^2
+    noise += z
+    np.maximum(noise, np.float32(1e-4), out=noise)
+    noise[z <= 0] = 0  # no measurement stays none
+    return _with(s, depth_m=noise)
 
 
 def _edge_dropout(s: Sample, width_px: int, rng) -> Sample:
@@ -138,12 +149,14 @@ def _holes_blobs(s: Sample, fraction: float, rng) -> Sample:
 
 def _disparity_steps(s: Sample, step_px: float, rng) -> Sample:
     """Depth from a stereo disparity d = f B / z rounded to ``step_px``: steps that grow with z^2."""
-    z = s.depth_m.astype(np.float64)
-    fb = float(s.K[0, 0]) * STEREO_BASELINE_M
+    z = np.ascontiguousarray(s.depth_m, dtype=np.float32)
     valid = z > 0
-    d = np.where(valid, fb / np.where(valid, z, 1.0), 0.0)
-    dq = np.maximum(np.round(d / step_px) * step_px, step_px)
-    return _with(s, depth_m=np.where(valid, fb / dq, 0.0).astype(np.float32))
+    fb_steps = np.float32(float(s.K[0, 0]) * STEREO_BASELINE_M / step_px)  # f B in units of the step
+    with np.errstate(divide="ignore"):
+        steps = np.maximum(np.rint(fb_steps / z), np.float32(1))  # the disparity, in whole steps
+    out = fb_steps / steps
+    out[~valid] = 0
+    return _with(s, depth_m=out.astype(np.float32, copy=False))
 
 
 def _depth_scale(s: Sample, percent: float, rng) -> Sample:
@@ -152,28 +165,40 @@ def _depth_scale(s: Sample, percent: float, rng) -> Sample:
 
 # -- reflections ------------------------------------------------------------------------------------
 
+def _box(mask: np.ndarray, margin: int) -> tuple[slice, slice]:
+    """The rows and columns of ``mask``'s bounding box, ``margin`` pixels wider (clipped)."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    H, W = mask.shape
+    return (slice(max(rows[0] - margin, 0), min(rows[-1] + margin + 1, H)),
+            slice(max(cols[0] - margin, 0), min(cols[-1] + margin + 1, W)))
+
+
 def _specular(s: Sample, fraction: float, rng) -> Sample:
     """Highlights on the kit's parts where the surface faces the camera (the light sits beside
     it): on ``fraction`` of the parts' pixels, in patches, the core (most facing) loses its depth,
-    the rim reads 1-3 cm too far (the mirrored light), and the colour saturates."""
-    z = s.depth_m
-    parts = (s.labels > 0) & (z > 0)
-    if not parts.any():
+    the rim reads 1-3 cm too far (the mirrored light), and the colour saturates. Computed on the
+    parts' bounding box only (they cover a small share of a frame)."""
+    parts_all = (s.labels > 0) & (s.depth_m > 0)
+    if not parts_all.any():
         return s
-    normals = normal_image(z, s.K)
+    rows, cols = _box(parts_all, 4)
+    z = np.ascontiguousarray(s.depth_m[rows, cols])
+    parts = parts_all[rows, cols]
+    K = s.K.copy()
+    K[0, 2] -= cols.start
+    K[1, 2] -= rows.start
+    normals = normal_image(z, K)
     H, W = z.shape
-    u = (np.arange(W, dtype=np.float32) - np.float32(s.K[0, 2])) / np.float32(s.K[0, 0])
-    v = (np.arange(H, dtype=np.float32) - np.float32(s.K[1, 2])) / np.float32(s.K[1, 1])
-    ray = np.stack(np.broadcast_arrays(u[None, :], v[:, None], np.ones((H, W), np.float32)), axis=-1)
-    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
-    facing = -(normals * ray).sum(axis=-1)  # 1: the surface faces the camera
+    u = (np.arange(W, dtype=np.float32) - np.float32(K[0, 2])) / np.float32(K[0, 0])
+    v = (np.arange(H, dtype=np.float32) - np.float32(K[1, 2])) / np.float32(K[1, 1])
+    norm = np.sqrt(u[None, :] ** 2 + v[:, None] ** 2 + 1)
+    facing = -(normals[..., 0] * u[None, :] + normals[..., 1] * v[:, None] + normals[..., 2]) / norm  # 1: faces the camera
     patches = _blobs(z.shape, 0.5, rng, size_px=10.0, within=parts)  # highlights come in patches
     candidates = parts & patches
     if not candidates.any():
         return s
     n_hit = int(round(fraction * parts.sum()))
-    order = np.argsort(-facing[candidates])[:n_hit]
-    flat = np.flatnonzero(candidates)[order]
+    flat = np.flatnonzero(candidates)[np.argsort(-facing[candidates], kind="stable")[:n_hit]]
     hit = np.zeros(H * W, bool)
     hit[flat] = True
     hit = hit.reshape(H, W)
@@ -181,13 +206,15 @@ def _specular(s: Sample, fraction: float, rng) -> Sample:
     core[flat[: int(round(0.6 * len(flat)))]] = True  # the most facing 60 %: no depth at all
     core = core.reshape(H, W)
     rim = hit & ~core
-    depth = z.copy()
-    depth[core] = 0
-    depth[rim] += rng.uniform(0.01, 0.03, size=int(rim.sum())).astype(np.float32)
+    depth = s.depth_m.copy()
+    crop = depth[rows, cols]
+    crop[core] = 0
+    crop[rim] += rng.uniform(0.01, 0.03, size=int(rim.sum())).astype(np.float32)
     rgb = s.rgb.copy()
     glow = np.maximum(hit.astype(np.float32), cv2.GaussianBlur(hit.astype(np.float32), (0, 0), 1.5))[..., None]
-    rgb = np.clip(rgb.astype(np.float32) * (1 - glow) + np.float32(255.0) * glow, 0, 255).astype(np.uint8)
-    return _with(s, depth_m=depth.astype(np.float32), rgb=rgb)
+    rgb[rows, cols] = np.clip(rgb[rows, cols].astype(np.float32) * (1 - glow) + np.float32(255.0) * glow,
+                              0, 255).astype(np.uint8)
+    return _with(s, depth_m=depth.astype(np.float32, copy=False), rgb=rgb)
 
 
 # -- calibration ------------------------------------------------------------------------------------
@@ -218,7 +245,8 @@ def _colour_shift(s: Sample, shift_px: float, rng) -> Sample:
 # -- lighting and colour ----------------------------------------------------------------------------
 
 def _exposure(s: Sample, stops: float, rng) -> Sample:
-    return _with(s, rgb=_srgb(_linear(s.rgb) * np.float32(2.0 ** stops)))
+    table = 255.0 * np.clip(_LINEAR * 2.0 ** stops, 0, 1) ** (1 / 2.2)
+    return _with(s, rgb=cv2.LUT(np.ascontiguousarray(s.rgb), _lut(table)))
 
 
 def _kelvin_rgb(kelvin: float) -> np.ndarray:
@@ -234,7 +262,8 @@ def _white_balance(s: Sample, kelvin: float, rng) -> Sample:
     """The scene lit at ``kelvin`` with the camera balanced for daylight (6,500 K)."""
     gains = _kelvin_rgb(kelvin) / _kelvin_rgb(6500.0)
     gains = gains / gains[1]
-    return _with(s, rgb=_srgb(_linear(s.rgb) * gains.astype(np.float32)))
+    table = 255.0 * np.clip(_LINEAR[:, None] * gains[None, :], 0, 1) ** (1 / 2.2)
+    return _with(s, rgb=cv2.LUT(np.ascontiguousarray(s.rgb), _lut(table)))
 
 
 FULL_WELL_E = 4000.0  # electrons at full scale, a small-pixel RGB sensor's
@@ -244,11 +273,17 @@ READ_NOISE_E = 3.0
 def _low_light(s: Sample, stops: float, rng) -> Sample:
     """``stops`` less light, amplified back by the camera's gain: the same brightness with the
     shot noise (Poisson, as a normal) and read noise of 2^-stops fewer photons."""
-    lin = _linear(s.rgb)
-    electrons = lin * np.float32(FULL_WELL_E * 2.0 ** -stops)
-    sigma = np.sqrt(electrons + np.float32(READ_NOISE_E ** 2))
-    noisy = electrons + fast_normal(rng, lin.shape) * sigma
-    return _with(s, rgb=_srgb(noisy / np.float32(FULL_WELL_E * 2.0 ** -stops)))
+    # Per level: the noise's sigma in linear light, carried to sRGB levels by the gamma's slope
+    # (a table of 256), so the image costs one draw of noise and a multiply.
+    photons = FULL_WELL_E * 2.0 ** -stops
+    sigma_linear = np.sqrt(_LINEAR * photons + READ_NOISE_E ** 2) / photons
+    slope = 255.0 / 2.2 * np.maximum(_LINEAR, 1e-4) ** (1 / 2.2 - 1)  # d(sRGB level) / d(linear)
+    sigma_level = np.minimum(sigma_linear * slope, 255.0).astype(np.float32)
+    rgb = np.ascontiguousarray(s.rgb)
+    sigma = sigma_level[rgb]
+    sigma *= fast_normal(rng, rgb.shape)
+    sigma += rgb
+    return _with(s, rgb=np.clip(sigma, 0, 255).astype(np.uint8))
 
 
 def _motion_blur(s: Sample, length_px: int, rng) -> Sample:
@@ -283,9 +318,12 @@ def _occlusion(s: Sample, fraction: float, rng) -> Sample:
     n_wanted = int(round(fraction * len(us)))
     H, W = s.depth_m.shape
     margin = 0.25 * max(us.max() - us.min(), vs.max() - vs.min()) + 4
-    uu, vv = np.meshgrid(np.arange(W), np.arange(H))
-    in_box = ((uu >= us.min() - margin) & (uu <= us.max() + margin) & (vv >= vs.min() - margin) & (vv <= vs.max() + margin))
-    proj = uu * d[0] + vv * d[1]
+    rows = slice(max(int(vs.min() - margin), 0), min(int(vs.max() + margin) + 1, H))
+    cols = slice(max(int(us.min() - margin), 0), min(int(us.max() + margin) + 1, W))
+    in_box = np.zeros((H, W), bool)
+    in_box[rows, cols] = True
+    proj = np.full((H, W), np.inf)
+    proj[rows, cols] = (np.arange(cols.start, cols.stop)[None, :] * d[0] + np.arange(rows.start, rows.stop)[:, None] * d[1])
     # The half-plane's edge at the target's ``fraction`` quantile; ties on that line decide by order.
     region = in_box & (proj < cut)
     on_line = in_box & (proj == cut) & target
@@ -334,19 +372,19 @@ CORRUPTIONS: dict[str, Corruption] = {c.name: c for c in (
                "the method is given a principal point {level:g} px off, in a random direction", _principal_point),
     Corruption("colour_registration", "calibration", (1.0, 2.0, 4.0, 6.0, 10.0), "px",
                "the colour image {level:g} px out of registration with the depth, in a random direction",
-               _colour_shift, needs=("colour",)),
+               _colour_shift, needs=("colour",), colour_only=True),
     Corruption("darker", "lighting and colour", (-0.5, -1.0, -1.5, -2.0, -2.5), "EV",
-               "exposure {level:+g} EV (clipped)", _exposure, needs=("colour",)),
+               "exposure {level:+g} EV (clipped)", _exposure, needs=("colour",), colour_only=True),
     Corruption("brighter", "lighting and colour", (0.5, 1.0, 1.5, 2.0, 2.5), "EV",
-               "exposure {level:+g} EV (highlights clip at white)", _exposure, needs=("colour",)),
+               "exposure {level:+g} EV (highlights clip at white)", _exposure, needs=("colour",), colour_only=True),
     Corruption("white_balance", "lighting and colour", (4500.0, 3800.0, 3200.0, 2700.0, 2200.0), "K",
-               "light of {level:.0f} K with the camera balanced for 6,500 K daylight", _white_balance, needs=("colour",)),
+               "light of {level:.0f} K with the camera balanced for 6,500 K daylight", _white_balance, needs=("colour",), colour_only=True),
     Corruption("low_light", "lighting and colour", (1.0, 2.0, 3.0, 4.0, 5.0), "stops",
                "{level:g} stops less light, gained back: shot and read noise of a 4,000 e- sensor", _low_light,
-               needs=("colour",)),
+               needs=("colour",), colour_only=True),
     Corruption("motion_blur", "lighting and colour", (3, 5, 9, 13, 19), "px",
                "the colour image blurred along a random direction over {level} px (camera motion)", _motion_blur,
-               needs=("colour",)),
+               needs=("colour",), colour_only=True),
     Corruption("occlusion", "occlusion", (0.10, 0.20, 0.30, 0.45, 0.60), "",
                "a flat plate 2 cm in front covers {level:.0%} of the target's visible pixels (labelled background there)",
                _occlusion, needs=("target",)),

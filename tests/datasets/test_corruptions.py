@@ -228,6 +228,13 @@ def test_a_corrupted_dataset_keeps_ids_and_ground_truth_and_gives_the_corrupted_
     _, clean_cloud = ds.sample_with_cloud(*key)
     assert len(cloud) == int((corrupted.depth_m > 0).sum()) < 0.7 * len(clean_cloud)
     assert cd.spec == "holes_random:5" and "holes_random:5" in repr(cd)
+    # A colour-only corruption keeps the reader's cloud and recolours it: the same as made anew.
+    dark = CorruptedDataset(ds, "darker", 4)
+    sample, cloud = dark.sample_with_cloud(*key, n_points=500, seed=2)
+    again = sample.point_cloud(n_points=500, seed=2)
+    np.testing.assert_array_equal(cloud.pixel, again.pixel)
+    np.testing.assert_array_equal(cloud.rgb, again.rgb)
+    np.testing.assert_allclose(cloud.xyz, again.xyz)
 
 
 @pytest.fixture(scope="module")

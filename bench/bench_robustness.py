@@ -1,0 +1,89 @@
+"""Benchmark of the corruptions and the robustness sweep: one JSON line per figure.
+
+    .venv/bin/python bench/bench_robustness.py [--repeats N] [--only load,sweep]
+
+Figures (goals from issue 28; a benchmark, not a timed test):
+- corrupt_load_<name>: read one 640x480 sample of the demo dataset through the corruption at
+  severity 3 (``CorruptedDataset.sample_with_cloud`` at PVN3D's 12,288 points, as a method reads
+  it), median ms, against the clean read in the same run; ratio = corrupted / clean. Goal: a
+  corruption adds at most 25 % (ratio <= 1.25).
+- sweep_overhead: ``robustness.sweep`` over the clean cell and 2 corruptions x 2 severities of
+  12 demo samples with ``icp-gt``, against the sum of the plain ``evaluate`` runs of the same
+  cells on the same corrupted datasets (no reports written); ratio = sweep / sum. Goal <= 1.1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._common import emit, median_ms  # noqa: E402
+from pvra_viz.datasets import open_dataset  # noqa: E402
+from pvra_viz.datasets.corrupted import CorruptedDataset  # noqa: E402
+from pvra_viz.datasets.corruptions import CORRUPTIONS  # noqa: E402
+from pvra_viz.datasets.demo_data import demo_dataset_path  # noqa: E402
+
+POINTS = 12288
+
+
+def bench_load(repeats: int) -> None:
+    ds = open_dataset(demo_dataset_path(progress=False))
+    keys = list(ds.keys())[:6]
+
+    def read(d) -> None:
+        for k in keys:
+            d.sample_with_cloud(*k, n_points=POINTS)
+
+    clean = median_ms(lambda: read(ds), repeats) / len(keys)
+    emit("clean_load", clean, "ms", note=f"sample_with_cloud({POINTS}) of a 640x480 demo sample")
+    for name in CORRUPTIONS:
+        cd = CorruptedDataset(ds, name, 3)
+        t = median_ms(lambda: read(cd), repeats) / len(keys)
+        emit(f"corrupt_load_{name}", t, "ms", reference=f"clean {clean:.1f} ms", ratio=round(t / clean, 3),
+             goal="ratio <= 1.25")
+
+
+def bench_sweep() -> None:
+    from pvra_viz.metrics.evaluate import evaluate
+    from pvra_viz.metrics.robustness import sweep
+    from pvra_viz.predictors.methods import resolve_methods
+
+    ds = open_dataset(demo_dataset_path(progress=False))
+    methods = resolve_methods(["icp-gt"], ds)
+    cells = [(None, 0), ("depth_noise", 2), ("depth_noise", 5), ("occlusion", 2), ("occlusion", 5)]
+    t0 = time.perf_counter()
+    for name, severity in cells:
+        read = ds if name is None else CorruptedDataset(ds, name, severity)
+        evaluate(read, methods, limit=12)
+    plain = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        sweep(ds, methods, Path(tmp) / "rob", ["depth_noise", "occlusion"], [2, 5], limit=12)
+        swept = time.perf_counter() - t0
+    emit("sweep_overhead", swept, "s", reference=f"plain evaluations {plain:.1f} s", ratio=round(swept / plain, 3),
+         goal="ratio <= 1.1", note="5 cells x 12 samples, icp-gt; the sweep also writes 5 reports and the summary")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--only", default=None, help="comma-separated: load, sweep (default both)")
+    args = ap.parse_args(argv)
+    only = set(args.only.split(",")) if args.only else {"load", "sweep"}
+    np.random.seed(0)
+    if "load" in only:
+        bench_load(args.repeats)
+    if "sweep" in only:
+        bench_sweep()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -8,8 +8,9 @@ Figures (goals from issue 28; a benchmark, not a timed test):
   it), median ms, against the clean read in the same run; ratio = corrupted / clean. Goal: a
   corruption adds at most 25 % (ratio <= 1.25).
 - sweep_overhead: ``robustness.sweep`` over the clean cell and 2 corruptions x 2 severities of
-  12 demo samples with ``icp-gt``, against the sum of the plain ``evaluate`` runs of the same
-  cells on the same corrupted datasets (no reports written); ratio = sweep / sum. Goal <= 1.1.
+  12 demo samples with ``icp-gt``, against the sum of the plain evaluations of the same cells on
+  the same corrupted datasets, each as ``pvra-viz evaluate`` makes it (scores and report folder);
+  ratio = sweep / sum. Goal <= 1.1.
 """
 
 from __future__ import annotations
@@ -52,23 +53,25 @@ def bench_load(repeats: int) -> None:
 
 def bench_sweep() -> None:
     from pvra_viz.metrics.evaluate import evaluate
+    from pvra_viz.metrics.report import write_report
     from pvra_viz.metrics.robustness import sweep
     from pvra_viz.predictors.methods import resolve_methods
 
     ds = open_dataset(demo_dataset_path(progress=False))
     methods = resolve_methods(["icp-gt"], ds)
     cells = [(None, 0), ("depth_noise", 2), ("depth_noise", 5), ("occlusion", 2), ("occlusion", 5)]
-    t0 = time.perf_counter()
-    for name, severity in cells:
-        read = ds if name is None else CorruptedDataset(ds, name, severity)
-        evaluate(read, methods, limit=12)
-    plain = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
+        # The reference: each cell as `pvra-viz evaluate` makes it (scores and its report folder).
+        t0 = time.perf_counter()
+        for name, severity in cells:
+            read = ds if name is None else CorruptedDataset(ds, name, severity)
+            write_report(evaluate(read, methods, limit=12), Path(tmp) / f"plain-{name}-{severity}")
+        plain = time.perf_counter() - t0
         t0 = time.perf_counter()
         sweep(ds, methods, Path(tmp) / "rob", ["depth_noise", "occlusion"], [2, 5], limit=12)
         swept = time.perf_counter() - t0
     emit("sweep_overhead", swept, "s", reference=f"plain evaluations {plain:.1f} s", ratio=round(swept / plain, 3),
-         goal="ratio <= 1.1", note="5 cells x 12 samples, icp-gt; the sweep also writes 5 reports and the summary")
+         goal="ratio <= 1.1", note="5 cells x 12 samples, icp-gt; beyond the cells' reports the sweep writes its summary")
 
 
 def main(argv=None) -> int:

@@ -144,13 +144,13 @@ class BopDataset(Dataset):
             raise SampleError(f"{where}: missing field 'depth_scale' (and {self.root / 'camera.json'} has none)")
         return files.number(self._camera_json, "depth_scale", str(self.root / "camera.json"))
 
-    def _sample(self, step: int, index: int, cloud):
+    def _sample(self, step: int, index: int, cloud, measured=None):
         name = self.name(step, index)
         sc = self._scenes[step]
         rgb_path = sc.path / "rgb" / sc.rgb_ext.get(name, f"{name:06d}.png")
         rgb_job = files.background(files.decode_image, rgb_path, "RGB image")  # decodes while the rest is read
         try:
-            return self._read(step, index, name, sc, cloud, rgb_path, rgb_job)
+            return self._read(step, index, name, sc, cloud, rgb_path, rgb_job, measured)
         except SampleError:
             raise
         except (ValueError, TypeError, KeyError, IndexError, OSError) as e:
@@ -158,7 +158,7 @@ class BopDataset(Dataset):
         finally:
             rgb_job.cancel()
 
-    def _read(self, step: int, index: int, name: int, sc: _Scene, cloud, rgb_path: Path, rgb_job):
+    def _read(self, step: int, index: int, name: int, sc: _Scene, cloud, rgb_path: Path, rgb_job, measured=None):
         cam = sc.camera.get(name)
         where = f"{sc.camera.path} image {name}"
         K = files.intrinsics(cam, "cam_K", where)
@@ -210,6 +210,8 @@ class BopDataset(Dataset):
                 files.depth_from_decoded(depth_raw, depth_path, rgb_now().shape[:2], depth_scale, like=rgb_path)
                 raise
             labels[mask] = self.kit.order.index(part) + 1
+        if measured is not None:  # a corruption of what the sensor measured, applied before back-projection
+            depth, K, labels = measured(depth, K, labels)
         geom = None if cloud is None else cloud_geometry(depth, K, labels, role_lut(self.kit, step), *cloud)
         if rgb_now().shape[:2] != shape:
             files.depth_from_decoded(depth_raw, depth_path, rgb.shape[:2], depth_scale, like=rgb_path)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pvra_viz.datasets.corruptions import CorruptionError, check_severity, corrupt, get_corruption
+from pvra_viz.datasets.corruptions import CorruptionError, check_severity, corrupt, get_corruption, measurement_hook
 from pvra_viz.datasets.sample import Dataset, PointCloud, Sample, cloud_geometry, role_lut
 
 
@@ -47,8 +47,18 @@ class CorruptedDataset(Dataset):
     def location(self):
         return self.inner.location
 
-    def _sample(self, step: int, index: int, cloud) -> tuple[Sample, PointCloud | None]:
-        if self.corruption.colour_only and cloud is not None:
+    def _sample(self, step: int, index: int, cloud, measured=None) -> tuple[Sample, PointCloud | None]:
+        if measured is not None:
+            raise ValueError("a CorruptedDataset reads a clean dataset: corrupt that one, not this")
+        c = self.corruption
+        if self.severity and c.measurement_only:
+            # The depth or the intrinsics alone: corrupted inside the reader, before it back-projects
+            # (the cloud still made while the colour image decodes).
+            hook = measurement_hook(c.name, self.severity, self.seed, self.global_id(step, index), self.kit, step, index)
+            sample, cloud_out = self.inner._sample(step, index, cloud, hook)
+            sample.extras = {**sample.extras, "corruption": {"name": c.name, "severity": self.severity, "seed": self.seed}}
+            return sample, cloud_out
+        if c.colour_only and cloud is not None:
             # Depth, K and labels are the clean ones: keep the reader's cloud (made while it decoded
             # the colour image) and give it the corrupted colours.
             clean, clean_cloud = self.inner._sample(step, index, cloud)

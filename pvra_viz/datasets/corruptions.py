@@ -50,6 +50,7 @@ class Corruption:
     apply: Callable[[Sample, object, np.random.Generator], Sample]
     needs: tuple[str, ...] = ()  # what a sample must have: "colour" (a colour image), "target" (visible target pixels)
     colour_only: bool = False  # changes the colour image alone: a reader's cloud stays valid, recoloured
+    measurement_only: bool = False  # changes depth / K alone, from them alone: applied inside the reader
 
     def level(self, severity: int):
         return self.levels[severity - 1]
@@ -72,7 +73,7 @@ def _blobs(shape: tuple[int, int], fraction: float, rng: np.random.Generator, si
     H, W = shape
     gh, gw = max(2, int(round(H / size_px)) + 1), max(2, int(round(W / size_px)) + 1)
     field = cv2.resize(rng.random((gh, gw), dtype=np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
-    pool = field[within] if within is not None else field.reshape(-1)
+    pool = field[within] if within is not None else field[::3, ::3]  # every 9th pixel: the quantile to 0.1 %
     if pool.size == 0 or fraction <= 0:
         return np.zeros(shape, bool)
     cut = _quantile(pool, 1.0 - fraction)
@@ -131,9 +132,12 @@ def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
     far = cv2.dilate(z, k)
     near = cv2.erode(np.where(z > 0, z, np.float32(1e9)).astype(np.float32), k)
     near = np.where(near > 1e8, z, near)
-    pick = band & (rng.random(z.shape, dtype=np.float32) < np.float32(fraction))
-    a = rng.random(z.shape, dtype=np.float32)
-    out = np.where(pick, near + a * (far - near), z).astype(np.float32)
+    idx = np.flatnonzero(band)  # draws for the band's pixels only: a few thousand, not the frame
+    idx = idx[rng.random(idx.size, dtype=np.float32) < np.float32(fraction)]
+    a = rng.random(idx.size, dtype=np.float32)
+    out = z.copy()
+    flat_near, flat_far = near.reshape(-1)[idx], far.reshape(-1)[idx]
+    out.reshape(-1)[idx] = flat_near + a * (flat_far - flat_near)
     return _with(s, depth_m=out)
 
 
@@ -348,28 +352,28 @@ def _occlusion(s: Sample, fraction: float, rng) -> Sample:
 CORRUPTIONS: dict[str, Corruption] = {c.name: c for c in (
     Corruption("depth_noise", "depth sensor", (0.5, 1.0, 2.0, 3.0, 6.0), "mm",
                "axial Gaussian noise of sigma {level} mm at 0.5 m, growing with z^2 (a D435 has about 1 mm)",
-               _depth_noise),
+               _depth_noise, measurement_only=True),
     Corruption("edge_dropout", "depth sensor", (1, 2, 3, 4, 6), "px",
-               "no depth within {level} px of a depth discontinuity (a jump > 1 cm + 2 % of z)", _edge_dropout),
+               "no depth within {level} px of a depth discontinuity (a jump > 1 cm + 2 % of z)", _edge_dropout, measurement_only=True),
     Corruption("flying_pixels", "depth sensor", (0.2, 0.4, 0.6, 0.8, 1.0), "",
                "{level:.0%} of the pixels within 2 px of a discontinuity take a depth between its near and far side",
-               _flying_pixels),
+               _flying_pixels, measurement_only=True),
     Corruption("holes_random", "depth sensor", (0.02, 0.05, 0.10, 0.20, 0.35), "",
-               "{level:.0%} of the pixels lose their depth at random", _holes_random),
+               "{level:.0%} of the pixels lose their depth at random", _holes_random, measurement_only=True),
     Corruption("holes_blobs", "depth sensor", (0.02, 0.05, 0.10, 0.15, 0.25), "",
-               "blobs of missing depth about 24 px across cover {level:.0%} of the image", _holes_blobs),
+               "blobs of missing depth about 24 px across cover {level:.0%} of the image", _holes_blobs, measurement_only=True),
     Corruption("disparity_steps", "depth sensor", (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0), "px",
                "stereo disparity (50 mm baseline) rounded to {level:g} px: depth steps of "
-               "z^2 x {level:g} / (f x 0.05 m), e.g. {level_mm_500:.1f} mm at 0.5 m for f = 500 px", _disparity_steps),
+               "z^2 x {level:g} / (f x 0.05 m), e.g. {level_mm_500:.1f} mm at 0.5 m for f = 500 px", _disparity_steps, measurement_only=True),
     Corruption("depth_scale", "depth sensor", (0.5, 1.0, 2.0, 3.0, 5.0), "%",
-               "every depth {level:g} % too far (a scale error)", _depth_scale),
+               "every depth {level:g} % too far (a scale error)", _depth_scale, measurement_only=True),
     Corruption("specular", "reflections", (0.03, 0.06, 0.10, 0.15, 0.22), "",
                "highlights on {level:.0%} of the parts' pixels where they face the camera: no depth in their core, "
                "1-3 cm too far at their rim, saturated colour", _specular, needs=("colour",)),
     Corruption("focal_length", "calibration", (1.0, 2.0, 3.0, 5.0, 8.0), "%",
-               "the method is given fx and fy {level:g} % too large (the images are unchanged)", _focal),
+               "the method is given fx and fy {level:g} % too large (the images are unchanged)", _focal, measurement_only=True),
     Corruption("principal_point", "calibration", (2.0, 4.0, 8.0, 12.0, 20.0), "px",
-               "the method is given a principal point {level:g} px off, in a random direction", _principal_point),
+               "the method is given a principal point {level:g} px off, in a random direction", _principal_point, measurement_only=True),
     Corruption("colour_registration", "calibration", (1.0, 2.0, 4.0, 6.0, 10.0), "px",
                "the colour image {level:g} px out of registration with the depth, in a random direction",
                _colour_shift, needs=("colour",), colour_only=True),
@@ -443,6 +447,22 @@ def missing_input(c: Corruption, sample: Sample) -> str | None:
     if "target" in c.needs and not ((sample.labels == sample.part_label(sample.target)) & (sample.depth_m > 0)).any():
         return None  # an occluder over a target that is not visible changes nothing: that sample stays clean
     return None
+
+
+def measurement_hook(name: str, severity: int, seed: int, sample_id: str, kit, step: int, index: int):
+    """For a corruption of the depth or the intrinsics alone: ``hook(depth, K, labels) -> (depth,
+    K, labels)`` as a reader applies it before back-projecting (the same bytes as :func:`corrupt`)."""
+    c = get_corruption(name)
+    if not c.measurement_only:
+        raise CorruptionError(f"{name} changes more than the depth and the intrinsics")
+
+    def hook(depth, K, labels):
+        stub = Sample(id=sample_id, step=step, index=index, kit=kit, rgb=None, depth_m=depth, K=K, T_cam_part={},
+                      labels=labels, source=sample_id)
+        out = c.apply(stub, c.level(severity), _rng(sample_id, name, severity, seed))
+        return out.depth_m, out.K, out.labels
+
+    return hook
 
 
 def corrupt(sample: Sample, name: str, severity: int, seed: int = 0) -> Sample:

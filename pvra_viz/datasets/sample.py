@@ -466,9 +466,12 @@ class Dataset(ABC):
 
     @abstractmethod
     def _sample(self, step: int, index: int,
-                cloud: tuple[int | None, int, bool, int | None] | None) -> tuple[Sample, PointCloud | None]:
+                cloud: tuple[int | None, int, bool, int | None] | None,
+                measured=None) -> tuple[Sample, PointCloud | None]:
         """Read one sample and, if ``cloud`` = (n_points, seed, normals, background_grid_points), its point
-        cloud too (``cloud_geometry(depth, K, labels, lut, *cloud)``)."""
+        cloud too (``cloud_geometry(depth, K, labels, lut, *cloud)``). ``measured(depth, K, labels) ->
+        (depth, K, labels)``: applied to what was read before the back-projection and the sample are
+        made (a corruption of the depth sensor or the calibration, still overlapping the RGB decode)."""
 
     def __len__(self) -> int:
         return sum(self.count(s) for s in self.steps)

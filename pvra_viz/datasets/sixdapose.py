@@ -131,25 +131,25 @@ class SixDAPoseDataset(Dataset):
                               f"({len(self.kit.order)} parts: 0..{len(self.kit.order) - 1})")
         return self.kit.order[i]
 
-    def _sample(self, step: int, index: int, cloud):
+    def _sample(self, step: int, index: int, cloud, measured=None):
         name = self.name(step, index)
         st = self._stages[step]
         try:
-            return self._read(step, index, name, st, cloud)
+            return self._read(step, index, name, st, cloud, measured)
         except SampleError:
             raise
         except (ValueError, TypeError, KeyError, IndexError, OSError) as e:  # a file shaped in a way not foreseen
             raise SampleError(f"{st.path} sample {name}: {type(e).__name__}: {e}") from e
 
-    def _read(self, step: int, index: int, name: int, st: _Stage, cloud):
+    def _read(self, step: int, index: int, name: int, st: _Stage, cloud, measured=None):
         rgb_path = st.path / "rgb" / f"{name}.png"
         rgb_job = files.background(files.decode_image, rgb_path, "RGB image")  # decodes while the rest is read
         try:
-            return self._read_rest(step, index, name, st, rgb_path, rgb_job, cloud)
+            return self._read_rest(step, index, name, st, rgb_path, rgb_job, cloud, measured)
         finally:
             rgb_job.cancel()
 
-    def _read_rest(self, step, index, name, st, rgb_path, rgb_job, cloud):
+    def _read_rest(self, step, index, name, st, rgb_path, rgb_job, cloud, measured=None):
         depth_path = st.path / "depth" / f"{name}.png"
         depth_raw = files.decode_image(depth_path, "depth image")
         cam = st.camera.get(name)
@@ -189,6 +189,8 @@ class SixDAPoseDataset(Dataset):
             depth = files.depth_from_decoded(depth_raw, depth_path, rgb.shape[:2], depth_scale, like=rgb_path)
             labels = files.read_label_npy(seg_path, rgb.shape[:2], len(self.kit.order))
         depth = files.depth_from_decoded(depth_raw, depth_path, labels.shape, depth_scale)
+        if measured is not None:  # a corruption of what the sensor measured, applied before back-projection
+            depth, K, labels = measured(depth, K, labels)
         # Depth and labels agree: back-project while the RGB image is still being decoded.
         geom = None if cloud is None else cloud_geometry(depth, K, labels, role_lut(self.kit, step), *cloud)
         if rgb is None:

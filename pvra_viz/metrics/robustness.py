@@ -237,7 +237,7 @@ def sweep(dataset, methods: Sequence, out: str | Path, corruptions: Sequence[str
         result.cells[name] = {m: cell_of(overall[m]) for m in names}
         result.folders[name] = name
         result.elapsed_s = time.perf_counter() - t0
-        write_summary(result, out)
+        write_summary(result, out, pictures=False)  # robustness.json after every cell: what a resume reads
         if on_cell is not None:
             on_cell(result)
     result.elapsed_s = time.perf_counter() - t0
@@ -245,14 +245,17 @@ def sweep(dataset, methods: Sequence, out: str | Path, corruptions: Sequence[str
     return result
 
 
-def write_summary(result: RobustnessResult, out: Path) -> None:
-    """robustness.json, robustness.md, curves.png and robustness.html, atomically, then the manifest."""
-    from pvra_viz.metrics.robustness_report import robustness_curves_png, robustness_html, robustness_markdown
+def write_summary(result: RobustnessResult, out: Path, pictures: bool = True) -> None:
+    """robustness.json and robustness.md, and with ``pictures`` the curves and robustness.html
+    (matplotlib: a second a figure, so drawn once at the end, not after every cell), atomically,
+    then the manifest."""
     from pvra_viz.io import atomic_write_bytes
+    from pvra_viz.metrics.robustness_report import robustness_curves_png, robustness_html, robustness_markdown
 
     atomic_write_text(out / "robustness.json", json.dumps(result.to_json(), indent=1, allow_nan=False) + "\n")
     atomic_write_text(out / "robustness.md", robustness_markdown(result))
-    curves = robustness_curves_png(result)
-    atomic_write_bytes(out / "robustness_curves.png", curves)
-    atomic_write_text(out / "robustness.html", robustness_html(result, curves))
+    if pictures:
+        curves = robustness_curves_png(result)
+        atomic_write_bytes(out / "robustness_curves.png", curves)
+        atomic_write_text(out / "robustness.html", robustness_html(result, curves))
     manifest.record_folder(out, MANIFEST_COMMAND)

@@ -228,6 +228,15 @@ def test_a_corrupted_dataset_keeps_ids_and_ground_truth_and_gives_the_corrupted_
     _, clean_cloud = ds.sample_with_cloud(*key)
     assert len(cloud) == int((corrupted.depth_m > 0).sum()) < 0.7 * len(clean_cloud)
     assert cd.spec == "holes_random:5" and "holes_random:5" in repr(cd)
+    # A depth or calibration corruption is applied inside the reader: the same bytes as corrupt().
+    for name in ("depth_noise", "focal_length", "holes_blobs"):
+        inside = CorruptedDataset(ds, name, 4, seed=3).sample(*key)
+        outside = corrupt(ds.sample(*key), name, 4, seed=3)
+        np.testing.assert_array_equal(inside.depth_m, outside.depth_m)
+        np.testing.assert_array_equal(inside.K, outside.K)
+        s2, cloud = CorruptedDataset(ds, name, 4, seed=3).sample_with_cloud(*key, n_points=400)
+        np.testing.assert_allclose(cloud.xyz, outside.point_cloud(n_points=400).xyz)
+        assert s2.extras["corruption"]["name"] == name
     # A colour-only corruption keeps the reader's cloud and recolours it: the same as made anew.
     dark = CorruptedDataset(ds, "darker", 4)
     sample, cloud = dark.sample_with_cloud(*key, n_points=500, seed=2)

@@ -83,6 +83,7 @@ class ViewerApp:
         self.sessions: dict[int, ClientSession] = {}
         self._datasets: dict[tuple, object] = {}
         self._opening: dict[tuple, threading.Lock] = {}
+        self._corrupted: dict[tuple, object] = {}  # (dataset id, name, severity, seed) -> its CorruptedDataset
         self._keypoint_cache: dict[tuple[str, str], tuple] = {}
         from pvra_viz.viewer.prediction_methods import MethodRegistry
 
@@ -178,6 +179,21 @@ class ViewerApp:
                 self._remember_dataset(str(folder))
             with self.lock:
                 return self._datasets.setdefault(key, dataset)
+
+    def read_through(self, dataset, corruption: dict | None):
+        """``dataset`` read through ``corruption`` ({"name", "severity", "seed"}; None or severity
+        0: the dataset itself), one object per (dataset, corruption) shared by every tab (the
+        prediction caches are keyed by the dataset object). CorruptionError for a bad one."""
+        if dataset is None or not corruption or not int(corruption.get("severity", 0)):
+            return dataset
+        from pvra_viz.datasets.corrupted import CorruptedDataset
+
+        key = (id(dataset), str(corruption["name"]), int(corruption["severity"]), int(corruption.get("seed", 0)))
+        with self.lock:
+            found = self._corrupted.get(key)
+            if found is None or found.inner is not dataset:
+                found = self._corrupted[key] = CorruptedDataset(dataset, key[1], key[2], key[3])
+            return found
 
     def recent_datasets(self) -> list[str]:
         try:

@@ -19,6 +19,7 @@ import numpy as np
 
 from pvra_viz import roles
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_block, md_code, md_text
+from pvra_viz.datasets.corruptions import CORRUPTIONS
 from pvra_viz.datasets.sample import grid_stride
 from pvra_viz.viewer import draw
 from pvra_viz.viewer.applier import Applier
@@ -35,6 +36,7 @@ from pvra_viz.viewer.sample_layers import POINT_COLOURINGS, SampleLayers, box_co
 # base and, of the rest, an even grid of the image's pixels of at most this many, those drawn as
 # many times larger as the grid's stride so that surfaces stay closed; "all" is one click away.
 DISPLAY_GRID_POINTS = 120_000
+NO_CORRUPTION = "none (clean)"
 DEFAULT_POINTS_CHOICE = "target and base, the rest on a grid"
 # label -> (n_points, background_grid_points) of the displayed cloud (Sample.point_cloud).
 POINT_CHOICES = {DEFAULT_POINTS_CHOICE: (None, DISPLAY_GRID_POINTS), "all": (None, None),
@@ -158,7 +160,8 @@ class DatasetPanel:
     def __init__(self, session) -> None:
         self.session = session
         self.app = session.app
-        self.dataset = None
+        self.dataset = None  # what the view shows: the opened dataset, or it read through the corruption chosen
+        self.clean_dataset = None  # the opened dataset itself
         self.shown = Shown()
         # Guards the shown state and the scene. Never held while waiting for a load or for other
         # threads (see show); results of background work come back through the applier.
@@ -179,6 +182,12 @@ class DatasetPanel:
             self.recent = gui.add_dropdown("Recent", ["-"], initial_value="-")
             self.open_button = gui.add_button("Open dataset")
             self.dataset_info = gui.add_markdown("No dataset open.")
+            self.corruption = gui.add_dropdown("Corruption", [NO_CORRUPTION, *CORRUPTIONS], initial_value=NO_CORRUPTION,
+                                               hint="read the samples through a corruption: what a worse sensor, a "
+                                                    "wrong calibration, reflections, light or an occluder give "
+                                                    "(docs/robustness.md)")
+            self.severity = gui.add_slider("Severity", min=1, max=5, step=1, initial_value=3, disabled=True)
+            self.corruption_info = gui.add_markdown("")
             self.step = gui.add_slider("Assembly step", min=1, max=2, step=1, initial_value=1)
             self.index = gui.add_slider("Sample", min=0, max=1, step=1, initial_value=0)
             self.prev_button = gui.add_button("Previous")
@@ -220,6 +229,8 @@ class DatasetPanel:
         self.prev_button.on_click(lambda _e: self.go(self.shown.step, self.shown.index - 1))
         self.next_button.on_click(lambda _e: self.go(self.shown.step, self.shown.index + 1))
         self.go_button.on_click(lambda _e: self.go_to_id(self.global_id.value))
+        self.corruption.on_update(lambda _e: self._corruption_changed())
+        self.severity.on_update(lambda _e: self._corruption_changed())
         self.colour_by.on_update(lambda _e: self._recolour())
         self.point_count.on_update(lambda _e: self._redraw_points())
         self.point_size_mm.on_update(lambda _e: self.layers.set_point_size(self.point_size_mm.value / 1000))
@@ -267,7 +278,8 @@ class DatasetPanel:
             self.dataset_info.content = f"**Cannot open** {md_code(path)}: {md_text(e, MAX_MESSAGE_CHARS)}"
             return False
         with self._lock:
-            self.dataset = dataset
+            self.clean_dataset = dataset
+            self.dataset = self._read_through(dataset)
             counts = ", ".join(f"step {s}: {dataset.count(s)}" for s in dataset.steps)
             self.dataset_info.content = (f"**{dataset.layout}** dataset, kit **{md_text(dataset.kit.name)}**, "
                                          f"{len(dataset)} samples ({counts})  \n{md_code(dataset.root)}")
@@ -281,6 +293,35 @@ class DatasetPanel:
             step = self.shown.step if self.shown.step in dataset.steps else dataset.steps[0]
         self.go(step, 0, move_camera=True)  # without the lock: show waits for the load
         return True
+
+    # -- corruption ----------------------------------------------------------------------------
+    def corruption_spec(self) -> dict | None:
+        """The corruption chosen ({"name", "severity", "seed"}), None for the clean samples."""
+        name = self.corruption.value
+        if name not in CORRUPTIONS:
+            return None
+        return {"name": name, "severity": int(self.severity.value), "seed": 0}
+
+    def _read_through(self, dataset):
+        return self.app.read_through(dataset, self.corruption_spec())
+
+    def _corruption_changed(self) -> None:
+        """Show the same sample read through the corruption now chosen (a load, as Next is)."""
+        if self._syncing:
+            return
+        from pvra_viz.datasets.corruptions import describe_level
+
+        with self._lock:
+            spec = self.corruption_spec()
+            self.severity.disabled = spec is None
+            self.corruption_info.content = ("" if spec is None else
+                                            f"Severity {spec['severity']}: {md_text(describe_level(CORRUPTIONS[spec['name']], spec['severity']))}. "
+                                            "The ground truth stays the truth; the methods see the corrupted input.")
+            if self.clean_dataset is None:
+                return
+            self.dataset = self._read_through(self.clean_dataset)
+            step, index = self.shown.step, self.shown.index
+        self.show(step, index)
 
     def _progress(self, text: str) -> None:
         self.dataset_info.content = md_text(text, MAX_MESSAGE_CHARS)
@@ -492,6 +533,10 @@ class DatasetPanel:
                     f"drawn {self.shown.pixel_stride}x as large (Points shown: all, for every pixel)"
                     if self.shown.pixel_stride > 1 else ""),
                  f"visible target pixels: {visible_target_px:,}"]
+        corruption = sample.extras.get("corruption")
+        if corruption:
+            lines.insert(1, f"**read through {md_code(corruption['name'])} at severity {int(corruption['severity'])}** "
+                            "(what the methods see; the boxes of the ground truth are the clean truth)")
         for part_name, label in ((step.target, "target"), (step.base, "base")):
             err = None if sanity is None else sanity.get(part_name)
             lines.append(f"GT reprojection ({label}): " + ("computing..." if sanity is None else

@@ -170,8 +170,10 @@ class EvaluationPanel:
             typed = getattr(getattr(panel, "path", None), "value", "demo")
             self.dataset_info.content = f"Evaluates the dataset of the *Dataset* view ({md_code(typed)}, opened on Run)."
             return
+        spec = getattr(dataset, "spec", None)  # a CorruptedDataset's "name:severity"
         self.dataset_info.content = (f"Evaluates the dataset of the *Dataset* view: **{dataset.layout}**, "
-                                     f"{len(dataset)} samples  \n{md_code(dataset.root)}")
+                                     f"{len(dataset)} samples  \n{md_code(dataset.root)}"
+                                     + (f"  \nread through the corruption {md_code(spec)}" if spec else ""))
         options = [ALL, *[str(s) for s in dataset.steps]]
         if list(self.steps.options) != options:
             keep = self.steps.value if self.steps.value in options else ALL

@@ -374,19 +374,23 @@ class FailuresPanel:
 
     def _dataset(self):
         """The evaluation's dataset (report.json's), shared with the Dataset view when it is the same."""
+        try:
+            # The samples as the evaluation's methods saw them: read through its corruption, if any.
+            return self.app.read_through(self._clean_dataset(), self.info.get("corruption"))
+        except Exception as e:  # DatasetError, CorruptionError and friends name the folder or the field
+            self.scene_status.content = f"**Cannot open the evaluation's dataset**: {md_text(e, MAX_MESSAGE_CHARS)}"
+            return None
+
+    def _clean_dataset(self):
         wanted = evaluation_dataset(self.info)
         dataset_panel = self.session.panels.get("Dataset")
-        open_ds = getattr(dataset_panel, "dataset", None)
+        open_ds = getattr(dataset_panel, "clean_dataset", None)
         if open_ds is not None and (wanted is None or same_dataset(open_ds, wanted)):
             return open_ds
         for ds in list(getattr(self.app, "_datasets", {}).values()):  # the start-up thread's demo reader
             if wanted is not None and same_dataset(ds, wanted):
                 return ds
-        try:
-            return self.app.dataset(wanted or (dataset_panel.path.value if dataset_panel else "demo"))
-        except Exception as e:  # DatasetError and friends name the folder
-            self.scene_status.content = f"**Cannot open the evaluation's dataset**: {md_text(e, MAX_MESSAGE_CHARS)}"
-            return None
+        return self.app.dataset(wanted or (dataset_panel.path.value if dataset_panel else "demo"))
 
     def _failure_index(self, direction: int) -> int | None:
         """The index in the filtered list of the next (+1) or previous (-1) failing row from the selection."""

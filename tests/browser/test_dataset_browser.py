@@ -197,3 +197,39 @@ def test_two_tabs_look_at_different_samples(app_factory, open_page, small_datase
     wait_until(lambda: np.linalg.norm(session1.client.camera.position) > 0.1, what="the camera to move away")
     page1.get_by_role("button", name="View from camera").click()
     wait_until(lambda: np.linalg.norm(session1.client.camera.position) < 1e-3, what="the camera to come back")
+
+
+def test_a_corruption_chosen_in_the_page_shows_what_the_sensor_gave(app_factory, open_page, small_dataset):
+    """Issue 28.3: Corruption and Severity read the shown sample through the corruption: an
+    occluder at severity 5 takes 60 % of the target's points off the screen (they are background
+    now), its line says so, the ground truth's boxes stay; back to none, the clean points return."""
+    app = app_factory(data=small_dataset)
+    page, session, panel = _open_dataset_view(app, open_page, small_dataset)
+    _set_layers(page, panel, {"Points"})
+    panel.go(3, _first_visible(panel, 3))
+    sample = panel.shown.sample
+    clean_img = render(session, H, W, CAMERA, _fov(sample))
+    clean_target = _points(clean_img, roles.TARGET_RGB).sum()
+    assert clean_target > 30
+    assert panel.severity.disabled  # nothing to set until a corruption is chosen
+    _pick(page, "Corruption", "occlusion")
+    wait_until(lambda: panel.shown.sample is not None and panel.shown.sample.extras.get("corruption"),
+               timeout_s=60, what="the occluded sample")
+    assert not panel.severity.disabled and panel.severity.value == 3
+    set_slider(page, "Severity", "End")
+    wait_until(lambda: (panel.shown.sample is not None
+                        and (panel.shown.sample.extras.get("corruption") or {}).get("severity") == 5),
+               timeout_s=60, what="severity 5")
+    page.get_by_text("read through occlusion at severity 5", exact=False).first.wait_for(timeout=30_000)
+    page.get_by_text("60% of the target's visible pixels", exact=False).first.wait_for(timeout=30_000)
+    occluded = panel.shown.sample
+    assert occluded.id == sample.id and np.array_equal(occluded.T_cam_part[occluded.target], sample.T_cam_part[sample.target])
+    img = render(session, H, W, CAMERA, _fov(occluded))
+    target = _points(img, roles.TARGET_RGB).sum()
+    assert target < 0.6 * clean_target, (target, clean_target)  # 60 % of its pixels are the occluder's
+    _pick(page, "Corruption", "none (clean)")
+    wait_until(lambda: panel.shown.sample is not None and not panel.shown.sample.extras.get("corruption"),
+               timeout_s=60, what="the clean sample again")
+    img = render(session, H, W, CAMERA, _fov(panel.shown.sample))
+    assert _points(img, roles.TARGET_RGB).sum() > 0.8 * clean_target
+    assert panel.severity.disabled and panel.dataset is panel.clean_dataset

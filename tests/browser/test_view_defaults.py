@@ -99,6 +99,8 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
     panel = session.panels["Dataset"]
     wait_until(lambda: panel.shown.sample is not None, timeout_s=120, what="the demo dataset's first sample")
     assert all(box.value for box in panel.toggles.values())  # every layer as shipped
+    # The clean samples as shipped: no corruption chosen, its severity waits disabled.
+    assert panel.corruption.value == "none (clean)" and panel.severity.disabled and panel.dataset is panel.clean_dataset
     # The app frames the step's target and base (issue 17: from the sample's camera they were
     # about 50 px wide); wait until the browser reports the framed camera.
     wait_until(lambda: _at_framing(reported, panel.framer), timeout_s=60, what="the camera framed on the parts")

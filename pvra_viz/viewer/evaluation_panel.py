@@ -23,6 +23,7 @@ import numpy as np
 from pvra_viz.io import remove_if_empty
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.viewer.evaluation_analysis import EvaluationAnalysis
+from pvra_viz.viewer.robustness_section import RobustnessSection
 
 ALL = "all"
 GT_LABEL = "gt (ground-truth oracle)"
@@ -112,13 +113,15 @@ class EvaluationPanel:
             self.progress = gui.add_progress_bar(0.0, visible=False)
             self.status = gui.add_markdown("")
             self.load_text = gui.add_text("Evaluation folder", initial_value="",
-                                          hint="a pvra-viz evaluate output folder (report.json, samples.csv)")
+                                          hint="a pvra-viz evaluate output folder (report.json, samples.csv), "
+                                               "or a pvra-viz robustness one (robustness.json)")
             self.load_button = gui.add_button("Load evaluation")
             self.failures_button = gui.add_button("Walk through the failures", disabled=True,
                                                   hint="open this evaluation in the Failures view")
             self.plot = None
             self.report = gui.add_markdown("")
             self.analysis = EvaluationAnalysis(session)  # histogram, tables, comparison: hidden until a result
+            self.robustness = RobustnessSection(session)  # a pvra-viz robustness folder: hidden until one
         self._wire()
         registry = getattr(self.app, "methods", None)
         if registry is not None and hasattr(registry, "listeners"):
@@ -306,6 +309,12 @@ class EvaluationPanel:
         from pvra_viz.metrics.report import load_evaluation
 
         path = Path(folder.strip()).expanduser()
+        if folder.strip() and (path / "robustness.json").is_file():  # a robustness sweep: its own section
+            if not self.robustness.show(path):
+                return False
+            self.status.content = (f"Loaded the robustness run {md_code(path)}: its table and curves are in "
+                                   "*Robustness* below; each cell opens in the Failures view.")
+            return True
         try:
             if not folder.strip():
                 raise ValueError("type an evaluation folder (the --out of pvra-viz evaluate)")

@@ -189,3 +189,20 @@ def remove_if_empty(folder: str | Path) -> bool:
     except OSError:
         return False
     return True
+
+
+def read_report_json(folder: str | Path, name: str, format_name: str, what: str) -> dict:
+    """The JSON object ``folder/name`` whose field 'format' is ``format_name``; ValueError naming the
+    file and saying it is not ``what`` (e.g. "a pvra-viz evaluation report") otherwise."""
+    import json
+
+    path = Path(folder) / name
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ValueError(f"{folder}: no {name} (not the output folder of {what})") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: cannot read: {e}") from None
+    if not isinstance(data, dict) or data.get("format") != format_name:
+        raise ValueError(f"{path}: not {what} (field 'format' is not {format_name!r})")
+    return data

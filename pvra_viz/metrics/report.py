@@ -33,7 +33,7 @@ import numpy as np
 
 from pvra_viz import manifest
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
-from pvra_viz.io import atomic_write_bytes, atomic_write_text
+from pvra_viz.io import atomic_write_bytes, atomic_write_text, read_report_json
 from pvra_viz.metrics.accuracy import AUC_MAX, HEADLINE_THRESHOLD, accuracy_curve
 from pvra_viz.metrics.errors import DECOMPOSITION_FIELDS, ROLE_FIELDS, WHATIF_FIELDS, SampleScore
 from pvra_viz.metrics.evaluate import EvaluationResult, MethodInfo
@@ -199,14 +199,7 @@ def load_evaluation(out_dir: str | Path) -> EvaluationResult:
     """An evaluation folder read back (report.json + samples.csv), e.g. for the viewer."""
     out = Path(out_dir)
     path = out / "report.json"
-    try:
-        report = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"{out}: no report.json (not a pvra-viz evaluate output folder)") from None
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: cannot read: {e}") from None
-    if not isinstance(report, dict) or report.get("format") != REPORT_FORMAT:
-        raise ValueError(f"{path}: not a pvra-viz evaluation report (field 'format' is not {REPORT_FORMAT!r})")
+    report = read_report_json(out, "report.json", REPORT_FORMAT, "pvra-viz evaluate")
     if report.get("version", 0) > REPORT_VERSION:
         raise ValueError(f"{path}: report version {report['version']} is newer than this pvra-viz reads ({REPORT_VERSION})")
     return EvaluationResult(

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from pvra_viz import manifest
-from pvra_viz.io import atomic_write_text
+from pvra_viz.io import atomic_write_text, read_report_json
 from pvra_viz.metrics.accuracy import HEADLINE_THRESHOLD
 
 ROBUSTNESS_FORMAT = "pvra-viz-robustness"
@@ -157,14 +157,7 @@ class RobustnessResult:
 def load_robustness(folder: str | Path) -> RobustnessResult:
     """A robustness folder read back; ValueError naming the file and field otherwise."""
     path = Path(folder) / "robustness.json"
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ValueError(f"{folder}: no robustness.json (not a pvra-viz robustness output folder)") from None
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: cannot read: {e}") from None
-    if not isinstance(data, dict) or data.get("format") != ROBUSTNESS_FORMAT:
-        raise ValueError(f"{path}: not a pvra-viz robustness report (field 'format' is not {ROBUSTNESS_FORMAT!r})")
+    data = read_report_json(folder, "robustness.json", ROBUSTNESS_FORMAT, "pvra-viz robustness")
     try:
         return RobustnessResult.from_json(data)
     except (KeyError, TypeError, ValueError) as e:

@@ -53,6 +53,19 @@ new MutationObserver((records) => {
 """ % {"mark": MARK}
 
 
+def watched_tab(app, browser):
+    """(context, page, session) of a tab on ``app`` with the watch installed before the app's code."""
+    context = browser.new_context(viewport={"width": 1100, "height": 760})
+    context.add_init_script(WATCH)
+    page = context.new_page()
+    page.set_default_timeout(T_MS)
+    before = set(app.sessions)
+    page.goto(f"{app.url}/?fixedDpr=1")
+    session = wait_until(lambda: [app.sessions[k] for k in set(app.sessions) - before], timeout_s=30,
+                         what="the tab's session")[0]
+    return context, page, session
+
+
 def _pick(page, label: str, option: str) -> None:
     page.get_by_label(label).click()
     page.get_by_role("option", name=option, exact=True).click()
@@ -105,15 +118,8 @@ def hostile_evaluation(tmp_path_factory) -> dict:
 
 def test_files_of_a_shared_evaluation_show_as_text_in_every_view(app_factory, browser, hostile_evaluation):
     app = app_factory(data=str(hostile_evaluation["data"]), evaluation_dir=str(hostile_evaluation["out"]))
-    context = browser.new_context(viewport={"width": 1100, "height": 760})
+    context, page, session = watched_tab(app, browser)
     try:
-        context.add_init_script(WATCH)
-        page = context.new_page()
-        page.set_default_timeout(T_MS)
-        before = set(app.sessions)
-        page.goto(f"{app.url}/?fixedDpr=1")
-        session = wait_until(lambda: [app.sessions[k] for k in set(app.sessions) - before], timeout_s=30,
-                             what="the tab's session")[0]
         title = page.title()
 
         # Failures: the rows (method, failure, tag in the label), the selected row's table, the note.
@@ -176,15 +182,8 @@ def test_a_kit_with_hostile_names_shows_them_as_text(app_factory, browser, tmp_p
            "order": [motor, gear], "assembled": {gear: {"R": [1, 0, 0, 0, 1, 0, 0, 0, 1], "t": [0, 0, 58.5]}}}
     (tmp_path / "kit.json").write_text(json.dumps(kit))
     app = app_factory()
-    context = browser.new_context(viewport={"width": 1100, "height": 760})
+    context, page, session = watched_tab(app, browser)
     try:
-        context.add_init_script(WATCH)
-        page = context.new_page()
-        page.set_default_timeout(T_MS)
-        before = set(app.sessions)
-        page.goto(f"{app.url}/?fixedDpr=1")
-        session = wait_until(lambda: [app.sessions[k] for k in set(app.sessions) - before], timeout_s=30,
-                             what="the tab's session")[0]
         session.open_kit(str(tmp_path / "kit.json"))
         assembly = session.panels["Assembly"]
         wait_until(lambda: "kit" in assembly.kit_info.content, timeout_s=60, what="the kit's line")
@@ -204,14 +203,8 @@ def test_the_watch_sees_markup_when_text_is_not_escaped(app_factory, browser):
     """The detector itself: the same string put into markdown unescaped makes elements it reports
     (so the tests above would fail with the escaping helper removed)."""
     app = app_factory()
-    context = browser.new_context()
+    context, page, session = watched_tab(app, browser)
     try:
-        context.add_init_script(WATCH)
-        page = context.new_page()
-        before = set(app.sessions)
-        page.goto(f"{app.url}/?fixedDpr=1")
-        session = wait_until(lambda: [app.sessions[k] for k in set(app.sessions) - before], timeout_s=30,
-                             what="the tab's session")[0]
         session.panels["Assembly"].kit_info.content = HOSTILE
         wait_until(lambda: page.evaluate("window.__made.length") > 0, timeout_s=30, what="the watch to see markup")
         made = " ".join(page.evaluate("window.__made"))

@@ -23,6 +23,7 @@ COMMANDS = {
     "export-bop": "export_bop",
     "figure": "figure",
     "robustness": "robustness",
+    "corrupt": "corrupt",
 }
 
 _HELP = {
@@ -36,6 +37,7 @@ _HELP = {
     "export-bop": "Export a method's predictions (records, gt, ...) to a BOP results CSV.",
     "figure": "Write the qualitative figure: chosen samples x methods, predicted boxes solid, ground truth dashed.",
     "robustness": "Measure how methods degrade under corruptions (sensor noise, calibration, reflections, light, occlusion).",
+    "corrupt": "Write a corrupted copy of a dataset (one corruption at one severity) in its own layout.",
 }
 
 

@@ -42,6 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch threads per process (default: cores / processes)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a model config field, e.g. --set n_points=4096 (repeatable)")
+    parser.add_argument("--corruption-rate", type=float, default=0.0, metavar="R",
+                        help="share of each epoch's views read through a random corruption and severity "
+                             "(pvra-viz robustness --list; default 0)")
+    parser.add_argument("--corruptions", default=None, metavar="NAME,NAME", help="the corruptions drawn from (default all)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -161,7 +165,10 @@ def run(args: argparse.Namespace) -> int:
                             preset=args.preset, epochs=args.epochs, batch=args.batch, lr=args.lr, seed=args.seed,
                             out=args.out, resume=args.resume, device=args.device, limit=args.limit,
                             val_limit=args.val_limit, max_minutes=args.max_minutes, cnn_weights=args.cnn_weights,
-                            init=args.init, threads=args.threads, overrides=_overrides(args.set), quiet=args.quiet)
+                            init=args.init, threads=args.threads, overrides=_overrides(args.set), quiet=args.quiet,
+                            corruption_rate=args.corruption_rate,
+                            corruptions=tuple(c.strip() for c in args.corruptions.split(",") if c.strip())
+                            if args.corruptions else None)
         out = train(opts)
     except (DatasetError, KeypointsMissingError, CheckpointError, ValueError) as e:
         print(f"pvra-viz train: {e}", file=sys.stderr)

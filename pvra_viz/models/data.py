@@ -55,7 +55,20 @@ class TrainingViews(torch.utils.data.Dataset):
     """``dataset`` views as training examples (dicts of tensors); ``augment`` off for validation."""
 
     def __init__(self, dataset: Dataset, cfg: ModelConfig, keypoints: KitKeypoints, augment: bool = True,
-                 seed: int = 0, limit: int | None = None):
+                 seed: int = 0, limit: int | None = None, corruption_rate: float = 0.0,
+                 corruptions: tuple[str, ...] | None = None):
+        """``corruption_rate``: the share of a training epoch's views read through a random
+        corruption and severity (:mod:`pvra_viz.datasets.corruptions`; ``corruptions``: the names
+        to draw from, default all), drawn per (seed, epoch, view); such a view's candidates are
+        made anew (not cached), the clean ones once."""
+        from pvra_viz.datasets.corruptions import CORRUPTIONS, get_corruption
+
+        if not 0.0 <= corruption_rate <= 1.0:
+            raise ValueError(f"corruption rate {corruption_rate}: expected a share between 0 and 1")
+        self.corruptions = tuple(corruptions) if corruptions else tuple(CORRUPTIONS)
+        for name in self.corruptions:
+            get_corruption(name)
+        self.corruption_rate = float(corruption_rate)
         self.dataset, self.cfg, self.keypoints = dataset, cfg, keypoints
         self.augment, self.seed, self.epoch = augment, seed, 0
         keys = list(dataset.keys())
@@ -83,8 +96,29 @@ class TrainingViews(torch.utils.data.Dataset):
                 print(f"skipping a sample: {e}", file=sys.stderr)
         return self._cache[i]
 
+    def corruption_of(self, i: int) -> tuple[str, int] | None:
+        """(corruption, severity) view ``i`` is read through this epoch, None for the clean view."""
+        if not self.augment or self.corruption_rate <= 0:
+            return None
+        rng = np.random.default_rng((self.seed, 28, self.epoch, i))
+        if rng.random() >= self.corruption_rate:
+            return None
+        return str(self.corruptions[int(rng.integers(len(self.corruptions)))]), int(rng.integers(1, 6))
+
+    def _corrupted_view(self, i: int, name: str, severity: int) -> View | None:
+        from pvra_viz.datasets.corruptions import CorruptionError, corrupt
+
+        step, index = self.keys[i]
+        try:
+            sample = corrupt(self.dataset.sample(step, index), name, severity, seed=self.seed * 1000 + self.epoch)
+            return make_view(sample, self.cfg, self.keypoints, seed=i)
+        except (SampleError, CorruptionError):  # a bad sample, or one the corruption cannot take: clean
+            return None
+
     def __getitem__(self, i: int) -> dict[str, torch.Tensor] | None:
-        v = self.view(i)
+        chosen = self.corruption_of(i)
+        v = self._corrupted_view(i, *chosen) if chosen is not None else None
+        v = v if v is not None else self.view(i)
         if v is None:
             return None
         rng = np.random.default_rng((self.seed, self.epoch if self.augment else 0, i))

@@ -47,6 +47,8 @@ class TrainOptions:
     init: str | None = None           # a checkpoint whose weights the network starts from (fine-tuning)
     threads: int | None = None        # torch threads per process (default: cores / processes)
     overrides: dict = field(default_factory=dict)  # ModelConfig fields
+    corruption_rate: float = 0.0      # share of each epoch's views read through a random corruption and severity
+    corruptions: tuple[str, ...] | None = None  # the corruptions drawn from (default all)
     quiet: bool = False
 
 
@@ -150,7 +152,8 @@ def train(opts: TrainOptions) -> Path:
     kit = dataset.kit
     cfg = ModelConfig.from_preset(opts.preset, n_steps=kit.n_steps, **opts.overrides)
     keypoints = load_kit_keypoints(kit, opts.annotations, cfg.k_keypoints)
-    views = TrainingViews(dataset, cfg, keypoints, augment=True, seed=opts.seed, limit=opts.limit)
+    views = TrainingViews(dataset, cfg, keypoints, augment=True, seed=opts.seed, limit=opts.limit,
+                          corruption_rate=opts.corruption_rate, corruptions=opts.corruptions)
     val = open_dataset(opts.val, kit=kit) if opts.val else None
 
     net = PvraNet(cfg).to(device)

@@ -20,7 +20,8 @@ def test_train_command_writes_log_and_checkpoints_that_load(demo_small, tmp_path
 
     out = tmp_path / "run"
     rc = main(["train", "--data", str(demo_small), "--val", str(demo_small), "--annotations", str(ANNOTATIONS),
-               "--epochs", "2", "--batch", "4", "--out", str(out), "--val-limit", "2", "--quiet", *tiny_set_args()])
+               "--epochs", "2", "--batch", "4", "--out", str(out), "--val-limit", "2", "--quiet",
+               "--corruption-rate", "0.5", "--corruptions", "occlusion,depth_noise", *tiny_set_args()])
     assert rc == 0
     log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in log] == [1, 2]
@@ -30,6 +31,9 @@ def test_train_command_writes_log_and_checkpoints_that_load(demo_small, tmp_path
     assert ck.config["kit"]["order"] == ["Nema17", "sun_gear", "housing", "carrier", "cover"]
     assert set(ck.config["keypoints"]["points"]) == set(ck.config["kit"]["order"])
     assert ck.config["training"]["data_summary"]["samples"] == {"1": 2, "2": 2, "3": 2, "4": 2}
+    # The corruptions it trained against, recorded with the run (issue 28.4).
+    assert ck.config["training"]["corruption_rate"] == 0.5
+    assert list(ck.config["training"]["corruptions"]) == ["occlusion", "depth_noise"]
     assert (out / "best.pth.tar").is_file()
 
 

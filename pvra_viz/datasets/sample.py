@@ -148,6 +148,17 @@ class CloudGeometry:
         return PointCloud(self.xyz, colours, self.normals, self.role, self.part, self.idx)
 
 
+def parts_band(labels: np.ndarray, lut: np.ndarray, margin_px: int) -> np.ndarray:
+    """(H, W) bool: the pixels of the step's target and base (``lut``, role_lut's) and those within
+    ``margin_px`` of them."""
+    import cv2
+
+    parts = (lut[labels] != ROLE_BACKGROUND).astype(np.uint8)
+    if margin_px <= 0:
+        return parts.astype(bool)
+    return cv2.dilate(parts, np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8)).astype(bool)
+
+
 def grid_stride(height: int, width: int, max_points: int) -> int:
     """The smallest stride s >= 1 such that every s-th row and column of a height x width image
     (the pixels (v, u) with v % s == 0 and u % s == 0) are at most ``max_points`` pixels."""
@@ -168,7 +179,9 @@ def cloud_geometry(depth: np.ndarray, K: np.ndarray, labels: np.ndarray, lut: np
     z_img = np.ascontiguousarray(depth, dtype=np.float32)
     z_flat = z_img.reshape(-1)
     if background_grid_points is not None and (s := grid_stride(H, W, background_grid_points)) > 1:
-        keep = lut[labels] != ROLE_BACKGROUND  # the step's target and base: every pixel
+        # The step's target and base and a band of s pixels around them: every pixel (a display
+        # draws the grid's points s times larger; next to a part they would cover its edge).
+        keep = parts_band(labels, lut, s)
         keep[::s, ::s] = True
         idx = np.flatnonzero((z_img > 0) & keep)
     else:

@@ -17,16 +17,19 @@ from typing import Callable
 import numpy as np
 
 from pvra_viz import roles
+from pvra_viz.datasets.sample import grid_stride
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.viewer import framing
 from pvra_viz.viewer.failures_text import scene_caption
 from pvra_viz.viewer.prediction_layers import PredictionLayers
-from pvra_viz.viewer.sample_layers import SampleLayers, box_corners_cam, point_colours
+from pvra_viz.viewer.sample_layers import SampleLayers, box_corners_cam, grid_points, point_colours
 
 POINT_SIZE_M = 0.0015
-# The network's input count: framed close, every point of a 640x480 frame is several pixels wide,
-# and a software-rendered browser redraws them all every frame (the list beside it must stay quick).
-POINTS_SHOWN = 12288
+# The step's target and base at every pixel (a close-up stays a surface, not a few blocks) and the
+# rest on a grid of at most this many, drawn as many times larger as its stride but never within
+# that stride of a part (they would cover its edge): a software-rendered browser redraws them all
+# every frame, and the list beside it must stay quick.
+GRID_POINTS_SHOWN = 12288
 PREDICTION_WAIT_S = 120.0   # a CPU network on a busy machine; a hung predictor only leaves the boxes out
 LABEL_OFFSET_M = 0.01
 
@@ -88,7 +91,8 @@ class FailuresScene:
             return
         try:
             step, index = dataset.locate(row.sample_id)
-            sample, cloud = dataset.sample_with_cloud(step, index, n_points=POINTS_SHOWN, seed=0, normals=False)
+            sample, cloud = dataset.sample_with_cloud(step, index, n_points=None, seed=0, normals=False,
+                                                      background_grid_points=GRID_POINTS_SHOWN)
         except Exception as e:  # a missing or broken sample is said in the panel, the view goes on
             self.frame.visible = False
             self.on_drawn(f"**Cannot show {md_code(row.sample_id)}**: {md_text(e, MAX_MESSAGE_CHARS)}")
@@ -105,7 +109,9 @@ class FailuresScene:
         method = self.app.methods.get(row.method) if hasattr(self.app, "methods") else None
         with self.session.client.atomic():
             self.layers.set_kit(kit)
-            self.layers.set_cloud(cloud.xyz, point_colours(cloud, "role"), POINT_SIZE_M)
+            stride = grid_stride(sample.height, sample.width, GRID_POINTS_SHOWN)
+            self.layers.set_cloud(cloud.xyz, point_colours(cloud, "role"), POINT_SIZE_M,
+                                  on_grid=grid_points(sample, cloud, stride) if stride > 1 else None, grid_scale=stride)
             self.layers.set_boxes("gt", None if T_cam_target is None else box_corners_cam(target, T_cam_target),
                                   None if T_cam_assembled is None else box_corners_cam(target, T_cam_assembled),
                                   dashed=True)

@@ -73,6 +73,16 @@ def depth_colour_image(depth_m: np.ndarray, width: int | None = None) -> np.ndar
 _TURBO_RGB = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1].copy()
 
 
+def grid_points(sample, cloud, stride: int) -> np.ndarray:
+    """(N,) bool: the points of a display cloud's background grid (drawn ``stride`` times larger):
+    the background outside the band around the step's parts, which the grid keeps at every pixel
+    (an enlarged point next to a part would cover its edge)."""
+    from pvra_viz.datasets.sample import parts_band, role_lut
+
+    band = parts_band(sample.labels, role_lut(sample.kit, sample.step), stride).reshape(-1)
+    return (cloud.role == roles.ROLE_BACKGROUND) & ~band[cloud.pixel]
+
+
 class SampleLayers:
     """The scene nodes of the Dataset view for one browser tab."""
 
@@ -133,7 +143,7 @@ class SampleLayers:
     def _add_cloud(self, name: str, xyz: np.ndarray, colours: np.ndarray, point_size_m: float):
         # float32: float16 would round sensor coordinates to ~0.1 mm steps at 0.5 m.
         return self.scene.add_point_cloud(f"{self.root}/points/{name}", xyz, colours, precision="float32",
-                                          point_size=point_size_m, point_shape="square", point_shading="flat")
+                                          point_size=point_size_m, point_shape="circle", point_shading="flat")
 
     def set_colours(self, colours: np.ndarray) -> None:
         """New colours for set_cloud's points (same order)."""

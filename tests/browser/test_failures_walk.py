@@ -242,3 +242,4 @@ def test_dataset_view_frame_target_and_the_caption_label(app_factory, open_page,
                timeout_s=60, what="the camera framed on the third sample")
     assert np.linalg.norm(panel.framer.framing.position - second.position) > 1e-3
     assert panel.framer.follow
+

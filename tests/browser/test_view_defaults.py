@@ -48,6 +48,22 @@ def _tab_camera(session):
     return (np.asarray(cam.wxyz, float), np.asarray(cam.position, float)), float(cam.fov)
 
 
+def _surface_share(img, sample, role: int, rgb, camera, fov) -> float:
+    """Of the pixels inside a part's silhouette (its every depth pixel projected into the view,
+    closed, 4 px in from its outline), the share that shows the part's colour."""
+    import cv2
+
+    cloud = sample.point_cloud(normals=False)
+    uv = np.round(project(cloud.xyz[cloud.role == role], *camera, fov, H, W)).astype(int)
+    keep = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    silhouette = np.zeros((H, W), np.uint8)
+    silhouette[uv[keep, 1], uv[keep, 0]] = 1
+    closed = cv2.morphologyEx(silhouette, cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
+    core = cv2.erode(closed, np.ones((9, 9), np.uint8)) > 0
+    assert core.sum() > 500, f"the part is too small in this view to judge ({core.sum()} px)"
+    return float((hue_mask(img, rgb, 10, 0.4, 0.35) & core).sum() / core.sum())
+
+
 def _box_px(corners_world, camera, fov) -> tuple[np.ndarray, np.ndarray]:
     uv = project(corners_world, *camera, fov, H, W)
     return uv.min(0), uv.max(0)
@@ -354,6 +370,11 @@ def test_failures_view_untouched_defaults_opens_on_real_rows(app_factory, open_p
     img = render(session, H, W, camera, fov)
     _keep(img, "failures_default")
     assert _points(img, roles.TARGET_RGB).sum() > 300 and _points(img, roles.BASE_RGB).sum() > 300
+    # A close-up stays a surface (issue 28.3): the target's own pixels show its colour, not gaps
+    # between a few blocks and the background's enlarged points drawn over its edge.
+    # (0.87 measured; 0.55 with the network's 12,288 random points drawn as squares, as before.)
+    share = _surface_share(img, scene.sample, roles.ROLE_TARGET, roles.TARGET_RGB, camera, fov)
+    assert share > 0.75, f"only {share:.0%} of the target's silhouette shows its colour"
     assert scene.label is not None and scene.label.visible and scene.label.text.startswith("pvra: ")
     page.get_by_role("button", name=re.compile(r"^1\. ")).scroll_into_view_if_needed()
     _keep_page(page, "failures_page")  # the README's picture of the Failures view: its rows and the worst one

@@ -310,40 +310,36 @@ OCCLUDER_GAP_M = 0.02  # the occluder's plate is this far in front of the neares
 def _occlusion(s: Sample, fraction: float, rng) -> Sample:
     """A flat plate entering from a random side covers ``fraction`` of the target's visible pixels
     (those with a depth): its pixels take the plate's depth (in front of everything it covers), a
-    grey texture, and the background label."""
-    target = (s.labels == s.part_label(s.target)) & (s.depth_m > 0)
-    if not target.any():
+    grey texture, and the background label. Computed on the target's box (a margin around it)."""
+    target_all = (s.labels == s.part_label(s.target)) & (s.depth_m > 0)
+    if not target_all.any():
         return s
-    vs, us = np.nonzero(target)
+    vs, us = np.nonzero(target_all)
     angle = rng.uniform(0, 2 * np.pi)
     d = np.array([np.cos(angle), np.sin(angle)])
-    proj_t = us * d[0] + vs * d[1]
-    cut = np.quantile(proj_t, fraction)
+    cut = np.quantile(us * d[0] + vs * d[1], fraction)
     n_wanted = int(round(fraction * len(us)))
     H, W = s.depth_m.shape
     margin = 0.25 * max(us.max() - us.min(), vs.max() - vs.min()) + 4
     rows = slice(max(int(vs.min() - margin), 0), min(int(vs.max() + margin) + 1, H))
     cols = slice(max(int(us.min() - margin), 0), min(int(us.max() + margin) + 1, W))
-    in_box = np.zeros((H, W), bool)
-    in_box[rows, cols] = True
-    proj = np.full((H, W), np.inf)
-    proj[rows, cols] = (np.arange(cols.start, cols.stop)[None, :] * d[0] + np.arange(rows.start, rows.stop)[:, None] * d[1])
+    target = target_all[rows, cols]
+    proj = np.arange(cols.start, cols.stop)[None, :] * d[0] + np.arange(rows.start, rows.stop)[:, None] * d[1]
     # The half-plane's edge at the target's ``fraction`` quantile; ties on that line decide by order.
-    region = in_box & (proj < cut)
-    on_line = in_box & (proj == cut) & target
+    region = proj < cut
     need = n_wanted - int((region & target).sum())
     if need > 0:
-        extra = np.flatnonzero(on_line.reshape(-1))[:need]
-        region.reshape(-1)[extra] = True
-    covered = s.depth_m[region]
-    plate = float(covered[covered > 0].min()) - OCCLUDER_GAP_M if (covered > 0).any() else float(s.depth_m[target].min())
+        region.reshape(-1)[np.flatnonzero(((proj == cut) & target).reshape(-1))[:need]] = True
+    box_depth = s.depth_m[rows, cols]
+    covered = box_depth[region]
+    plate = float(covered[covered > 0].min()) - OCCLUDER_GAP_M if (covered > 0).any() else float(box_depth[target].min())
     depth = s.depth_m.copy()
-    depth[region] = np.float32(max(plate, 0.05))
+    depth[rows, cols][region] = np.float32(max(plate, 0.05))
     rgb = s.rgb.copy()
     grey = np.clip(120 + 12 * fast_normal(rng, (int(region.sum()),)), 0, 255).astype(np.uint8)
-    rgb[region] = grey[:, None]
+    rgb[rows, cols][region] = grey[:, None]
     labels = s.labels.copy()
-    labels[region] = 0
+    labels[rows, cols][region] = 0
     return _with(s, depth_m=depth, rgb=rgb, labels=labels)
 
 

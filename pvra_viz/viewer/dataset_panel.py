@@ -530,7 +530,8 @@ class DatasetPanel:
         lines = [f"**{md_code(sample.id)}**: step {sample.step}, target {md_code(step.target)}, base {md_code(step.base)}",
                  f"points shown: {len(cloud):,} (target {n_target:,}, base {n_base:,})"
                  + (f", sampled down from more than {MAX_POINTS_SHOWN:,}" if len(cloud) == MAX_POINTS_SHOWN else "")
-                 + (f"; of the rest every {_ordinal(self.shown.pixel_stride)} pixel of each row and column, "
+                 + (f"; of the rest (beyond {self.shown.pixel_stride} px of the parts) every "
+                    f"{_ordinal(self.shown.pixel_stride)} pixel of each row and column, "
                     f"drawn {self.shown.pixel_stride}x as large (Points shown: all, for every pixel)"
                     if self.shown.pixel_stride > 1 else ""),
                  f"visible target pixels: {visible_target_px:,}"]

@@ -173,18 +173,24 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
         # Dashed: 12 edges of 6 dashes, merged where edges meet or cross on screen; solid would be 1-2 pieces.
         assert _pieces(mask) >= 8, (rgb, _pieces(mask))
 
-    # Of the 640x480 frame, every pixel of the target and the base is shown, and of the rest every
-    # 2nd row and column (300k points would take a software-rendered tab a second a frame); the
-    # panel says so. The points are drawn twice as large, so the parts' surfaces look as closed as
-    # with every pixel: "all" adds few role pixels to the picture.
+    # Of the 640x480 frame, every pixel of the target and the base (and of the background within 2
+    # px of them) is shown, and of the rest every 2nd row and column (300k points would take a
+    # software-rendered tab a second a frame); the panel says so. The grid's points are drawn twice
+    # as large, so the surfaces look as closed as with every pixel: "all" adds few role pixels.
+    import cv2
+
     assert panel.point_count.value == "target and base, the rest on a grid"
     cloud, valid = panel.shown.cloud, sample.depth_m > 0
     v_px, u_px = np.divmod(cloud.pixel, sample.width)
-    rest = cloud.role == roles.ROLE_BACKGROUND
-    assert (v_px[rest] % 2 == 0).all() and (u_px[rest] % 2 == 0).all()
     parts = np.isin(sample.roles(), (roles.ROLE_TARGET, roles.ROLE_BASE)) & valid
-    assert (~rest).sum() == parts.sum() and rest.sum() == (valid & ~parts)[::2, ::2].sum()
-    page.get_by_text("of the rest every 2nd pixel of each row and column").first.wait_for(timeout=15000)
+    near = cv2.dilate(np.isin(sample.roles(), (roles.ROLE_TARGET, roles.ROLE_BASE)).astype(np.uint8),
+                      np.ones((5, 5), np.uint8)) > 0
+    rest = (cloud.role == roles.ROLE_BACKGROUND) & ~near.reshape(-1)[cloud.pixel]
+    assert (v_px[rest] % 2 == 0).all() and (u_px[rest] % 2 == 0).all()
+    assert (cloud.role != roles.ROLE_BACKGROUND).sum() == parts.sum()
+    assert rest.sum() == (valid & ~near)[::2, ::2].sum()
+    assert ((cloud.role == roles.ROLE_BACKGROUND) & ~rest).sum() == (valid & near & ~parts).sum()
+    page.get_by_text("of the rest (beyond 2 px of the parts) every 2nd pixel of each row and column").first.wait_for(timeout=15000)
     # Colour by RGB in the page: both clouds take the new colours. The parts lose their role
     # colours, and the table, dimmed as the background of role colouring, comes out brighter.
     table = ~_box_mask(target_box, base_box, margin=30) & (img.sum(2) > 0)

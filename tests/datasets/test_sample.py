@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -151,25 +152,30 @@ def test_grid_stride_is_the_smallest_that_fits():
         grid_stride(10, 10, 0)
 
 
-def test_a_grid_cloud_keeps_the_parts_and_every_sth_pixel_of_the_rest():
-    """A display's thinning: the full cloud's target and base points, and its background points at
-    every s-th row and column (the same pixels and labels; positions within float32 rounding, the
-    two back-projection paths order their arithmetic differently)."""
+def test_a_grid_cloud_keeps_the_parts_a_band_around_them_and_every_sth_pixel_of_the_rest():
+    """A display's thinning: the full cloud's target and base points and the background within s
+    pixels of them (a display draws the grid's points s times larger: next to a part they would
+    cover its edge), and the rest of the background at every s-th row and column (the same pixels
+    and labels; positions within float32 rounding, the two back-projection paths order their
+    arithmetic differently)."""
     rng = np.random.default_rng(4)
     depth = np.full((H, W), 0.5, np.float32)
     depth[10:20, 5:30] = 0  # some pixels without depth: the grid skips them too
-    labels = rng.integers(0, 6, depth.shape).astype(np.uint8)  # background and all five parts
+    labels = np.zeros(depth.shape, np.uint8)
+    labels[25:40, 35:55] = rng.integers(0, 6, (15, 20))  # the parts (and some background) in one place
     s = make_sample(depth, labels, step=2, rgb=rng.integers(0, 255, depth.shape + (3,)).astype(np.uint8))
     full = s.point_cloud(normals=False)
     part = full.role != ROLE_BACKGROUND
     assert 0 < part.sum() < len(full)
+    parts_img = (s.roles() != ROLE_BACKGROUND).astype(np.uint8)
     for budget, stride in ((H * W, 1), (1000, 2), (400, 3)):  # 48 x 64; 24 x 32 = 768; 16 x 22 = 352
         grid = s.point_cloud(normals=False, background_grid_points=budget)
         v, u = np.divmod(full.pixel, W)
-        keep = part | ((v % stride == 0) & (u % stride == 0))
+        near = cv2.dilate(parts_img, np.ones((2 * stride + 1, 2 * stride + 1), np.uint8)).reshape(-1)[full.pixel] > 0
+        keep = part | (near if stride > 1 else False) | ((v % stride == 0) & (u % stride == 0))
         np.testing.assert_array_equal(grid.pixel, full.pixel[keep])
         for field in ("rgb", "role", "part"):
             np.testing.assert_array_equal(getattr(grid, field), getattr(full, field)[keep])
         np.testing.assert_allclose(grid.xyz, full.xyz[keep], atol=1e-7)
-        assert (grid.role == ROLE_BACKGROUND).sum() <= budget
+        assert ((grid.role == ROLE_BACKGROUND) & ~near[keep]).sum() <= budget
         assert (grid.role != ROLE_BACKGROUND).sum() == part.sum()

@@ -35,19 +35,29 @@ POINTS = 12288
 
 
 def bench_load(repeats: int) -> None:
+    """Each corruption against the clean read, the two timed by turns (clean, corrupted, clean,
+    ...) so that a machine whose speed drifts (a shared host) moves both alike."""
+    import time
+
     ds = open_dataset(demo_dataset_path(progress=False))
     keys = list(ds.keys())[:6]
 
-    def read(d) -> None:
+    def read(d) -> float:
+        t = time.perf_counter()
         for k in keys:
             d.sample_with_cloud(*k, n_points=POINTS)
+        return (time.perf_counter() - t) * 1000.0 / len(keys)
 
-    clean = median_ms(lambda: read(ds), repeats) / len(keys)
-    emit("clean_load", clean, "ms", note=f"sample_with_cloud({POINTS}) of a 640x480 demo sample")
+    read(ds)
     for name in CORRUPTIONS:
         cd = CorruptedDataset(ds, name, 3)
-        t = median_ms(lambda: read(cd), repeats) / len(keys)
-        emit(f"corrupt_load_{name}", t, "ms", reference=f"clean {clean:.1f} ms", ratio=round(t / clean, 3),
+        read(cd)
+        clean, corrupted = [], []
+        for _ in range(repeats):
+            clean.append(read(ds))
+            corrupted.append(read(cd))
+        c, t = float(np.median(clean)), float(np.median(corrupted))
+        emit(f"corrupt_load_{name}", t, "ms", reference=f"clean {c:.1f} ms (by turns)", ratio=round(t / c, 3),
              goal="ratio <= 1.25")
 
 

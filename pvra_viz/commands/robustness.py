@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from pvra_viz.metrics.evaluate import EvaluationError
     from pvra_viz.metrics.report import OutputDirError
     from pvra_viz.metrics.robustness import parse_severities, sweep
-    from pvra_viz.metrics.robustness_report import method_rows, summary_rows
+    from pvra_viz.metrics.robustness_report import summary_rows
     from pvra_viz.predictors.method_types import MethodError
     from pvra_viz.predictors.methods import resolve_methods
 
@@ -117,7 +117,10 @@ def run(args: argparse.Namespace) -> int:
     for row in summary_rows(result):
         print(f"{row[0]:24s} {row[1]:>24s} {row[2]:>6s} {row[3]:>6s}")
     for m in result.methods:
-        worst = sorted(method_rows(result, m), key=lambda r: r[-1] if r[-1] != "-" else "0", reverse=True)[:3]
-        print(f"{m}: highest corruption errors: " + ", ".join(f"{r[0]} (CE {r[-1]})" for r in worst))
+        accs = {c: [x.acc for s in result.severities if (x := result.cell(m, c, s)) is not None and x.acc is not None]
+                for c in result.corruptions}
+        worst = sorted((sum(v) / len(v), c) for c, v in accs.items() if v)[:3]
+        print(f"{m}: hardest corruptions (mean accuracy over the severities): "
+              + ", ".join(f"{c} {acc:.2f}" for acc, c in worst))
     print(f"wrote {Path(args.out) / 'robustness.md'}, robustness.json, robustness.html and {len(result.cells)} evaluation folders")
     return 0

@@ -104,6 +104,8 @@ def robustness_curves_png(result) -> bytes:
     styles = ["-", "--", ":", "-.", (0, (5, 1)), (0, (1, 1)), (0, (3, 1, 1, 1))]
     colours = [f"C{i}" for i in range(10)]
     xs = [0, *result.severities]
+    from matplotlib.lines import Line2D
+
     for ax, family in zip(axes, families):
         names = [c for c in result.corruptions if CORRUPTIONS[c].family == family]
         for mi, m in enumerate(result.methods):
@@ -114,18 +116,21 @@ def robustness_curves_png(result) -> bytes:
                 pts = [(x, y) for x, y in zip(xs, ys) if y is not None]
                 if pts:
                     ax.plot(*zip(*pts), color=colours[mi % 10], linestyle=styles[ci % len(styles)], marker="o",
-                            markersize=3, linewidth=1.4, label=f"{m}: {name}")
+                            markersize=3, linewidth=1.4)
+        # The panel's legend names its corruptions by line style; the methods' colours are the figure's.
+        ax.legend([Line2D([], [], color="0.3", linestyle=styles[ci % len(styles)]) for ci in range(len(names))],
+                  names, fontsize=7, loc="lower left", framealpha=0.8)
         ax.set_title(family, fontsize=10)
         ax.set_xlabel("severity (0 = clean)")
         ax.set_ylim(0, 1.02)
         ax.set_xticks(xs)
         ax.grid(alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=6, loc="lower left")
     for ax in axes[len(families):]:
         ax.set_visible(False)
     axes[0].set_ylabel("Step Acc@0.15d (failures as misses)")
-    fig.tight_layout()
+    fig.legend([Line2D([], [], color=colours[i % 10], linewidth=2) for i in range(len(result.methods))], result.methods,
+               loc="upper center", ncol=max(1, len(result.methods)), fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()

@@ -27,7 +27,7 @@ from pvra_viz.viewer.framing import CameraFollower, Framing
 from pvra_viz.viewer.prediction_layers import PREDICTION_COLOURINGS
 from pvra_viz.viewer.prediction_panel import PredictionPanel
 from pvra_viz.viewer.sample_layers import (POINT_COLOURINGS, SampleLayers, box_corners_cam, depth_colour_image,
-                                           grid_points, point_colours)
+                                           grid_point_mask, point_colours)
 
 # A browser without a GPU draws WebGL in software (SwiftShader, on the same CPU cores), and viser
 # draws a frame every second even when nothing moves. On 2 cores, with every point of a 640x480
@@ -470,7 +470,7 @@ class DatasetPanel:
             return
         self.predictions.points_drawn = False
         self.layers.set_cloud(cloud.xyz, self._colours(self.colour_by.value), self.point_size_mm.value / 1000,
-                              on_grid=grid_points(sample, cloud, stride) if stride > 1 else None, grid_scale=stride)
+                              on_grid=grid_point_mask(sample, cloud, stride) if stride > 1 else None, grid_scale=stride)
         self.layers.set_visible("points", bool(self.toggles["Points"].value))
 
     def _colours(self, mode: str) -> np.ndarray:

@@ -22,7 +22,7 @@ from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.viewer import framing
 from pvra_viz.viewer.failures_text import scene_caption
 from pvra_viz.viewer.prediction_layers import PredictionLayers
-from pvra_viz.viewer.sample_layers import SampleLayers, box_corners_cam, grid_points, point_colours
+from pvra_viz.viewer.sample_layers import SampleLayers, box_corners_cam, grid_point_mask, point_colours
 
 POINT_SIZE_M = 0.0015
 # The step's target and base at every pixel (a close-up stays a surface, not a few blocks) and the
@@ -111,7 +111,7 @@ class FailuresScene:
             self.layers.set_kit(kit)
             stride = grid_stride(sample.height, sample.width, GRID_POINTS_SHOWN)
             self.layers.set_cloud(cloud.xyz, point_colours(cloud, "role"), POINT_SIZE_M,
-                                  on_grid=grid_points(sample, cloud, stride) if stride > 1 else None, grid_scale=stride)
+                                  on_grid=grid_point_mask(sample, cloud, stride) if stride > 1 else None, grid_scale=stride)
             self.layers.set_boxes("gt", None if T_cam_target is None else box_corners_cam(target, T_cam_target),
                                   None if T_cam_assembled is None else box_corners_cam(target, T_cam_assembled),
                                   dashed=True)

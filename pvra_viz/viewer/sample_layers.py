@@ -73,7 +73,7 @@ def depth_colour_image(depth_m: np.ndarray, width: int | None = None) -> np.ndar
 _TURBO_RGB = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1].copy()
 
 
-def grid_points(sample, cloud, stride: int) -> np.ndarray:
+def grid_point_mask(sample, cloud, stride: int) -> np.ndarray:
     """(N,) bool: the points of a display cloud's background grid (drawn ``stride`` times larger):
     the background outside the band around the step's parts, which the grid keeps at every pixel
     (an enlarged point next to a part would cover its edge)."""

@@ -216,6 +216,10 @@ def test_a_corruption_chosen_in_the_page_shows_what_the_sensor_gave(app_factory,
     wait_until(lambda: panel.shown.sample is not None and panel.shown.sample.extras.get("corruption"),
                timeout_s=60, what="the occluded sample")
     assert not panel.severity.disabled and panel.severity.value == 3
+    for_id = page.locator('label:text-is("Severity")').first.get_attribute("for")
+    thumb = page.locator(f'[id="{for_id}"] [role="slider"]')
+    wait_until(lambda: thumb.get_attribute("aria-disabled") != "true" and thumb.is_enabled(), timeout_s=30,
+               what="the Severity slider enabled in the page")
     set_slider(page, "Severity", "End")
     wait_until(lambda: (panel.shown.sample is not None
                         and (panel.shown.sample.extras.get("corruption") or {}).get("severity") == 5),

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from pvra_viz.datasets.corruptions import CorruptionError, check_severity, corrupt, get_corruption, measurement_hook
-from pvra_viz.datasets.sample import Dataset, PointCloud, Sample, cloud_geometry, role_lut
+from pvra_viz.datasets.sample import Dataset, PointCloud, Sample, SampleError, cloud_geometry, role_lut
 
 
 def parse_corruption(spec: str) -> tuple[str, int]:
@@ -48,6 +48,12 @@ class CorruptedDataset(Dataset):
         return self.inner.location
 
     def _sample(self, step: int, index: int, cloud, measured=None) -> tuple[Sample, PointCloud | None]:
+        try:
+            return self._corrupted(step, index, cloud, measured)
+        except CorruptionError as e:  # a sample the corruption cannot take (no colour image): that sample's error
+            raise SampleError(f"{self.global_id(step, index)}: {e}") from None
+
+    def _corrupted(self, step: int, index: int, cloud, measured) -> tuple[Sample, PointCloud | None]:
         if measured is not None:
             raise ValueError("a CorruptedDataset reads a clean dataset: corrupt that one, not this")
         c = self.corruption

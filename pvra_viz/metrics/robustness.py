@@ -183,6 +183,24 @@ def _finished(folder: Path, methods: list[str], n_samples: int, corruption: dict
 ProgressFn = Callable[[str, int, int], None]
 
 
+def check_inputs(dataset, keys, corruptions: Sequence[str]) -> None:
+    """CorruptionError naming the first corruption the dataset cannot take (what it lacks, from its
+    first readable sample), before anything runs."""
+    from pvra_viz.datasets import SampleError
+    from pvra_viz.datasets.corruptions import CorruptionError, get_corruption, missing_input
+
+    for key in keys[:5]:
+        try:
+            sample = dataset.sample(*key)
+        except SampleError:
+            continue
+        for name in corruptions:
+            missing = missing_input(get_corruption(name), sample)
+            if missing is not None:
+                raise CorruptionError(f"{missing}: leave {name} out (--corruptions)")
+        return
+
+
 def sweep(dataset, methods: Sequence, out: str | Path, corruptions: Sequence[str], severities: Sequence[int],
           limit: int | None = None, reference: str | None = None, seed: int = 0, jobs: int = 1,
           allow_plugins: bool = False, progress: ProgressFn | None = None, stop=None,
@@ -207,6 +225,7 @@ def sweep(dataset, methods: Sequence, out: str | Path, corruptions: Sequence[str
         manifest.check_replaceable(out, MANIFEST_COMMAND, "pvra-viz robustness")
     out.mkdir(parents=True, exist_ok=True)
     keys = select_keys(dataset, None, limit)
+    check_inputs(dataset, keys, corruptions)
     result = RobustnessResult(str(dataset.root), names, reference, list(corruptions), list(severities), seed)
     plan = [(None, 0)] + [(c, s) for c in corruptions for s in severities]
     for corruption, severity in plan:

@@ -116,3 +116,31 @@ def test_severities_parse():
     with pytest.raises(ValueError):
         parse_severities("0")
     assert re.fullmatch(r"\d+", "1")
+
+
+def test_a_corruption_the_dataset_cannot_take_is_one_line_and_one_sample_is_that_samples_failure(tiny_6dapose, tmp_path,
+                                                                                                 capsys):
+    import shutil
+
+    import cv2
+    import numpy as np
+
+    from pvra_viz.datasets.corrupted import CorruptedDataset
+    from pvra_viz.metrics.evaluate import evaluate
+
+    grey = tmp_path / "grey"
+    shutil.copytree(tiny_6dapose, grey)
+    for png in grey.glob("stage_*/rgb/*.png"):  # a depth camera without colour: constant images
+        cv2.imwrite(str(png), np.zeros_like(cv2.imread(str(png))))
+    assert main(["robustness", str(grey), "--pred", "gt", "--corruptions", "darker", "--severities", "1",
+                 "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "darker needs a colour image" in err and "leave darker out" in err and len(err.splitlines()) == 1
+    # One such sample among colour ones: that sample is unreadable for the cell, the rest scored.
+    one = tmp_path / "one"
+    shutil.copytree(tiny_6dapose, one)
+    png = sorted(one.glob("stage_2/rgb/*.png"))[0]
+    cv2.imwrite(str(png), np.zeros_like(cv2.imread(str(png))))
+    result = evaluate(CorruptedDataset(open_dataset(one), "darker", 2), ["gt"])
+    assert len(result.unreadable) == 1 and "needs a colour image" in next(iter(result.unreadable.values()))
+    assert result.n_done == result.n_samples

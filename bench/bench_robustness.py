@@ -25,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench._common import emit, median_ms  # noqa: E402
+from bench._common import emit  # noqa: E402
 from pvra_viz.datasets import open_dataset  # noqa: E402
 from pvra_viz.datasets.corrupted import CorruptedDataset  # noqa: E402
 from pvra_viz.datasets.corruptions import CORRUPTIONS  # noqa: E402

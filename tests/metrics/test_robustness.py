@@ -7,7 +7,6 @@ one line."""
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
 import pytest
@@ -115,7 +114,6 @@ def test_severities_parse():
     assert parse_severities("5,1") == [1, 5]
     with pytest.raises(ValueError):
         parse_severities("0")
-    assert re.fullmatch(r"\d+", "1")
 
 
 def test_a_corruption_the_dataset_cannot_take_is_one_line_and_one_sample_is_that_samples_failure(tiny_6dapose, tmp_path,

@@ -99,3 +99,13 @@ def md_block(value: object, max_chars: int = MAX_BLOCK_CHARS) -> str:
     longest = max((len(m.group()) for m in _BACKTICKS.finditer(text)), default=0)
     fence = "`" * max(3, longest + 1)
     return f"{fence}\n{text}\n{fence}"
+
+
+_BARE_AT = re.compile("(?<!\u2060)@")
+
+
+def md_document(markdown: str) -> str:
+    """A whole markdown text of ours with every ``@`` behind a word joiner: GFM links anything shaped
+    like an address, and ``Step Acc@0.15d`` is one (``Acc`` at ``0.15d``); ``@`` means nothing
+    else in markdown, so this changes no other construct (idempotent with :func:`md_text`)."""
+    return _BARE_AT.sub(WORD_JOINER + "@", markdown)

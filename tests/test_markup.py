@@ -84,3 +84,13 @@ def test_md_block_keeps_lines_and_fences_past_any_backtick_run():
     assert out.splitlines()[1:-1] == ["Traceback:", "  ```", "  ````x", "end <b>"]
     rendered = _markdown_it().render(out)
     assert re.findall(r"<(\w+)", rendered) == ["pre", "code"] and "&lt;b&gt;" in rendered
+
+
+def test_our_own_markdown_keeps_addresses_from_becoming_links():
+    from pvra_viz.markup import md_document
+
+    doc = md_document("| Step Acc@0.15d (headline) | 0.9 |\n\nmail someone@example.com")
+    assert "@" in doc and all(doc[i - 1] == WORD_JOINER for i, c in enumerate(doc) if c == "@")
+    assert md_document(doc) == doc and md_document(md_text("a@b.com")) == md_text("a@b.com")  # idempotent
+    rendered = _markdown_it().render(doc)
+    assert "<a " not in rendered and "Step Acc" in rendered

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from pvra_viz import manifest
-from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_document, md_text
 from pvra_viz.io import atomic_write_bytes, atomic_write_text, read_report_json
 from pvra_viz.metrics.accuracy import AUC_MAX, HEADLINE_THRESHOLD, accuracy_curve
 from pvra_viz.metrics.errors import DECOMPOSITION_FIELDS, ROLE_FIELDS, WHATIF_FIELDS, SampleScore
@@ -280,7 +280,7 @@ def report_markdown(result: EvaluationResult, overall: dict, per_step: dict) -> 
     if pairs:
         lines += ["## Paired comparisons", ""] + comparison_markdown(pairs) + [""]
     lines += ["", "![step accuracy against threshold](curves.png)", ""]
-    return "\n".join(lines)
+    return md_document("\n".join(lines))
 
 
 # ---------------------------------------------------------------------------------------------

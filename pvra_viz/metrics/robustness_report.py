@@ -7,7 +7,7 @@ from __future__ import annotations
 import html
 import io
 
-from pvra_viz.markup import md_code, md_text
+from pvra_viz.markup import md_code, md_document, md_text
 from pvra_viz.metrics.report_html import STYLE, _img, _table
 
 LEGEND = ("Step Acc@0.15d over every sample with each failure counted as a miss (a corrupted input a method "
@@ -83,7 +83,7 @@ def robustness_markdown(result) -> str:
                                                              levels_rows(result))
     lines += ["", "Each cell's evaluation (samples.csv, report.md, report.html) is in the folder named "
               "`<corruption>-<severity>/` (clean: `clean/`); open it in the Failures view.", ""]
-    return "\n".join(lines)
+    return md_document("\n".join(lines))
 
 
 def robustness_curves_png(result) -> bytes:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pvra_viz import analysis, triage
-from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_document, md_text
 from pvra_viz.analysis import Cell
 from pvra_viz.metrics.whatif import variant_label
 
@@ -170,9 +170,9 @@ class EvaluationAnalysis:
             self._draw_histogram()
             self.intro.content = (f"{len(rows)} rows of {md_code(folder.name + '/samples.csv')}. Choose a bin or cell below a plot "
                                   "or table and open exactly its samples in the *Failures* view.")
-            self.parts_md.content = ("#### Per step and target part\n\nCells: evaluated / samples · Step Acc@0.15d "
+            self.parts_md.content = md_document("#### Per step and target part\n\nCells: evaluated / samples · Step Acc@0.15d "
                                      "[95 % Wilson interval] over the evaluated samples · median e_step\n\n"
-                                     + self.parts.markdown())
+                                                + self.parts.markdown())
             self._set_choices(self.part_cell, {
                 f"{m}: step {s}, {t or '-'} ({c.n_rows})": (folder, c.cell)
                 for (s, t, m), c in sorted(self.parts.cells.items(), key=lambda kv: (kv[0][2], kv[0][0], kv[0][1]))})
@@ -220,10 +220,10 @@ class EvaluationAnalysis:
             self.whatif_md.content = "#### What-if\n\n*No what-if columns in samples.csv* (an older evaluation)."
             self._set_choices(self.whatif_cell, {})
         else:
-            self.whatif_md.content = ("#### What-if, all steps: the failing samples each removal makes pass\n\nStep Acc@0.15d / "
+            self.whatif_md.content = md_document("#### What-if, all steps: the failing samples each removal makes pass\n\nStep Acc@0.15d / "
                                       "SLA-AUC over the evaluated samples with that component of the estimate "
                                       "replaced by the ground truth's; (n): failing samples it would make pass.\n\n"
-                                      + table.markdown())
+                                                 + table.markdown())
             self._set_choices(self.whatif_cell, {
                 f"{m}: {variant_label(v)} ({len(c)})": (self.folder_path, c) for (m, v), c in table.fixes.items()})
         pairs = analysis.paired_comparisons(self.rows)
@@ -235,7 +235,7 @@ class EvaluationAnalysis:
         lines = ["#### Paired comparison (B - A on the samples both scored, failures as misses)", ""]
         lines += [f"- **{md_text(c.label_a)} -> {md_text(c.label_b)}**: {c.summary()}"
                   for c in pairs]
-        self.paired_md.content = "\n".join(lines)
+        self.paired_md.content = md_document("\n".join(lines))
         options = {}
         for c in pairs:
             options[f"{c.label_a} -> {c.label_b}: fixed by {c.label_b} ({len(c.fixed)})"] = (self.folder_path, c.fixed)
@@ -332,8 +332,8 @@ class EvaluationAnalysis:
                                  label_b=f"{self.other_path.name} {b}")
             self.comparison = c
             self._plot("scatter", scatter_figure(c))
-            self.compare_md.content = (f"A: {md_code(self.folder_path)} ({md_text(a)})  \nB: {md_code(self.other_path)} ({md_text(b)})  \n"
-                                       + c.markdown())
+            self.compare_md.content = md_document(f"A: {md_code(self.folder_path)} ({md_text(a)})  \nB: {md_code(self.other_path)} ({md_text(b)})  \n"
+                                                  + c.markdown())
             self._set_choices(self.compare_list, {
                 f"{LIST_FIXED} ({len(c.fixed)})": (self.folder_path, c.fixed),
                 f"{LIST_BROKEN} ({len(c.broken)})": (self.other_path, c.broken)})

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from pvra_viz import triage
 from pvra_viz.analysis import Cell
-from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
+from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_document, md_text
 
 NONE = "-"
 BROKEN, EVERY = "broken by the corruption", "every sample"
@@ -95,7 +95,7 @@ class RobustnessSection:
             self.intro.content = (f"{md_code(self.folder_path)}: {len(result.cells)} cells of "
                                   f"{md_text(', '.join(result.methods))} on {md_code(result.dataset)}"
                                   + (" (stopped early: run the command again to finish)" if result.stopped else "")
-                                  + ". Step Acc@0.15d, failures as misses, Wilson's 95 % interval; the mark: "
+                                  + ". Step Acc\u2060@0.15d, failures as misses, Wilson's 95 % interval; the mark: "
                                   "🟢 within 0.05 of clean, 🟡 0.15, 🟠 0.30, 🔴 further.")
             png = self.folder_path / "robustness_curves.png"
             if png.is_file():
@@ -114,7 +114,7 @@ class RobustnessSection:
             if result is None:
                 return
             severity = int(self.severity.value)
-            self.table.content = f"**Severity {severity}**\n\n" + table_markdown(result, severity)
+            self.table.content = md_document(f"**Severity {severity}**\n\n" + table_markdown(result, severity))
             self.choices = {}
             for name in result.corruptions:
                 for s in result.severities:

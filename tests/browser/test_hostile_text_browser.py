@@ -155,6 +155,9 @@ def test_files_of_a_shared_evaluation_show_as_text_in_every_view(app_factory, br
         wait_until(lambda: evaluation.report.content, timeout_s=60, what="the report")
         shown_as_text(page, "javascript:window.__pvraxss=3")  # the spec, as text
         assert_nothing_made(page, "Evaluation")
+        # GFM links anything shaped like an address: the table's own "Step Acc@0.15d" must stay text.
+        page.get_by_text("Step Acc", exact=False).first.wait_for()
+        assert page.locator('a[href^="mailto:"]').count() == 0
 
         # Dataset: the folder's hostile name in the info line; a hostile path typed that does not
         # exist; a checkpoint typed that cannot load.

@@ -18,6 +18,7 @@ import json
 import numpy as np
 import pytest
 
+from pvra_viz.markup import md_document
 from pvra_viz.metrics.errors import SampleScore
 from pvra_viz.metrics.evaluate import EvaluationResult, MethodInfo
 from pvra_viz.metrics.intervals import bootstrap_ci, per_sample_figures, proportion_ci
@@ -114,7 +115,7 @@ def test_every_row_of_a_column_is_over_the_same_samples_and_the_counts_are_shown
 
     panel = report_for_panel(load_evaluation(tmp_path / "eval"))
     for label, cells in table_rows(result.overall()):
-        line = f"| {label} | {cells[0]} |"
+        line = md_document(f"| {label} | {cells[0]} |")  # (an "@" behind a word joiner: no mailto link)
         assert line in md and line in panel, line
         assert html.escape(cells[0]) in page, cells[0]
 

@@ -104,9 +104,10 @@ def test_evaluation_in_the_panel_gives_the_numbers_of_pvra_viz_evaluate(app_fact
     for heading in ("All steps", "Step 1", "Step 4"):
         assert _table(panel.report.content, heading) == _table(cli_md, heading)
     # ...and the browser draws those numbers: every cell of the command's Acc@0.15 row is in the page.
-    acc_row = next(line for line in _table(cli_md, "All steps") if "Acc@0.15" in line)
+    # (An "@" stands behind an invisible word joiner in our markdown: GFM would make it a mailto link.)
+    acc_row = next(line for line in _table(cli_md, "All steps") if "Acc\u2060@0.15" in line).replace("\u2060", "")
     cells = [c.strip() for c in acc_row.strip("|").split("|")]
-    table_text = page.locator("table").filter(has_text="Step Acc@0.15d").first.inner_text()
+    table_text = page.locator("table").filter(has_text="Step Acc").first.inner_text().replace("\u2060", "")
     assert "Step Acc@0.15d (headline)" in table_text
     for cell in cells[1:]:
         assert cell in table_text, (cell, table_text)

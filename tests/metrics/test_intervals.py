@@ -126,7 +126,7 @@ def test_evaluate_reports_intervals_whatif_and_comparison(tiny_6dapose, tmp_path
     assert "stage_2/1" in pair["broken_by_b"] and set(pair["broken_by_b"]) <= samples
     assert pair[ACC_KEY]["difference"] == pytest.approx(fp["step_acc"]["0.15"]["with_failures"] - 1.0)
     md = (out / "report.md").read_text()
-    assert re.search(r"\| Step Acc@0\.15d \(headline\) \| 1\.000 \[0\.676, 1\.000\] \(1\.000\) \| "
+    assert re.search(r"\| Step Acc\u2060?@0\.15d \(headline\) \| 1\.000 \[0\.676, 1\.000\] \(1\.000\) \| "
                      r"\d\.\d{3} \[\d\.\d{3}, \d\.\d{3}\] \(\d\.\d{3}\) \|", md)
     assert "| translation removed (both poses) | 1.000 / " in md and "## Paired comparisons" in md
     assert "| gt -> fp | 8 |" in md

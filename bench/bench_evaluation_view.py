@@ -34,8 +34,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args()
     n = args.samples
-    from pvra_viz.viewer.evaluation_analysis import EvaluationAnalysis
-    from pvra_viz.viewer.failures_panel import FailuresPanel
+    from pvra_viz.viewer.evaluation.analysis import EvaluationAnalysis
+    from pvra_viz.viewer.failures.panel import FailuresPanel
 
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)

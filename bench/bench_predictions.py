@@ -11,7 +11,7 @@ longer draws 300k points in software on the same 2 cores), and times, in one run
 - ``new_sample_until_boxes``: a jump to a sample neither loaded nor predicted, from the click
   until the method's boxes are sent: goal <= 150 ms with the demo checkpoint;
 - ``new_sample_until_boxes_during_startup_evaluation``: the same jumps while the start-up
-  evaluation (what ``python app.py`` runs in the background, ``viewer/auto_evaluate.py``) scores
+  evaluation (what ``python app.py`` runs in the background, ``viewer/evaluation/auto_evaluate.py``) scores
   the method on the dataset, with the ratio to the previous figure: what the first look costs the
   first view a user opens. The jumps stop when the evaluation ends (the count is printed).
 
@@ -139,7 +139,7 @@ def switch_all(args, budget: Budget, app, panel, checkpoint: Path, got: dict) ->
         got["run"].append(panel.predictions.results[method.name].run_ms)
 
     # The same jumps beside the start-up evaluation of every sample (python app.py's first look).
-    from pvra_viz.viewer.auto_evaluate import start_auto_evaluation
+    from pvra_viz.viewer.evaluation.auto_evaluate import start_auto_evaluation
 
     settle()
     with tempfile.TemporaryDirectory() as evaluations:

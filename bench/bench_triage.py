@@ -71,7 +71,7 @@ def main() -> None:
         emit(f"triage_compare_{n}", median_ms(lambda: triage.disagreements(rows, "A", "B"), args.repeats), "ms",
              goal="< 50 ms")
 
-        from pvra_viz.viewer.failures_panel import FailuresPanel
+        from pvra_viz.viewer.failures.panel import FailuresPanel
 
         with panel_session("Failures") as session:
             panel = FailuresPanel(session)

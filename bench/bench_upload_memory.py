@@ -6,7 +6,7 @@ A zip of ``--mib`` MiB (over MAX_UPLOAD_BYTES) is uploaded through the Keypoints
 in headless Chromium (the file is handed to the browser by path, so it never passes through this
 process). The app runs in this process; a thread samples its resident memory (VmRSS) every 10 ms
 from before the upload until the refusal is shown. Figures (MB above the level before the upload):
-- upload_refused_rss_mb: with the app's limit (pvra_viz/viewer/upload_limit.py);
+- upload_refused_rss_mb: with the app's limit (pvra_viz/viewer/keypoints/upload_limit.py);
 - reference: viser's own path (the whole file assembled, then refused by the size check);
   ``ratio`` = ours / reference.
 
@@ -40,7 +40,7 @@ def _rss_mb() -> float:
 
 
 def _peak_growth(browser, path: Path, guard: bool, tmp: Path, budget: Budget, wait_s: float) -> float:
-    import pvra_viz.viewer.keypoint_panel as kp
+    import pvra_viz.viewer.keypoints.panel as kp
     from pvra_viz.kits.catalog import load_kit
     from pvra_viz.viewer.app import ViewerApp
 

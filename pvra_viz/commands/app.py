@@ -56,7 +56,7 @@ def _prepare_dataset(app, path: str, methods: list[tuple[str, str]] | None = Non
         print(f"pvra-viz: dataset {dataset.root} ({dataset.layout}, {len(dataset)} samples)", flush=True)
     load_methods(app, methods or [], dataset, default_demo=path == "demo")
     if auto_evaluate:  # the first look: the Failures and Evaluation views open on real rows
-        from pvra_viz.viewer.auto_evaluate import start_auto_evaluation
+        from pvra_viz.viewer.evaluation.auto_evaluate import start_auto_evaluation
 
         start_auto_evaluation(app, dataset)
 

@@ -24,7 +24,7 @@ from pvra_viz.keypoints.files import DRAFT_NAME, JSON_NAME, KeypointFileError
 from pvra_viz.kits.spec import Kit
 
 # The zip itself. A whole kit's export is a few kB (K = 256 for 20 parts: about 1 MB unpacked);
-# the app refuses a larger upload while it arrives (pvra_viz.viewer.upload_limit).
+# the app refuses a larger upload while it arrives (pvra_viz.viewer.keypoints.upload_limit).
 MAX_UPLOAD_BYTES = 4 * 1024 * 1024
 MAX_ENTRIES = 2000
 MAX_ENTRY_BYTES = 2 * 1024 * 1024  # one file, uncompressed

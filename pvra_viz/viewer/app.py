@@ -254,12 +254,12 @@ class ClientSession:
     """The state of one browser tab: its view selector and one panel per view."""
 
     def __init__(self, app: ViewerApp, client: viser.ClientHandle) -> None:
-        from pvra_viz.viewer.assembly_panel import AssemblyPanel
-        from pvra_viz.viewer.dataset_panel import DatasetPanel
-        from pvra_viz.viewer.evaluation_panel import EvaluationPanel
-        from pvra_viz.viewer.failures_panel import FailuresPanel
+        from pvra_viz.viewer.assembly.panel import AssemblyPanel
+        from pvra_viz.viewer.dataset.panel import DatasetPanel
+        from pvra_viz.viewer.evaluation.panel import EvaluationPanel
+        from pvra_viz.viewer.failures.panel import FailuresPanel
         from pvra_viz.viewer.framing import CameraPlacer
-        from pvra_viz.viewer.keypoint_panel import KeypointPanel
+        from pvra_viz.viewer.keypoints.panel import KeypointPanel
 
         from pvra_viz.viewer.gui_checks import install as check_gui_values
 

@@ -69,7 +69,7 @@ def _app(app_factory, small_dataset, annotations, tmp_path, predictor=None):
 
 def _evaluated(app, small_dataset):
     """The start-up evaluation as `python app.py` runs it, to its end."""
-    from pvra_viz.viewer.auto_evaluate import start_auto_evaluation
+    from pvra_viz.viewer.evaluation.auto_evaluate import start_auto_evaluation
 
     job = start_auto_evaluation(app, app.dataset(str(small_dataset)))
     job.thread.join(timeout=300)
@@ -101,7 +101,7 @@ def _scene_shows(session, reported, scene, row) -> np.ndarray:
 
 
 def test_start_up_evaluation_says_its_progress_and_stops(app_factory, open_page, small_dataset, annotations, tmp_path):
-    from pvra_viz.viewer.auto_evaluate import start_auto_evaluation
+    from pvra_viz.viewer.evaluation.auto_evaluate import start_auto_evaluation
 
     slow = SlowPredictor(annotations_root=annotations)
     app = _app(app_factory, small_dataset, annotations, tmp_path, slow)

@@ -313,7 +313,7 @@ def test_assembly_view_untouched_defaults(app_factory, open_page):
 
 def test_keypoints_view_untouched_defaults(app_factory, open_page):
     """Switch View to Keypoints: the first part's mesh with its K = 8 FPS keypoints as spheres."""
-    from pvra_viz.viewer.keypoint_scene import FPS_RGB, MESH_RGB
+    from pvra_viz.viewer.keypoints.scene import FPS_RGB, MESH_RGB
 
     app = app_factory()
     page, session = open_page(app)

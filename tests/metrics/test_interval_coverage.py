@@ -111,7 +111,7 @@ def test_every_row_of_a_column_is_over_the_same_samples_and_the_counts_are_shown
     assert "Target / assembly poses" in page and ">5 / 4<" in page
     assert report["overall"]["half"]["evaluated_target"] == 5
     # The same figures everywhere, also after the folder is read back (the app's path).
-    from pvra_viz.viewer.evaluation_panel import report_for_panel
+    from pvra_viz.viewer.evaluation.panel import report_for_panel
 
     panel = report_for_panel(load_evaluation(tmp_path / "eval"))
     for label, cells in table_rows(result.overall()):

@@ -175,7 +175,7 @@ def test_the_predictor_turns_its_keypoint_pose_to_the_twist_its_points_vote_for(
 
 def test_the_viewer_refit_keeps_the_twist_code_turn(demo_small_dataset, demo_keypoints):
     from pvra_viz.metrics.errors import score_sample
-    from pvra_viz.viewer import prediction_votes as pv
+    from pvra_viz.viewer.dataset import prediction_votes as pv
 
     sample = demo_small_dataset.sample(3, 0)
     T_gt = sample.T_cam_part[sample.target]

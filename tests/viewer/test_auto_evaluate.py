@@ -8,7 +8,7 @@ import threading
 
 from pvra_viz import triage
 from pvra_viz.datasets import open_dataset
-from pvra_viz.viewer.auto_evaluate import start_auto_evaluation
+from pvra_viz.viewer.evaluation.auto_evaluate import start_auto_evaluation
 from pvra_viz.viewer.prediction_methods import MethodRegistry
 from tests.tiny_data import tiny_6dapose  # noqa: F401  (fixture)
 from tests.viewer.perturbed_predictor import PerturbedPredictor
@@ -47,7 +47,7 @@ def test_writes_the_loaded_methods_rows_into_the_evaluation_root(tiny_6dapose, t
 def test_stop_before_any_sample_is_a_failure_said_in_words(tiny_6dapose, tmp_path):  # noqa: F811
     app = _App(tmp_path / "evaluations")
     app.methods.add(PerturbedPredictor(n_points=500, annotations_root="annotations"), "test")
-    from pvra_viz.viewer.auto_evaluate import AutoEvaluation
+    from pvra_viz.viewer.evaluation.auto_evaluate import AutoEvaluation
 
     job = AutoEvaluation(open_dataset(tiny_6dapose), [], tmp_path / "out", ["perturbed"])
     job.stop()

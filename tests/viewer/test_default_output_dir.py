@@ -6,7 +6,7 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
-from pvra_viz.viewer.evaluation_panel import default_output_dir
+from pvra_viz.viewer.evaluation.panel import default_output_dir
 
 
 def test_evaluations_started_at_once_never_share_a_default_folder(tmp_path):

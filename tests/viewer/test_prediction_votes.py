@@ -11,7 +11,7 @@ import pytest
 
 from pvra_viz import geometry, roles
 from pvra_viz.predictors import Prediction
-from pvra_viz.viewer import prediction_votes as pv
+from pvra_viz.viewer.dataset import prediction_votes as pv
 from pvra_viz.viewer.prediction_layers import (CONFUSION_CORRECT, CONFUSION_MISSED, CONFUSION_WRONG_BASE,
                                                CONFUSION_WRONG_TARGET, role_confusion)
 from pvra_viz.viewer.prediction_methods import (MethodLoadError, MethodRegistry, PredictionRunner, guess_kind, load_method,

@@ -7,7 +7,7 @@ import threading
 import time
 from collections import Counter
 
-from pvra_viz.viewer.dataset_panel import POINT_CHOICES, PREFETCH_KEEP, SamplePrefetcher
+from pvra_viz.viewer.dataset.panel import POINT_CHOICES, PREFETCH_KEEP, SamplePrefetcher
 
 ALL = POINT_CHOICES["all"]  # (n_points, background_grid_points): every pixel
 

@@ -30,8 +30,8 @@ from pvra_viz.keypoints.store import UnsavedEditsError
 from pvra_viz.keypoints.limits import K_MAX, K_MIN
 from pvra_viz.keypoints.upload import MAX_UPLOAD_BYTES, UploadError, read_upload, too_large
 from pvra_viz.kits.spec import KitError
-from pvra_viz.viewer.keypoint_scene import KeypointScene
-from pvra_viz.viewer.upload_limit import limit_upload_size
+from pvra_viz.viewer.keypoints.scene import KeypointScene
+from pvra_viz.viewer.keypoints.upload_limit import limit_upload_size
 
 EDIT_ERRORS = (KeypointEditError, KitError, UnsafePathError, KeypointFileError, OSError, ValueError)
 

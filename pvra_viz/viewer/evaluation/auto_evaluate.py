@@ -132,7 +132,7 @@ def start_auto_evaluation(app, dataset) -> AutoEvaluation | None:
     """Evaluate the app's loaded methods on ``dataset`` in the background; None when nothing is
     loaded. Sets ``app.auto_evaluation`` (the tabs follow it) and tells the open tabs."""
     from pvra_viz.predictors.methods import method_from_predictor
-    from pvra_viz.viewer.evaluation_panel import default_output_dir
+    from pvra_viz.viewer.evaluation.panel import default_output_dir
 
     loaded = app.methods.methods()
     if dataset is None or not loaded:

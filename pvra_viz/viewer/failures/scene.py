@@ -20,7 +20,7 @@ from pvra_viz import roles
 from pvra_viz.datasets.sample import grid_stride
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.viewer import framing
-from pvra_viz.viewer.failures_text import scene_caption
+from pvra_viz.viewer.failures.text import scene_caption
 from pvra_viz.viewer.prediction_layers import PredictionLayers
 from pvra_viz.viewer.sample_layers import SampleLayers, box_corners_cam, grid_point_mask, point_colours
 

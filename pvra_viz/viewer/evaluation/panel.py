@@ -22,8 +22,8 @@ import numpy as np
 
 from pvra_viz.io import remove_if_empty
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
-from pvra_viz.viewer.evaluation_analysis import EvaluationAnalysis
-from pvra_viz.viewer.robustness_section import RobustnessSection
+from pvra_viz.viewer.evaluation.analysis import EvaluationAnalysis
+from pvra_viz.viewer.evaluation.robustness import RobustnessSection
 
 ALL = "all"
 GT_LABEL = "gt (ground-truth oracle)"

@@ -22,10 +22,10 @@ from pvra_viz.markup import MAX_MESSAGE_CHARS, md_block, md_code, md_text
 from pvra_viz.datasets.corruptions import CORRUPTIONS
 from pvra_viz.datasets.sample import grid_stride
 from pvra_viz.viewer import draw
-from pvra_viz.viewer.applier import Applier
+from pvra_viz.viewer.dataset.applier import Applier
 from pvra_viz.viewer.framing import CameraFollower, Framing
 from pvra_viz.viewer.prediction_layers import PREDICTION_COLOURINGS
-from pvra_viz.viewer.prediction_panel import PredictionPanel
+from pvra_viz.viewer.dataset.prediction_panel import PredictionPanel
 from pvra_viz.viewer.sample_layers import (POINT_COLOURINGS, SampleLayers, box_corners_cam, depth_colour_image,
                                            grid_point_mask, point_colours)
 

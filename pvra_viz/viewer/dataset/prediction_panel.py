@@ -27,7 +27,7 @@ from pvra_viz.viewer.prediction_layers import (CONFUSION_HEX, CONFUSION_NAMES, G
                                                PredictionLayers, points_colours, predicted_points, role_confusion,
                                                slot_box_hex, slot_cad_hex)
 from pvra_viz.viewer.prediction_methods import PRIORITY_PREFETCH, LoadedMethod, MethodLoadError, Scored, score
-from pvra_viz.viewer import prediction_votes as pv
+from pvra_viz.viewer.dataset import prediction_votes as pv
 from pvra_viz.viewer.sample_layers import box_corners_cam
 
 MAX_VOTES_SHOWN = 60_000

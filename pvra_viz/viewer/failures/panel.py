@@ -5,7 +5,7 @@ The rows are an evaluation's ``samples.csv`` (``pvra-viz evaluate`` or the Evalu
 filtering and ranking are :mod:`pvra_viz.triage` (no viser there). viser has no table widget, so
 the current page is a column of buttons, one per row, whose label is the row (rank, sample id,
 step, e_step, pass / fail or the failure reason): one click shows that sample in this view's own
-3D area (:mod:`pvra_viz.viewer.failures_scene`: the Dataset view's layers, the method's boxes
+3D area (:mod:`pvra_viz.viewer.failures.scene`: the Dataset view's layers, the method's boxes
 beside the ground truth), *Next failure* / *Previous failure* walk the filtered list without
 leaving the view, and *Show in Dataset view* opens it there. The buttons are reused (a filter
 change relabels them, it does not rebuild the GUI). The clicked row's numbers (with the pose
@@ -24,8 +24,8 @@ from typing import Sequence
 from pvra_viz import triage
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.triage import Filter, Row, TriageError
-from pvra_viz.viewer.failures_scene import FailuresScene
-from pvra_viz.viewer.failures_text import (DECOMPOSITION_COLUMNS, column_value, details_markdown, evaluation_dataset,
+from pvra_viz.viewer.failures.scene import FailuresScene
+from pvra_viz.viewer.failures.text import (DECOMPOSITION_COLUMNS, column_value, details_markdown, evaluation_dataset,
                                            parse_range, read_evaluation_info, row_label, same_dataset)
 
 PAGE_ROWS = 12
@@ -106,7 +106,7 @@ class FailuresPanel:
         self._wire()
         self.opened_once = False
         session.on_disconnect.append(self._close)
-        from pvra_viz.viewer.auto_evaluate import follow_auto_evaluation
+        from pvra_viz.viewer.evaluation.auto_evaluate import follow_auto_evaluation
 
         follow_auto_evaluation(self)  # the start-up evaluation's progress, then its rows
 
@@ -456,13 +456,13 @@ class FailuresPanel:
 
     def open_in_dataset_view(self, row: Row) -> None:
         """Switch this tab to the Dataset view on the row's sample, with the row's method shown."""
-        from pvra_viz.viewer.failures_dataset_link import open_in_dataset_view
+        from pvra_viz.viewer.failures.dataset_link import open_in_dataset_view
 
         open_in_dataset_view(self, row)
 
     def method_spec(self, name: str) -> str | None:
         """The --pred spec report.json gives for a method (what evaluate resolved), if any."""
-        from pvra_viz.viewer.failures_dataset_link import method_spec
+        from pvra_viz.viewer.failures.dataset_link import method_spec
 
         return method_spec(self.info, name)
 

@@ -1,0 +1,1 @@
+"""The Dataset view: one sample's points, images, boxes, and every loaded method's predictions."""

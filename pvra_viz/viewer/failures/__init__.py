@@ -1,0 +1,1 @@
+"""The Failures view: an evaluation's samples worst first, each one's close-up and details."""

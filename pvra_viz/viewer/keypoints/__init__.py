@@ -1,0 +1,1 @@
+"""The Keypoints view: pick, correct and export each CAD model's keypoints."""

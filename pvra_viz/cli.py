@@ -24,6 +24,9 @@ COMMANDS = {
     "figure": "figure",
     "robustness": "robustness",
     "corrupt": "corrupt",
+    "gt-info": "gt_info",
+    "check-labels": "check_labels",
+    "import-frames": "import_frames",
 }
 
 _HELP = {
@@ -38,6 +41,9 @@ _HELP = {
     "figure": "Write the qualitative figure: chosen samples x methods, predicted boxes solid, ground truth dashed.",
     "robustness": "Measure how methods degrade under corruptions (sensor noise, calibration, reflections, light, occlusion).",
     "corrupt": "Write a corrupted copy of a dataset (one corruption at one severity) in its own layout.",
+    "gt-info": "Write a BOP dataset's scene_gt_info.json and masks from its scene_gt.json, the CAD and the depth.",
+    "check-labels": "Snap every ground-truth pose to the depth and rank the poses by how far it moved and how badly the depth disagrees.",
+    "import-frames": "Make recorded colour and depth frames a BOP scene (checking intrinsics, depth unit, sizes).",
 }
 
 

@@ -170,3 +170,41 @@ def new_unique_dir(parent: str | Path, stem: str) -> Path:
             continue
         return path
     raise OutputDirError(f"{parent}: could not create a new folder named {base}-N")
+
+
+# -- files a command writes into a folder it does not own (gt-info into a dataset's scene) --------
+
+def _listed_files(folder: Path, command: str) -> dict:
+    try:
+        doc = json.loads((folder / manifest_name(command)).read_text(encoding="utf-8"))
+        listed = doc["files"]
+        if doc.get("format") != MANIFEST_FORMAT or doc.get("command") != command or not isinstance(listed, dict):
+            return {}
+        return listed
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
+def foreign_files(folder: str | Path, command: str, rels: list[str]) -> list[str]:
+    """Those of ``rels`` (paths relative to ``folder``) that exist and were not written by
+    ``command`` as they are now (not in its manifest there, or changed since): the files it must
+    not replace. Reads only."""
+    folder = Path(folder)
+    listed = _listed_files(folder, command)
+    return [rel for rel in rels if (folder / rel).exists() and not _unchanged(folder / rel, listed.get(rel))]
+
+
+def record_files(folder: str | Path, command: str, rels: list[str]) -> Path:
+    """Add ``rels`` (just written by ``command`` into ``folder``) to its manifest there, beside the
+    files of the folder's owner; entries of files that are gone are dropped."""
+    folder = Path(folder)
+    listed = {rel: entry for rel, entry in _listed_files(folder, command).items() if (folder / rel).is_file()}
+    for rel in rels:
+        p = folder / rel
+        st = p.stat()
+        listed[rel] = {"size": st.st_size, "sha256": _sha256(p), "mtime_ns": st.st_mtime_ns}
+    doc = {"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "command": command,
+           "written": datetime.now().astimezone().isoformat(timespec="seconds"), "files": dict(sorted(listed.items()))}
+    path = folder / manifest_name(command)
+    atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
+    return path

@@ -35,7 +35,8 @@ FLOORS: dict[int, tuple[str, ...]] = {
     5: ("predictors", "figures"),          # poses from a sample (network, baselines, files); drawing them
     6: ("metrics",),                       # scores, Table 2, the evaluation and its reports
     7: ("training", "triage"),             # the trainer (validates through predictors + metrics); samples.csv rows
-    8: ("analysis",),                      # the Evaluation view's analysis over triage's rows
+    8: ("analysis", "annotation"),         # the Evaluation view's analysis over triage's rows; Snap, depth
+                                           # agreement and check-labels (predictors' refinement, metrics' MSSD)
     9: ("viewer",),                        # the viser app: imported by nothing but the commands
     10: ("commands",),                     # one module per pvra-viz subcommand
     11: ("cli",),                          # pvra-viz (imports its commands by name, at run time)

@@ -41,6 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "also off with --evaluation)")
     parser.add_argument("--evaluation", default=None, metavar="DIR",
                         help="a pvra-viz evaluate output folder for the Failures view to open")
+    parser.add_argument("--annotate", default=None, metavar="DATA",
+                        help="a BOP dataset of captures (pvra-viz import-frames) for the Annotate view; the app "
+                             "writes its drafts and scene_gt.json there")
 
 
 def _prepare_dataset(app, path: str, methods: list[tuple[str, str]] | None = None, auto_evaluate: bool = False) -> None:
@@ -127,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         app = ViewerApp(kit, host=args.host, port=args.port, data=args.data, annotations_root=args.annotations,
                         token=args.token, evaluations_root=args.evaluations,
-                        evaluation_dir=args.evaluation)  # the Failures view opens it on first use
+                        evaluation_dir=args.evaluation,  # the Failures view opens it on first use
+                        annotate_data=args.annotate)
     except (PortBusyError, SeamChangedError, ValueError) as e:  # ValueError: a --token that cannot travel in a URL
         print(f"pvra-viz: {e}", file=sys.stderr)
         return 2

@@ -40,7 +40,6 @@ def run(args: argparse.Namespace) -> int:
 
     from pvra_viz.datasets import DatasetError, SampleError, open_dataset
     from pvra_viz.metrics.evaluate import select_keys
-    from pvra_viz.predictors import failed
     from pvra_viz.predictors.method_types import MethodError
     from pvra_viz.predictors.methods import resolve_method
     from pvra_viz.predictors.records import DEFAULT_ARRAYS, RecordError, RecordWriter, check_records_target

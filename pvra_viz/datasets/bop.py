@@ -167,6 +167,8 @@ class BopDataset(Dataset):
         T_world_cam = None
         if isinstance(cam, dict) and "cam_R_w2c" in cam:
             T_world_cam = geometry.invert_T(files.pose_mm(cam, "cam_R_w2c", "cam_t_w2c", where))
+        if sc.gt.error is None and name not in sc.gt.key_set:
+            raise SampleError(f"{sc.gt.path} image {name}: no poses yet (the image is not annotated)")
         gts = sc.gt.get(name)
         if not isinstance(gts, list):
             raise SampleError(f"{sc.gt.path} image {name}: expected a list of object poses, got {type(gts).__name__}")
@@ -232,10 +234,11 @@ def save_bop_json(path: Path, content: dict) -> None:
 
 
 def _bbox(mask: np.ndarray) -> list[int]:
+    """bop_toolkit's calc_2d_bbox of a mask's pixels: (x, y, w = x_max - x_min, h), [-1] * 4 if empty."""
+    from pvra_viz.datasets.gt_info import bbox_2d
+
     ys, xs = np.nonzero(mask)
-    if ys.size == 0:
-        return [-1, -1, -1, -1]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+    return bbox_2d(xs, ys)
 
 
 class BopWriter:

@@ -21,6 +21,7 @@ import numpy as np
 from pvra_viz import manifest
 from pvra_viz.datasets.corrupted import CorruptedDataset
 from pvra_viz.datasets.files import write_bytes
+from pvra_viz.datasets.gt_info import bbox_2d
 
 MANIFEST_COMMAND = "corrupt"
 
@@ -167,7 +168,7 @@ def _rewrite_gt_info(folder: Path, labels_of: dict[int, np.ndarray], inner) -> N
             entry["visib_fract"] = float(entry["px_count_visib"] / total) if total else 0.0
             if visible.any():
                 v, u = np.nonzero(visible)
-                entry["bbox_visib"] = [int(u.min()), int(v.min()), int(u.max() - u.min() + 1), int(v.max() - v.min() + 1)]
+                entry["bbox_visib"] = bbox_2d(u, v)  # bop_toolkit's calc_2d_bbox
             else:
                 entry["bbox_visib"] = [-1, -1, -1, -1]
     path.write_text(json.dumps(info, indent=1))

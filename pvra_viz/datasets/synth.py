@@ -18,7 +18,6 @@ a textured table of random colour, the assembly's place and yaw, optional distra
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil

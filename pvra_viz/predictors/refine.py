@@ -80,10 +80,12 @@ class CadRefiner:
         self.icp = IcpPcaPredictor("gt", IcpSettings(model_points=self.settings.model_points, seed=self.settings.seed))
 
 
-    def refine(self, sample, part_name: str, xyz: np.ndarray, T_cam_part: np.ndarray) -> tuple[np.ndarray, dict]:
+    def refine(self, sample, part_name: str, xyz: np.ndarray, T_cam_part: np.ndarray,
+               settings: RefineSettings | None = None) -> tuple[np.ndarray, dict]:
         """(pose, info): the refined pose of ``part_name`` from ``T_cam_part`` on its observed
-        points ``xyz`` (camera frame, m), or ``T_cam_part`` itself where refining does not help."""
-        s = self.settings
+        points ``xyz`` (camera frame, m), or ``T_cam_part`` itself where refining does not help.
+        ``settings``: this call's, instead of the refiner's (Snap's coarse pass reaches farther)."""
+        s = settings or self.settings
         part = sample.kit.parts[part_name]
         info: dict = {"points": int(len(xyz)), "kept": False}
         if len(xyz) < s.min_points:

@@ -67,11 +67,13 @@ class ViewerApp:
 
     def __init__(self, kit: Kit, *, host: str = "127.0.0.1", port: int = 8080, data: str | Path | None = None,
                  annotations_root: str | Path = "annotations", token: str | None = None,
-                 evaluations_root: str | Path | None = None, evaluation_dir: str | Path | None = None) -> None:
+                 evaluations_root: str | Path | None = None, evaluation_dir: str | Path | None = None,
+                 annotate_data: str | Path | None = None) -> None:
         """``token``: required of every request (generated when ``host`` is not loopback and none
         is given). ``evaluations_root``: where the Evaluation view writes (default: the user
         cache's evaluations/). ``evaluation_dir``: a folder the Failures view opens first (from
-        the command line, so its tags may be saved there)."""
+        the command line, so its tags may be saved there). ``annotate_data``: a BOP dataset of
+        captures the Annotate view opens and writes into (drafts, scene_gt.json)."""
         from pvra_viz.keypoints.store import KeypointStore
         from pvra_viz.viewer.security import RequestGuard, WriteRoots, check_token, is_loopback, new_token
 
@@ -80,6 +82,10 @@ class ViewerApp:
         self.data = data
         self.annotations_root = Path(annotations_root)
         self.keypoints = KeypointStore(self.annotations_root)
+        from pvra_viz.annotation.pose_store import PoseStore
+
+        self.poses = PoseStore()  # the poses annotated in captures, shared by every tab
+        self.annotate_data = Path(annotate_data) if annotate_data is not None else None
         self.sessions: dict[int, ClientSession] = {}
         self._datasets: dict[tuple, object] = {}
         self._opening: dict[tuple, threading.Lock] = {}
@@ -92,7 +98,8 @@ class ViewerApp:
         self.evaluation_dir = evaluation_dir
         # What a browser may make the app write into: nothing else (typed paths are checked).
         self.write_roots = WriteRoots([self.annotations_root, self.evaluations_root]
-                                      + ([evaluation_dir] if evaluation_dir else []))
+                                      + ([evaluation_dir] if evaluation_dir else [])
+                                      + ([self.annotate_data] if self.annotate_data is not None else []))
         if token is None and not is_loopback(host):
             token = new_token()  # beyond this machine nobody gets in without the printed URL
         self.token = check_token(token) if token is not None else None
@@ -254,6 +261,7 @@ class ClientSession:
     """The state of one browser tab: its view selector and one panel per view."""
 
     def __init__(self, app: ViewerApp, client: viser.ClientHandle) -> None:
+        from pvra_viz.viewer.annotate.panel import AnnotatePanel
         from pvra_viz.viewer.assembly.panel import AssemblyPanel
         from pvra_viz.viewer.dataset.panel import DatasetPanel
         from pvra_viz.viewer.evaluation.panel import EvaluationPanel
@@ -282,7 +290,8 @@ class ClientSession:
         # Every view moves the tab's camera through this one placer (the last placement wins).
         self.camera_placer = CameraPlacer(client.camera)
         client.camera.on_update(self.camera_placer.reported)
-        panel_types: list[type] = [AssemblyPanel, KeypointPanel, DatasetPanel, EvaluationPanel, FailuresPanel]
+        panel_types: list[type] = [AssemblyPanel, KeypointPanel, DatasetPanel, EvaluationPanel, FailuresPanel,
+                                   AnnotatePanel]
         self.view = client.gui.add_dropdown("View", [t.title for t in panel_types], initial_value=panel_types[0].title)
         self.panels: dict[str, Panel] = {}
         for panel_type in panel_types:

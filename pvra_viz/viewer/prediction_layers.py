@@ -23,6 +23,11 @@ SLOT_CAD_HEX = ["#6A51A3", "#9E9AC8", "#BCBDDC"]
 CAD_OPACITY_CURRENT = 0.45
 CAD_OPACITY_ASSEMBLED = 0.25
 BOX_THICKNESS_PX = 3.0  # a little thicker than the dashed ground truth (2.5)
+# A method's prediction on the clean input, beside the corrupted one (the Dataset view with a
+# corruption chosen): the same hues this far toward white, thin, so the corrupted one stays the
+# one that reads first and the clean one shows where it moved from.
+CLEAN_TOWARD_WHITE = 0.55
+CLEAN_THICKNESS_PX = 1.5
 
 # Role confusion on a method's labelled points (ground truth = the labels at their pixels).
 CONFUSION_CORRECT, CONFUSION_MISSED, CONFUSION_WRONG_TARGET, CONFUSION_WRONG_BASE = 0, 1, 2, 3
@@ -44,6 +49,16 @@ def slot_box_hex(slot: int) -> tuple[str, str]:
 
 def slot_cad_hex(slot: int) -> str:
     return SLOT_CAD_HEX[min(slot, len(SLOT_CAD_HEX) - 1)]
+
+
+def clean_box_hex(slot: int) -> tuple[str, str]:
+    """The faint target and assembly box colours of a slot's prediction on the clean input."""
+    def faint(hex_colour: str) -> str:
+        rgb = np.array(roles.hex_to_rgb(hex_colour), float)
+        return "#" + "".join(f"{int(round(c)):02X}" for c in rgb + (255 - rgb) * CLEAN_TOWARD_WHITE)
+
+    target_hex, assembly_hex = slot_box_hex(slot)
+    return faint(target_hex), faint(assembly_hex)
 
 
 def role_confusion(predicted: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -105,7 +120,7 @@ class PredictionLayers:
     def _frames(self, slot: int) -> dict[str, object]:
         if slot not in self.method_frames:
             self.method_frames[slot] = {g: self.scene.add_frame(f"{self.root}/m{slot}/{g}", show_axes=False)
-                                        for g in ("boxes", "cad")}
+                                        for g in ("boxes", "cad", "clean")}
         return self.method_frames[slot]
 
     def set_visible(self, slot: int, group: str, visible: bool) -> None:
@@ -128,16 +143,34 @@ class PredictionLayers:
             label.text, label.position, label.visible = text, position, True
 
     def clear(self, slot: int) -> None:
-        """Hide everything a method drew (no prediction for the shown sample, or it failed)."""
+        """Hide everything a method drew on the shown input (no prediction for the shown sample, or
+        it failed); its clean-input boxes have their own life (clear_clean)."""
         self.set_caption(slot, None, None)
-        for key in [k for k in self.boxes if k[0] == slot]:
+        for key in [k for k in self.boxes if k[0] == slot and not k[1].startswith("clean_")]:
             self.boxes.pop(key).remove()
         for key, mesh in self.cad.items():
             if key[0] == slot:
                 mesh.visible = False
 
+    def set_clean_prediction(self, slot: int, part, T_cam_target: np.ndarray | None,
+                             T_cam_assembled: np.ndarray | None) -> None:
+        """Thin faint boxes of ``part`` at a method's poses on the clean input (None: none drawn)."""
+        self._frames(slot)
+        for pose_name, T, hex_colour in zip(("target", "assembly"), (T_cam_target, T_cam_assembled), clean_box_hex(slot)):
+            key = (slot, f"clean_{pose_name}")
+            if key in self.boxes:
+                self.boxes.pop(key).remove()
+            if T is not None:
+                corners = geometry.transform_points(T, part.bbox_corners)
+                self.boxes[key] = draw.add_box(self.scene, f"{self.root}/m{slot}/clean/{pose_name}", corners,
+                                               roles.hex_to_rgb(hex_colour), thickness_px=CLEAN_THICKNESS_PX)
+
+    def clear_clean(self, slot: int) -> None:
+        self.set_clean_prediction(slot, None, None, None)
+
     def remove(self, slot: int) -> None:
         self.clear(slot)
+        self.clear_clean(slot)
         frames = self.method_frames.pop(slot, None)
         for frame in (frames or {}).values():
             frame.remove()

@@ -15,7 +15,7 @@ import pytest
 
 from pvra_viz import geometry, roles
 from pvra_viz.viewer.prediction_layers import CONFUSION_HEX, CONFUSION_WRONG_BASE, CONFUSION_WRONG_TARGET
-from tests.browser.helpers import hue_mask, input_for, look_at, project, render, wait_until
+from tests.browser.helpers import hue_mask, input_for, look_at, project, render, set_slider, wait_until
 from tests.viewer.perturbed_predictor import BAD_KEYPOINT, DELTA_TARGET, PerturbedPredictor, annotated_keypoints
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -400,3 +400,83 @@ def test_a_slow_method_runs_in_the_background_and_next_finds_it_prefetched(app_f
     assert "slow" in panel.predictions.results  # drawn with the sample, not after
     assert (0, "target") in panel.predictions.layers.boxes
     assert neighbour not in slow.calls[calls:]  # not run again
+
+
+class CentroidPredictor(PerturbedPredictor):
+    """The perturbed prediction with its target at the centroid of the observed target points: a
+    depth scale error moves it as it moves the points, so the clean and the corrupted predictions
+    of one sample differ by a known amount."""
+
+    def predict(self, sample):
+        import dataclasses
+
+        prediction = super().predict(sample)
+        cloud = sample.point_cloud(n_points=self.n_points, seed=0)
+        T = np.array(prediction.T_cam_target, float)
+        T[:3, 3] = cloud.xyz[cloud.role == roles.ROLE_TARGET].mean(axis=0)
+        return dataclasses.replace(prediction, T_cam_target=T)
+
+
+def _near_colour(img, hex_colour: str, tol: int = 28) -> np.ndarray:
+    rgb = np.array(roles.hex_to_rgb(hex_colour), int)
+    return (np.abs(img.astype(int) - rgb) <= tol).all(axis=-1)
+
+
+def test_a_corrupted_sample_keeps_the_clean_prediction_one_toggle_away(app_factory, open_page, small_dataset,
+                                                                       annotations):
+    """Issue 28.3: with a corruption chosen, *Clean predictions (faint)* draws each method's boxes
+    on the clean input too, thin and pale, and the caption says how far the corruption moved them."""
+    from pvra_viz.viewer.prediction_layers import clean_box_hex
+
+    method = CentroidPredictor("centroid", annotations_root=annotations)
+    app = app_factory(data=small_dataset, annotations_root=annotations)
+    app.methods.add(method, "test")
+    page, session, panel = _open(app, open_page)
+    preds = panel.predictions
+    index = _visible_sample(panel, 3)
+    clean_sample = _show(panel, 3, index, "centroid")
+    assert preds.show_clean.disabled  # nothing to compare with until a corruption is chosen
+    for label, box in panel.toggles.items():  # the boxes alone: points and CAD off, in the page
+        if box.value:
+            page.get_by_role("checkbox", name=label, exact=True).click()
+            wait_until(lambda box=box: not box.value, what=f"{label} off")
+    page.get_by_role("checkbox", name="centroid: CAD at predicted poses", exact=True).click()
+    wait_until(lambda: not preds.rows["centroid"]["cad"].value, what="the method's CAD off")
+
+    _pick(page, "Corruption", "depth_scale")
+    wait_until(lambda: panel.shown.sample is not None and panel.shown.sample.extras.get("corruption"), timeout_s=60,
+               what="the corrupted sample")
+    set_slider(page, "Severity", "End")  # every depth 5 % too far
+    wait_until(lambda: (panel.shown.sample.extras.get("corruption") or {}).get("severity") == 5
+               and "centroid" in preds.results, timeout_s=60, what="severity 5 and its prediction")
+    corrupted = preds.results["centroid"].prediction
+    clean = method.predict(clean_sample)
+    move_mm = np.linalg.norm(clean.T_cam_target[:3, 3] - corrupted.T_cam_target[:3, 3]) * 1e3
+    assert move_mm > 8, move_mm  # 5 % of about 0.4 m
+    camera = _close_camera(clean_sample, 0.25)
+    clean_t, clean_a = _boxes(clean_sample, clean.T_cam_target, clean.T_cam_assembled)
+    corrupted_t, corrupted_a = _boxes(clean_sample, corrupted.T_cam_target, corrupted.T_cam_assembled)
+    others = (_edge_mask(corrupted_t, camera, 5) | _edge_mask(corrupted_a, camera, 5)
+              | _edge_mask(_boxes(clean_sample, *_gt_poses(clean_sample))[0], camera, 5))
+    faint_target = clean_box_hex(0)[0]
+    off = _coverage(_near_colour(_render(session, camera), faint_target), clean_t, camera, others)
+
+    wait_until(lambda: not preds.show_clean.disabled, what="the clean toggle enabled")
+    page.get_by_role("checkbox", name="Clean predictions (faint)", exact=True).click()
+    wait_until(lambda: "centroid" in preds.clean.results and preds.clean.results["centroid"].is_scored, timeout_s=60,
+               what="the clean prediction")
+    drawn = preds.clean.results["centroid"].prediction
+    assert np.allclose(drawn.T_cam_target, clean.T_cam_target, atol=1e-6)  # the clean sample's, not the corrupted
+    page.get_by_text("centroid on the clean input", exact=False).first.wait_for(timeout=30_000)
+    page.get_by_text(f"the corruption moved its target {move_mm:.1f} mm", exact=False).first.wait_for(timeout=30_000)
+    img = _render(session, camera)
+    on = _coverage(_near_colour(img, faint_target), clean_t, camera, others)
+    assert on > 0.5 and on > off + 0.4, (on, off)
+    # The corrupted prediction is still drawn solid where it was.
+    green = hue_mask(img, roles.TARGET_BOX_RGB, hue_tol_deg=12, min_sat=0.5)
+    assert _coverage(green, corrupted_t, camera, _edge_mask(clean_t, camera, 5)) > 0.5
+
+    page.get_by_role("checkbox", name="Clean predictions (faint)", exact=True).click()
+    wait_until(lambda: not preds.clean.results, what="the clean prediction put away")
+    again = _coverage(_near_colour(_render(session, camera), faint_target), clean_t, camera, others)
+    assert again < off + 0.15, (again, off)

@@ -67,16 +67,27 @@ def test_a_robustness_folder_shows_its_table_and_a_cell_opens_in_failures(app_fa
     assert curves.shape[0] > 100 and curves.std() > 10  # the picture of the run, not the blank placeholder
 
     # The cell: the samples icp-gt passes clean and fails under the occluder at severity 5.
+    out = robustness_run["out"]
+    clean = {r.sample_id for r in triage.read_samples_csv(out / "clean" / "samples.csv") if r.method == "icp-gt" and r.passed}
+    occluded = [r for r in triage.read_samples_csv(out / "occlusion-5" / "samples.csv") if r.method == "icp-gt"]
+    broken = sorted(r.sample_id for r in occluded if not r.passed and r.sample_id in clean)
+    choice = "icp-gt: occlusion-5: every sample"
+    _pick(page, "Robustness cell", choice)
+    # Chosen, the cell's worst sample is drawn in the Evaluation view's own 3D area, read through
+    # the corruption its evaluation ran on.
+    worst = triage.rank(occluded)[0]
+    scene = evaluation.scene
+    wait_until(lambda: scene.sample is not None and scene.sample.id == worst.sample_id
+               and scene.sample.extras.get("corruption", {}).get("name") == "occlusion", timeout_s=60,
+               what="the cell's worst sample in the Evaluation view")
+    assert scene.frame.visible and scene.row.method == "icp-gt"
+    page.get_by_text("the worst of icp-gt on occlusion-5", exact=False).first.wait_for()
     choice = "icp-gt: occlusion-5: broken by the corruption"
     _pick(page, "Robustness cell", choice)
     page.get_by_role("button", name="Open cell in Failures").click()
     failures = session.panels["Failures"]
     wait_until(lambda: session.view.value == "Failures" and failures.only is not None, timeout_s=60,
                what="the Failures view on the cell")
-    out = robustness_run["out"]
-    clean = {r.sample_id for r in triage.read_samples_csv(out / "clean" / "samples.csv") if r.method == "icp-gt" and r.passed}
-    broken = sorted(r.sample_id for r in triage.read_samples_csv(out / "occlusion-5" / "samples.csv")
-                    if r.method == "icp-gt" and not r.passed and r.sample_id in clean)
     assert failures.folder_path == (out / "occlusion-5").resolve()
     assert sorted(r.sample_id for r in failures.shown) == broken
     page.get_by_text(f"the {len(broken)} samples that pass clean and fail here", exact=False).first.wait_for()

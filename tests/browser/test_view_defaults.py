@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pvra_viz import geometry, roles
+from pvra_viz import geometry, roles, triage
 from tests.browser.helpers import BrowserCamera, hue_mask, project, render, wait_until
 
 H, W = 760, 1100  # the test page's size: what the browser shows
@@ -394,3 +394,14 @@ def test_failures_view_untouched_defaults_opens_on_real_rows(app_factory, open_p
     page.get_by_role("option", name="Evaluation", exact=True).click()
     page.get_by_text("e_step per sample").first.wait_for()
     assert page.get_by_role("button", name="Open bin in Failures").is_visible()
+    # Its 3D area (blank before issue 28.3): the run's worst sample, drawn as the Failures view
+    # draws one, framed on its parts.
+    evaluation = session.panels["Evaluation"]
+    worst = triage.rank(panel.rows)[0]
+    wait_until(lambda: evaluation.scene.row is not None and evaluation.scene.row.sample_id == worst.sample_id
+               and _at_framing(reported, evaluation.scene), timeout_s=120, what="the Evaluation view's worst sample")
+    page.get_by_text("3D area, the worst of this evaluation", exact=False).first.wait_for()
+    camera, fov = _tab_camera(session)
+    img = render(session, H, W, camera, fov)
+    _keep(img, "evaluation_default")
+    assert _points(img, roles.TARGET_RGB).sum() > 300 and _points(img, roles.BASE_RGB).sum() > 300

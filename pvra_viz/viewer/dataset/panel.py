@@ -315,6 +315,7 @@ class DatasetPanel:
         with self._lock:
             spec = self.corruption_spec()
             self.severity.disabled = spec is None
+            self.predictions.clean.corruption_changed(spec is not None)
             self.corruption_info.content = ("" if spec is None else
                                             f"Severity {spec['severity']}: {md_text(describe_level(CORRUPTIONS[spec['name']], spec['severity']))}. "
                                             "The ground truth stays the truth; the methods see the corrupted input.")

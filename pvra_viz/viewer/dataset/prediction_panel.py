@@ -28,6 +28,7 @@ from pvra_viz.viewer.prediction_layers import (CONFUSION_HEX, CONFUSION_NAMES, G
                                                slot_box_hex, slot_cad_hex)
 from pvra_viz.viewer.prediction_methods import PRIORITY_PREFETCH, LoadedMethod, MethodLoadError, Scored, score
 from pvra_viz.viewer.dataset import prediction_votes as pv
+from pvra_viz.viewer.dataset.clean_predictions import CleanPredictions
 from pvra_viz.viewer.sample_layers import box_corners_cam
 
 MAX_VOTES_SHOWN = 60_000
@@ -61,6 +62,9 @@ class PredictionPanel:
                                                  "a plugin only from the command line (--model)")
             self.load_button = gui.add_button("Load method")
             self.methods_folder = gui.add_folder("Loaded methods")
+            self.show_clean = gui.add_checkbox("Clean predictions (faint)", initial_value=False, disabled=True,
+                                               hint="with a corruption chosen: each method's boxes on the clean "
+                                                    "input too, thin and faint, to see what the corruption moved")
             self.caption = gui.add_markdown("")
             self.inspect = gui.add_dropdown("Inspect method", ["-"], initial_value="-")
             self.legend = gui.add_html("")
@@ -71,6 +75,7 @@ class PredictionPanel:
             self.use_all = gui.add_button("Use all keypoints")
             self.keypoint_table = gui.add_markdown("")
             self.use_boxes: list = []
+        self.clean = CleanPredictions(self, caption_line)  # with a corruption chosen: the methods on the clean input
         self._wire()
         self.registry.listeners.append(self._methods_changed)
         self.registry.notifiers.append(self.session.notify)
@@ -88,9 +93,11 @@ class PredictionPanel:
         self.keypoint.on_update(lambda _e: self._redraw_inspector())
         self.use_all.on_click(lambda _e: self.set_disabled(self._head_key(), set()))
         self.dp.colour_by.on_update(lambda _e: self._write_legend())  # its confusion colours come and go
+        self.show_clean.on_update(lambda _e: self.clean.toggled())
 
     def _close(self) -> None:
         self.registry.runner.withdraw(self)  # this tab shows nothing any more: drop what only it asked for
+        self.registry.runner.withdraw(self.clean.token)
         for registered, item in ((self.registry.listeners, self._methods_changed), (self.registry.notifiers, self.session.notify)):
             if item in registered:
                 registered.remove(item)
@@ -177,6 +184,7 @@ class PredictionPanel:
             self.registry.runner.withdraw(self)  # this tab shows no sample now: its queued work is dropped
             for method in methods:
                 self.layers.clear(method.slot)
+            self.clean.request(None)
             self._after_results()
             return
         for method in methods:
@@ -190,6 +198,7 @@ class PredictionPanel:
                 self.pending[method.name] = future
                 self.layers.clear(method.slot)
                 future.add_done_callback(self.dp.applier.on_done(functools.partial(self._arrived, method, sample)))
+        self.clean.request(sample)
         self._after_results()
 
     def prefetch(self, keys: list[tuple[int, int]]) -> None:
@@ -330,6 +339,7 @@ class PredictionPanel:
                 continue
             lines.append(caption_line(method.name, prediction, scores, error))
             self._label_boxes(method, prediction, scores)
+            lines += self.clean.caption_lines(method, prediction)
         method = self.inspected()
         scored = self.results.get(method.name) if method else None
         if scored is not None and self.sample is not None:
@@ -356,6 +366,7 @@ class PredictionPanel:
             entries += [(target_hex, f"target box, {method.name} (solid)", "solid"),
                         (assembly_hex, f"assembly box, {method.name} (solid)", "solid"),
                         (slot_cad_hex(method.slot), f"CAD at {method.name}'s poses (faint: assembled)", "fill")]
+            entries += self.clean.legend_entries(method)
         if entries:
             entries.append(("#777777", "ground truth boxes are dashed", "dashed"))
         mode = self.dp.colour_by.value

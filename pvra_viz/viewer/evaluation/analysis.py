@@ -93,6 +93,7 @@ class EvaluationAnalysis:
         self.paired: list[analysis.Comparison] = []
         # id(dropdown) -> option text -> (evaluation folder the Failures view must have open, the cell)
         self.choices: dict[int, dict[str, tuple[Path, Cell]]] = {}
+        self.on_selected = None  # (folder, Cell) -> None: the Evaluation view's 3D area shows a chosen cell
         self.hist_plot = None
         self.scatter_plot = None
         # Plotly's 3 MB script goes to a tab with its first plot: drawn only once the Evaluation view
@@ -139,7 +140,7 @@ class EvaluationAnalysis:
                        (self.compare_list, self.compare_open))
         for dropdown, button in self._pairs:
             button.on_click(lambda _e, d=dropdown: self.open_choice(d))
-            dropdown.on_update(lambda _e, d=dropdown, b=button: setattr(b, "disabled", d.value == NONE))
+            dropdown.on_update(lambda _e, d=dropdown, b=button: self._selected(d, b))
         self.compare_button.on_click(lambda _e: self.load_other(self.other_text.value))
         self.method_a.on_update(lambda _e: self._recompare())
         self.method_b.on_update(lambda _e: self._recompare())
@@ -276,6 +277,13 @@ class EvaluationAnalysis:
         for d, b in self._pairs:
             if d is dropdown:
                 b.disabled = True
+
+    def _selected(self, dropdown, button) -> None:
+        button.disabled = dropdown.value == NONE
+        with self._lock:
+            chosen = self.choices.get(id(dropdown), {}).get(dropdown.value)
+        if chosen is not None and self.on_selected is not None:
+            self.on_selected(*chosen)
 
     # -- to the Failures view ---------------------------------------------------------------------
     def open_choice(self, dropdown) -> bool:

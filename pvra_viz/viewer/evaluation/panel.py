@@ -8,7 +8,9 @@ progress bar and a Stop button; its files (samples.csv, report.json, report.md, 
 written by :func:`pvra_viz.metrics.report.write_report` into an output folder, which the Failures
 view then opens. An existing evaluate output folder can be loaded instead. The panel shows the
 Table 2 report (markdown) and the threshold curves (uPlot: step accuracy against the threshold,
-per method, solid over the evaluated samples, dashed with failures counted as misses).
+per method, solid over the evaluated samples, dashed with failures counted as misses). Its 3D area
+shows the worst sample of the evaluation, then of whatever bin, cell or list is chosen below, with
+its method's boxes beside the ground truth (the Failures view's scene).
 """
 
 from __future__ import annotations
@@ -20,10 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+from pvra_viz import triage
 from pvra_viz.io import remove_if_empty
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
+from pvra_viz.viewer.evaluation_folder import evaluation_samples, read_evaluation_info
 from pvra_viz.viewer.evaluation.analysis import EvaluationAnalysis
 from pvra_viz.viewer.evaluation.robustness import RobustnessSection
+from pvra_viz.viewer.row_scene import RowScene
 
 ALL = "all"
 GT_LABEL = "gt (ground-truth oracle)"
@@ -118,10 +123,18 @@ class EvaluationPanel:
             self.load_button = gui.add_button("Load evaluation")
             self.failures_button = gui.add_button("Walk through the failures", disabled=True,
                                                   hint="open this evaluation in the Failures view")
+            self.scene_status = gui.add_markdown("")
             self.plot = None
             self.report = gui.add_markdown("")
             self.analysis = EvaluationAnalysis(session)  # histogram, tables, comparison: hidden until a result
             self.robustness = RobustnessSection(session)  # a pvra-viz robustness folder: hidden until one
+        self.scene = RowScene(session, self.root, on_drawn=self._scene_drawn)
+        self.active = False
+        self._preview: tuple[Path, object] | None = None  # (folder, Cell) to draw once the view opens
+        self._preview_label = ""
+        self._rows_cache: dict[Path, list] = {}  # evaluation folder -> its samples.csv rows
+        self.analysis.on_selected = self.preview
+        self.robustness.on_selected = self.preview
         self._wire()
         registry = getattr(self.app, "methods", None)
         if registry is not None and hasattr(registry, "listeners"):
@@ -149,8 +162,51 @@ class EvaluationPanel:
         self.folder.visible = active
         self.root_frame.visible = active
         self.analysis.set_active(active)
+        self.active = active
+        self.scene.set_active(active)
         if active:
             self._describe_dataset()
+            wanted, self._preview = self._preview, None
+            if wanted is not None:
+                self.preview(*wanted)
+
+    # -- the 3D area ------------------------------------------------------------------------------
+    def preview(self, folder: Path, cell=None) -> bool:
+        """Draw the worst sample of ``cell`` (an analysis.Cell of ``folder``'s rows; None: of the
+        whole evaluation) in this view's 3D area, its method's boxes beside the ground truth. Drawn
+        once the view is open (a start-up evaluation loads nothing into tabs that never look)."""
+        if not self.active:
+            self._preview = (folder, cell)
+            return False
+        folder = Path(folder).resolve()
+        try:
+            rows = self._rows_cache.get(folder)
+            if rows is None:
+                rows = self._rows_cache[folder] = triage.read_samples_csv(folder / "samples.csv")
+        except triage.TriageError as e:
+            self.scene_status.content = f"**3D area**: cannot read the samples: {md_text(e, MAX_MESSAGE_CHARS)}"
+            return False
+        keys = None if cell is None else {(str(m), str(s)) for m, s in cell.keys}
+        chosen = [r for r in rows if (r.method, r.sample_id) in keys] if keys is not None else [
+            r for r in rows if r.method != "gt"] or rows
+        label = "this evaluation" if cell is None else cell.label
+        if not chosen:
+            self.scene.clear()
+            self.scene_status.content = f"**3D area**: {md_text(label)} has no samples to show."
+            return False
+        try:
+            dataset = evaluation_samples(self.session, read_evaluation_info(folder))
+        except Exception as e:  # DatasetError, CorruptionError: each names the folder or the field
+            self.scene_status.content = f"**3D area**: cannot open the evaluation's dataset: {md_text(e, MAX_MESSAGE_CHARS)}"
+            return False
+        self._preview_label = label
+        self.scene_status.content = f"**3D area**, the worst of {md_text(label)}: loading..."
+        self.scene.show(triage.rank(chosen)[0], dataset)
+        return True
+
+    def _scene_drawn(self, text: str) -> None:
+        # ``text`` is markdown made by RowScene, its file-borne text escaped there
+        self.scene_status.content = f"**3D area**, the worst of {md_text(self._preview_label)}: {text}"
 
     def on_kit_changed(self) -> None:
         self._describe_dataset()
@@ -335,6 +391,8 @@ class EvaluationPanel:
             self._draw_curves(result)
             self.failures_button.disabled = False
             self.analysis.show(self.out_dir)
+            self._rows_cache.pop(self.out_dir, None)  # a run rewrote it
+        self.preview(self.out_dir)
         self.open_failures(switch=False)
 
     def _draw_curves(self, result) -> None:

@@ -64,6 +64,7 @@ class RobustnessSection:
         self.result = None
         self.folder_path: Path | None = None
         self.choices: dict[str, tuple[Path, Cell]] = {}
+        self.on_selected = None  # (folder, Cell) -> None: the Evaluation view's 3D area shows a chosen cell
         gui = session.client.gui
         self.folder = gui.add_folder("Robustness", visible=False)
         with self.folder:
@@ -75,7 +76,7 @@ class RobustnessSection:
                                          hint="a method on one corruption and severity: its samples in the Failures view")
             self.open_button = gui.add_button("Open cell in Failures", disabled=True)
         self.severity.on_update(lambda _e: self._draw())
-        self.cell.on_update(lambda _e: setattr(self.open_button, "disabled", self.cell.value == NONE))
+        self.cell.on_update(lambda _e: self._selected())
         self.open_button.on_click(lambda _e: self.open_cell(self.cell.value))
 
     def show(self, folder: Path) -> bool:
@@ -127,13 +128,20 @@ class RobustnessSection:
             self.cell.options = [NONE, *self.choices]
             self.cell.value = NONE
 
-    def open_cell(self, choice: str) -> bool:
-        """The Failures view on the chosen cell's evaluation, its rows as chosen; this tab goes there."""
+    def _selected(self) -> None:
+        self.open_button.disabled = self.cell.value == NONE
+        chosen = self.resolve(self.cell.value) if self.cell.value != NONE else None
+        if chosen is not None and self.on_selected is not None:
+            self.on_selected(*chosen)
+
+    def resolve(self, choice: str) -> tuple[Path, Cell] | None:
+        """(the cell's evaluation folder, the rows chosen) of a *Robustness cell* option; None and
+        a message when it is not one or its samples.csv cannot be read."""
         with self._lock:
             chosen = self.choices.get(choice)
             base = self.folder_path
         if chosen is None or base is None:
-            return False
+            return None
         method, cell_name, which = chosen
         folder = base / cell_name
         try:
@@ -143,11 +151,18 @@ class RobustnessSection:
         except triage.TriageError as e:
             self.session.notify("Cannot open the cell", str(e), error=True)
             self.intro.content += f"  \n**Cannot open** {md_code(folder)}: {md_text(e, MAX_MESSAGE_CHARS)}"
-            return False
+            return None
         label = (f"{method} on {cell_name}: the {len(keys)} samples that pass clean and fail here" if which == BROKEN
                  else f"{method} on {cell_name}: its {len(keys)} samples")
+        return folder, Cell(label, keys)
+
+    def open_cell(self, choice: str) -> bool:
+        """The Failures view on the chosen cell's evaluation, its rows as chosen; this tab goes there."""
+        chosen = self.resolve(choice)
+        if chosen is None:
+            return False
         evaluation = self.session.panels.get("Evaluation")
-        return evaluation.analysis.open_in_failures(folder, Cell(label, keys))
+        return evaluation.analysis.open_in_failures(*chosen)
 
 
 def _blank():

@@ -5,7 +5,7 @@ sample with it."""
 from __future__ import annotations
 
 from pvra_viz.triage import Row
-from pvra_viz.viewer.failures.text import evaluation_dataset, same_dataset
+from pvra_viz.viewer.evaluation_folder import evaluation_dataset, same_dataset
 
 
 def open_in_dataset_view(panel, row: Row) -> None:

@@ -5,7 +5,7 @@ The rows are an evaluation's ``samples.csv`` (``pvra-viz evaluate`` or the Evalu
 filtering and ranking are :mod:`pvra_viz.triage` (no viser there). viser has no table widget, so
 the current page is a column of buttons, one per row, whose label is the row (rank, sample id,
 step, e_step, pass / fail or the failure reason): one click shows that sample in this view's own
-3D area (:mod:`pvra_viz.viewer.failures.scene`: the Dataset view's layers, the method's boxes
+3D area (:mod:`pvra_viz.viewer.row_scene`: the Dataset view's layers, the method's boxes
 beside the ground truth), *Next failure* / *Previous failure* walk the filtered list without
 leaving the view, and *Show in Dataset view* opens it there. The buttons are reused (a filter
 change relabels them, it does not rebuild the GUI). The clicked row's numbers (with the pose
@@ -24,9 +24,9 @@ from typing import Sequence
 from pvra_viz import triage
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.triage import Filter, Row, TriageError
-from pvra_viz.viewer.failures.scene import FailuresScene
-from pvra_viz.viewer.failures.text import (DECOMPOSITION_COLUMNS, column_value, details_markdown, evaluation_dataset,
-                                           parse_range, read_evaluation_info, row_label, same_dataset)
+from pvra_viz.viewer.evaluation_folder import evaluation_dataset, evaluation_samples, read_evaluation_info
+from pvra_viz.viewer.failures.text import DECOMPOSITION_COLUMNS, column_value, details_markdown, parse_range, row_label
+from pvra_viz.viewer.row_scene import RowScene
 
 PAGE_ROWS = 12
 ANY = "any"
@@ -102,7 +102,7 @@ class FailuresPanel:
                 self.note_text = gui.add_text("Note", initial_value="", multiline=True, disabled=True)
                 self.save_button = gui.add_button("Save tags and note", disabled=True)
                 self.reopen_button = gui.add_button("Show in Dataset view", disabled=True)
-        self.scene = FailuresScene(session, self.root, on_drawn=self._scene_drawn)
+        self.scene = RowScene(session, self.root, on_drawn=self._scene_drawn)
         self._wire()
         self.opened_once = False
         session.on_disconnect.append(self._close)
@@ -370,27 +370,16 @@ class FailuresPanel:
         return self.scene.show(row, dataset)
 
     def _scene_drawn(self, text: str) -> None:
-        self.scene_status.content = text  # markdown made by FailuresScene, its file-borne text escaped there
+        self.scene_status.content = text  # markdown made by RowScene, its file-borne text escaped there
 
     def _dataset(self):
         """The evaluation's dataset (report.json's), shared with the Dataset view when it is the same."""
         try:
             # The samples as the evaluation's methods saw them: read through its corruption, if any.
-            return self.app.read_through(self._clean_dataset(), self.info.get("corruption"))
+            return evaluation_samples(self.session, self.info)
         except Exception as e:  # DatasetError, CorruptionError and friends name the folder or the field
             self.scene_status.content = f"**Cannot open the evaluation's dataset**: {md_text(e, MAX_MESSAGE_CHARS)}"
             return None
-
-    def _clean_dataset(self):
-        wanted = evaluation_dataset(self.info)
-        dataset_panel = self.session.panels.get("Dataset")
-        open_ds = getattr(dataset_panel, "clean_dataset", None)
-        if open_ds is not None and (wanted is None or same_dataset(open_ds, wanted)):
-            return open_ds
-        for ds in list(getattr(self.app, "_datasets", {}).values()):  # the start-up thread's demo reader
-            if wanted is not None and same_dataset(ds, wanted):
-                return ds
-        return self.app.dataset(wanted or (dataset_panel.path.value if dataset_panel else "demo"))
 
     def _failure_index(self, direction: int) -> int | None:
         """The index in the filtered list of the next (+1) or previous (-1) failing row from the selection."""

@@ -1,11 +1,8 @@
-"""The text of the Failures view (no viser): range parsing, row labels, the selected row's table,
-and what report.json says about the run."""
+"""The text of the Failures view (no viser): range parsing, row labels, the selected row's table."""
 
 from __future__ import annotations
 
-import json
 import re
-from pathlib import Path
 
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.triage import Row
@@ -41,33 +38,6 @@ def row_label(rank: int, row: Row, tags: list[str]) -> str:
               else f"{row.e_step:.3f} {'pass' if row.passed else 'fail'}")
     tag_text = f" [{', '.join(tags)}]" if tags else ""
     return f"{rank}. {row.sample_id} (step {row.step}, {row.target}) {result}{tag_text}"
-
-
-def read_evaluation_info(folder: Path) -> dict:
-    """What report.json says about the run (dataset path, methods), {} if it says nothing."""
-    try:
-        data = json.loads((folder / "report.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
-def evaluation_dataset(info: dict) -> str | None:
-    """The dataset folder an evaluation ran on, if report.json names it."""
-    for key in ("dataset", "data", "dataset_path"):
-        value = info.get(key)
-        if isinstance(value, dict):
-            value = value.get("path") or value.get("root")
-        if isinstance(value, str) and value:
-            return value
-    return None
-
-
-def same_dataset(dataset, path: str) -> bool:
-    try:
-        return Path(path).expanduser().resolve() == Path(dataset.root).resolve()
-    except OSError:
-        return False
 
 
 # The pose error split along the part's insertion axis (issue 17 item 1), per pose, in samples.csv.
@@ -107,10 +77,3 @@ def details_markdown(row: Row, rows: list[Row]) -> str:
         failure = ", " + o.failure if o.failure else ""
         lines.append(f"| {md_text(o.method)}: e_step | {_num(o.e_step, '.4f')} ({md_text(o.outcome + failure)}) |")
     return "\n".join(lines)
-
-
-def scene_caption(row: Row) -> str:
-    """The caption under a tile of the paper's figure: method, e_step, pass / fail."""
-    if row.e_step is None:
-        return f"{row.method}: no pose ({row.failure or 'no reason given'})"
-    return f"{row.method}: e_step {row.e_step:.3f} {'pass' if row.passed else 'fail'}"

@@ -1,4 +1,4 @@
-"""The Failures view's own 3D area: the selected row's sample drawn with the Dataset view's layers
+"""The 3D area of the Failures view and the Evaluation view: the selected row's sample drawn with the Dataset view's layers
 (role-coloured points, dashed ground-truth boxes, the target and base CAD) and the row's method's
 solid boxes beside them, its caption (e_step, pass / fail) as a label by its target box, as the
 paper's figure writes it under each tile. The camera frames the step's target and base.
@@ -20,7 +20,6 @@ from pvra_viz import roles
 from pvra_viz.datasets.sample import grid_stride
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.viewer import framing
-from pvra_viz.viewer.failures.text import scene_caption
 from pvra_viz.viewer.prediction_layers import PredictionLayers
 from pvra_viz.viewer.sample_layers import SampleLayers, box_corners_cam, grid_point_mask, point_colours
 
@@ -34,7 +33,7 @@ PREDICTION_WAIT_S = 120.0   # a CPU network on a busy machine; a hung predictor 
 LABEL_OFFSET_M = 0.01
 
 
-class FailuresScene:
+class RowScene:
     """Scene nodes under ``{root}/sample`` of one tab. ``on_drawn(text)`` reports each state."""
 
     def __init__(self, session, root: str, on_drawn: Callable[[str], None] | None = None) -> None:
@@ -50,7 +49,7 @@ class FailuresScene:
         self.label = None
         self.on_drawn = on_drawn or (lambda _text: None)
         self._wanted: object | None = None  # the row asked for last
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pvra-failures-scene")
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pvra-row-scene")
         self._state_lock = threading.Lock()  # guards only the few fields below, never held while waiting
         self.row = None          # the row drawn
         self.sample = None
@@ -161,3 +160,10 @@ class FailuresScene:
             self.label.text = text
             self.label.position = position
             self.label.visible = True
+
+
+def scene_caption(row) -> str:
+    """The caption under a tile of the paper's figure: method, e_step, pass / fail."""
+    if row.e_step is None:
+        return f"{row.method}: no pose ({row.failure or 'no reason given'})"
+    return f"{row.method}: e_step {row.e_step:.3f} {'pass' if row.passed else 'fail'}"

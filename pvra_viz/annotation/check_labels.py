@@ -1,0 +1,118 @@
+"""Checking the labels of a dataset (``pvra-viz check-labels``): every ground-truth pose snapped
+to the depth and compared with it, ranked so that a wrong label is found before a network is
+blamed for it (FiftyOne's "mistakenness", for poses).
+
+Per pose: how far Snap moves it (MSSD, symmetry-aware, mm and x the part's diameter d) and how
+well the depth agrees with it before and after (:mod:`pvra_viz.annotation.quality`). The
+*suspicion* is the larger of the move over ``MOVE_FLAG_D`` and the disagreement (1 - agreement)
+over ``DISAGREE_FLAG``; a pose at 1 or more is flagged. A pose Snap refuses to move (past its
+bound) is still caught by the disagreement.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import asdict, dataclass
+
+from pvra_viz.annotation.quality import depth_agreement
+from pvra_viz.annotation.snap import Snapper
+from pvra_viz.datasets.gt_info import ModelCaster, distance_image
+from pvra_viz.datasets.sample import SampleError
+
+MOVE_FLAG_D = 0.05     # a snap that moves a label by 5 % of d (the paper's finest threshold)
+DISAGREE_FLAG = 0.30   # depth that contradicts 30 % of the pixels the label puts the part on
+
+
+@dataclass
+class LabelCheck:
+    sample_id: str
+    step: int
+    part: str
+    role: str                  # target, base, assembled (on the base already) or loose (still to come)
+    suspicion: float
+    flagged: bool
+    move_mm: float | None      # MSSD between the label and its snap
+    move_d: float | None
+    agreement_before: float | None
+    agreement_after: float | None
+    residual_before_mm: float | None
+    residual_after_mm: float | None
+    visib_fract: float
+    points: int
+    snap: str                  # what the snap did, in words
+
+
+COLUMNS = tuple(LabelCheck.__dataclass_fields__)
+
+
+def _role(kit, step: int, part: str) -> str:
+    st = kit.step(step)
+    if part == st.target:
+        return "target"
+    if part == st.base:
+        return "base"
+    return "assembled" if part in st.assembled else "loose"
+
+
+def check_sample(sample, snapper: Snapper, casters: dict) -> list[LabelCheck]:
+    """Every ground-truth pose of one sample, checked."""
+    from pvra_viz.metrics.mssd import mssd_mm
+
+    kit = sample.kit
+    dist = distance_image(sample.depth_m.astype(float) * 1000.0, sample.K)
+    out = []
+    for part_name, T in sample.T_cam_part.items():
+        part = kit.parts[part_name]
+        caster = casters.setdefault(part_name, ModelCaster.of_mesh(part.mesh))
+        before = depth_agreement(caster, T, sample.K, sample.depth_m, dist_observed_mm=dist)
+        d_mm = part.diameter_m * 1000.0
+        if before.rendered == 0:
+            out.append(LabelCheck(sample.id, sample.step, part_name, _role(kit, sample.step, part_name), 0.0, False,
+                                  None, None, None, None, None, None, 0.0, 0, "outside the image: not checked"))
+            continue
+        snap = snapper.snap(sample, part_name, T)
+        after = depth_agreement(caster, snap.T_cam_part, sample.K, sample.depth_m, dist_observed_mm=dist) \
+            if snap.kept else before
+        move = mssd_mm(part, snap.T_cam_part, T) if snap.kept else 0.0
+        disagreement = 0.0 if before.agreement is None else 1.0 - before.agreement
+        suspicion = max(move / d_mm / MOVE_FLAG_D, disagreement / DISAGREE_FLAG)
+        out.append(LabelCheck(sample.id, sample.step, part_name, _role(kit, sample.step, part_name), round(suspicion, 4),
+                              suspicion >= 1.0, round(move, 3), round(move / d_mm, 5), before.agreement,
+                              after.agreement, before.residual_mm, after.residual_mm, before.visib_fract, snap.points,
+                              snap.note))
+    return out
+
+
+def check_labels(dataset, limit: int | None = None, progress: bool = False) -> tuple[list[LabelCheck], list[str]]:
+    """(every pose checked, worst first; the samples that could not be read, one line each)."""
+    from tqdm import tqdm
+
+    from pvra_viz.datasets.check import pick_keys
+
+    snapper, casters = Snapper(), {}
+    rows, errors = [], []
+    for step, index in tqdm(pick_keys(dataset, limit), desc="check-labels", unit="sample", disable=not progress,
+                            leave=False):
+        try:
+            sample = dataset.sample(step, index)
+        except SampleError as e:
+            errors.append(str(e))
+            continue
+        rows += check_sample(sample, snapper, casters)
+    rows.sort(key=lambda r: (-r.suspicion, r.sample_id, r.part))
+    return rows, errors
+
+
+def labels_csv(rows: list[LabelCheck]) -> str:
+    """labels.csv: a header, then one row per pose, worst first (text cells spreadsheet-safe)."""
+    from pvra_viz.triage import spreadsheet_safe
+
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(COLUMNS)
+    for row in rows:
+        values = asdict(row)
+        writer.writerow(["" if values[c] is None else spreadsheet_safe(values[c]) if isinstance(values[c], str)
+                         else (f"{values[c]:.4f}" if isinstance(values[c], float) else values[c]) for c in COLUMNS])
+    return buf.getvalue()

@@ -1,0 +1,66 @@
+"""How well a part's pose agrees with the observed depth: the Annotate view's quality meter and
+check-labels' ranking.
+
+The model is rendered at the pose (:mod:`pvra_viz.datasets.gt_info`, BOP's definitions) and
+compared pixel by pixel with the observed depth, as distances from the camera centre:
+
+- **agreeing**: observed within ``tolerance_mm`` of the model (either side);
+- **occluded**: observed more than the tolerance *in front of* the model (something covers it:
+  BOP's not-visible; no evidence against the pose);
+- **contradicting**: observed more than the tolerance *behind* the model: the sensor sees through
+  where the pose puts the part, so the pose is wrong there;
+- no depth: neither.
+
+``agreement`` = agreeing / (agreeing + contradicting): 1 for a pose the depth fully supports,
+whatever covers it; the mean residual is over the agreeing pixels; ``visib_fract`` is BOP's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pvra_viz.datasets.gt_info import DELTA_MM, ModelCaster, distance_image, pose_info
+
+TOLERANCE_MM = 10.0
+
+
+@dataclass
+class DepthAgreement:
+    agreement: float | None   # agreeing / (agreeing + contradicting); None when no pixel decides
+    residual_mm: float | None  # mean |observed - model| over the agreeing pixels
+    visib_fract: float        # BOP's visible fraction (bop19, delta 15 mm)
+    rendered: int             # the model's pixels in the image
+    agreeing: np.ndarray      # (H, W) bool
+    contradicting: np.ndarray  # (H, W) bool: the pixels to draw in a contrasting colour
+
+    def summary(self) -> str:
+        if self.agreement is None:
+            return f"no pixel of the model has depth to compare (visible {self.visib_fract:.0%})"
+        return (f"depth agrees on {self.agreement:.0%} of the model's pixels (mean residual "
+                f"{self.residual_mm:.1f} mm), visible {self.visib_fract:.0%}")
+
+
+def depth_agreement(caster: ModelCaster, T_cam_part: np.ndarray, K: np.ndarray, depth_m: np.ndarray,
+                    tolerance_mm: float = TOLERANCE_MM, dist_observed_mm: np.ndarray | None = None) -> DepthAgreement:
+    """The agreement of the pose ``T_cam_part`` (metres) with ``depth_m`` (metres, 0 = none)."""
+    if dist_observed_mm is None:
+        dist_observed_mm = distance_image(depth_m.astype(np.float64) * 1000.0, K)
+    info = pose_info(caster, T_cam_part, K, depth_m, DELTA_MM, dist_observed_mm)
+    height, width = depth_m.shape
+    u, v, d = caster.render_depth(K, width, height, T_cam_part, pad=False)
+    model = np.zeros((height, width))
+    model[v, u] = d.astype(np.float64) * 1000.0
+    dist_model = distance_image(model, K)
+    rendered = dist_model > 0
+    observed = rendered & (dist_observed_mm > 0)
+    diff = np.where(observed, dist_observed_mm - dist_model, 0.0)  # > 0: the sensor sees behind the model
+    agreeing = observed & (np.abs(diff) <= tolerance_mm)
+    contradicting = observed & (diff > tolerance_mm)
+    n_agree, n_contra = int(agreeing.sum()), int(contradicting.sum())
+    decided = n_agree + n_contra
+    return DepthAgreement(agreement=n_agree / decided if decided else None,
+                          residual_mm=float(np.abs(diff[agreeing]).mean()) if n_agree else None,
+                          visib_fract=float(info.entry["visib_fract"]), rendered=int(rendered.sum()),
+                          agreeing=agreeing, contradicting=contradicting)

@@ -1,0 +1,175 @@
+"""Snap: a part's pose fitted to the observed depth from where the user (or a propagation, or a
+label under check) put it.
+
+The observed points near the model at the given pose (every depth pixel back-projected whose
+point lies within ``near_m`` + ``near_d`` x d of the model's surface, then within ``refine_near``
+x d once the first fit has pulled the model in) go through refine-X's refinement
+(:class:`pvra_viz.predictors.refine.CadRefiner`): several starts over the part's symmetry period
+(the twist; the whole turn for a part without symmetry), a few ICP steps each, the best by the
+fit score of CAD-ICP-PCA, then robust point-to-plane ICP, coarse to fine. A snap is kept only when
+it fits better than the given pose, and never moves the part's axis farther than ``max_move`` x d
+(the bound is in the result's text): a larger jump is more likely a wrong basin than a
+correction, and an annotator must see it rather than have it happen.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from pvra_viz.datasets.sample import backproject
+from pvra_viz.predictors.refine import CadRefiner, RefineSettings, axis_move_m
+
+SNAP_REFINE = RefineSettings(min_gain=0.0, max_move=10.0)  # the snap applies its own bound below
+
+
+@dataclass(frozen=True)
+class SnapSettings:
+    near_m: float = 0.02        # first pass: observed points within this of the model (a drop is within ~2 cm)
+    near_d: float = 0.3         # ... plus this x d
+    refine_near: float = 0.08   # second pass, after the first fit: within this x d
+    max_move: float = 0.5       # x d: the farthest a kept snap moves the part's axis
+    table_distance_m: float = 0.004  # points this close to the frame's table plane are the table's
+    agreement_drop: float = 0.02  # a snap after which the depth agrees with less of the part is refused
+    refine: RefineSettings = field(default_factory=lambda: SNAP_REFINE)
+
+
+@dataclass
+class SnapResult:
+    T_cam_part: np.ndarray      # the snapped pose, or the given one where the snap was not kept
+    kept: bool
+    move_m: float               # how far the snap moved the part's axis (refine's axis_move_m)
+    points: int                 # observed points it fitted
+    score_before: float | None
+    score_after: float | None
+    note: str                   # what happened, in words (with the bound when it refused)
+
+
+class Snapper:
+    """Snaps part poses of samples (one model cache per part; thread-safe to share once built)."""
+
+    def __init__(self, settings: SnapSettings | None = None) -> None:
+        self.settings = settings or SnapSettings()
+        self.refiner = CadRefiner(self.settings.refine)
+        self._planes: dict[int, tuple] = {}  # id(depth image) -> (weakref to it, its table plane)
+        self._casters: dict[str, tuple] = {}  # part name -> (the Part, its ModelCaster)
+
+    def agreement(self, sample, part_name: str, T_cam_part: np.ndarray) -> float | None:
+        """The share of the part's pixels whose depth agrees with the pose (quality.py)."""
+        from pvra_viz.annotation.quality import depth_agreement
+        from pvra_viz.datasets.gt_info import ModelCaster
+
+        caster = self._casters.get(part_name)
+        part = sample.kit.parts[part_name]
+        if caster is None or caster[0] is not part:
+            caster = self._casters[part_name] = (part, ModelCaster.of_mesh(part.mesh))
+        return depth_agreement(caster[1], T_cam_part, sample.K, sample.depth_m).agreement
+
+    def table_plane(self, sample) -> np.ndarray | None:
+        """The frame's table plane (n, d; n . p + d = 0), found once per depth image: its points
+        are not the part's, and a part resting on the table would be pulled into it."""
+        from pvra_viz.models.preprocess import find_table_plane
+
+        depth = sample.depth_m
+        hit = self._planes.get(id(depth))
+        if hit is not None and hit[0]() is depth:
+            return hit[1]
+        v, u = np.nonzero(depth > 0)
+        rng = np.random.default_rng(0)
+        pick = rng.choice(len(u), min(4000, len(u)), replace=False) if len(u) else np.zeros(0, int)
+        plane = find_table_plane(backproject(np.asarray(sample.K, float), u[pick], v[pick], depth[v[pick], u[pick]]),
+                                 self.settings.table_distance_m)
+        if len(self._planes) > 16:
+            self._planes.clear()
+        self._planes[id(depth)] = (weakref.ref(depth), plane)
+        return plane
+
+    def observed_near(self, sample, part_name: str, T_cam_part: np.ndarray, radius_m: float) -> np.ndarray:
+        """(N, 3) camera-frame points of the depth within ``radius_m`` of the model at the pose,
+        the table's points left out."""
+        model = self.refiner.icp.model(sample.kit.parts[part_name])
+        depth, K = np.asarray(sample.depth_m), np.asarray(sample.K, float)
+        h, w = depth.shape
+        R, t = T_cam_part[:3, :3], T_cam_part[:3, 3]
+        centre_part = (model.points.min(0) + model.points.max(0)) / 2
+        centre = R @ centre_part + t
+        reach = model.diameter_m / 2 + radius_m
+        if centre[2] - reach <= 1e-3:
+            v, u = np.nonzero(depth > 0)  # the part reaches the camera plane: look everywhere
+        else:  # the pixels of the sphere around the part
+            r_px = max(K[0, 0], K[1, 1]) * reach / (centre[2] - reach)
+            cu, cv = K[0, 0] * centre[0] / centre[2] + K[0, 2], K[1, 1] * centre[1] / centre[2] + K[1, 2]
+            u0, u1 = int(max(0, np.floor(cu - r_px))), int(min(w, np.ceil(cu + r_px) + 1))
+            v0, v1 = int(max(0, np.floor(cv - r_px))), int(min(h, np.ceil(cv + r_px) + 1))
+            if u0 >= u1 or v0 >= v1:
+                return np.zeros((0, 3))
+            v, u = np.nonzero(depth[v0:v1, u0:u1] > 0)
+            u, v = u + u0, v + v0
+        xyz = backproject(K, u, v, depth[v, u])
+        local = (xyz - t) @ R  # into the part frame
+        near = np.linalg.norm(local - centre_part, axis=1) <= reach  # a cheap sphere test first
+        dist, _ = model.tree.query(local[near], distance_upper_bound=radius_m)
+        xyz = xyz[np.flatnonzero(near)[np.isfinite(dist)]]
+        plane = self.table_plane(sample)
+        if plane is not None:
+            xyz = xyz[xyz @ plane[:3] + plane[3] > self.settings.table_distance_m]
+        return xyz
+
+    def snap(self, sample, part_name: str, T_cam_part: np.ndarray) -> SnapResult:
+        s = self.settings
+        T0 = np.asarray(T_cam_part, float)
+        part = sample.kit.parts[part_name]
+        model = self.refiner.icp.model(part)
+        d = model.diameter_m
+        T, info, n = T0, {}, 0
+        before = after = None
+        # The coarse pass must reach as far as a drop can be off (near_m), whatever the part's
+        # size: its correspondences go that far plus a tenth of d; the fine pass is refine-X's.
+        reach_d = (s.near_m + 0.1 * d) / d
+        coarse = replace(s.refine, search_distance=max(s.refine.search_distance, reach_d), search_iterations=10,
+                         schedule=(max(0.1, reach_d / 2), 0.05), iterations=8)
+        # Coarse: from the drop and from starts shifted by half the drop's reach along each camera
+        # axis, the best fit by the score wins (ICP alone slides into the nearest basin).
+        xyz = self.observed_near(sample, part_name, T0, s.near_m + s.near_d * d)
+        n = len(xyz)
+        best = None
+        for shift in [np.zeros(3)] + [sign * s.near_m / 2 * axis for axis in np.eye(3) for sign in (-1.0, 1.0)]:
+            start = T0.copy()
+            start[:3, 3] += shift
+            T_new, info = self.refiner.refine(sample, part_name, xyz, start, coarse)
+            if before is None:
+                before = info.get("score_before")
+            score = info.get("score_after") if info.get("kept") else info.get("score_before")
+            if score is not None and (best is None or score < best[0]):
+                best = (score, T_new if info.get("kept") else start, info)
+        if best is not None and before is not None and best[0] < before:
+            T, after = best[1], best[0]
+            xyz = self.observed_near(sample, part_name, T, s.refine_near * d)
+            n = len(xyz)
+            T_new, info = self.refiner.refine(sample, part_name, xyz, T, s.refine)
+            if info.get("kept"):
+                T, after = T_new, info.get("score_after")
+        elif best is not None:
+            info = best[2]
+        from pvra_viz.kits.symmetry import symmetry_axis
+
+        sym = symmetry_axis(part)
+        axis, point = (sym[0], sym[1]) if sym is not None else (np.array([0.0, 0.0, 1.0]), part.mesh.bounding_box.centroid)
+        move = axis_move_m(T, T0, axis, point, d / 2)
+        if T is T0:
+            note = f"not moved: {info.get('reason', 'no better fit')} ({n} points)"
+            return SnapResult(T0, False, 0.0, n, before, after, note)
+        if move > s.max_move * d:
+            return SnapResult(T0, False, move, n, before, after,
+                              f"refused: it would move the part {move * 1000:.0f} mm (more than the bound, "
+                              f"{s.max_move:g} d = {s.max_move * d * 1000:.0f} mm)")
+        # The fit score counts the points near the model, whoever's they are: a part mostly hidden
+        # under others can fit its neighbours better than its own few pixels. The depth decides.
+        was, now = self.agreement(sample, part_name, T0), self.agreement(sample, part_name, T)
+        if was is not None and (now is None or now < was - s.agreement_drop):
+            return SnapResult(T0, False, move, n, before, after,
+                              f"refused: the depth agrees less after it ({0 if now is None else now:.0%} of the "
+                              f"part's pixels, {was:.0%} before)")
+        return SnapResult(T, True, move, n, before, after, f"snapped: moved {move * 1000:.1f} mm on {n} points")

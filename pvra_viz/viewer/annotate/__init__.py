@@ -1,0 +1,1 @@
+"""The Annotate view: poses of every part in recorded frames."""

@@ -1,0 +1,120 @@
+"""The Annotate view in a real browser (issue 29.2): a capture imported by ``pvra-viz import-frames``
+opens on its first frame; the base is dropped by a click on its points, snapped, the parts
+assembled at the step placed on it; undo takes one edit back; Save writes scene_gt.json, which
+gt-info and the BOP reader then take."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pvra_viz import roles
+from pvra_viz.metrics.mssd import mssd_m
+from tests.annotation.capture import import_capture, true_pose
+from tests.browser.helpers import hue_mask, project, render, wait_until
+from tests.datasets.conftest import nema17_bop, nema17_kit, nema17_spec_path  # noqa: F401  (fixtures)
+
+ROOT = Path(__file__).resolve().parents[2]
+W, H = 1100, 760
+T_MS = 60_000
+
+
+@pytest.fixture
+def capture(nema17_bop, tmp_path):  # noqa: F811
+    """Step 3 of the Nema17 fixture recorded and imported: frames, a camera file, no poses."""
+    return import_capture(nema17_bop, tmp_path)
+
+
+def _pick(page, label: str, option: str) -> None:
+    page.get_by_label(label).click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def _pixel_of(session, point) -> tuple[int, int]:
+    cam = session.client.camera
+    uv = project(np.asarray(point, float)[None], cam.wxyz, cam.position, cam.fov, H, W)[0]
+    return int(round(uv[0])), int(round(uv[1]))
+
+
+def test_annotate_a_captured_frame_from_a_click(app_factory, open_page, capture):
+    app = app_factory(annotate_data=capture["out"])
+    page, session = open_page(app, W, H)
+    page.set_default_timeout(T_MS)
+    _pick(page, "View", "Annotate")
+    panel = session.panels["Annotate"]
+    wait_until(lambda: panel.frame is not None, timeout_s=60, what="the capture's first frame")
+    kit = panel.recording.kit
+    assert panel.frame.step == 3 and panel.part.value == "carrier"  # the step's target first
+    page.get_by_text("No part placed in this frame yet", exact=False).first.wait_for()
+    wait_until(lambda: session.camera_placer.confirmed()
+               and np.allclose(session.client.camera.position, 0.0, atol=1e-3), timeout_s=60,
+               what="the browser's camera at the frame's")
+    # Untouched: the frame's points seen from its camera (the panel floats on the right).
+    untouched = render(session, H, W, (session.client.camera.wxyz, session.client.camera.position),
+                       session.client.camera.fov)
+    assert (untouched[:, : W // 2].astype(int).sum(-1) < 600).mean() > 0.2, "the frame's points are not drawn"
+
+    # The base: a click on its points drops it there, Snap fits it.
+    _pick(page, "Part", "housing")
+    wait_until(lambda: panel.part.value == "housing", what="the part chosen")
+    T_true = true_pose(capture, kit, panel.frame.image, "housing")
+    part = kit.parts["housing"]
+    centre = T_true[:3, :3] @ part.mesh.bounding_box.centroid + T_true[:3, 3]
+    page.get_by_role("button", name="Place on click").click()
+    wait_until(lambda: panel._placing, what="placing armed")
+    session.client.get_render(48, 64, transport_format="jpeg", timeout=60)  # the browser has the click callback
+    u, v = _pixel_of(session, centre)
+    assert 0 < u < W * 0.7 and 0 < v < H
+    page.mouse.click(u, v)
+    store, scene = app.poses, panel.frame.scene
+    wait_until(lambda: store.get(scene).pose(panel.frame.image, "housing") is not None, timeout_s=30,
+               what="the dropped housing")
+    dropped = store.get(scene).pose(panel.frame.image, "housing")
+    assert dropped.source == "manual" and np.linalg.norm(dropped.T[:3, 3] - T_true[:3, 3]) < 0.05
+    page.get_by_role("button", name="Snap").click()
+    wait_until(lambda: store.get(scene).pose(panel.frame.image, "housing").source == "snapped", timeout_s=60,
+               what="the snapped housing")
+    snapped = store.get(scene).pose(panel.frame.image, "housing")
+    assert mssd_m(part, snapped.T, T_true) <= 0.02 * part.diameter_m
+    page.get_by_text("depth agrees", exact=False).first.wait_for()
+    assert panel.quality["housing"].agreement > 0.8
+
+    # Assembly-aware: the parts assembled before step 3 stand on it, snapped as one.
+    page.get_by_role("button", name="Place assembled on the base").click()
+    wait_until(lambda: all(getattr(store.get(scene).pose(panel.frame.image, n), "source", None) == "placed"
+                           for n in ("Nema17", "sun_gear", "housing")), timeout_s=60, what="the assembled parts placed")
+    for name in ("Nema17", "sun_gear"):
+        placed = store.get(scene).pose(panel.frame.image, name)
+        assert placed.source == "placed"
+        error = mssd_m(kit.parts[name], placed.T, true_pose(capture, kit, panel.frame.image, name))
+        assert error <= 0.05 * kit.parts[name].diameter_m, (name, error)
+    # Where the base stands, the points its pose agrees with turn its blue.
+    img = render(session, H, W, (session.client.camera.wxyz, session.client.camera.position), session.client.camera.fov)
+    box = (slice(max(v - 15, 0), v + 15), slice(max(u - 15, 0), u + 15))
+    blue = hue_mask(img, roles.BASE_RGB, hue_tol_deg=20, min_sat=0.15)[box].mean()
+    assert blue > hue_mask(untouched, roles.BASE_RGB, hue_tol_deg=20, min_sat=0.15)[box].mean() + 0.3, blue
+
+    # Undo takes back the last edit (the housing's correction in the group), redo puts it back.
+    last = store.get(scene).undo[-1]
+    page.get_by_role("button", name="Undo").click()
+    wait_until(lambda: store.get(scene).redo and store.get(scene).redo[-1] is last, what="the undo")
+    page.get_by_role("button", name="Redo").click()
+    wait_until(lambda: not store.get(scene).redo, what="the redo")
+    assert (scene / ".pvra-viz-annotate.draft.json").is_file()
+
+    # Save: scene_gt.json (import-frames' empty one is replaced); gt-info and the reader take it.
+    page.get_by_role("button", name="Save scene_gt.json").click()
+    wait_until(lambda: json.loads((scene / "scene_gt.json").read_text()), timeout_s=30, what="scene_gt.json saved")
+    r = subprocess.run([sys.executable, "-m", "pvra_viz.cli", "gt-info", str(capture["out"]), "--quiet"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    from pvra_viz.datasets import open_dataset
+
+    sample = open_dataset(capture["out"]).sample(3, panel.frame.image)
+    assert set(sample.T_cam_part) == {"Nema17", "sun_gear", "housing"}
+    assert (sample.labels == kit.order.index("housing") + 1).sum() > 50

@@ -1,0 +1,76 @@
+"""The Annotate view without a browser (issue 29.2): two tabs on one capture share its poses and
+their history; a dataset outside the app's write roots is refused; a scene frame without poses
+opens as a frame to annotate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pvra_viz.metrics.mssd import mssd_m
+from tests.annotation.capture import import_capture, true_pose
+from tests.datasets.conftest import nema17_bop, nema17_kit, nema17_spec_path  # noqa: F401  (fixtures)
+from tests.viewer.headless_tab import headless_tab
+
+
+@pytest.fixture
+def app(tmp_path):
+    from pvra_viz.kits.demo import demo_kit
+    from pvra_viz.viewer.app import ViewerApp
+
+    made = []
+
+    def make(**options):
+        made.append(ViewerApp(demo_kit(), port=0, annotations_root=tmp_path / "annotations",
+                              evaluations_root=tmp_path / "evaluations", **options))
+        return made[-1]
+
+    yield make
+    for a in made:
+        a.stop()
+
+
+def _wait(predicate, what: str, timeout_s: float = 30.0) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise TimeoutError(what)
+        time.sleep(0.02)
+
+
+def test_two_tabs_annotate_one_capture(app, nema17_bop, tmp_path):  # noqa: F811
+    capture = import_capture(nema17_bop, tmp_path)
+    viewer = app(annotate_data=capture["out"])
+    with headless_tab(viewer) as a, headless_tab(viewer) as b:
+        pa, pb = a.panels["Annotate"], b.panels["Annotate"]
+        for session, panel in ((a, pa), (b, pb)):
+            session.view.value = "Annotate"
+            _wait(lambda panel=panel: panel.frame is not None, "the first frame")
+        kit = pa.recording.kit
+        image = pa.frame.image
+        T_true = true_pose(capture, kit, image, "housing")
+        centre = T_true[:3, :3] @ kit.parts["housing"].mesh.bounding_box.centroid + T_true[:3, 3]
+        assert pa.drop("housing", centre + np.array([0.008, -0.005, 0.0]))
+        assert pa.snap("housing")
+        snapped = viewer.poses.get(pa.frame.scene).pose(image, "housing")
+        assert snapped.source == "snapped"
+        assert mssd_m(kit.parts["housing"], snapped.T, T_true) <= 0.02 * kit.parts["housing"].diameter_m
+        # Tab b shows a's work: its meter has the housing with the depth's agreement.
+        _wait(lambda: "housing" in pb.quality, "tab b's meter")
+        assert "| housing | snapped |" in pb.meter.content
+        # One history for both: b's undo takes back a's snap.
+        pb._history(back=True)
+        assert viewer.poses.get(pa.frame.scene).pose(image, "housing").source == "manual"
+        _wait(lambda: "| housing | manual |" in pa.meter.content, "tab a redrawn")
+
+
+def test_a_capture_outside_the_write_roots_is_refused(app, nema17_bop, tmp_path):  # noqa: F811
+    capture = import_capture(nema17_bop, tmp_path)
+    viewer = app()  # no --annotate: the capture is not a folder this app may write
+    with headless_tab(viewer) as tab:
+        panel = tab.panels["Annotate"]
+        assert not panel.open(str(capture["out"]))
+        assert "outside the folders this app writes into" in panel.info.content
+        assert panel.recording is None

@@ -19,12 +19,13 @@ says so.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -232,28 +233,23 @@ class PoseStore:
         self._notify(scene, edit.image, edit.part)
         return edit
 
-    def _draft_guard(self, scene: Path):
-        """Context: the scene's annotation under its draft's file lock, written as generation + 1
-        on leaving; StaleDraftError (the other process's draft adopted) if it changed on disk."""
-        import contextlib
-
-        @contextlib.contextmanager
-        def guard():
-            annotation = self.get(scene)
-            draft = scene / DRAFT_NAME
-            with file_lock(draft):
-                on_disk = self._disk_generation(draft)
-                if on_disk is not None and on_disk != annotation.generation:
-                    adopted = self._read_draft(scene)
-                    if adopted is not None:
-                        self._scenes[scene] = adopted
-                    raise StaleDraftError(f"{draft}: another app wrote this scene's annotation since this one read "
-                                          "it; its poses are shown now and this edit was not applied")
-                yield annotation
-                annotation.generation += 1
-                self._write_draft(annotation)
-
-        return guard()
+    @contextlib.contextmanager
+    def _draft_guard(self, scene: Path) -> Iterator[SceneAnnotation]:
+        """The scene's annotation under its draft's file lock, written as generation + 1 on
+        leaving; StaleDraftError (the other process's draft adopted) if it changed on disk."""
+        annotation = self.get(scene)
+        draft = scene / DRAFT_NAME
+        with file_lock(draft):
+            on_disk = self._disk_generation(draft)
+            if on_disk is not None and on_disk != annotation.generation:
+                adopted = self._read_draft(scene)
+                if adopted is not None:
+                    self._scenes[scene] = adopted
+                raise StaleDraftError(f"{draft}: another app wrote this scene's annotation since this one read "
+                                      "it; its poses are shown now and this edit was not applied")
+            yield annotation
+            annotation.generation += 1
+            self._write_draft(annotation)
 
     @staticmethod
     def _disk_generation(draft: Path) -> int | None:

@@ -168,7 +168,8 @@ class BopDataset(Dataset):
         if isinstance(cam, dict) and "cam_R_w2c" in cam:
             T_world_cam = geometry.invert_T(files.pose_mm(cam, "cam_R_w2c", "cam_t_w2c", where))
         if sc.gt.error is None and name not in sc.gt.key_set:
-            raise SampleError(f"{sc.gt.path} image {name}: no poses yet (the image is not annotated)")
+            raise SampleError(f"{sc.gt.path}: has no entry for image '{name}' (no poses yet: the image is not "
+                              "annotated)")
         gts = sc.gt.get(name)
         if not isinstance(gts, list):
             raise SampleError(f"{sc.gt.path} image {name}: expected a list of object poses, got {type(gts).__name__}")

@@ -185,17 +185,24 @@ class CameraPlacer:
         self.framing: Framing | None = None
         self._confirmed = False
         self._resends = 0
+        self._reported_at: np.ndarray | None = None  # where the browser last said its camera is
 
     def confirmed(self, framing: Framing | None = None) -> bool:
         """The browser has reported its camera at the last placement (and it is ``framing``, if given)."""
         return self._confirmed and (framing is None or framing is self.framing)
 
     def place(self, framing: Framing) -> None:
-        self.framing, self._confirmed, self._resends = framing, False, self.RESENDS
+        # A placement where the browser already is sends nothing (viser sends changed values
+        # only), so no report would ever confirm it: it is confirmed at once (two views framing
+        # the same sample, one after the other).
+        here = self._reported_at is not None and _near(self._reported_at, framing, self.TOLERANCE_M) \
+            and np.allclose(np.asarray(self.camera.look_at, float), framing.look_at, atol=self.TOLERANCE_M)
+        self.framing, self._confirmed, self._resends = framing, here, self.RESENDS
         apply_to_camera(self.camera, framing)
 
     def reported(self, camera) -> None:
         """One camera report from the browser."""
+        self._reported_at = np.asarray(camera.position, float)
         f = self.framing
         if f is None or self._confirmed:
             return

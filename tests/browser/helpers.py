@@ -82,14 +82,16 @@ class BrowserCamera:
         return p is not None and position is not None and float(np.linalg.norm(p - np.asarray(position, float))) < tol_m
 
 
-def wait_until(predicate, timeout_s: float = 10.0, what: str = "condition"):
+def wait_until(predicate, timeout_s: float = 10.0, what="condition"):
+    """``predicate()``'s first true value within ``timeout_s``; else TimeoutError saying ``what``
+    (a string, or a function that describes the state at the time of the failure)."""
     deadline = time.time() + timeout_s
     while time.time() < deadline:
         value = predicate()
         if value:
             return value
         time.sleep(0.05)
-    raise TimeoutError(f"timed out after {timeout_s} s waiting for {what}")
+    raise TimeoutError(f"timed out after {timeout_s} s waiting for {what() if callable(what) else what}")
 
 
 def set_slider(page, label: str, key: str = "End") -> None:

@@ -446,6 +446,10 @@ def test_a_corrupted_sample_keeps_the_clean_prediction_one_toggle_away(app_facto
     _pick(page, "Corruption", "depth_scale")
     wait_until(lambda: panel.shown.sample is not None and panel.shown.sample.extras.get("corruption"), timeout_s=60,
                what="the corrupted sample")
+    for_id = page.locator('label:text-is("Severity")').first.get_attribute("for")
+    thumb = page.locator(f'[id="{for_id}"] [role="slider"]')
+    wait_until(lambda: thumb.get_attribute("aria-disabled") != "true" and thumb.is_enabled(), timeout_s=30,
+               what="the Severity slider enabled in the page")
     set_slider(page, "Severity", "End")  # every depth 5 % too far
     wait_until(lambda: (panel.shown.sample.extras.get("corruption") or {}).get("severity") == 5
                and "centroid" in preds.results, timeout_s=60, what="severity 5 and its prediction")

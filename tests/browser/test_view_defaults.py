@@ -399,7 +399,9 @@ def test_failures_view_untouched_defaults_opens_on_real_rows(app_factory, open_p
     evaluation = session.panels["Evaluation"]
     worst = triage.rank(panel.rows)[0]
     wait_until(lambda: evaluation.scene.row is not None and evaluation.scene.row.sample_id == worst.sample_id
-               and _at_framing(reported, evaluation.scene), timeout_s=120, what="the Evaluation view's worst sample")
+               and _at_framing(reported, evaluation.scene), timeout_s=120,
+               what=lambda: f"the Evaluation view's worst sample {worst.sample_id} (drawn: "
+                            f"{getattr(evaluation.scene.row, 'sample_id', None)}; {evaluation.scene_status.content})")
     page.get_by_text("3D area, the worst of this evaluation", exact=False).first.wait_for()
     camera, fov = _tab_camera(session)
     img = render(session, H, W, camera, fov)

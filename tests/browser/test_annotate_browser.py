@@ -17,6 +17,7 @@ from pvra_viz import roles
 from pvra_viz.metrics.mssd import mssd_m
 from tests.annotation.capture import import_capture, true_pose
 from tests.browser.helpers import hue_mask, project, render, wait_until
+from tests.browser.test_view_defaults import _keep_page
 from tests.datasets.conftest import nema17_bop, nema17_kit, nema17_spec_path  # noqa: F401  (fixtures)
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -98,6 +99,8 @@ def test_annotate_a_captured_frame_from_a_click(app_factory, open_page, capture)
     box = (slice(max(v - 15, 0), v + 15), slice(max(u - 15, 0), u + 15))
     blue = hue_mask(img, roles.BASE_RGB, hue_tol_deg=20, min_sat=0.15)[box].mean()
     assert blue > hue_mask(untouched, roles.BASE_RGB, hue_tol_deg=20, min_sat=0.15)[box].mean() + 0.3, blue
+
+    _keep_page(page, "annotate_page")  # docs/annotate.png: the parts placed, the meter beside them
 
     # Undo takes back the last edit (the housing's correction in the group), redo puts it back.
     last = store.get(scene).undo[-1]

@@ -47,12 +47,8 @@ def depth_agreement(caster: ModelCaster, T_cam_part: np.ndarray, K: np.ndarray, 
     """The agreement of the pose ``T_cam_part`` (metres) with ``depth_m`` (metres, 0 = none)."""
     if dist_observed_mm is None:
         dist_observed_mm = distance_image(depth_m.astype(np.float64) * 1000.0, K)
-    info = pose_info(caster, T_cam_part, K, depth_m, DELTA_MM, dist_observed_mm)
-    height, width = depth_m.shape
-    u, v, d = caster.render_depth(K, width, height, T_cam_part, pad=False)
-    model = np.zeros((height, width))
-    model[v, u] = d.astype(np.float64) * 1000.0
-    dist_model = distance_image(model, K)
+    info = pose_info(caster, T_cam_part, K, depth_m, DELTA_MM, dist_observed_mm)  # one render, BOP's and ours
+    dist_model = info.distance_mm
     rendered = dist_model > 0
     observed = rendered & (dist_observed_mm > 0)
     diff = np.where(observed, dist_observed_mm - dist_model, 0.0)  # > 0: the sensor sees behind the model

@@ -40,6 +40,7 @@ class PoseInfo:
     entry: dict           # px_count_all, px_count_valid, px_count_visib, visib_fract, bbox_obj, bbox_visib
     mask: np.ndarray      # (H, W) bool: the object's silhouette in the image, ignoring everything else
     mask_visib: np.ndarray  # (H, W) bool: the part of it the depth says is visible
+    distance_mm: np.ndarray  # (H, W) the model's rendered distance from the camera centre, 0 off it
 
 
 class ModelCaster:
@@ -138,7 +139,7 @@ def pose_info(caster: ModelCaster, T_cam_obj: np.ndarray, K: np.ndarray, depth_m
              "px_count_valid": int((dist_observed_mm[mask] > 0).sum()),
              "px_count_visib": n_visib,
              "visib_fract": float(n_visib / n_all) if n_all else 0.0}
-    return PoseInfo(entry, mask, visib)
+    return PoseInfo(entry, mask, visib, dist_model)
 
 
 def image_info(casters: list[ModelCaster], poses: list[np.ndarray], K: np.ndarray, depth_m: np.ndarray,

@@ -26,6 +26,11 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from pvra_viz.allocator import keep_freed_memory  # noqa: E402
+
+# The benches measure what `pvra-viz` and `python app.py` get: malloc keeping freed image memory.
+keep_freed_memory()
+
 # The exit status of a bench that stopped early (1 stays a crash with a traceback).
 STOPPED_EXIT = 3
 DEFAULT_BUDGET_S = 300.0  # bench_viewer, the longest, took 180-220 s on a quiet 2-core machine

@@ -5,8 +5,8 @@
 Figures (goals from issue 28; a benchmark, not a timed test):
 - corrupt_load_<name>: read one 640x480 sample of the demo dataset through the corruption at
   severity 3 (``CorruptedDataset.sample_with_cloud`` at PVN3D's 12,288 points, as a method reads
-  it), median ms, against the clean read in the same run; ratio = corrupted / clean. Goal: a
-  corruption adds at most 25 % (ratio <= 1.25).
+  it), median ms, against the clean read of the same sample just before it (in pairs); ratio =
+  the median over rounds of corrupted / clean. Goal: a corruption adds at most 25 % (ratio <= 1.25).
 - sweep_overhead: ``robustness.sweep`` over the clean cell and 2 corruptions x 2 severities of
   12 demo samples with ``icp-gt``, against the sum of the plain evaluations of the same cells on
   the same corrupted datasets, each as ``pvra-viz evaluate`` makes it (scores and report folder);
@@ -35,29 +35,32 @@ POINTS = 12288
 
 
 def bench_load(repeats: int) -> None:
-    """Each corruption against the clean read, the two timed by turns (clean, corrupted, clean,
-    ...) so that a machine whose speed drifts (a shared host) moves both alike."""
-    import time
-
+    """Each corruption against the clean read, timed in pairs (the clean read of a sample, then its
+    corrupted read), so that a machine whose speed drifts (a shared host) moves both alike; the
+    figure is the median over rounds of the round's corrupted time over its clean time."""
     ds = open_dataset(demo_dataset_path(progress=False))
     keys = list(ds.keys())[:6]
 
-    def read(d) -> float:
+    def read(d, k) -> float:
         t = time.perf_counter()
-        for k in keys:
-            d.sample_with_cloud(*k, n_points=POINTS)
-        return (time.perf_counter() - t) * 1000.0 / len(keys)
+        d.sample_with_cloud(*k, n_points=POINTS)
+        return time.perf_counter() - t
 
-    read(ds)
+    for k in keys:
+        read(ds, k)
     for name in CORRUPTIONS:
         cd = CorruptedDataset(ds, name, 3)
-        read(cd)
-        clean, corrupted = [], []
+        for k in keys:
+            read(cd, k)
+        ratios, clean_ms, corrupted_ms = [], [], []
         for _ in range(repeats):
-            clean.append(read(ds))
-            corrupted.append(read(cd))
-        c, t = float(np.median(clean)), float(np.median(corrupted))
-        emit(f"corrupt_load_{name}", t, "ms", reference=f"clean {c:.1f} ms (by turns)", ratio=round(t / c, 3),
+            pairs = [(read(ds, k), read(cd, k)) for k in keys]
+            c, t = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
+            ratios.append(t / c)
+            clean_ms.append(1000.0 * c / len(keys))
+            corrupted_ms.append(1000.0 * t / len(keys))
+        emit(f"corrupt_load_{name}", float(np.median(corrupted_ms)), "ms",
+             reference=f"clean {np.median(clean_ms):.1f} ms (in pairs)", ratio=round(float(np.median(ratios)), 3),
              goal="ratio <= 1.25")
 
 
@@ -86,7 +89,7 @@ def bench_sweep() -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--only", default=None, help="comma-separated: load, sweep (default both)")
     args = ap.parse_args(argv)
     only = set(args.only.split(",")) if args.only else {"load", "sweep"}

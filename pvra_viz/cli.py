@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from pvra_viz.allocator import keep_freed_memory
+
 # subcommand -> module under pvra_viz.commands
 COMMANDS = {
     "app": "app",
@@ -50,6 +52,7 @@ _HELP = {
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``pvra-viz`` console script."""
     argv = sys.argv[1:] if argv is None else argv
+    keep_freed_memory()  # image-sized temporaries reuse their pages (pvra_viz/allocator.py says why)
     parser = argparse.ArgumentParser(prog="pvra-viz", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:

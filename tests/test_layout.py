@@ -27,8 +27,9 @@ MAX_LINES = 600
 # Lowest first. A room imports only rooms on floors below its own.
 FLOORS: dict[int, tuple[str, ...]] = {
     0: ("pvra_viz",),                      # the package's own __init__.py: imports nothing
-    1: ("geometry", "roles", "io", "open3d_threads", "markup"),  # plain helpers: SE(3), role colours, atomic writes,
-                                           # open3d on one thread, untrusted text in markdown
+    1: ("geometry", "roles", "io", "open3d_threads", "markup", "allocator"),  # plain helpers: SE(3), role
+                                           # colours, atomic writes, open3d on one thread, untrusted text in
+                                           # markdown, malloc keeping freed image memory
     2: ("manifest", "kits"),               # output-folder manifests; CAD meshes + assembly specs
     3: ("datasets", "keypoints"),          # RGB-D samples; the keypoints of a part and their files
     4: ("models",),                        # the PVRA network: config, layers, targets, loss, checkpoints

@@ -148,7 +148,8 @@ class BopDataset(Dataset):
         name = self.name(step, index)
         sc = self._scenes[step]
         rgb_path = sc.path / "rgb" / sc.rgb_ext.get(name, f"{name:06d}.png")
-        rgb_job = files.background(files.decode_image, rgb_path, "RGB image")  # decodes while the rest is read
+        # Decodes (and takes a colour corruption) while the rest is read.
+        rgb_job = files.background(files.decode_rgb, rgb_path, getattr(measured, "colour", None))
         try:
             return self._read(step, index, name, sc, cloud, rgb_path, rgb_job, measured)
         except SampleError:
@@ -179,7 +180,7 @@ class BopDataset(Dataset):
         def rgb_now() -> np.ndarray:
             nonlocal rgb
             if rgb is None:
-                rgb = files.rgb_from_decoded(rgb_job.result(), rgb_path)
+                rgb = rgb_job.result()
             return rgb
 
         depth_path = sc.path / "depth" / f"{name:06d}.png"

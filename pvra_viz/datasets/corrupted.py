@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pvra_viz.datasets.corruptions import CorruptionError, check_severity, corrupt, get_corruption, measurement_hook
-from pvra_viz.datasets.sample import Dataset, PointCloud, Sample, SampleError, cloud_geometry, role_lut
+from pvra_viz.datasets.corruptions import CorruptionError, ReadThrough, check_severity, get_corruption
+from pvra_viz.datasets.sample import Dataset, PointCloud, Sample, SampleError
 
 
 def parse_corruption(spec: str) -> tuple[str, int]:
@@ -56,27 +56,17 @@ class CorruptedDataset(Dataset):
     def _corrupted(self, step: int, index: int, cloud, measured) -> tuple[Sample, PointCloud | None]:
         if measured is not None:
             raise ValueError("a CorruptedDataset reads a clean dataset: corrupt that one, not this")
-        c = self.corruption
-        if self.severity and c.measurement_only:
-            # The depth or the intrinsics alone: corrupted inside the reader, before it back-projects
-            # (the cloud still made while the colour image decodes).
-            hook = measurement_hook(c.name, self.severity, self.seed, self.global_id(step, index), self.kit, step, index)
-            sample, cloud_out = self.inner._sample(step, index, cloud, hook)
-            sample.extras = {**sample.extras, "corruption": {"name": c.name, "severity": self.severity, "seed": self.seed}}
-            return sample, cloud_out
-        if c.colour_only and cloud is not None:
-            # Depth, K and labels are the clean ones: keep the reader's cloud (made while it decoded
-            # the colour image) and give it the corrupted colours.
-            clean, clean_cloud = self.inner._sample(step, index, cloud)
-            sample = corrupt(clean, self.corruption.name, self.severity, self.seed)
-            clean_cloud.rgb = np.take(sample.rgb.reshape(-1, 3), clean_cloud.pixel, axis=0)
-            return sample, clean_cloud
-        clean, _ = self.inner._sample(step, index, None)
-        sample = corrupt(clean, self.corruption.name, self.severity, self.seed)
-        if cloud is None:
-            return sample, None
-        geom = cloud_geometry(sample.depth_m, sample.K, sample.labels, role_lut(self.kit, step), *cloud)
-        return sample, geom.finish(sample.rgb)
+        if not self.severity:
+            return self.inner._sample(step, index, cloud)
+        # The reader applies the corruption where it costs least: the depth and intrinsics before it
+        # back-projects, the colour on the thread that decodes it; what a depth corruption paints
+        # (highlights, an occluder) goes on after, and the cloud takes those pixels' new colours.
+        through = ReadThrough(self.corruption.name, self.severity, self.seed, self.global_id(step, index), self.kit,
+                              step, index)
+        sample, cloud_out = self.inner._sample(step, index, cloud, through)
+        if through.finish(sample) and cloud_out is not None:
+            cloud_out.rgb = np.take(sample.rgb.reshape(-1, 3), cloud_out.pixel, axis=0)
+        return sample, cloud_out
 
     def __repr__(self) -> str:
         return f"<CorruptedDataset {self.spec} seed {self.seed} of {self.inner!r}>"

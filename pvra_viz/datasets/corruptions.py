@@ -17,6 +17,7 @@ one of these.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 import zlib
 from dataclasses import dataclass
@@ -25,8 +26,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from pvra_viz.datasets.noise import depth_edges, fast_normal
-from pvra_viz.datasets.sample import Sample, normal_image
+from pvra_viz.datasets.noise import depth_edges, fast_normal, normal_quantiles
+from pvra_viz.datasets.sample import Sample, facing_at
 
 SEVERITIES = (1, 2, 3, 4, 5)
 REFERENCE_DEPTH_M = 0.5  # depth noise is stated at this distance (it grows with z^2)
@@ -38,22 +39,53 @@ class CorruptionError(ValueError):
     """An unknown corruption or severity, or one a dataset cannot take; the message says which."""
 
 
+Paint = Callable[[np.ndarray], np.ndarray]  # the colour a depth corruption paints, into an image the caller owns
+
+
 @dataclass(frozen=True)
 class Corruption:
-    """One corruption: ``apply(sample, level, rng)`` gives the corrupted sample at ``levels[s - 1]``."""
+    """One corruption at level ``levels[s - 1]``, in one of two forms, so that a reader can apply it
+    where it costs least (:class:`ReadThrough`):
+
+    - ``measure(sample, level, rng) -> (sample, paint)``: a new depth, K and labels from the
+      sample's depth, K and labels (its ``rgb`` may be None: a reader runs this before the colour
+      image has decoded), and ``paint`` (or None): what it does to the colour image, given one the
+      caller owns (painted in place, e.g. highlights or an occluder's texture).
+    - ``colour(rgb, level, rng) -> rgb``: a new colour image from the colour alone (the input is
+      not changed), run by a reader on the thread that decodes the image.
+    """
 
     name: str
     family: str
     levels: tuple
     unit: str  # the unit of a level, as printed
     describe: str  # what a level means, with "{level}" for its value
-    apply: Callable[[Sample, object, np.random.Generator], Sample]
+    measure: Callable[[Sample, object, np.random.Generator], tuple[Sample, Paint | None]] | None = None
+    colour: Callable[[np.ndarray, object, np.random.Generator], np.ndarray] | None = None
     needs: tuple[str, ...] = ()  # what a sample must have: "colour" (a colour image), "target" (visible target pixels)
-    colour_only: bool = False  # changes the colour image alone: a reader's cloud stays valid, recoloured
-    measurement_only: bool = False  # changes depth / K alone, from them alone: applied inside the reader
+
+    def __post_init__(self):
+        if (self.measure is None) == (self.colour is None):
+            raise ValueError(f"corruption {self.name}: give exactly one of measure and colour")
 
     def level(self, severity: int):
         return self.levels[severity - 1]
+
+    def apply(self, sample: Sample, level, rng: np.random.Generator) -> Sample:
+        """The corrupted sample (``sample`` itself unchanged)."""
+        if self.colour is not None:
+            return _with(sample, rgb=self.colour(sample.rgb, level, rng))
+        out, paint = self.measure(sample, level, rng)
+        return out if paint is None else _with(out, rgb=paint(sample.rgb.copy()))
+
+
+def _depth_only(fn: Callable[[Sample, object, np.random.Generator], Sample]):
+    """A corruption of the depth or the intrinsics alone, as a ``measure`` (it paints nothing)."""
+    def measure(sample: Sample, level, rng) -> tuple[Sample, None]:
+        return fn(sample, level, rng), None
+
+    measure.__name__ = measure.__qualname__ = fn.__name__
+    return measure
 
 
 # -- helpers ----------------------------------------------------------------------------------------
@@ -128,16 +160,18 @@ def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
     near and the far side (a time-of-flight or stereo sensor averaging both)."""
     z = np.ascontiguousarray(s.depth_m, dtype=np.float32)
     band = _band(depth_edges(z, EDGE_JUMP_M), 2) & (z > 0)
-    k = np.ones((5, 5), np.uint8)
-    far = cv2.dilate(z, k)
-    near = cv2.erode(np.where(z > 0, z, np.float32(1e9)).astype(np.float32), k)
-    near = np.where(near > 1e8, z, near)
     idx = np.flatnonzero(band)  # draws for the band's pixels only: a few thousand, not the frame
     idx = idx[rng.random(idx.size, dtype=np.float32) < np.float32(fraction)]
     a = rng.random(idx.size, dtype=np.float32)
+    # The far and near side: the largest depth and the smallest valid one in the pixel's 5x5
+    # window (whole-frame morphology: the band holds tens of thousands of pixels).
+    k = np.ones((5, 5), np.uint8)
+    flat_far = cv2.dilate(z, k).reshape(-1)[idx]
+    flat_near = cv2.erode(np.where(z > 0, z, np.float32(1e9)), k).reshape(-1)[idx]
     out = z.copy()
-    flat_near, flat_far = near.reshape(-1)[idx], far.reshape(-1)[idx]
-    out.reshape(-1)[idx] = flat_near + a * (flat_far - flat_near)
+    flat_out = out.reshape(-1)
+    flat_near = np.where(flat_near > 1e8, flat_out[idx], flat_near)
+    flat_out[idx] = flat_near + a * (flat_far - flat_near)
     return _with(s, depth_m=out)
 
 
@@ -169,6 +203,18 @@ def _depth_scale(s: Sample, percent: float, rng) -> Sample:
 
 # -- reflections ------------------------------------------------------------------------------------
 
+def _first_stable(values: np.ndarray, n: int) -> np.ndarray:
+    """``np.argsort(values, kind="stable")[:n]`` without sorting all of them (ties in index order)."""
+    if n >= values.size:
+        return np.argsort(values, kind="stable")
+    if n <= 0:
+        return np.zeros(0, np.intp)
+    cut = np.partition(values, n - 1)[n - 1]
+    below, ties = np.flatnonzero(values < cut), np.flatnonzero(values == cut)
+    chosen = np.concatenate([below, ties[: n - below.size]])
+    return chosen[np.argsort(values[chosen], kind="stable")]
+
+
 def _box(mask: np.ndarray, margin: int) -> tuple[slice, slice]:
     """The rows and columns of ``mask``'s bounding box, ``margin`` pixels wider (clipped)."""
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
@@ -177,48 +223,57 @@ def _box(mask: np.ndarray, margin: int) -> tuple[slice, slice]:
             slice(max(cols[0] - margin, 0), min(cols[-1] + margin + 1, W)))
 
 
-def _specular(s: Sample, fraction: float, rng) -> Sample:
+def _specular(s: Sample, fraction: float, rng) -> tuple[Sample, Paint | None]:
     """Highlights on the kit's parts where the surface faces the camera (the light sits beside
     it): on ``fraction`` of the parts' pixels, in patches, the core (most facing) loses its depth,
     the rim reads 1-3 cm too far (the mirrored light), and the colour saturates. Computed on the
-    parts' bounding box only (they cover a small share of a frame)."""
+    parts' bounding box only (they cover a small share of a frame), the facing only at the
+    patches' pixels."""
     parts_all = (s.labels > 0) & (s.depth_m > 0)
     if not parts_all.any():
-        return s
+        return s, None
     rows, cols = _box(parts_all, 4)
     z = np.ascontiguousarray(s.depth_m[rows, cols])
     parts = parts_all[rows, cols]
     K = s.K.copy()
     K[0, 2] -= cols.start
     K[1, 2] -= rows.start
-    normals = normal_image(z, K)
     H, W = z.shape
-    u = (np.arange(W, dtype=np.float32) - np.float32(K[0, 2])) / np.float32(K[0, 0])
-    v = (np.arange(H, dtype=np.float32) - np.float32(K[1, 2])) / np.float32(K[1, 1])
-    norm = np.sqrt(u[None, :] ** 2 + v[:, None] ** 2 + 1)
-    facing = -(normals[..., 0] * u[None, :] + normals[..., 1] * v[:, None] + normals[..., 2]) / norm  # 1: faces the camera
     patches = _blobs(z.shape, 0.5, rng, size_px=10.0, within=parts)  # highlights come in patches
-    candidates = parts & patches
-    if not candidates.any():
-        return s
+    candidates = np.flatnonzero(parts & patches)
+    if not candidates.size:
+        return s, None
     n_hit = int(round(fraction * parts.sum()))
-    flat = np.flatnonzero(candidates)[np.argsort(-facing[candidates], kind="stable")[:n_hit]]
+    flat = candidates[_first_stable(-facing_at(z, K, candidates), n_hit)]
     hit = np.zeros(H * W, bool)
     hit[flat] = True
     hit = hit.reshape(H, W)
-    core = np.zeros(H * W, bool)
-    core[flat[: int(round(0.6 * len(flat)))]] = True  # the most facing 60 %: no depth at all
-    core = core.reshape(H, W)
-    rim = hit & ~core
+    n_core = int(round(0.6 * len(flat)))  # the most facing 60 %: no depth at all
+    full_width = s.depth_m.shape[1]
+
+    def in_frame(i: np.ndarray) -> np.ndarray:  # flat index in the box -> in the frame
+        r, c = np.divmod(i, W)
+        return (r + rows.start) * full_width + (c + cols.start)
+
     depth = s.depth_m.copy()
-    crop = depth[rows, cols]
-    crop[core] = 0
-    crop[rim] += rng.uniform(0.01, 0.03, size=int(rim.sum())).astype(np.float32)
-    rgb = s.rgb.copy()
-    glow = np.maximum(hit.astype(np.float32), cv2.GaussianBlur(hit.astype(np.float32), (0, 0), 1.5))[..., None]
-    rgb[rows, cols] = np.clip(rgb[rows, cols].astype(np.float32) * (1 - glow) + np.float32(255.0) * glow,
-                              0, 255).astype(np.uint8)
-    return _with(s, depth_m=depth.astype(np.float32, copy=False), rgb=rgb)
+    flat_depth = depth.reshape(-1)
+    flat_depth[in_frame(flat[:n_core])] = 0
+    rim = in_frame(np.sort(flat[n_core:]))  # the rest, in image order (the draws' order)
+    flat_depth[rim] += rng.uniform(0.01, 0.03, size=rim.size).astype(np.float32)
+
+    def paint(rgb: np.ndarray) -> np.ndarray:
+        hit_f = hit.astype(np.float32)
+        glow = np.maximum(hit_f, cv2.GaussianBlur(hit_f, (0, 0), 1.5)).reshape(-1)
+        lit = np.flatnonzero(glow > 0)  # blended where it glows (elsewhere the blend is the pixel itself)
+        r, c = np.divmod(lit, W)
+        at = ((r + rows.start) * rgb.shape[1] + (c + cols.start)) * 3  # the first of the pixel's 3 bytes
+        at = (at[:, None] + np.arange(3)).reshape(-1)
+        g = np.repeat(glow[lit], 3)
+        flat = rgb.reshape(-1)
+        flat[at] = np.clip(flat[at].astype(np.float32) * (1 - g) + np.float32(255.0) * g, 0, 255).astype(np.uint8)
+        return rgb
+
+    return _with(s, depth_m=depth.astype(np.float32, copy=False)), paint
 
 
 # -- calibration ------------------------------------------------------------------------------------
@@ -238,19 +293,18 @@ def _principal_point(s: Sample, shift_px: float, rng) -> Sample:
     return _with(s, K=K)
 
 
-def _colour_shift(s: Sample, shift_px: float, rng) -> Sample:
+def _colour_shift(rgb: np.ndarray, shift_px: float, rng) -> np.ndarray:
     angle = rng.uniform(0, 2 * np.pi)
     M = np.float32([[1, 0, shift_px * np.cos(angle)], [0, 1, shift_px * np.sin(angle)]])
-    H, W = s.depth_m.shape
-    rgb = cv2.warpAffine(s.rgb, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return _with(s, rgb=rgb)
+    H, W = rgb.shape[:2]
+    return cv2.warpAffine(rgb, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 # -- lighting and colour ----------------------------------------------------------------------------
 
-def _exposure(s: Sample, stops: float, rng) -> Sample:
+def _exposure(rgb: np.ndarray, stops: float, rng) -> np.ndarray:
     table = 255.0 * np.clip(_LINEAR * 2.0 ** stops, 0, 1) ** (1 / 2.2)
-    return _with(s, rgb=cv2.LUT(np.ascontiguousarray(s.rgb), _lut(table)))
+    return cv2.LUT(np.ascontiguousarray(rgb), _lut(table))
 
 
 def _kelvin_rgb(kelvin: float) -> np.ndarray:
@@ -262,35 +316,43 @@ def _kelvin_rgb(kelvin: float) -> np.ndarray:
     return np.clip(np.array([r, g, b], float), 1e-3, 1.0)
 
 
-def _white_balance(s: Sample, kelvin: float, rng) -> Sample:
+def _white_balance(rgb: np.ndarray, kelvin: float, rng) -> np.ndarray:
     """The scene lit at ``kelvin`` with the camera balanced for daylight (6,500 K)."""
     gains = _kelvin_rgb(kelvin) / _kelvin_rgb(6500.0)
     gains = gains / gains[1]
     table = 255.0 * np.clip(_LINEAR[:, None] * gains[None, :], 0, 1) ** (1 / 2.2)
-    return _with(s, rgb=cv2.LUT(np.ascontiguousarray(s.rgb), _lut(table)))
+    return cv2.LUT(np.ascontiguousarray(rgb), _lut(table))
 
 
 FULL_WELL_E = 4000.0  # electrons at full scale, a small-pixel RGB sensor's
 READ_NOISE_E = 3.0
 
 
-def _low_light(s: Sample, stops: float, rng) -> Sample:
+def _low_light(rgb: np.ndarray, stops: float, rng) -> np.ndarray:
     """``stops`` less light, amplified back by the camera's gain: the same brightness with the
     shot noise (Poisson, as a normal) and read noise of 2^-stops fewer photons."""
-    # Per level: the noise's sigma in linear light, carried to sRGB levels by the gamma's slope
-    # (a table of 256), so the image costs one draw of noise and a multiply.
+    # One random byte per value picks the noise's quantile (as fast_normal does); the output for
+    # every (level, byte) pair is a table of 256 x 256, so the image costs one draw and one lookup.
+    bits = np.frombuffer(rng.bytes(rgb.size), dtype=np.uint8).reshape(rgb.shape)
+    index = np.ascontiguousarray(rgb).astype(np.uint16)
+    index <<= 8
+    index |= bits
+    return np.take(_low_light_table(float(stops)), index)
+
+
+@functools.lru_cache(maxsize=8)
+def _low_light_table(stops: float) -> np.ndarray:
+    """(65536,) uint8: the noisy level of sRGB level L with noise byte b at index 256 L + b."""
+    # Per level: the noise's sigma in linear light, carried to sRGB levels by the gamma's slope.
     photons = FULL_WELL_E * 2.0 ** -stops
     sigma_linear = np.sqrt(_LINEAR * photons + READ_NOISE_E ** 2) / photons
     slope = 255.0 / 2.2 * np.maximum(_LINEAR, 1e-4) ** (1 / 2.2 - 1)  # d(sRGB level) / d(linear)
     sigma_level = np.minimum(sigma_linear * slope, 255.0).astype(np.float32)
-    rgb = np.ascontiguousarray(s.rgb)
-    sigma = sigma_level[rgb]
-    sigma *= fast_normal(rng, rgb.shape)
-    sigma += rgb
-    return _with(s, rgb=np.clip(sigma, 0, 255).astype(np.uint8))
+    noisy = sigma_level[:, None] * normal_quantiles()[None, :] + np.arange(256, dtype=np.float32)[:, None]
+    return np.clip(noisy, 0, 255).astype(np.uint8).reshape(-1)
 
 
-def _motion_blur(s: Sample, length_px: int, rng) -> Sample:
+def _motion_blur(rgb: np.ndarray, length_px: int, rng) -> np.ndarray:
     """The colour camera moving ``length_px`` during its exposure (the depth camera's global
     shutter is taken as sharp)."""
     angle = rng.uniform(0, 180)
@@ -299,7 +361,7 @@ def _motion_blur(s: Sample, length_px: int, rng) -> Sample:
     R = cv2.getRotationMatrix2D(((length_px - 1) / 2, (length_px - 1) / 2), angle, 1.0)
     k = cv2.warpAffine(k, R, (length_px, length_px))
     k /= max(float(k.sum()), 1e-6)
-    return _with(s, rgb=cv2.filter2D(s.rgb, -1, k, borderType=cv2.BORDER_REPLICATE))
+    return cv2.filter2D(rgb, -1, k, borderType=cv2.BORDER_REPLICATE)
 
 
 # -- occlusion --------------------------------------------------------------------------------------
@@ -307,13 +369,13 @@ def _motion_blur(s: Sample, length_px: int, rng) -> Sample:
 OCCLUDER_GAP_M = 0.02  # the occluder's plate is this far in front of the nearest surface it covers
 
 
-def _occlusion(s: Sample, fraction: float, rng) -> Sample:
+def _occlusion(s: Sample, fraction: float, rng) -> tuple[Sample, Paint | None]:
     """A flat plate entering from a random side covers ``fraction`` of the target's visible pixels
     (those with a depth): its pixels take the plate's depth (in front of everything it covers), a
     grey texture, and the background label. Computed on the target's box (a margin around it)."""
     target_all = (s.labels == s.part_label(s.target)) & (s.depth_m > 0)
     if not target_all.any():
-        return s
+        return s, None
     vs, us = np.nonzero(target_all)
     angle = rng.uniform(0, 2 * np.pi)
     d = np.array([np.cos(angle), np.sin(angle)])
@@ -335,12 +397,15 @@ def _occlusion(s: Sample, fraction: float, rng) -> Sample:
     plate = float(covered[covered > 0].min()) - OCCLUDER_GAP_M if (covered > 0).any() else float(box_depth[target].min())
     depth = s.depth_m.copy()
     depth[rows, cols][region] = np.float32(max(plate, 0.05))
-    rgb = s.rgb.copy()
-    grey = np.clip(120 + 12 * fast_normal(rng, (int(region.sum()),)), 0, 255).astype(np.uint8)
-    rgb[rows, cols][region] = grey[:, None]
     labels = s.labels.copy()
     labels[rows, cols][region] = 0
-    return _with(s, depth_m=depth, rgb=rgb, labels=labels)
+
+    def paint(rgb: np.ndarray) -> np.ndarray:
+        grey = np.clip(120 + 12 * fast_normal(rng, (int(region.sum()),)), 0, 255).astype(np.uint8)
+        rgb[rows, cols][region] = grey[:, None]
+        return rgb
+
+    return _with(s, depth_m=depth, labels=labels), paint
 
 
 # -- the registry -----------------------------------------------------------------------------------
@@ -348,46 +413,46 @@ def _occlusion(s: Sample, fraction: float, rng) -> Sample:
 CORRUPTIONS: dict[str, Corruption] = {c.name: c for c in (
     Corruption("depth_noise", "depth sensor", (0.5, 1.0, 2.0, 3.0, 6.0), "mm",
                "axial Gaussian noise of sigma {level} mm at 0.5 m, growing with z^2 (a D435 has about 1 mm)",
-               _depth_noise, measurement_only=True),
+               measure=_depth_only(_depth_noise)),
     Corruption("edge_dropout", "depth sensor", (1, 2, 3, 4, 6), "px",
-               "no depth within {level} px of a depth discontinuity (a jump > 1 cm + 2 % of z)", _edge_dropout, measurement_only=True),
+               "no depth within {level} px of a depth discontinuity (a jump > 1 cm + 2 % of z)", measure=_depth_only(_edge_dropout)),
     Corruption("flying_pixels", "depth sensor", (0.2, 0.4, 0.6, 0.8, 1.0), "",
                "{level:.0%} of the pixels within 2 px of a discontinuity take a depth between its near and far side",
-               _flying_pixels, measurement_only=True),
+               measure=_depth_only(_flying_pixels)),
     Corruption("holes_random", "depth sensor", (0.02, 0.05, 0.10, 0.20, 0.35), "",
-               "{level:.0%} of the pixels lose their depth at random", _holes_random, measurement_only=True),
+               "{level:.0%} of the pixels lose their depth at random", measure=_depth_only(_holes_random)),
     Corruption("holes_blobs", "depth sensor", (0.02, 0.05, 0.10, 0.15, 0.25), "",
-               "blobs of missing depth about 24 px across cover {level:.0%} of the image", _holes_blobs, measurement_only=True),
+               "blobs of missing depth about 24 px across cover {level:.0%} of the image", measure=_depth_only(_holes_blobs)),
     Corruption("disparity_steps", "depth sensor", (1 / 16, 1 / 8, 1 / 4, 1 / 2, 1.0), "px",
                "stereo disparity (50 mm baseline) rounded to {level:g} px: depth steps of "
-               "z^2 x {level:g} / (f x 0.05 m), e.g. {level_mm_500:.1f} mm at 0.5 m for f = 500 px", _disparity_steps, measurement_only=True),
+               "z^2 x {level:g} / (f x 0.05 m), e.g. {level_mm_500:.1f} mm at 0.5 m for f = 500 px", measure=_depth_only(_disparity_steps)),
     Corruption("depth_scale", "depth sensor", (0.5, 1.0, 2.0, 3.0, 5.0), "%",
-               "every depth {level:g} % too far (a scale error)", _depth_scale, measurement_only=True),
+               "every depth {level:g} % too far (a scale error)", measure=_depth_only(_depth_scale)),
     Corruption("specular", "reflections", (0.03, 0.06, 0.10, 0.15, 0.22), "",
                "highlights on {level:.0%} of the parts' pixels where they face the camera: no depth in their core, "
-               "1-3 cm too far at their rim, saturated colour", _specular, needs=("colour",)),
+               "1-3 cm too far at their rim, saturated colour", measure=_specular, needs=("colour",)),
     Corruption("focal_length", "calibration", (1.0, 2.0, 3.0, 5.0, 8.0), "%",
-               "the method is given fx and fy {level:g} % too large (the images are unchanged)", _focal, measurement_only=True),
+               "the method is given fx and fy {level:g} % too large (the images are unchanged)", measure=_depth_only(_focal)),
     Corruption("principal_point", "calibration", (2.0, 4.0, 8.0, 12.0, 20.0), "px",
-               "the method is given a principal point {level:g} px off, in a random direction", _principal_point, measurement_only=True),
+               "the method is given a principal point {level:g} px off, in a random direction", measure=_depth_only(_principal_point)),
     Corruption("colour_registration", "calibration", (1.0, 2.0, 4.0, 6.0, 10.0), "px",
                "the colour image {level:g} px out of registration with the depth, in a random direction",
-               _colour_shift, needs=("colour",), colour_only=True),
+               colour=_colour_shift, needs=("colour",)),
     Corruption("darker", "lighting and colour", (-0.5, -1.0, -1.5, -2.0, -2.5), "EV",
-               "exposure {level:+g} EV (clipped)", _exposure, needs=("colour",), colour_only=True),
+               "exposure {level:+g} EV (clipped)", colour=_exposure, needs=("colour",)),
     Corruption("brighter", "lighting and colour", (0.5, 1.0, 1.5, 2.0, 2.5), "EV",
-               "exposure {level:+g} EV (highlights clip at white)", _exposure, needs=("colour",), colour_only=True),
+               "exposure {level:+g} EV (highlights clip at white)", colour=_exposure, needs=("colour",)),
     Corruption("white_balance", "lighting and colour", (4500.0, 3800.0, 3200.0, 2700.0, 2200.0), "K",
-               "light of {level:.0f} K with the camera balanced for 6,500 K daylight", _white_balance, needs=("colour",), colour_only=True),
+               "light of {level:.0f} K with the camera balanced for 6,500 K daylight", colour=_white_balance, needs=("colour",)),
     Corruption("low_light", "lighting and colour", (1.0, 2.0, 3.0, 4.0, 5.0), "stops",
-               "{level:g} stops less light, gained back: shot and read noise of a 4,000 e- sensor", _low_light,
-               needs=("colour",), colour_only=True),
+               "{level:g} stops less light, gained back: shot and read noise of a 4,000 e- sensor", colour=_low_light,
+               needs=("colour",)),
     Corruption("motion_blur", "lighting and colour", (3, 5, 9, 13, 19), "px",
-               "the colour image blurred along a random direction over {level} px (camera motion)", _motion_blur,
-               needs=("colour",), colour_only=True),
+               "the colour image blurred along a random direction over {level} px (camera motion)", colour=_motion_blur,
+               needs=("colour",)),
     Corruption("occlusion", "occlusion", (0.10, 0.20, 0.30, 0.45, 0.60), "",
                "a flat plate 2 cm in front covers {level:.0%} of the target's visible pixels (labelled background there)",
-               _occlusion, needs=("target",)),
+               measure=_occlusion, needs=("target",)),
 )}
 FAMILIES = tuple(dict.fromkeys(c.family for c in CORRUPTIONS.values()))
 
@@ -438,27 +503,70 @@ def check_severity(severity: int) -> int:
 
 def missing_input(c: Corruption, sample: Sample) -> str | None:
     """What ``sample`` lacks that ``c`` needs (None: nothing)."""
-    if "colour" in c.needs and (sample.rgb is None or sample.rgb.ndim != 3 or int(sample.rgb.max()) == int(sample.rgb.min())):
+    if "colour" in c.needs and not has_colour(sample.rgb):
         return f"{c.name} needs a colour image, and {sample.source} has none (a constant image)"
-    if "target" in c.needs and not ((sample.labels == sample.part_label(sample.target)) & (sample.depth_m > 0)).any():
-        return None  # an occluder over a target that is not visible changes nothing: that sample stays clean
-    return None
+    return None  # "target": an occluder over a target that is not visible changes nothing (the sample stays clean)
 
 
-def measurement_hook(name: str, severity: int, seed: int, sample_id: str, kit, step: int, index: int):
-    """For a corruption of the depth or the intrinsics alone: ``hook(depth, K, labels) -> (depth,
-    K, labels)`` as a reader applies it before back-projecting (the same bytes as :func:`corrupt`)."""
-    c = get_corruption(name)
-    if not c.measurement_only:
-        raise CorruptionError(f"{name} changes more than the depth and the intrinsics")
+def has_colour(rgb: np.ndarray | None) -> bool:
+    """An (H, W, 3) image that is not one constant value (a depth camera's placeholder)."""
+    if rgb is None or rgb.ndim != 3:
+        return False
+    flat = rgb.reshape(-1)
+    sparse = flat[::101]  # almost always settles it without a pass over the image
+    return bool(sparse.min() != sparse.max() or flat.min() != flat.max())
 
-    def hook(depth, K, labels):
-        stub = Sample(id=sample_id, step=step, index=index, kit=kit, rgb=None, depth_m=depth, K=K, T_cam_part={},
-                      labels=labels, source=sample_id)
-        out = c.apply(stub, c.level(severity), _rng(sample_id, name, severity, seed))
+
+class ReadThrough:
+    """One sample's corruption as a reader applies it (``Dataset._sample(..., measured=this)``):
+
+    - ``this(depth, K, labels)`` on the reading thread, before the back-projection: the depth,
+      intrinsics and labels the corruption makes (unchanged for a colour corruption);
+    - ``this.colour(rgb)`` on the thread that decodes the colour image (None unless the corruption
+      is of the colour alone); a constant image is left as it is, for :meth:`finish` to name;
+    - ``this.finish(sample)`` after the read: raises CorruptionError for what the sample lacks,
+      paints what the depth corruption paints (highlights, an occluder) into the sample's own
+      image and says whether it did (so a cloud made before must take the new colours).
+
+    The same bytes as :func:`corrupt` on the clean sample: the same draws in the same order.
+    """
+
+    def __init__(self, name: str, severity: int, seed: int, sample_id: str, kit, step: int, index: int) -> None:
+        self.corruption = c = get_corruption(name)
+        self.severity, self.seed = check_severity(severity), int(seed)
+        self._level = c.level(self.severity)
+        self._rng = _rng(sample_id, c.name, self.severity, self.seed)
+        self._id, self._kit, self._step, self._index = sample_id, kit, step, index
+        self._paint: Paint | None = None
+        self._colourless = False  # the colour corruption met a constant image
+        self.colour = self._colour if c.colour is not None else None
+
+    def __call__(self, depth, K, labels):
+        c = self.corruption
+        if c.measure is None:
+            return depth, K, labels
+        stub = Sample(id=self._id, step=self._step, index=self._index, kit=self._kit, rgb=None, depth_m=depth, K=K,
+                      T_cam_part={}, labels=labels, source=self._id)
+        out, self._paint = c.measure(stub, self._level, self._rng)
         return out.depth_m, out.K, out.labels
 
-    return hook
+    def _colour(self, rgb: np.ndarray) -> np.ndarray:
+        if not has_colour(rgb):
+            self._colourless = True
+            return rgb
+        return self.corruption.colour(rgb, self._level, self._rng)
+
+    def finish(self, sample: Sample) -> bool:
+        c = self.corruption
+        missing = missing_input(c, _with(sample, rgb=None)) if self._colourless else \
+            missing_input(c, sample) if self._paint is not None else None
+        if missing is not None:
+            raise CorruptionError(missing)
+        sample.extras = {**sample.extras, "corruption": {"name": c.name, "severity": self.severity, "seed": self.seed}}
+        if self._paint is None:
+            return False
+        sample.rgb = self._paint(sample.rgb)
+        return True
 
 
 def corrupt(sample: Sample, name: str, severity: int, seed: int = 0) -> Sample:

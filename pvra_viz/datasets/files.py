@@ -97,6 +97,13 @@ def read_rgb(path: Path) -> np.ndarray:
     return rgb_from_decoded(img, path)
 
 
+def decode_rgb(path: Path, then=None) -> np.ndarray:
+    """:func:`read_rgb`, then ``then(rgb)`` on the same thread (a colour corruption, applied where the
+    image decodes so that it overlaps the depth work of the reading thread)."""
+    rgb = read_rgb(path)
+    return rgb if then is None else then(rgb)
+
+
 def rgb_from_decoded(img: np.ndarray, path: Path) -> np.ndarray:
     if img.dtype != np.uint8:
         raise SampleError(f"{path}: RGB image must be 8-bit, got {img.dtype}")

@@ -38,6 +38,11 @@ def _normal_table() -> np.ndarray:
 _NORMAL_TABLE = _normal_table()
 
 
+def normal_quantiles() -> np.ndarray:
+    """(256,) float32: the unit-variance normal value that :func:`fast_normal` gives random byte b."""
+    return _NORMAL_TABLE.reshape(-1)
+
+
 def fast_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     """Zero-mean unit-variance float32 noise: 8 random bits per value through the inverse normal CDF
     (256 levels, tails at 2.9 sigma) - several times faster than ``standard_normal`` for images,

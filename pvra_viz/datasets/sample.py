@@ -376,6 +376,40 @@ def normal_image(depth: np.ndarray, K: np.ndarray, rel_jump: float = 0.025) -> n
     return cv2.merge([nx * inv, ny * inv, nz * inv])
 
 
+def facing_at(z: np.ndarray, K: np.ndarray, idx: np.ndarray, rel_jump: float = 0.025) -> np.ndarray:
+    """How much the surface faces the camera at flat pixel indices ``idx`` of depth image ``z``: the
+    cosine between the normal of :func:`normal_image` and the pixel's ray (1: straight at the
+    camera). The same float32 arithmetic on the pixels asked for alone, so the same values at a
+    fraction of the cost of the whole image's normals."""
+    import cv2
+
+    H, W = z.shape
+    padded = cv2.copyMakeBorder(z, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)  # outside = no depth
+    flat = padded.reshape(-1)
+    r, c = np.divmod(idx, W)
+    p = (r + 1) * (W + 2) + (c + 1)
+    zc = flat[p]
+    thr = zc * np.float32(rel_jump)
+
+    def derivative(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+        # normal_image's rule: central where both neighbours are within rel_jump * z, one-sided
+        # where one is, 0 where none is.
+        da, db = zc - before, after - zc
+        fa, fb = np.abs(da) < thr, np.abs(db) < thr
+        return (da * fa + db * fb) * _ONE_OVER_COUNT[fa.view(np.uint8) + fb.view(np.uint8)]
+
+    z_u = derivative(flat[p - 1], flat[p + 1])
+    z_v = derivative(flat[p - (W + 2)], flat[p + (W + 2)])
+    fx, fy, cx, cy = (np.float32(K[0, 0]), np.float32(K[1, 1]), np.float32(K[0, 2]), np.float32(K[1, 2]))
+    uu, vv = c.astype(np.float32) - cx, r.astype(np.float32) - cy
+    nx, ny = fx * z_u, fy * z_v
+    nz = -(zc + uu * z_u + vv * z_v)
+    inv = np.float32(1) / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), np.float32(1e-12))
+    u, v = uu / fx, vv / fy
+    norm = np.sqrt(u ** 2 + v ** 2 + 1)
+    return -((nx * inv) * u + (ny * inv) * v + nz * inv) / norm
+
+
 def backproject(K: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
     """(N, 3) float32 optical-frame points of pixels (u, v) (pixel centres at integers) at depth z."""
     fx, fy, cx, cy, s = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(K[0, 1])
@@ -484,7 +518,9 @@ class Dataset(ABC):
         """Read one sample and, if ``cloud`` = (n_points, seed, normals, background_grid_points), its point
         cloud too (``cloud_geometry(depth, K, labels, lut, *cloud)``). ``measured(depth, K, labels) ->
         (depth, K, labels)``: applied to what was read before the back-projection and the sample are
-        made (a corruption of the depth sensor or the calibration, still overlapping the RGB decode)."""
+        made (a corruption of the depth sensor or the calibration, still overlapping the RGB decode);
+        its attribute ``colour`` (``rgb -> rgb`` or None), if it has one, is applied to the colour
+        image on the thread that decodes it (a corruption of the colour alone)."""
 
     def __len__(self) -> int:
         return sum(self.count(s) for s in self.steps)

@@ -143,7 +143,8 @@ class SixDAPoseDataset(Dataset):
 
     def _read(self, step: int, index: int, name: int, st: _Stage, cloud, measured=None):
         rgb_path = st.path / "rgb" / f"{name}.png"
-        rgb_job = files.background(files.decode_image, rgb_path, "RGB image")  # decodes while the rest is read
+        # Decodes (and takes a colour corruption) while the rest is read.
+        rgb_job = files.background(files.decode_rgb, rgb_path, getattr(measured, "colour", None))
         try:
             return self._read_rest(step, index, name, st, rgb_path, rgb_job, cloud, measured)
         finally:
@@ -185,7 +186,7 @@ class SixDAPoseDataset(Dataset):
         labels = files.read_label_npy(seg_path, None, len(self.kit.order))
         rgb = None
         if depth_raw.ndim != 2 or depth_raw.shape != labels.shape:  # the RGB image says which one is wrong
-            rgb = files.rgb_from_decoded(rgb_job.result(), rgb_path)
+            rgb = rgb_job.result()
             depth = files.depth_from_decoded(depth_raw, depth_path, rgb.shape[:2], depth_scale, like=rgb_path)
             labels = files.read_label_npy(seg_path, rgb.shape[:2], len(self.kit.order))
         depth = files.depth_from_decoded(depth_raw, depth_path, labels.shape, depth_scale)
@@ -194,7 +195,7 @@ class SixDAPoseDataset(Dataset):
         # Depth and labels agree: back-project while the RGB image is still being decoded.
         geom = None if cloud is None else cloud_geometry(depth, K, labels, role_lut(self.kit, step), *cloud)
         if rgb is None:
-            rgb = files.rgb_from_decoded(rgb_job.result(), rgb_path)
+            rgb = rgb_job.result()
         if rgb.shape[:2] != depth.shape:
             raise SampleError(f"{rgb_path}: RGB image is {rgb.shape[1]}x{rgb.shape[0]}, but its depth image and label "
                               f"map are {depth.shape[1]}x{depth.shape[0]}")

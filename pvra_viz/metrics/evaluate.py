@@ -209,9 +209,11 @@ _WORKER: dict = {}
 
 def _worker_init(root: str, kit, split: str | None, specs: list[str], allow_plugins: bool,
                  corruption: tuple[str, int, int] | None = None) -> None:
+    from pvra_viz.allocator import keep_freed_memory
     from pvra_viz.datasets import open_dataset
     from pvra_viz.predictors.methods import resolve_methods
 
+    keep_freed_memory()  # as the parent command has it (a spawned worker starts with malloc's defaults)
     dataset = open_dataset(root, kit=kit, split=split)
     if corruption is not None:  # the parent's dataset was read through a corruption: so is the worker's
         from pvra_viz.datasets.corrupted import CorruptedDataset

@@ -228,22 +228,55 @@ def test_a_corrupted_dataset_keeps_ids_and_ground_truth_and_gives_the_corrupted_
     _, clean_cloud = ds.sample_with_cloud(*key)
     assert len(cloud) == int((corrupted.depth_m > 0).sum()) < 0.7 * len(clean_cloud)
     assert cd.spec == "holes_random:5" and "holes_random:5" in repr(cd)
-    # A depth or calibration corruption is applied inside the reader: the same bytes as corrupt().
-    for name in ("depth_noise", "focal_length", "holes_blobs"):
-        inside = CorruptedDataset(ds, name, 4, seed=3).sample(*key)
+    assert cd.sample_with_cloud(*key)[0].extras["corruption"] == {"name": "holes_random", "severity": 5, "seed": 0}
+
+
+@pytest.mark.parametrize("name", list(CORRUPTIONS))
+def test_the_reader_applies_each_corruption_where_it_is_cheapest_with_the_bytes_of_corrupt(tiny_dataset, name):
+    """Depth and intrinsics before the back-projection, colour on the decoding thread, what a depth
+    corruption paints after: whatever the path, the sample and its cloud are those of corrupt()."""
+    ds = tiny_dataset
+    for key in list(ds.keys())[:2]:
+        inside, cloud = CorruptedDataset(ds, name, 4, seed=3).sample_with_cloud(*key, n_points=400, seed=2)
         outside = corrupt(ds.sample(*key), name, 4, seed=3)
-        np.testing.assert_array_equal(inside.depth_m, outside.depth_m)
-        np.testing.assert_array_equal(inside.K, outside.K)
-        s2, cloud = CorruptedDataset(ds, name, 4, seed=3).sample_with_cloud(*key, n_points=400)
-        np.testing.assert_allclose(cloud.xyz, outside.point_cloud(n_points=400).xyz)
-        assert s2.extras["corruption"]["name"] == name
-    # A colour-only corruption keeps the reader's cloud and recolours it: the same as made anew.
-    dark = CorruptedDataset(ds, "darker", 4)
-    sample, cloud = dark.sample_with_cloud(*key, n_points=500, seed=2)
-    again = sample.point_cloud(n_points=500, seed=2)
-    np.testing.assert_array_equal(cloud.pixel, again.pixel)
-    np.testing.assert_array_equal(cloud.rgb, again.rgb)
-    np.testing.assert_allclose(cloud.xyz, again.xyz)
+        for attr in ("rgb", "depth_m", "K", "labels"):
+            np.testing.assert_array_equal(getattr(inside, attr), getattr(outside, attr), err_msg=f"{name} {attr}")
+        again = outside.point_cloud(n_points=400, seed=2)
+        np.testing.assert_array_equal(cloud.pixel, again.pixel)
+        np.testing.assert_array_equal(cloud.rgb, again.rgb)  # a painted pixel's new colour is in the cloud too
+        np.testing.assert_array_equal(cloud.role, again.role)
+        np.testing.assert_allclose(cloud.xyz, again.xyz)
+        assert inside.extras["corruption"] == {"name": name, "severity": 4, "seed": 3}
+        np.testing.assert_array_equal(CorruptedDataset(ds, name, 4, seed=3).sample(*key).rgb, outside.rgb)
+
+
+def test_facing_at_is_normal_image_facing_on_the_pixels_asked_for(kit):
+    from pvra_viz.datasets.sample import facing_at, normal_image
+
+    s = frame(kit)
+    z = s.depth_m.copy()
+    z[BOX] += np.linspace(0, 0.03, BOX[1].stop - BOX[1].start, dtype=np.float32)[None, :]  # a slanted target
+    z[100:104, 150:160] = 0  # a hole: one-sided and no derivatives around it
+    n = normal_image(z, s.K)
+    u = (np.arange(W, dtype=np.float32) - np.float32(s.K[0, 2])) / np.float32(s.K[0, 0])
+    v = (np.arange(H, dtype=np.float32) - np.float32(s.K[1, 2])) / np.float32(s.K[1, 1])
+    norm = np.sqrt(u[None, :] ** 2 + v[:, None] ** 2 + 1)
+    whole = -(n[..., 0] * u[None, :] + n[..., 1] * v[:, None] + n[..., 2]) / norm
+    idx = np.random.default_rng(0).choice(H * W, 5000, replace=False)
+    np.testing.assert_array_equal(facing_at(z, s.K, idx), whole.reshape(-1)[idx])
+    # The flat table's normal is the optical axis: its cosine with a pixel's ray is 1 / |ray|.
+    table = np.array([5 * W + 5, 120 * W + 100])
+    np.testing.assert_allclose(facing_at(z, s.K, table), 1 / norm.reshape(-1)[table], rtol=1e-5)
+    assert facing_at(z, s.K, np.array([120 * W + 160]))[0] < 0.96  # the slanted target faces away (18 degrees)
+
+
+def test_first_stable_is_a_stable_argsort_cut_short():
+    from pvra_viz.datasets.corruptions import _first_stable
+
+    rng = np.random.default_rng(1)
+    values = rng.integers(0, 20, 3000).astype(np.float32)  # many ties
+    for n in (0, 1, 7, 150, 2999, 3000, 5000):
+        np.testing.assert_array_equal(_first_stable(values, n), np.argsort(values, kind="stable")[:n])
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,8 @@ Two conditions:
   ``--drawn`` switches of each kind (default 8).
 - *server only*: the view hidden in the browser: every message is still built and sent to the
   connected browser, which no longer draws the points (a GPU browser would not use the CPU for
-  that). ``--samples`` switches of each kind (default 24).
+  that). ``--samples`` switches of each kind (default 24), and as many steps of the Severity
+  slider under the ``depth_noise`` corruption (issue 28: no more server time than Next).
 
 Also measures what the browser spends on the view, as shipped ("Points shown" at its default: every
 pixel of the step's target and base, and of the rest a grid of at most 120k of the image's pixels,
@@ -51,7 +52,7 @@ from bench._common import (Budget, add_budget_options, chromium_cpu_s, dataset_v
 
 KEYS = ("total", "load", "points", "ground_truth", "images", "info")
 PAGE_W, PAGE_H = 1100, 760
-CONDITIONS = ("next", "jump", "next_server_only", "jump_server_only")
+CONDITIONS = ("next", "jump", "next_server_only", "jump_server_only", "severity_server_only")
 
 
 def main() -> int:
@@ -87,9 +88,19 @@ def main() -> int:
             for key in KEYS if timings else ():
                 extra = {}
                 if key == "total":
-                    extra = dict(goal_ms=15 if label.startswith("next") else 30, points_shown=got["points_shown"],
+                    extra = dict(goal_ms=15 if label.startswith(("next", "severity")) else 30, points_shown=got["points_shown"],
                                  thread_cpu_ms=round(float(np.median([t["thread_cpu"] for t in timings])), 2))
                 emit_timings(f"dataset_view_{label}_{key}_ms", [t[key] for t in timings], resolution="640x480", **extra)
+        if runs["severity_server_only"] and runs["next_server_only"]:
+            # Issue 28: a step of the Severity slider costs no more server time than Next: the CPU
+            # time of the switching thread (its work) and the wall time (which a background
+            # load on the other core can stretch), each against Next's in the same run.
+            for what, key in (("cpu", "thread_cpu"), ("wall", "total")):
+                severity = float(np.median([t[key] for t in runs["severity_server_only"]]))
+                next_ = float(np.median([t[key] for t in runs["next_server_only"]]))
+                emit(f"dataset_view_severity_step_vs_next_{what}", severity / next_, "ratio", digits=3,
+                     reference=f"Next {next_:.1f} ms ({what}, server only)", severity_ms=round(severity, 1),
+                     goal="ratio <= 1.0", corruption="depth_noise")
         if "recolour_ms" in got:
             emit("dataset_view_toggle_layer_ms", got["toggle_ms"], "ms")
             emit("dataset_view_recolour_ms", got["recolour_ms"], "ms", digits=2, points=got["points_shown"])
@@ -166,6 +177,18 @@ def switch_all(args, budget: Budget, session, panel, runs: dict, got: dict) -> N
     # The first is a jump from the last drawn one, not a Next.
     switch_times("next_server_only", keys, 0.05, jump=False, skip_first=True)
     switch_times("jump_server_only", jumps, 0.05, jump=True)
+    # Severity steps under a corruption (the view still hidden): each a step of the slider, as a
+    # person drags it, after the tab's loader is idle (as for Next).
+    panel.corruption.value = "depth_noise"  # severity 3: a jump, not timed
+    for severity in ([4, 5, 4, 3, 2, 1, 2, 3] * args.samples)[: args.samples]:
+        time.sleep(0.05)
+        idle_worker(forget=False)
+        cpu0 = time.thread_time()
+        panel.severity.value = severity
+        timings = dict(panel.shown.timings_ms)
+        timings["thread_cpu"] = (time.thread_time() - cpu0) * 1e3
+        runs["severity_server_only"].append(timings)
+    panel.corruption.value = "none (clean)"
     # A display toggle: must not reload anything.
     t0 = time.perf_counter()
     panel.toggles["CAD models"].value = False

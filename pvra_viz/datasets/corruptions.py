@@ -160,14 +160,22 @@ def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
     near and the far side (a time-of-flight or stereo sensor averaging both)."""
     z = np.ascontiguousarray(s.depth_m, dtype=np.float32)
     band = _band(depth_edges(z, EDGE_JUMP_M), 2) & (z > 0)
-    idx = np.flatnonzero(band)  # draws for the band's pixels only: a few thousand, not the frame
+    idx = np.flatnonzero(band)  # draws for the band's pixels only, not for the frame
     idx = idx[rng.random(idx.size, dtype=np.float32) < np.float32(fraction)]
     a = rng.random(idx.size, dtype=np.float32)
+    if not idx.size:
+        return _with(s, depth_m=z.copy())
     # The far and near side: the largest depth and the smallest valid one in the pixel's 5x5
-    # window (whole-frame morphology: the band holds tens of thousands of pixels).
+    # window, by morphology on the chosen pixels' box (2 px wider: every window lies inside it).
+    H, W = z.shape
+    r, c = np.divmod(idx, W)
+    rows = slice(max(int(r.min()) - 2, 0), min(int(r.max()) + 3, H))
+    cols = slice(max(int(c.min()) - 2, 0), min(int(c.max()) + 3, W))
+    crop = np.ascontiguousarray(z[rows, cols])
+    at = (r - rows.start) * crop.shape[1] + (c - cols.start)
     k = np.ones((5, 5), np.uint8)
-    flat_far = cv2.dilate(z, k).reshape(-1)[idx]
-    flat_near = cv2.erode(np.where(z > 0, z, np.float32(1e9)), k).reshape(-1)[idx]
+    flat_far = cv2.dilate(crop, k).reshape(-1)[at]
+    flat_near = cv2.erode(np.where(crop > 0, crop, np.float32(1e9)), k).reshape(-1)[at]
     out = z.copy()
     flat_out = out.reshape(-1)
     flat_near = np.where(flat_near > 1e8, flat_out[idx], flat_near)

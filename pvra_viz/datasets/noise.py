@@ -59,9 +59,12 @@ def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
     """(H, W) bool: pixels whose 3x3 neighbourhood spans more than ``jump + 2 % of z`` in depth, or
     mixes pixels with and without depth (a discontinuity and the pixels on both sides of it)."""
     z = np.ascontiguousarray(depth, dtype=np.float32)
-    hi = cv2.dilate(z, _K3)
+    spread = cv2.dilate(z, _K3)
     lo = cv2.erode(z, _K3)
-    edge = (hi - lo) > (np.float32(jump) + np.float32(0.02) * z)
+    np.subtract(spread, lo, out=spread)  # in place: a frame's temporaries cost page faults
+    limit = np.multiply(z, np.float32(0.02), out=lo)
+    limit += np.float32(jump)
+    edge = spread > limit
     valid = (z > 0).view(np.uint8)
     edge |= cv2.dilate(valid, _K3) != cv2.erode(valid, _K3)
     return edge

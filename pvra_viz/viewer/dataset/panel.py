@@ -48,7 +48,8 @@ MAX_POINTS_SHOWN = 500_000
 LAYER_TOGGLES = {"Points": "points", "Target box": "target_box", "Assembly box": "assembly_box",
                  "CAD models": "cad", "Target ghost (assembled)": "ghost", "Keypoints": "keypoints", "Camera": "camera"}
 PANEL_IMAGE_WIDTH = 320
-PREFETCH_KEEP = 6  # samples kept loaded per tab (about 10 MB each): the current one, its neighbours, the last ones seen
+PREFETCH_KEEP = 8  # samples kept loaded per tab (about 10 MB each): the current one, its neighbours (in the
+# dataset and, under a corruption, in severity), the last ones seen
 # The frustum's photo is drawn only while it takes less than this share of the view's height:
 # seen from the sample's camera (where the view opens) it would hide the whole scene.
 CAMERA_IMAGE_MAX_COVER = 0.3
@@ -435,8 +436,21 @@ class DatasetPanel:
     def _prefetch_neighbours(self, step: int, index: int) -> None:
         count = self.dataset.count(step)
         keys = [(step, i) for i in (index + 1, index - 1) if 0 <= i < count]
-        self.prefetcher.prefetch(self.dataset, keys, self._points_choice())
+        points = self._points_choice()
+        self.prefetcher.prefetch(self.dataset, keys, points)
         self.predictions.prefetch(keys)
+        # Under a corruption, the sample at the severities next to the shown one are neighbours too:
+        # a step of the Severity slider then finds its sample loaded, as Next does (after Next's).
+        spec = self.corruption_spec()
+        if spec is not None and self.clean_dataset is not None:
+            for severity in (spec["severity"] + 1, spec["severity"] - 1):
+                if 1 <= severity <= 5:
+                    other = self._read_through_at(severity)
+                    self.prefetcher.prefetch(other, [(step, index)], points)
+
+    def _read_through_at(self, severity: int):
+        """The opened dataset read through the chosen corruption at ``severity`` (shared, as the app keeps it)."""
+        return self.app.read_through(self.clean_dataset, {**self.corruption_spec(), "severity": severity})
 
     def _show_error(self, step: int, index: int, error: Exception) -> None:
         self.shown.error = str(error)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pvra_viz import geometry
 from pvra_viz.datasets import files
 from pvra_viz.datasets.sample import DatasetError, SampleError
 
@@ -25,6 +26,7 @@ class Frame:
     depth_m: np.ndarray
     K: np.ndarray
     scene: Path
+    T_world_cam: np.ndarray | None = None  # the camera's pose (scene_camera.json's cam_R_w2c / cam_t_w2c), if given
 
 
 class Recording:
@@ -82,4 +84,7 @@ class Recording:
         depth_path = scene / "depth" / f"{image:06d}.png"
         depth = files.depth_from_decoded(files.decode_image(depth_path, "depth image"), depth_path, rgb.shape[:2],
                                          scale, like=rgb_path)
-        return Frame(f"{step:06d}/{image:06d}", step, image, self.kit, rgb, depth, K, scene)
+        T_world_cam = None
+        if isinstance(cam, dict) and "cam_R_w2c" in cam:  # BOP's w2c maps the world into the camera
+            T_world_cam = geometry.invert_T(files.pose_mm(cam, "cam_R_w2c", "cam_t_w2c", where))
+        return Frame(f"{step:06d}/{image:06d}", step, image, self.kit, rgb, depth, K, scene, T_world_cam)

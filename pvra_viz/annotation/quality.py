@@ -34,6 +34,17 @@ class DepthAgreement:
     rendered: int             # the model's pixels in the image
     agreeing: np.ndarray      # (H, W) bool
     contradicting: np.ndarray  # (H, W) bool: the pixels to draw in a contrasting colour
+    tolerance_mm: float = TOLERANCE_MM
+
+    @property
+    def cost_mm(self) -> float | None:
+        """The mean distance between the depth and the pose over the pixels the depth decides, a
+        contradicting pixel counted at the tolerance: lower is a better fit (it weighs the agreement
+        and the residual in one number, to choose between two poses of one part)."""
+        n_agree, n_contra = int(self.agreeing.sum()), int(self.contradicting.sum())
+        if not n_agree + n_contra:
+            return None
+        return ((self.residual_mm or 0.0) * n_agree + self.tolerance_mm * n_contra) / (n_agree + n_contra)
 
     def summary(self) -> str:
         if self.agreement is None:
@@ -59,4 +70,4 @@ def depth_agreement(caster: ModelCaster, T_cam_part: np.ndarray, K: np.ndarray, 
     return DepthAgreement(agreement=n_agree / decided if decided else None,
                           residual_mm=float(np.abs(diff[agreeing]).mean()) if n_agree else None,
                           visib_fract=float(info.entry["visib_fract"]), rendered=int(rendered.sum()),
-                          agreeing=agreeing, contradicting=contradicting)
+                          agreeing=agreeing, contradicting=contradicting, tolerance_mm=tolerance_mm)

@@ -58,6 +58,10 @@ class Snapper:
 
     def agreement(self, sample, part_name: str, T_cam_part: np.ndarray) -> float | None:
         """The share of the part's pixels whose depth agrees with the pose (quality.py)."""
+        return self.quality(sample, part_name, T_cam_part).agreement
+
+    def quality(self, sample, part_name: str, T_cam_part: np.ndarray):
+        """The pose's :class:`~pvra_viz.annotation.quality.DepthAgreement` with the sample's depth."""
         from pvra_viz.annotation.quality import depth_agreement
         from pvra_viz.datasets.gt_info import ModelCaster
 
@@ -65,7 +69,7 @@ class Snapper:
         part = sample.kit.parts[part_name]
         if caster is None or caster[0] is not part:
             caster = self._casters[part_name] = (part, ModelCaster.of_mesh(part.mesh))
-        return depth_agreement(caster[1], T_cam_part, sample.K, sample.depth_m).agreement
+        return depth_agreement(caster[1], T_cam_part, sample.K, sample.depth_m)
 
     def table_plane(self, sample) -> np.ndarray | None:
         """The frame's table plane (n, d; n . p + d = 0), found once per depth image: its points
@@ -117,12 +121,51 @@ class Snapper:
             xyz = xyz[xyz @ plane[:3] + plane[3] > self.settings.table_distance_m]
         return xyz
 
-    def snap(self, sample, part_name: str, T_cam_part: np.ndarray) -> SnapResult:
+    def snap(self, sample, part_name: str, T_cam_part: np.ndarray, search: bool = True) -> SnapResult:
+        """The pose of ``part_name`` fitted to the depth from ``T_cam_part``. ``search=False``: the
+        fine pass alone, for a pose already within a few millimetres (one carried to another
+        image through the camera poses); the bounds and the depth's veto are the same."""
         s = self.settings
         T0 = np.asarray(T_cam_part, float)
         part = sample.kit.parts[part_name]
         model = self.refiner.icp.model(part)
         d = model.diameter_m
+        T, info, n = T0, {}, 0
+        before = after = None
+        if search:
+            T, after, before, info, n = self._search(sample, part_name, T0, d)
+        else:
+            xyz = self.observed_near(sample, part_name, T0, s.refine_near * d)
+            n = len(xyz)
+            T_new, info = self.refiner.refine(sample, part_name, xyz, T0, s.refine)
+            before = info.get("score_before")
+            if info.get("kept"):
+                T, after = T_new, info.get("score_after")
+        from pvra_viz.kits.symmetry import symmetry_axis
+
+        sym = symmetry_axis(part)
+        axis, point = (sym[0], sym[1]) if sym is not None else (np.array([0.0, 0.0, 1.0]), part.mesh.bounding_box.centroid)
+        move = axis_move_m(T, T0, axis, point, d / 2)
+        if T is T0:
+            note = f"not moved: {info.get('reason', 'no better fit')} ({n} points)"
+            return SnapResult(T0, False, 0.0, n, before, after, note)
+        if move > s.max_move * d:
+            return SnapResult(T0, False, move, n, before, after,
+                              f"refused: it would move the part {move * 1000:.0f} mm (more than the bound, "
+                              f"{s.max_move:g} d = {s.max_move * d * 1000:.0f} mm)")
+        # The fit score counts the points near the model, whoever's they are: a part mostly hidden
+        # under others can fit its neighbours better than its own few pixels. The depth decides.
+        was, now = self.agreement(sample, part_name, T0), self.agreement(sample, part_name, T)
+        if was is not None and (now is None or now < was - s.agreement_drop):
+            return SnapResult(T0, False, move, n, before, after,
+                              f"refused: the depth agrees less after it ({0 if now is None else now:.0%} of the "
+                              f"part's pixels, {was:.0%} before)")
+        return SnapResult(T, True, move, n, before, after, f"snapped: moved {move * 1000:.1f} mm on {n} points")
+
+    def _search(self, sample, part_name: str, T0: np.ndarray, d: float):
+        """The coarse multi-start fit from a drop, then the fine pass: (pose, score after, score
+        before, the last refinement's info, points fitted); the pose is ``T0`` where nothing fit better."""
+        s = self.settings
         T, info, n = T0, {}, 0
         before = after = None
         # The coarse pass must reach as far as a drop can be off (near_m), whatever the part's
@@ -153,23 +196,4 @@ class Snapper:
                 T, after = T_new, info.get("score_after")
         elif best is not None:
             info = best[2]
-        from pvra_viz.kits.symmetry import symmetry_axis
-
-        sym = symmetry_axis(part)
-        axis, point = (sym[0], sym[1]) if sym is not None else (np.array([0.0, 0.0, 1.0]), part.mesh.bounding_box.centroid)
-        move = axis_move_m(T, T0, axis, point, d / 2)
-        if T is T0:
-            note = f"not moved: {info.get('reason', 'no better fit')} ({n} points)"
-            return SnapResult(T0, False, 0.0, n, before, after, note)
-        if move > s.max_move * d:
-            return SnapResult(T0, False, move, n, before, after,
-                              f"refused: it would move the part {move * 1000:.0f} mm (more than the bound, "
-                              f"{s.max_move:g} d = {s.max_move * d * 1000:.0f} mm)")
-        # The fit score counts the points near the model, whoever's they are: a part mostly hidden
-        # under others can fit its neighbours better than its own few pixels. The depth decides.
-        was, now = self.agreement(sample, part_name, T0), self.agreement(sample, part_name, T)
-        if was is not None and (now is None or now < was - s.agreement_drop):
-            return SnapResult(T0, False, move, n, before, after,
-                              f"refused: the depth agrees less after it ({0 if now is None else now:.0%} of the "
-                              f"part's pixels, {was:.0%} before)")
-        return SnapResult(T, True, move, n, before, after, f"snapped: moved {move * 1000:.1f} mm on {n} points")
+        return T, after, before, info, n

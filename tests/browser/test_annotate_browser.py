@@ -15,7 +15,7 @@ import pytest
 
 from pvra_viz import roles
 from pvra_viz.metrics.mssd import mssd_m
-from tests.annotation.capture import import_capture, true_pose
+from tests.annotation.capture import import_capture, moving_camera, true_pose  # noqa: F401  (a fixture)
 from tests.browser.helpers import hue_mask, project, render, wait_until
 from tests.browser.test_view_defaults import _keep_page
 from tests.datasets.conftest import nema17_bop, nema17_kit, nema17_spec_path  # noqa: F401  (fixtures)
@@ -121,3 +121,39 @@ def test_annotate_a_captured_frame_from_a_click(app_factory, open_page, capture)
     sample = open_dataset(capture["out"]).sample(3, panel.frame.image)
     assert set(sample.T_cam_part) == {"Nema17", "sun_gear", "housing"}
     assert (sample.labels == kit.order.index("housing") + 1).sum() > 50
+
+
+def test_propagate_from_the_page_and_go_to_the_flagged_image(app_factory, open_page, moving_camera, tmp_path):  # noqa: F811
+    """The first image annotated, *Propagate to the scene* in the page carries its poses to the
+    scene's other images; the one whose recorded camera pose is 4 cm off is flagged, and *Next
+    flagged image* shows it with the reason in its meter."""
+    from tests.annotation.capture import unannotated_copy
+
+    step = 3
+    root, truth = unannotated_copy(moving_camera, tmp_path, step)
+    scene_dir = root / "train" / f"{step:06d}"
+    cams = json.loads((scene_dir / "scene_camera.json").read_text())
+    images = sorted(int(k) for k in cams)
+    bad = images[2]
+    cams[str(bad)]["cam_t_w2c"][0] -= 40.0
+    (scene_dir / "scene_camera.json").write_text(json.dumps(cams))
+    app = app_factory(annotate_data=root)
+    page, session = open_page(app, W, H)
+    page.set_default_timeout(T_MS)
+    _pick(page, "View", "Annotate")
+    panel = session.panels["Annotate"]
+    wait_until(lambda: panel.frame is not None, timeout_s=60, what="the capture's first frame")
+    panel.step.value = step  # the scene of step 3 (a slider the first test does not need)
+    wait_until(lambda: panel.frame.step == step, timeout_s=60, what="step 3's first image")
+    for part, T in truth[images[0]].items():  # the first image as an annotator left it
+        app.poses.set_pose(panel.frame.scene, images[0], part, T, "snapped")
+    page.get_by_role("cell", name="snapped").first.wait_for()
+    page.get_by_role("button", name="Propagate to the scene").click()
+    page.get_by_text("flagged for a look", exact=False).first.wait_for()  # the notification
+    store = app.poses.get(panel.frame.scene)
+    assert all(store.pose(im, p) is not None for im in images[1:] for p in truth[images[0]])
+    assert panel.flagged == [(step, bad)]
+    page.get_by_role("button", name="Next flagged image").click()
+    wait_until(lambda: panel.frame.image == bad, timeout_s=30, what="the flagged image shown")
+    page.get_by_text("flagged for a look: the depth agrees", exact=False).first.wait_for()
+    assert page.get_by_role("cell", name="propagated").count() == len(truth[images[0]])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pvra_viz.metrics.mssd import mssd_m
-from tests.annotation.capture import import_capture, true_pose
+from tests.annotation.capture import import_capture, moving_camera, true_pose  # noqa: F401  (a fixture)
 from tests.datasets.conftest import nema17_bop, nema17_kit, nema17_spec_path  # noqa: F401  (fixtures)
 from tests.viewer.headless_tab import headless_tab
 
@@ -74,3 +74,52 @@ def test_a_capture_outside_the_write_roots_is_refused(app, nema17_bop, tmp_path)
         assert not panel.open(str(capture["out"]))
         assert "outside the folders this app writes into" in panel.info.content
         assert panel.recording is None
+
+
+def test_propagate_fills_the_scenes_other_images_and_flags_the_one_to_look_at(app, moving_camera, tmp_path):  # noqa: F811
+    """This image's poses reach every other image of the scene without poses, through the camera
+    poses, snapped; an image with a pose already is left as it is; an image whose recorded camera
+    pose is wrong is flagged, named in its meter, and Next flagged image goes there."""
+    import json
+
+    from tests.annotation.capture import unannotated_copy
+
+    step = 3
+    root, truth = unannotated_copy(moving_camera, tmp_path, step)
+    scene = root / "train" / f"{step:06d}"
+    cams = json.loads((scene / "scene_camera.json").read_text())
+    images = sorted(int(k) for k in cams)
+    bad, kept = images[2], images[3]
+    cams[str(bad)]["cam_t_w2c"][1] += 40.0  # mm: this image's camera pose 4 cm off
+    (scene / "scene_camera.json").write_text(json.dumps(cams))
+    viewer = app(annotate_data=root)
+    with headless_tab(viewer) as tab:
+        tab.view.value = "Annotate"
+        panel = tab.panels["Annotate"]
+        _wait(lambda: panel.frame is not None, "the first frame")
+        panel.show(step, 0)
+        assert panel.frame.image == images[0]
+        for part, T in truth[images[0]].items():
+            viewer.poses.set_pose(panel.frame.scene, images[0], part, T, "manual")
+        mine = truth[kept]["housing"].copy()
+        mine[:3, 3] += 0.001  # the user's own pose of one part in the last image: never overwritten
+        viewer.poses.set_pose(panel.frame.scene, kept, "housing", mine, "manual")
+        assert panel.flagged_button.disabled
+        assert panel.propagate() == 2  # images 1 and 2; the last has a pose
+        store = viewer.poses.get(panel.frame.scene)
+        np.testing.assert_array_equal(store.pose(kept, "housing").T, mine)
+        assert store.pose(kept, "carrier") is None
+        good = store.pose(images[1], "housing")
+        assert good.source == "propagated" and "camera poses" in good.note
+        kit = panel.recording.kit
+        for part in truth[images[0]]:
+            assert mssd_m(kit.parts[part], store.pose(images[1], part).T, truth[images[1]][part]) \
+                <= 0.02 * kit.parts[part].diameter_m
+        assert panel.flagged == [(step, bad)] and not panel.flagged_button.disabled
+        assert any(store.pose(bad, p).note.startswith("flagged: ") for p in truth[images[0]])
+        assert panel.next_flagged()
+        assert panel.frame.image == bad
+        assert "flagged for a look" in panel.meter.content
+        # One undoable edit per pose: Undo takes back the last propagated one, not the user's.
+        panel._history(back=True)
+        assert sum(store.pose(bad, p) is not None for p in truth[images[0]]) == len(truth[images[0]]) - 1

@@ -32,6 +32,7 @@ CONTRADICT_RGB = (230, 0, 200)   # magenta: no role, box or CAD colour uses it
 POINT_SIZE_M = 0.002
 MAX_POINTS = 60_000
 CLICK_RADIUS_PX = 6.0            # a click picks the nearest frame point within this many pixels of its ray
+FLAGGED = "flagged: "            # a pose note's start when a propagation left it for a look
 
 
 class AnnotatePanel:
@@ -50,6 +51,7 @@ class AnnotatePanel:
         self._placing = False
         self._casters: dict[str, object] = {}
         self._snapper = None
+        self.flagged: list[tuple[int, int]] = []  # (step, image) the last propagation flagged for a look
         scene = session.client.scene
         self.root_frame = scene.add_frame(self.root, show_axes=False)
         self.cloud = None
@@ -71,6 +73,11 @@ class AnnotatePanel:
             self.snap_button = gui.add_button("Snap")
             self.assembled_button = gui.add_button("Place assembled on the base")
             self.previous_button = gui.add_button("From the previous frame")
+            self.propagate_button = gui.add_button("Propagate to the scene",
+                                                   hint="this image's poses to every image of the scene without any: "
+                                                        "through the camera poses where the scene has them, else image "
+                                                        "by image; each snapped, a large correction flagged")
+            self.flagged_button = gui.add_button("Next flagged image", disabled=True)
             self.undo_button = gui.add_button("Undo")
             self.redo_button = gui.add_button("Redo")
             self.save_button = gui.add_button("Save scene_gt.json")
@@ -87,6 +94,8 @@ class AnnotatePanel:
         self.snap_button.on_click(lambda _e: self.snap(self.part.value))
         self.assembled_button.on_click(lambda _e: self.place_assembled())
         self.previous_button.on_click(lambda _e: self.from_previous())
+        self.propagate_button.on_click(lambda _e: self.propagate())
+        self.flagged_button.on_click(lambda _e: self.next_flagged())
         self.undo_button.on_click(lambda _e: self._history(back=True))
         self.redo_button.on_click(lambda _e: self._history(back=False))
         self.save_button.on_click(lambda _e: self.save())
@@ -208,7 +217,7 @@ class AnnotatePanel:
             poses = self.poses()
             scene = self.session.client.scene
             dist = distance_image(f.depth_m.astype(float) * 1000.0, f.K)
-            lines, contradicting = [], np.zeros(f.depth_m.shape, bool)
+            lines, flags, contradicting = [], [], np.zeros(f.depth_m.shape, bool)
             tint = np.zeros(f.depth_m.shape + (3,), np.uint8)  # the role colour of the part each agreeing pixel is
             tinted = np.zeros(f.depth_m.shape, bool)
             self.quality = {}
@@ -230,13 +239,15 @@ class AnnotatePanel:
                 tint[q.agreeing] = colour
                 tinted |= q.agreeing
                 entry = self.app.poses.get(f.scene).pose(f.image, name)
+                if entry.note.startswith(FLAGGED):
+                    flags.append(f"- **{md_text(name)}** flagged for a look: {md_text(entry.note[len(FLAGGED):], 300)}")
                 lines.append(f"| {md_text(name)} | {md_text(entry.source)} | "
                              + ("-" if q.agreement is None else f"{q.agreement:.0%}") + " | "
                              + ("-" if q.residual_mm is None else f"{q.residual_mm:.1f}") + f" | {q.visib_fract:.0%} |")
             table = ["| part | pose | depth agrees | residual (mm) | visible |", "|---|---|---|---|---|", *lines] if lines \
                 else ["No part placed in this frame yet: choose a part, *Place on click*, then click its points."]
             self.meter.content = (f"**{md_code(f.id)}** (step {f.step}: target {md_text(st.target)} on "
-                                  f"{md_text(st.base)})\n\n" + "\n".join(table))
+                                  f"{md_text(st.base)})\n\n" + "\n".join(table) + "".join(f"\n{x}" for x in flags))
             self._draw_contradicting(contradicting)
             self._tint_points(tint, tinted)
             self._place_gizmo(poses.get(self.part.value))
@@ -419,6 +430,62 @@ class AnnotatePanel:
             result = self.snapper().snap(self.frame, name, entry.T)
             if not self._set(name, result.T_cam_part, "propagated", self._quality_of(name, result.T_cam_part)):
                 return False
+        return True
+
+    def propagate(self) -> int:
+        """This image's poses carried to every other image of its scene that has no pose yet
+        (:mod:`pvra_viz.annotation.propagate`), one edit per pose; returns the images reached. An
+        image with a pose already is never touched; a flagged one keeps the carried pose, noted."""
+        from pvra_viz.annotation.pose_store import PoseEditError
+        from pvra_viz.annotation.propagate import propagate
+
+        with self._lock:
+            if self.frame is None:
+                return 0
+            frame, rec = self.frame, self.recording
+            poses = self.poses()
+            annotation = self.app.poses.get(frame.scene)
+            targets = [im for im in rec.images[frame.step] if im != frame.image and not annotation.frames.get(im)]
+        if not poses:
+            self.session.notify("Nothing to propagate", "place this image's parts first", error=True)
+            return 0
+        if not targets:
+            self.session.notify("Nothing to propagate", "every other image of the scene has poses already")
+            return 0
+        # Without the panel's lock: a long run (a snap per part and image) leaves the tab answering.
+        notice = self.session.client.add_notification("Propagating", f"0 of {len(targets)} images", loading=True,
+                                                      with_close_button=False)
+        try:
+            done = propagate(rec, self.snapper(), frame.step, frame.image, poses, targets,
+                             progress=lambda k, n: setattr(notice, "body", f"{k} of {n} images"))
+        finally:
+            notice.remove()
+        try:
+            for image, entries in done.poses.items():
+                for p in entries:
+                    note = f"{FLAGGED}{p.flagged}" if p.flagged else f"from image {frame.image} ({p.how}): {p.note}"
+                    self.app.poses.set_pose(frame.scene, image, p.part, p.T_cam_part, "propagated", note=note)
+        except PoseEditError as e:  # another app's draft took over: what was set stays, said
+            self.session.notify("Propagation stopped", str(e), error=True)
+        with self._lock:
+            self.flagged = [(frame.step, im) for im in sorted(done.flagged)]
+            self.flagged_button.disabled = not self.flagged
+        how = "through the camera poses" if frame.T_world_cam is not None else "image by image"
+        errors = f"; {len(done.errors)} could not be read ({md_text(next(iter(done.errors.values())), 200)})" \
+            if done.errors else ""
+        self.session.notify("Propagated", f"{len(done.poses)} images {how}, {len(self.flagged)} flagged for a look"
+                            + (f" (images {', '.join(str(im) for _, im in self.flagged[:8])})" if self.flagged else "")
+                            + errors, error=bool(self.flagged or done.errors))
+        return len(done.poses)
+
+    def next_flagged(self) -> bool:
+        """Show the next image the last propagation flagged (after the one shown)."""
+        with self._lock:
+            if not self.flagged or self.recording is None:
+                return False
+            here = (self.frame.step, self.frame.image) if self.frame is not None else (0, -1)
+            step, image = next((k for k in self.flagged if k > here), self.flagged[0])
+        self.show(step, self.recording.images[step].index(image))
         return True
 
     def _history(self, back: bool) -> None:

@@ -118,14 +118,15 @@ def propagate(recording, snapper, step: int, source: int, poses: dict[str, np.nd
                            f"{flag_move * part_d * 1000:.0f} mm): left where it was carried")
             T = carried if flagged else snap.T_cam_part
             note = snap.note
-            quality = snapper.quality(frame, part, T)
-            if exact and T is not carried:
+            before = snap.quality_given or snapper.quality(frame, part, carried)
+            moved = not np.array_equal(T, carried)
+            quality = (snap.quality_snapped or snapper.quality(frame, part, T)) if moved else before
+            if exact and moved and (quality.cost_mm is None or (
+                    before.cost_mm is not None and before.cost_mm <= quality.cost_mm)):
                 # Carried through the camera poses, the pose is the prior: the snap replaces it only
                 # where the depth fits it better (a fine pass can still slide a small part onto a
                 # neighbour's points).
-                before = snapper.quality(frame, part, carried)
-                if quality.cost_mm is None or (before.cost_mm is not None and before.cost_mm <= quality.cost_mm):
-                    T, quality, note = carried, before, f"carried (fits the depth better than the snap: {snap.note})"
+                T, quality, note = carried, before, f"carried (fits the depth better than the snap: {snap.note})"
             if flagged is None and quality.agreement is not None and quality.agreement < flag_agreement:
                 flagged = f"the depth agrees with {quality.agreement:.0%} of its pixels (less than {flag_agreement:.0%})"
             kept[part] = T

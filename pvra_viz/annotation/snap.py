@@ -14,6 +14,7 @@ correction, and an annotator must see it rather than have it happen.
 
 from __future__ import annotations
 
+import threading
 import weakref
 from dataclasses import dataclass, field, replace
 
@@ -45,6 +46,8 @@ class SnapResult:
     score_before: float | None
     score_after: float | None
     note: str                   # what happened, in words (with the bound when it refused)
+    quality_given: object = None  # the given pose's DepthAgreement (where the snap got as far as comparing)
+    quality_snapped: object = None  # the snapped pose's
 
 
 class Snapper:
@@ -53,7 +56,8 @@ class Snapper:
     def __init__(self, settings: SnapSettings | None = None) -> None:
         self.settings = settings or SnapSettings()
         self.refiner = CadRefiner(self.settings.refine)
-        self._planes: dict[int, tuple] = {}  # id(depth image) -> (weakref to it, its table plane)
+        self._per_image: dict[tuple, tuple] = {}  # (what, id(depth image)) -> (weakref to it, its table plane / distances)
+        self._lock = threading.Lock()
         self._casters: dict[str, tuple] = {}  # part name -> (the Part, its ModelCaster)
 
     def agreement(self, sample, part_name: str, T_cam_part: np.ndarray) -> float | None:
@@ -69,26 +73,28 @@ class Snapper:
         part = sample.kit.parts[part_name]
         if caster is None or caster[0] is not part:
             caster = self._casters[part_name] = (part, ModelCaster.of_mesh(part.mesh))
-        return depth_agreement(caster[1], T_cam_part, sample.K, sample.depth_m)
+        return depth_agreement(caster[1], T_cam_part, sample.K, sample.depth_m,
+                               dist_observed_mm=self._per_depth(sample, "distance", _distance_mm))
 
     def table_plane(self, sample) -> np.ndarray | None:
         """The frame's table plane (n, d; n . p + d = 0), found once per depth image: its points
         are not the part's, and a part resting on the table would be pulled into it."""
-        from pvra_viz.models.preprocess import find_table_plane
+        return self._per_depth(sample, "table", lambda s: _table_plane(s, self.settings.table_distance_m))
 
+    def _per_depth(self, sample, what: str, make):
+        """``make(sample)``, computed once per depth image (kept while that image lives)."""
         depth = sample.depth_m
-        hit = self._planes.get(id(depth))
-        if hit is not None and hit[0]() is depth:
-            return hit[1]
-        v, u = np.nonzero(depth > 0)
-        rng = np.random.default_rng(0)
-        pick = rng.choice(len(u), min(4000, len(u)), replace=False) if len(u) else np.zeros(0, int)
-        plane = find_table_plane(backproject(np.asarray(sample.K, float), u[pick], v[pick], depth[v[pick], u[pick]]),
-                                 self.settings.table_distance_m)
-        if len(self._planes) > 16:
-            self._planes.clear()
-        self._planes[id(depth)] = (weakref.ref(depth), plane)
-        return plane
+        key = (what, id(depth))
+        with self._lock:
+            hit = self._per_image.get(key)
+            if hit is not None and hit[0]() is depth:
+                return hit[1]
+        value = make(sample)
+        with self._lock:
+            if len(self._per_image) > 32:
+                self._per_image.clear()
+            self._per_image[key] = (weakref.ref(depth), value)
+        return value
 
     def observed_near(self, sample, part_name: str, T_cam_part: np.ndarray, radius_m: float) -> np.ndarray:
         """(N, 3) camera-frame points of the depth within ``radius_m`` of the model at the pose,
@@ -155,12 +161,14 @@ class Snapper:
                               f"{s.max_move:g} d = {s.max_move * d * 1000:.0f} mm)")
         # The fit score counts the points near the model, whoever's they are: a part mostly hidden
         # under others can fit its neighbours better than its own few pixels. The depth decides.
-        was, now = self.agreement(sample, part_name, T0), self.agreement(sample, part_name, T)
+        q_was, q_now = self.quality(sample, part_name, T0), self.quality(sample, part_name, T)
+        was, now = q_was.agreement, q_now.agreement
         if was is not None and (now is None or now < was - s.agreement_drop):
             return SnapResult(T0, False, move, n, before, after,
                               f"refused: the depth agrees less after it ({0 if now is None else now:.0%} of the "
-                              f"part's pixels, {was:.0%} before)")
-        return SnapResult(T, True, move, n, before, after, f"snapped: moved {move * 1000:.1f} mm on {n} points")
+                              f"part's pixels, {was:.0%} before)", q_was, q_now)
+        return SnapResult(T, True, move, n, before, after, f"snapped: moved {move * 1000:.1f} mm on {n} points",
+                          q_was, q_now)
 
     def _search(self, sample, part_name: str, T0: np.ndarray, d: float):
         """The coarse multi-start fit from a drop, then the fine pass: (pose, score after, score
@@ -197,3 +205,19 @@ class Snapper:
         elif best is not None:
             info = best[2]
         return T, after, before, info, n
+
+
+def _table_plane(sample, distance_m: float) -> np.ndarray | None:
+    from pvra_viz.models.preprocess import find_table_plane
+
+    depth = sample.depth_m
+    v, u = np.nonzero(depth > 0)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(u), min(4000, len(u)), replace=False) if len(u) else np.zeros(0, int)
+    return find_table_plane(backproject(np.asarray(sample.K, float), u[pick], v[pick], depth[v[pick], u[pick]]), distance_m)
+
+
+def _distance_mm(sample) -> np.ndarray:
+    from pvra_viz.datasets.gt_info import distance_image
+
+    return distance_image(sample.depth_m.astype(np.float64) * 1000.0, sample.K)

@@ -157,3 +157,59 @@ def test_propagate_from_the_page_and_go_to_the_flagged_image(app_factory, open_p
     wait_until(lambda: panel.frame.image == bad, timeout_s=30, what="the flagged image shown")
     page.get_by_text("flagged for a look: the depth agrees", exact=False).first.wait_for()
     assert page.get_by_role("cell", name="propagated").count() == len(truth[images[0]])
+
+
+def test_type_a_pose_and_nudge_it_from_the_page(app_factory, open_page, capture):
+    """The *Pose (camera frame)* folder: the typed fields show the chosen part's pose; *Set pose*
+    puts it exactly there; *Move* +x shifts it by *Nudge (mm)* along the camera's x; *Turn* +z
+    turns it by *Nudge (deg)* about the camera's z through its centre; each is one undoable edit."""
+    from scipy.spatial.transform import Rotation
+
+    app = app_factory(annotate_data=capture["out"])
+    page, session = open_page(app, W, H)
+    page.set_default_timeout(T_MS)
+    _pick(page, "View", "Annotate")
+    panel = session.panels["Annotate"]
+    wait_until(lambda: panel.frame is not None, timeout_s=60, what="the capture's first frame")
+    kit, store, scene, image = panel.recording.kit, app.poses, panel.frame.scene, panel.frame.image
+    T_true = true_pose(capture, kit, image, "carrier")  # the step's target, the part chosen as it opens
+    app.poses.set_pose(scene, image, "carrier", T_true, "snapped")
+    page.get_by_role("cell", name="snapped").first.wait_for()
+    page.get_by_text("Pose (camera frame)", exact=True).click()  # the folder opens
+    wait_until(lambda: abs(float(panel.pose_mm.value[2]) - T_true[2, 3] * 1000) < 1e-2, what="the typed fields synced")
+    page.get_by_text("Set pose", exact=True).wait_for()
+
+    # Typed: 10 mm nearer the camera than the truth, the rotation as shown.
+    typed_z = round(T_true[2, 3] * 1000 - 10.0, 1)  # the field keeps its step's one decimal
+    box = page.get_by_text("Position (mm)", exact=True).locator("xpath=ancestor::*[.//input][1]")
+    inputs = box.locator("input")
+    assert inputs.count() == 3
+    inputs.nth(2).fill(str(typed_z))
+    inputs.nth(2).press("Enter")
+    wait_until(lambda: abs(panel.pose_mm.value[2] - typed_z) < 1e-6,
+               what=lambda: f"the typed z on the server ({panel.pose_mm.value}, the field {inputs.nth(2).input_value()})")
+    page.get_by_role("button", name="Set pose").click()
+    wait_until(lambda: store.get(scene).pose(image, "carrier").source == "manual", what="the typed pose set")
+    T = store.get(scene).pose(image, "carrier").T
+    assert abs(T[2, 3] * 1000 - typed_z) < 1e-3 and np.allclose(T[:2, 3], T_true[:2, 3], atol=1e-6)
+    assert np.allclose(T[:3, :3], T_true[:3, :3], atol=1e-4)
+
+    # Move +x by the nudge (2 mm), then Turn +z by 5 degrees: the centre stays where it was.
+    edits = len(store.get(scene).undo)
+    move = page.get_by_text("Move", exact=True).locator("xpath=ancestor::*[.//button][1]")
+    move.get_by_role("button", name="+x").click()
+    wait_until(lambda: len(store.get(scene).undo) == edits + 1, what="the nudge's edit")
+    moved = store.get(scene).pose(image, "carrier").T
+    assert np.allclose(moved[:3, 3] - T[:3, 3], [0.002, 0.0, 0.0], atol=1e-9)
+    turn = page.get_by_text("Turn", exact=True).locator("xpath=ancestor::*[.//button][1]")
+    turn.get_by_role("button", name="+z").click()
+    wait_until(lambda: len(store.get(scene).undo) == edits + 2, what="the turn's edit")
+    turned = store.get(scene).pose(image, "carrier").T
+    centre = kit.parts["carrier"].mesh.bounding_box.centroid
+    assert np.allclose(turned[:3, :3] @ centre + turned[:3, 3], moved[:3, :3] @ centre + moved[:3, 3], atol=1e-9)
+    angle = np.degrees(Rotation.from_matrix(turned[:3, :3] @ moved[:3, :3].T).as_rotvec())
+    assert np.allclose(angle, [0.0, 0.0, 5.0], atol=1e-6)
+    # The fields follow the part; Undo takes the turn back.
+    wait_until(lambda: abs(panel.pose_mm.value[0] - turned[0, 3] * 1000) < 1e-2, what="the fields follow")
+    page.get_by_role("button", name="Undo").click()
+    wait_until(lambda: np.allclose(store.get(scene).pose(image, "carrier").T, moved), what="the turn undone")

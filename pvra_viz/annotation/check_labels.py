@@ -116,3 +116,59 @@ def labels_csv(rows: list[LabelCheck]) -> str:
         writer.writerow(["" if values[c] is None else spreadsheet_safe(values[c]) if isinstance(values[c], str)
                          else (f"{values[c]:.4f}" if isinstance(values[c], float) else values[c]) for c in COLUMNS])
     return buf.getvalue()
+
+
+class LabelsError(ValueError):
+    """labels.csv cannot be read: the message names the file, the line and the column."""
+
+
+_NEEDED = ("sample_id", "part", "suspicion", "flagged")
+
+
+def read_labels_csv(path) -> list[LabelCheck]:
+    """labels.csv as check-labels wrote it (columns beyond those it knows are ignored, missing
+    optional ones are empty), in its order. Raises LabelsError naming the line and the column."""
+    from pathlib import Path
+
+    from pvra_viz.triage import FORMULA_STARTS
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise LabelsError(f"{path}: cannot read: {e}") from None
+    reader = csv.reader(io.StringIO(text))
+    header = next(reader, None)
+    missing = [c for c in _NEEDED if header is None or c not in header]
+    if missing:
+        raise LabelsError(f"{path}: line 1: no column {', '.join(repr(c) for c in missing)} (expected the "
+                          "labels.csv that pvra-viz check-labels writes)")
+    at = {c: header.index(c) for c in COLUMNS if c in header}
+    types = {name: f.type for name, f in LabelCheck.__dataclass_fields__.items()}
+    out = []
+    for line, cells in enumerate(reader, start=2):
+        if not cells:
+            continue
+        values = {}
+        for name in COLUMNS:
+            cell = cells[at[name]] if name in at and at[name] < len(cells) else ""
+            kind = types[name]
+            try:
+                if kind == "str":
+                    values[name] = cell[1:] if cell.startswith("'") and cell[1:].startswith(FORMULA_STARTS) \
+                        else cell  # spreadsheet_safe's quote taken off
+                elif kind == "bool":
+                    if cell not in ("True", "False"):
+                        raise ValueError("expected True or False")
+                    values[name] = cell == "True"
+                elif kind == "int":
+                    values[name] = int(cell) if cell else 0
+                elif kind == "float":
+                    values[name] = float(cell) if cell else 0.0
+                else:  # float | None
+                    values[name] = float(cell) if cell else None
+            except ValueError:
+                raise LabelsError(f"{path}: line {line}: column {name!r}: {cell[:40]!r} is not "
+                                  f"{'True or False' if kind == 'bool' else 'a number'}") from None
+        out.append(LabelCheck(**values))
+    return out

@@ -57,3 +57,23 @@ def test_a_shifted_label_is_ranked_first_and_flagged(nema17_bop, tmp_path):
     (foreign / "notes.txt").write_text("mine")
     r = _run(data, "--out", foreign)
     assert r.returncode == 2 and "notes.txt" in r.stderr and (foreign / "notes.txt").read_text() == "mine"
+
+
+def test_labels_csv_reads_back_and_a_bad_cell_is_named(tmp_path):
+    import pytest
+
+    from pvra_viz.annotation.check_labels import LabelCheck, LabelsError, labels_csv, read_labels_csv
+
+    rows = [LabelCheck("000003/000000", 3, "housing", "base", 2.4, True, 12.1, 0.16, 0.41, 0.93, 6.0, 1.1, 0.8, 900,
+                       "=snapped: moved 12.1 mm"),  # a note that looks like a formula: quoted in the file
+            LabelCheck("000003/000001", 3, "carrier", "target", 0.0, False, None, None, None, None, None, None, 0.0, 0,
+                       "outside the image: not checked")]
+    path = tmp_path / "labels.csv"
+    path.write_text(labels_csv(rows))
+    assert read_labels_csv(path) == rows
+    path.write_text(labels_csv(rows).replace(",True,", ",yes,", 1))
+    with pytest.raises(LabelsError, match=r"labels.csv: line 2: column 'flagged': 'yes' is not True or False"):
+        read_labels_csv(path)
+    path.write_text("sample_id,part\n000003/000000,housing\n")
+    with pytest.raises(LabelsError, match=r"line 1: no column 'suspicion', 'flagged'"):
+        read_labels_csv(path)

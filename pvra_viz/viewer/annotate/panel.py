@@ -160,6 +160,29 @@ class AnnotatePanel:
         self.show(recording.steps[0], 0)
         return True
 
+    def open_sample(self, path: str | Path, sample_id: str, part: str | None = None) -> bool:
+        """Open the dataset (if it is not the one open) on the sample ``'<scene>/<image>'`` (the BOP
+        reader's id), with ``part`` chosen: how the Failures view's label check hands a suspect
+        label over. Refusals (outside the write roots, no such image) are said, nothing changes."""
+        import re
+
+        m = re.fullmatch(r"(\d+)/(\d+)", str(sample_id))
+        if m is None:
+            self.session.notify("Cannot annotate", f"sample {sample_id!r} is not a BOP '<scene>/<image>' id", error=True)
+            return False
+        step, image = int(m.group(1)), int(m.group(2))
+        if self.recording is None or Path(self.recording.root).resolve() != Path(path).expanduser().resolve():
+            self.path.value = str(path)
+            if not self.open(str(path)):
+                return False
+        if image not in self.recording.images.get(step, []):
+            self.session.notify("Cannot annotate", f"{self.recording.root}: no image {image} in scene {step}", error=True)
+            return False
+        self.show(step, self.recording.images[step].index(image))
+        if part is not None and part in self.part.options:
+            self.part.value = part
+        return True
+
     def show(self, step: int, image: int) -> None:
         from pvra_viz.datasets.sample import SampleError
 

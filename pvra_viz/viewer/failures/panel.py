@@ -25,6 +25,7 @@ from pvra_viz import triage
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.triage import Filter, Row, TriageError
 from pvra_viz.viewer.evaluation_folder import evaluation_dataset, evaluation_samples, read_evaluation_info
+from pvra_viz.viewer.failures.labels import LabelColumn
 from pvra_viz.viewer.failures.text import DECOMPOSITION_COLUMNS, column_value, details_markdown, parse_range, row_label
 from pvra_viz.viewer.row_scene import RowScene
 
@@ -85,6 +86,7 @@ class FailuresPanel:
                 self.column_range = gui.add_text("Column range", initial_value="",
                                                  hint="MIN-MAX of the chosen column, e.g. 10- for a twist over 10 degrees")
             self.only_info = gui.add_markdown("", visible=False)
+            self.labels = LabelColumn(self, gui)
             self.clear_only = gui.add_button("Show all rows again", visible=False)
             self.summary = gui.add_markdown("")
             self.row_buttons = [gui.add_button(f"row {i + 1}", visible=False) for i in range(PAGE_ROWS)]
@@ -150,7 +152,7 @@ class FailuresPanel:
     def _wire(self) -> None:
         self.open_button.on_click(lambda _e: self.open_folder(self.path.value))
         for control in (self.method, self.compare, self.step, self.outcome, self.failure, self.target, self.e_range,
-                        self.tag_filter, self.range_column, self.column_range):
+                        self.tag_filter, self.range_column, self.column_range, self.labels.filter):
             control.on_update(lambda _e: self._filters_changed())
         for i, button in enumerate(self.row_buttons):
             button.on_click(lambda _e, i=i: self.click_row(self.page * PAGE_ROWS + i))
@@ -199,6 +201,7 @@ class FailuresPanel:
             notes.listeners.append(self._notes_changed)
             self.folder_path, self.rows, self.notes = folder.resolve(), rows, notes
             self.info = read_evaluation_info(folder)
+            self.labels.find_beside(folder)
             self.selected = None
             self._set_only(None)
             self.scene.clear()
@@ -299,6 +302,8 @@ class FailuresPanel:
                     self.summary.content = f"**{md_text(e, MAX_MESSAGE_CHARS)}**"
                     return
                 rows = triage.in_column_range(rows, self.range_column.value, lo, hi)
+            if self.only is None:
+                rows = self.labels.keep(rows)
             self.shown = rows
             self._draw_page(tags)
             self._update_walk_buttons()
@@ -329,7 +334,7 @@ class FailuresPanel:
             k = start + i
             if k < n:
                 row = self.shown[k]
-                button.label = row_label(k + 1, row, tags.get(row.sample_id, []))
+                button.label = row_label(k + 1, row, tags.get(row.sample_id, [])) + self.labels.suffix(row)
                 button.color = None if row.passed else "orange" if row.e_step is not None else "red"
                 button.visible = True
             else:
@@ -432,6 +437,7 @@ class FailuresPanel:
         for control in (self.tags_text, self.note_text, self.save_button, self.reopen_button):
             control.disabled = not enabled
         if row is None:
+            self.labels.details(None)
             self.details.content = NO_SELECTION
             self._syncing = True
             try:
@@ -441,7 +447,7 @@ class FailuresPanel:
             return
         entry = self.notes.get(row.sample_id) if self.notes else triage.SampleNotes()
         self._set_fields(entry, tags=True, note=True)
-        self.details.content = details_markdown(row, self.rows)
+        self.details.content = details_markdown(row, self.rows) + self.labels.details(row)
 
     def open_in_dataset_view(self, row: Row) -> None:
         """Switch this tab to the Dataset view on the row's sample, with the row's method shown."""

@@ -112,21 +112,23 @@ def propagate(recording, snapper, step: int, source: int, poses: dict[str, np.nd
             else:
                 carried, how = T_src, "previous image"
             snap = snapper.snap(frame, part, carried, search=not exact)
-            flagged = None
-            if snap.move_m > flag_move * part_d:  # kept, or refused by Snap's own bound
-                flagged = (f"the snap would move it {snap.move_m * 1000:.0f} mm (more than {flag_move:g} d = "
-                           f"{flag_move * part_d * 1000:.0f} mm): left where it was carried")
-            T = carried if flagged else snap.T_cam_part
-            note = snap.note
             before = snap.quality_given or snapper.quality(frame, part, carried)
-            moved = not np.array_equal(T, carried)
-            quality = (snap.quality_snapped or snapper.quality(frame, part, T)) if moved else before
-            if exact and moved and (quality.cost_mm is None or (
-                    before.cost_mm is not None and before.cost_mm <= quality.cost_mm)):
+            moved = snap.kept and not np.array_equal(snap.T_cam_part, carried)
+            after = (snap.quality_snapped or snapper.quality(frame, part, snap.T_cam_part)) if moved else before
+            fits_better = moved and after.cost_mm is not None and (before.cost_mm is None
+                                                                   or after.cost_mm < before.cost_mm)
+            flagged = None
+            if exact and moved and not fits_better:
                 # Carried through the camera poses, the pose is the prior: the snap replaces it only
                 # where the depth fits it better (a fine pass can still slide a small part onto a
-                # neighbour's points).
+                # neighbour's points), and a snap that fits worse is no reason for a look.
                 T, quality, note = carried, before, f"carried (fits the depth better than the snap: {snap.note})"
+            elif snap.move_m > flag_move * part_d:  # a snap that fits better, or one Snap's own bound refused
+                flagged = (f"the snap would move it {snap.move_m * 1000:.0f} mm (more than {flag_move:g} d = "
+                           f"{flag_move * part_d * 1000:.0f} mm): left where it was carried")
+                T, quality, note = carried, before, snap.note
+            else:
+                T, quality, note = (snap.T_cam_part, after, snap.note) if moved else (carried, before, snap.note)
             if flagged is None and quality.agreement is not None and quality.agreement < flag_agreement:
                 flagged = f"the depth agrees with {quality.agreement:.0%} of its pixels (less than {flag_agreement:.0%})"
             kept[part] = T

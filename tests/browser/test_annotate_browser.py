@@ -16,7 +16,7 @@ import pytest
 from pvra_viz import roles
 from pvra_viz.metrics.mssd import mssd_m
 from tests.annotation.capture import import_capture, moving_camera, true_pose  # noqa: F401  (a fixture)
-from tests.browser.helpers import hue_mask, project, render, wait_until
+from tests.browser.helpers import hue_mask, project, render, set_slider, wait_until
 from tests.browser.test_view_defaults import _keep_page
 from tests.datasets.conftest import nema17_bop, nema17_kit, nema17_spec_path  # noqa: F401  (fixtures)
 
@@ -176,7 +176,7 @@ def test_type_a_pose_and_nudge_it_from_the_page(app_factory, open_page, capture)
     app.poses.set_pose(scene, image, "carrier", T_true, "snapped")
     page.get_by_role("cell", name="snapped").first.wait_for()
     page.get_by_text("Pose (camera frame)", exact=True).click()  # the folder opens
-    wait_until(lambda: abs(float(panel.pose_mm.value[2]) - T_true[2, 3] * 1000) < 1e-2, what="the typed fields synced")
+    wait_until(lambda: abs(float(panel.pose_controls.pose_mm.value[2]) - T_true[2, 3] * 1000) < 1e-2, what="the typed fields synced")
     page.get_by_text("Set pose", exact=True).wait_for()
 
     # Typed: 10 mm nearer the camera than the truth, the rotation as shown.
@@ -186,8 +186,8 @@ def test_type_a_pose_and_nudge_it_from_the_page(app_factory, open_page, capture)
     assert inputs.count() == 3
     inputs.nth(2).fill(str(typed_z))
     inputs.nth(2).press("Enter")
-    wait_until(lambda: abs(panel.pose_mm.value[2] - typed_z) < 1e-6,
-               what=lambda: f"the typed z on the server ({panel.pose_mm.value}, the field {inputs.nth(2).input_value()})")
+    wait_until(lambda: abs(panel.pose_controls.pose_mm.value[2] - typed_z) < 1e-6,
+               what=lambda: f"the typed z on the server ({panel.pose_controls.pose_mm.value}, the field {inputs.nth(2).input_value()})")
     page.get_by_role("button", name="Set pose").click()
     wait_until(lambda: store.get(scene).pose(image, "carrier").source == "manual", what="the typed pose set")
     T = store.get(scene).pose(image, "carrier").T
@@ -210,6 +210,140 @@ def test_type_a_pose_and_nudge_it_from_the_page(app_factory, open_page, capture)
     angle = np.degrees(Rotation.from_matrix(turned[:3, :3] @ moved[:3, :3].T).as_rotvec())
     assert np.allclose(angle, [0.0, 0.0, 5.0], atol=1e-6)
     # The fields follow the part; Undo takes the turn back.
-    wait_until(lambda: abs(panel.pose_mm.value[0] - turned[0, 3] * 1000) < 1e-2, what="the fields follow")
+    wait_until(lambda: abs(panel.pose_controls.pose_mm.value[0] - turned[0, 3] * 1000) < 1e-2, what="the fields follow")
     page.get_by_role("button", name="Undo").click()
     wait_until(lambda: np.allclose(store.get(scene).pose(image, "carrier").T, moved), what="the turn undone")
+
+
+def _clicks_on(frame, part, T_cam_part, tries: int = 3):
+    """Camera-frame points a user would click on the part: the visible pixel nearest its centre
+    on its near side first, then others of its visible pixels (seeded)."""
+    from pvra_viz.annotation.quality import depth_agreement
+    from pvra_viz.datasets.gt_info import ModelCaster
+    from pvra_viz.datasets.sample import backproject
+
+    seen = depth_agreement(ModelCaster.of_mesh(part.mesh), T_cam_part, frame.K, frame.depth_m).agreeing
+    v, u = np.nonzero(seen)
+    centre = T_cam_part[:3, :3] @ part.mesh.bounding_box.centroid + T_cam_part[:3, 3]
+    uc = frame.K @ centre
+    near = frame.depth_m[v, u] <= centre[2]
+    first = np.flatnonzero(near)[np.argmin((u[near] - uc[0] / uc[2]) ** 2 + (v[near] - uc[1] / uc[2]) ** 2)]
+    order = [first, *np.random.default_rng(0).choice(len(u), tries - 1, replace=False)]
+    return [backproject(frame.K, u[k:k + 1], v[k:k + 1], frame.depth_m[v[k], u[k]][None])[0] for k in order]
+
+
+def test_a_four_step_recording_annotated_from_the_page_counting_the_actions(app_factory, open_page, moving_camera,  # noqa: F811
+                                                                            tmp_path):
+    """Issue 29's user-action count: a recording of the 4 Nema17 steps (4 images each, camera
+    poses recorded, no labels) annotated in the page as a user would: per scene, in its first
+    image, the base dropped by a click and snapped, *Place assembled on the base*, the target
+    dropped and snapped, then *Propagate to the scene*. Every click and choice is counted; the
+    count without assembly-aware placement and propagation is what the same poses need by hand
+    (each part of each image dropped and snapped). Goal: at most one drop and one Snap per frame
+    for the target, none for the rest."""
+    import shutil
+
+    from pvra_viz import geometry
+    from pvra_viz.annotation.frames import Recording
+    from pvra_viz.datasets.bop import bop_obj_ids
+
+    root = tmp_path / "capture"
+    shutil.copytree(moving_camera, root)
+    rec = Recording(root)
+    kit = rec.kit
+    ids = {v: k for k, v in bop_obj_ids(kit).items()}
+    truth = {}
+    for step in rec.steps:
+        scene_dir = root / "train" / f"{step:06d}"
+        gt = json.loads((scene_dir / "scene_gt.json").read_text())
+        (scene_dir / "scene_gt.json").unlink()  # an unlabelled recording
+        (scene_dir / "scene_gt_info.json").unlink(missing_ok=True)
+        truth[step] = {int(im): {ids[e["obj_id"]]: geometry.T_from_bop(e["cam_R_m2c"], e["cam_t_m2c"]) for e in es}
+                       for im, es in gt.items()}
+    app = app_factory(annotate_data=root)
+    page, session = open_page(app, W, H)
+    page.set_default_timeout(T_MS)
+    actions: dict[str, int] = {}
+
+    def act(kind: str, n: int = 1) -> None:
+        actions[kind] = actions.get(kind, 0) + n
+
+    _pick(page, "View", "Annotate")
+    act("navigate")
+    panel = session.panels["Annotate"]
+    wait_until(lambda: panel.frame is not None, timeout_s=60, what="the capture's first frame")
+    store = app.poses
+    snaps, snap = [], panel.snap  # the Snap button's work observed: kept or refused, it is done
+
+    def observed_snap(part: str) -> bool:
+        kept = snap(part)
+        snaps.append(kept)
+        return kept
+
+    panel.snap = observed_snap
+    for step in rec.steps:
+        if panel.frame.step != step:
+            set_slider(page, "Scene (step)", "ArrowRight")
+            act("navigate")
+            wait_until(lambda: panel.frame is not None and panel.frame.step == step, timeout_s=60, what=f"step {step}")
+        image, st = panel.frame.image, kit.step(step)
+        wait_until(lambda: session.camera_placer.confirmed(), timeout_s=60, what="the camera at the frame's")
+        for part in (st.base, st.target):
+            if part == st.target and [p for p in st.assembled if p != st.base]:
+                page.get_by_role("button", name="Place assembled on the base").click()
+                act("place assembled")
+                wait_until(lambda: all(store.get(panel.frame.scene).pose(image, p) is not None for p in st.assembled),
+                           timeout_s=60, what=f"step {step}'s assembled parts placed")
+            if panel.part.value != part:
+                _pick(page, "Part", part)
+                act("choose part")
+                wait_until(lambda part=part: panel.part.value == part, what="the part chosen")
+            T = truth[step][image][part]
+            for click in _clicks_on(panel.frame, kit.parts[part], T):  # where the user sees the part
+                page.get_by_role("button", name="Place on click").click()
+                wait_until(lambda: panel._placing, what="placing armed")
+                session.client.get_render(48, 64, transport_format="jpeg", timeout=60)  # the click callback is there
+                edits = len(store.get(panel.frame.scene).undo)
+                page.mouse.click(*_pixel_of(session, click))
+                act(f"drop {'target' if part == st.target else 'base'}")
+                wait_until(lambda: len(store.get(panel.frame.scene).undo) > edits, timeout_s=30,
+                           what=f"step {step}: {part} dropped")
+                done = len(snaps)
+                page.get_by_role("button", name="Snap").click()
+                act(f"snap {'target' if part == st.target else 'base'}")
+                wait_until(lambda done=done: len(snaps) > done, timeout_s=60, what=f"step {step}: {part}'s snap")
+                # The user looks: a part that sits visibly off its points (0.02 d) is dropped again elsewhere.
+                if mssd_m(kit.parts[part], store.get(panel.frame.scene).pose(image, part).T, T) \
+                        <= 0.02 * kit.parts[part].diameter_m:
+                    break
+        page.get_by_role("button", name="Propagate to the scene").click()
+        act("propagate")
+        wait_until(lambda: all(store.get(panel.frame.scene).pose(im, p) is not None
+                               for im in rec.images[step] for p in (st.target, *st.assembled)),
+                   timeout_s=120, what=f"step {step} propagated")
+
+    frames = sum(len(rec.images[s]) for s in rec.steps)
+    by_hand = sum(2 * len({kit.step(s).target, *kit.step(s).assembled}) * len(rec.images[s]) for s in rec.steps)
+    errors = {}
+    for step in rec.steps:
+        st = kit.step(step)
+        annotation = store.get(rec.scenes[step])
+        for im in rec.images[step]:
+            for p in (st.target, *st.assembled):
+                errors[(step, im, p)] = mssd_m(kit.parts[p], annotation.pose(im, p).T, truth[step][im][p]) \
+                    / kit.parts[p].diameter_m
+    report = {"frames": frames, "actions": actions, "actions_total": sum(actions.values()),
+              "actions_per_frame": round(sum(actions.values()) / frames, 2),
+              "target_drops_per_frame": round(actions["drop target"] / frames, 2),
+              "target_snaps_per_frame": round(actions["snap target"] / frames, 2),
+              "base_drops_per_frame": round(actions["drop base"] / frames, 2),
+              "by_hand_drops_and_snaps_per_frame": round(by_hand / frames, 2),
+              "within_0.02d": round(float(np.mean([e <= 0.02 for e in errors.values()])), 3),
+              "worst": max(((round(e, 3), k) for k, e in errors.items()))}
+    print("ACTIONS", json.dumps(report, default=str))
+    assert actions["drop target"] == actions["snap target"] <= 2 * len(rec.steps)  # in each scene's first image
+    assert report["target_drops_per_frame"] <= 1 and report["target_snaps_per_frame"] <= 1  # the goal
+    assert not any(k.startswith(("drop assembled", "snap assembled")) for k in actions)  # none for the rest
+    assert report["actions_per_frame"] < report["by_hand_drops_and_snaps_per_frame"] / 2
+    for (step, im, p), e in errors.items():  # the poses a user gets, against the hidden truth
+        assert e <= (0.03 if p in (kit.step(step).target, kit.step(step).base) else 0.1), (step, im, p, e)

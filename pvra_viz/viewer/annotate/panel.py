@@ -27,6 +27,7 @@ import numpy as np
 from pvra_viz import geometry, roles
 from pvra_viz.markup import MAX_MESSAGE_CHARS, md_code, md_text
 from pvra_viz.viewer import draw
+from pvra_viz.viewer.annotate.pose_controls import PoseControls
 from pvra_viz.viewer.framing import Framing
 
 CONTRADICT_RGB = (230, 0, 200)   # magenta: no role, box or CAD colour uses it
@@ -34,8 +35,6 @@ POINT_SIZE_M = 0.002
 MAX_POINTS = 60_000
 CLICK_RADIUS_PX = 6.0            # a click picks the nearest frame point within this many pixels of its ray
 FLAGGED = "flagged: "            # a pose note's start when a propagation left it for a look
-NUDGES = ("-x", "+x", "-y", "+y", "-z", "+z")
-POSE_LIMIT_MM = 10_000.0         # a typed position farther than 10 m from the camera is a typo
 
 
 class AnnotatePanel:
@@ -75,23 +74,7 @@ class AnnotatePanel:
             self.place = gui.add_button("Place on click", hint="then click the frame's points where the part is")
             self.snap_button = gui.add_button("Snap")
             self.assembled_button = gui.add_button("Place assembled on the base")
-            with gui.add_folder("Pose (camera frame)", expand_by_default=False):
-                # viser has no keyboard events (its issue 691): bop_toolkit's key nudges are buttons here,
-                # in the same camera-frame axes, and the pose can be typed as scene_gt.json writes it.
-                self.pose_mm = gui.add_vector3("Position (mm)", (0.0, 0.0, 0.0), step=0.1,
-                                               min=(-POSE_LIMIT_MM,) * 3, max=(POSE_LIMIT_MM,) * 3,
-                                               hint="the part's origin in the camera frame (scene_gt.json's cam_t_m2c)")
-                self.pose_deg = gui.add_vector3("Rotation (deg)", (0.0, 0.0, 0.0), step=0.1,
-                                                min=(-360.0,) * 3, max=(360.0,) * 3,
-                                                hint="the part's rotation in the camera frame: angles about the "
-                                                     "camera's x, then y, then z axis")
-                self.set_pose_button = gui.add_button("Set pose", hint="put the part exactly at the typed pose")
-                self.step_mm = gui.add_number("Nudge (mm)", initial_value=2.0, min=0.1, max=100.0, step=0.1)
-                self.step_deg = gui.add_number("Nudge (deg)", initial_value=5.0, min=0.1, max=90.0, step=0.1)
-                self.move_buttons = gui.add_button_group("Move", NUDGES, hint="along the camera's axes (x right, "
-                                                         "y down, z away)")
-                self.turn_buttons = gui.add_button_group("Turn", NUDGES, hint="about the camera's axes, through "
-                                                         "the part's centre")
+            self.pose_controls = PoseControls(self, gui)
             self.previous_button = gui.add_button("From the previous frame")
             self.propagate_button = gui.add_button("Propagate to the scene",
                                                    hint="this image's poses to every image of the scene without any: "
@@ -113,9 +96,6 @@ class AnnotatePanel:
         self.place.on_click(lambda _e: self._arm_placing())
         self.snap_button.on_click(lambda _e: self.snap(self.part.value))
         self.assembled_button.on_click(lambda _e: self.place_assembled())
-        self.set_pose_button.on_click(lambda _e: self.set_typed_pose())
-        self.move_buttons.on_click(lambda e: self.nudge(e.target.value, turn=False))
-        self.turn_buttons.on_click(lambda e: self.nudge(e.target.value, turn=True))
         self.previous_button.on_click(lambda _e: self.from_previous())
         self.propagate_button.on_click(lambda _e: self.propagate())
         self.flagged_button.on_click(lambda _e: self.next_flagged())
@@ -297,16 +277,7 @@ class AnnotatePanel:
             self._draw_contradicting(contradicting)
             self._tint_points(tint, tinted)
             self._place_gizmo(poses.get(self.part.value))
-            self._show_typed_pose(poses.get(self.part.value))
-
-    def _show_typed_pose(self, T: np.ndarray | None) -> None:
-        from scipy.spatial.transform import Rotation
-
-        if T is None:
-            return
-        self.pose_mm.value = tuple(round(float(x), 3) for x in T[:3, 3] * 1000.0)
-        self.pose_deg.value = tuple(round(float(x), 3)
-                                    for x in Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True))
+            self.pose_controls.show(poses.get(self.part.value))
 
     def _tint_points(self, tint: np.ndarray, tinted: np.ndarray) -> None:
         """The frame's points, those a placed part's pose agrees with in its role colour (half
@@ -362,33 +333,6 @@ class AnnotatePanel:
         self._set(part, T, "manual")
 
     # -- edits ------------------------------------------------------------------------------------------
-    def set_typed_pose(self) -> bool:
-        """The chosen part put at the typed pose (one edit), placed or not before."""
-        from scipy.spatial.transform import Rotation
-
-        if self.frame is None:
-            return False
-        R = Rotation.from_euler("xyz", np.asarray(self.pose_deg.value, float), degrees=True).as_matrix()
-        return self._set(self.part.value, geometry.make_T(R, np.asarray(self.pose_mm.value, float) / 1000.0), "manual")
-
-    def nudge(self, axis: str, turn: bool) -> bool:
-        """The chosen part moved by *Nudge (mm)* along, or turned by *Nudge (deg)* about, a camera
-        axis ("+x", "-z", ...): one edit. A turn pivots on the part's centre, where the eye expects."""
-        from scipy.spatial.transform import Rotation
-
-        T = self.poses().get(self.part.value) if self.frame is not None else None
-        if T is None:
-            self.session.notify("Nothing to move", f"place {self.part.value} first (Place on click)", error=True)
-            return False
-        direction = np.zeros(3)
-        direction["xyz".index(axis[1])] = 1.0 if axis[0] == "+" else -1.0
-        if not turn:
-            return self._set(self.part.value, geometry.make_T(T[:3, :3], T[:3, 3] + direction * self.step_mm.value / 1000.0),
-                             "manual")
-        R = Rotation.from_rotvec(direction * np.deg2rad(self.step_deg.value)).as_matrix()
-        centre = T[:3, :3] @ self.recording.kit.parts[self.part.value].mesh.bounding_box.centroid + T[:3, 3]
-        return self._set(self.part.value, geometry.make_T(R @ T[:3, :3], R @ (T[:3, 3] - centre) + centre), "manual")
-
     def _set(self, part: str, T: np.ndarray, source: str, quality=None) -> bool:
         from pvra_viz.annotation.pose_store import PoseEditError
 

@@ -112,17 +112,19 @@ def bench_propagate(frames: int) -> None:
         rec = Recording(data, kit=ds.kit)
         snapper = Snapper()
         flagged = reached = 0
+        reasons = []
         t = time.perf_counter()
         for step in rec.steps:
             images = rec.images[step]
             truth = ds.sample(step, 0).T_cam_part  # the first image as annotated
             done = propagate(rec, snapper, step, images[0], truth, images[1:])
             flagged += len(done.flagged)
+            reasons += [f"step {step} image {p.image} {p.part}: {p.flagged}" for ps in done.flagged.values() for p in ps]
             reached += len(done.poses)
         propagate_s = time.perf_counter() - t
     emit("propagate_s", propagate_s, "s", reference=f"evaluate refine-gt {evaluate_s:.1f} s",
          ratio=round(propagate_s / evaluate_s, 3), goal="ratio < 1", frames=len(ds), images_reached=reached,
-         images_flagged=flagged, generate_s=round(generate_s, 1))
+         images_flagged=flagged, why=reasons[:4], generate_s=round(generate_s, 1))
 
 
 if __name__ == "__main__":

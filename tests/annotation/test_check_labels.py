@@ -51,7 +51,7 @@ def test_a_shifted_label_is_ranked_first_and_flagged(nema17_bop, tmp_path):
     assert _hashes(data) == before  # the dataset is only read
 
     # The same --out again: its own folder; a folder of someone else's files: refused.
-    assert _run(data, "--out", out).returncode == 0
+    assert _run(data, "--out", out, "--limit", 1).returncode == 0
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")

@@ -24,9 +24,19 @@ T_MS = 60_000
 SHIFT_MM = 12.0
 
 
-def _pick(page, label: str, option: str) -> None:
-    page.get_by_label(label, exact=True).click()
-    page.get_by_role("option", name=option, exact=True).click()
+def _pick(page, label: str, option: str, tries: int = 3) -> None:
+    """Choose a dropdown's option. The list can close under the pointer when the panel above it
+    re-renders (the view drawing its first row), so a list that is gone is opened again."""
+    for k in range(tries):
+        select = page.get_by_label(label, exact=True)
+        select.scroll_into_view_if_needed()
+        select.click()
+        try:
+            page.get_by_role("option", name=option, exact=True).click(timeout=10_000)
+            return
+        except Exception:
+            if k == tries - 1:
+                raise
 
 
 def test_a_wrong_label_found_in_failures_and_corrected_in_annotate(app_factory, open_page, nema17_bop, tmp_path):  # noqa: F811

@@ -22,7 +22,7 @@ class Frame:
     step: int
     image: int
     kit: object
-    rgb: np.ndarray
+    rgb: np.ndarray | None  # None where it was read without its colour (Recording.frame(colour=False))
     depth_m: np.ndarray
     K: np.ndarray
     scene: Path
@@ -67,8 +67,10 @@ class Recording:
         self.steps = sorted(self.scenes)
         self._cameras: dict[int, dict] = {}
 
-    def frame(self, step: int, image: int) -> Frame:
-        """The image's colour, depth (metres) and intrinsics; SampleError naming the file otherwise."""
+    def frame(self, step: int, image: int, colour: bool = True) -> Frame:
+        """The image's colour, depth (metres) and intrinsics; SampleError naming the file otherwise.
+        ``colour=False``: the colour image is not decoded (``rgb`` is None, and the depth image is
+        not checked against its size): what propagation and Snap need, which read only the depth."""
         scene = self.scenes[step]
         if step not in self._cameras:
             self._cameras[step] = files.read_json(scene / "scene_camera.json", "scene_camera.json")
@@ -80,10 +82,11 @@ class Recording:
         scale = files.number(cam, "depth_scale", where)
         rgb_path = next((p for p in (scene / "rgb" / f"{image:06d}.png", scene / "rgb" / f"{image:06d}.jpg")
                          if p.is_file()), scene / "rgb" / f"{image:06d}.png")
-        rgb = files.rgb_from_decoded(files.decode_image(rgb_path, "RGB image"), rgb_path)
+        rgb = files.rgb_from_decoded(files.decode_image(rgb_path, "RGB image"), rgb_path) if colour else None
         depth_path = scene / "depth" / f"{image:06d}.png"
-        depth = files.depth_from_decoded(files.decode_image(depth_path, "depth image"), depth_path, rgb.shape[:2],
-                                         scale, like=rgb_path)
+        decoded = files.decode_image(depth_path, "depth image")
+        depth = files.depth_from_decoded(decoded, depth_path, rgb.shape[:2] if colour else decoded.shape[:2], scale,
+                                         like=rgb_path)
         T_world_cam = None
         if isinstance(cam, dict) and "cam_R_w2c" in cam:  # BOP's w2c maps the world into the camera
             T_world_cam = geometry.invert_T(files.pose_mm(cam, "cam_R_w2c", "cam_t_w2c", where))

@@ -27,6 +27,10 @@ from pvra_viz import geometry
 
 FLAG_MOVE_D = 0.1  # x d: a snap of a carried pose that moves the part more than this flags the image
 FLAG_AGREEMENT = 0.6  # ... as does a pose the depth agrees with on less than this share of its pixels
+# A pose carried through the camera poses that the depth already confirms is kept without a snap
+# (most images of a recording with good camera poses): a snap could only slide it along the noise.
+SETTLED_AGREEMENT = 0.9
+SETTLED_COST_MM = 2.5
 
 
 @dataclass
@@ -86,7 +90,7 @@ def propagate(recording, snapper, step: int, source: int, poses: dict[str, np.nd
 
     images = recording.images[step]
     order = propagation_order(images, source, targets)
-    src_frame = recording.frame(step, source)
+    src_frame = recording.frame(step, source, colour=False)
     reached: dict[int, dict[str, np.ndarray]] = {source: {p: np.asarray(T, float) for p, T in poses.items()}}
     cameras: dict[int, np.ndarray | None] = {source: src_frame.T_world_cam}
     out: dict[int, list[PropagatedPose]] = {}
@@ -95,7 +99,7 @@ def propagate(recording, snapper, step: int, source: int, poses: dict[str, np.nd
         if progress is not None:
             progress(n, len(order))
         try:
-            frame = recording.frame(step, image)
+            frame = recording.frame(step, image, colour=False)
         except SampleError as e:  # one unreadable image is that image's error
             errors[image] = str(e)
             continue
@@ -111,6 +115,14 @@ def propagate(recording, snapper, step: int, source: int, poses: dict[str, np.nd
                 carried, how = carry_through_cameras(cameras[source], frame.T_world_cam, T_src), "camera poses"
             else:
                 carried, how = T_src, "previous image"
+            if exact:
+                before = snapper.quality(frame, part, carried)
+                if before.agreement is not None and before.agreement >= SETTLED_AGREEMENT \
+                        and before.cost_mm <= SETTLED_COST_MM:
+                    kept[part] = carried
+                    entries.append(PropagatedPose(image, part, carried, carried, how,
+                                                  f"carried, not snapped: {before.summary()}", None))
+                    continue
             snap = snapper.snap(frame, part, carried, search=not exact)
             before = snap.quality_given or snapper.quality(frame, part, carried)
             moved = snap.kept and not np.array_equal(snap.T_cam_part, carried)

@@ -59,15 +59,18 @@ def depth_agreement(caster: ModelCaster, T_cam_part: np.ndarray, K: np.ndarray, 
     if dist_observed_mm is None:
         dist_observed_mm = distance_image(depth_m.astype(np.float64) * 1000.0, K)
     info = pose_info(caster, T_cam_part, K, depth_m, DELTA_MM, dist_observed_mm)  # one render, BOP's and ours
-    dist_model = info.distance_mm
+    box = info.box  # the rendered pixels' box: off it nothing is rendered, agrees or contradicts
+    dist_model, dist_observed = info.distance_mm[box], dist_observed_mm[box]
     rendered = dist_model > 0
-    observed = rendered & (dist_observed_mm > 0)
-    diff = np.where(observed, dist_observed_mm - dist_model, 0.0)  # > 0: the sensor sees behind the model
-    agreeing = observed & (np.abs(diff) <= tolerance_mm)
-    contradicting = observed & (diff > tolerance_mm)
+    observed = rendered & (dist_observed > 0)
+    diff = np.where(observed, dist_observed - dist_model, 0.0)  # > 0: the sensor sees behind the model
+    agreeing, contradicting = np.zeros(depth_m.shape, bool), np.zeros(depth_m.shape, bool)
+    agreeing[box] = observed & (np.abs(diff) <= tolerance_mm)
+    contradicting[box] = observed & (diff > tolerance_mm)
+    diff_agreeing = diff[agreeing[box]]
     n_agree, n_contra = int(agreeing.sum()), int(contradicting.sum())
     decided = n_agree + n_contra
     return DepthAgreement(agreement=n_agree / decided if decided else None,
-                          residual_mm=float(np.abs(diff[agreeing]).mean()) if n_agree else None,
+                          residual_mm=float(np.abs(diff_agreeing).mean()) if n_agree else None,
                           visib_fract=float(info.entry["visib_fract"]), rendered=int(rendered.sum()),
                           agreeing=agreeing, contradicting=contradicting, tolerance_mm=tolerance_mm)

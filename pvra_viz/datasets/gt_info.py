@@ -41,6 +41,7 @@ class PoseInfo:
     mask: np.ndarray      # (H, W) bool: the object's silhouette in the image, ignoring everything else
     mask_visib: np.ndarray  # (H, W) bool: the part of it the depth says is visible
     distance_mm: np.ndarray  # (H, W) the model's rendered distance from the camera centre, 0 off it
+    box: tuple[slice, slice] = (slice(0, 0), slice(0, 0))  # (rows, columns) holding every rendered pixel
 
 
 class ModelCaster:
@@ -94,12 +95,13 @@ class ModelCaster:
         return u[hit], v[hit], t_hit[hit].astype(np.float32)
 
 
-def distance_image(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Depth (along the optical axis) to distance from the camera centre, per pixel, same unit."""
+def distance_image(depth: np.ndarray, K: np.ndarray, u0: int = 0, v0: int = 0) -> np.ndarray:
+    """Depth (along the optical axis) to distance from the camera centre, per pixel, same unit
+    (``depth`` may be a crop of the image whose top-left pixel is (u0, v0))."""
     K = np.asarray(K, float)
     h, w = depth.shape
-    xn = (np.arange(w) - K[0, 2]) / K[0, 0]
-    yn = (np.arange(h) - K[1, 2]) / K[1, 1]
+    xn = (np.arange(u0, u0 + w) - K[0, 2]) / K[0, 0]
+    yn = (np.arange(v0, v0 + h) - K[1, 2]) / K[1, 1]
     return depth * np.sqrt(xn[None, :] ** 2 + yn[:, None] ** 2 + 1.0)
 
 
@@ -126,20 +128,30 @@ def pose_info(caster: ModelCaster, T_cam_obj: np.ndarray, K: np.ndarray, depth_m
         dist_observed_mm = distance_image(depth_m.astype(np.float64) * 1000.0, K)
     u, v, depth = caster.render_depth(K, width, height, T_cam_obj)
     inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    depth_model_mm = np.zeros((height, width), np.float64)
-    depth_model_mm[v[inside], u[inside]] = depth[inside].astype(np.float64) * 1000.0
-    dist_model = distance_image(depth_model_mm, K)
-    visib = visible_mask(dist_observed_mm, dist_model, delta_mm)
-    mask = dist_model > 0
-    n_all, n_visib = int(len(u)), int(visib.sum())
-    ys, xs = np.nonzero(visib)
+    ui, vi = u[inside], v[inside]
+    # Every per-pixel step runs on the box of the rendered pixels (off it the model is not drawn
+    # and nothing is visible): a part covers a few percent of a frame.
+    rows, cols = (slice(int(vi.min()), int(vi.max()) + 1), slice(int(ui.min()), int(ui.max()) + 1)) if len(ui) \
+        else (slice(0, 0), slice(0, 0))
+    depth_crop = np.zeros((rows.stop - rows.start, cols.stop - cols.start), np.float64)
+    depth_crop[vi - rows.start, ui - cols.start] = depth[inside].astype(np.float64) * 1000.0
+    dist_crop = distance_image(depth_crop, K, cols.start, rows.start)
+    observed_crop = dist_observed_mm[rows, cols]
+    visib_crop = visible_mask(observed_crop, dist_crop, delta_mm)
+    mask_crop = dist_crop > 0
+    dist_model = np.zeros((height, width), np.float64)
+    dist_model[rows, cols] = dist_crop
+    visib, mask = np.zeros((height, width), bool), np.zeros((height, width), bool)
+    visib[rows, cols], mask[rows, cols] = visib_crop, mask_crop
+    n_all, n_visib = int(len(u)), int(visib_crop.sum())
+    ys, xs = np.nonzero(visib_crop)
     entry = {"bbox_obj": bbox_2d(u, v) if n_visib else list(NO_BBOX),
-             "bbox_visib": bbox_2d(xs, ys),
+             "bbox_visib": bbox_2d(xs + cols.start, ys + rows.start),
              "px_count_all": n_all,
-             "px_count_valid": int((dist_observed_mm[mask] > 0).sum()),
+             "px_count_valid": int((observed_crop[mask_crop] > 0).sum()),
              "px_count_visib": n_visib,
              "visib_fract": float(n_visib / n_all) if n_all else 0.0}
-    return PoseInfo(entry, mask, visib, dist_model)
+    return PoseInfo(entry, mask, visib, dist_model, (rows, cols))
 
 
 def image_info(casters: list[ModelCaster], poses: list[np.ndarray], K: np.ndarray, depth_m: np.ndarray,

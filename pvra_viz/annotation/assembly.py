@@ -99,10 +99,10 @@ def snap_assembled(snapper: Snapper, sample, step: int, T_cam_base: np.ndarray,
     grouped = _GroupSample(sample, _GroupKit(kit, group))
     result = snapper.snap(grouped, group.name, T_cam_base)
     poses = placed_on_base(kit, step, result.T_cam_part)
-    fine = Snapper(SnapSettings(near_m=0.0, near_d=0.08, max_move=part_max_move))
+    fine = Snapper(SnapSettings(near_m=0.0, near_d=0.08, max_move=part_max_move, max_move_m=0.0))
     fine.refiner = snapper.refiner  # the model samples already built
     corrections = {}
     for name, T in poses.items():
-        corrections[name] = fine.snap(sample, name, T)
+        corrections[name] = fine.snap(sample, name, T, search=False)  # a correction, not a search
         poses[name] = corrections[name].T_cam_part
     return GroupSnap(poses, result, corrections)

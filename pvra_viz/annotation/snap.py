@@ -1,15 +1,25 @@
 """Snap: a part's pose fitted to the observed depth from where the user (or a propagation, or a
 label under check) put it.
 
-The observed points near the model at the given pose (every depth pixel back-projected whose
-point lies within ``near_m`` + ``near_d`` x d of the model's surface, then within ``refine_near``
-x d once the first fit has pulled the model in) go through refine-X's refinement
-(:class:`pvra_viz.predictors.refine.CadRefiner`): several starts over the part's symmetry period
-(the twist; the whole turn for a part without symmetry), a few ICP steps each, the best by the
-fit score of CAD-ICP-PCA, then robust point-to-plane ICP, coarse to fine. A snap is kept only when
-it fits better than the given pose, and never moves the part's axis farther than ``max_move`` x d
-(the bound is in the result's text): a larger jump is more likely a wrong basin than a
-correction, and an annotator must see it rather than have it happen.
+1. Coarse: the observed points near the model at the given pose (within ``near_m`` + ``near_d``
+   x d of its surface) go through refine-X's refinement
+   (:class:`pvra_viz.predictors.refine.CadRefiner`: starts over the part's symmetry period, the
+   best by CAD-ICP-PCA's fit score, then robust point-to-plane ICP) from 9 starts: the drop, the
+   drop shifted by half its reach along each camera axis, and by its whole reach along the
+   part's own axis.
+2. Fine: the ``finalists`` coarse fits that the rendered model fits the depth best
+   (:mod:`pvra_viz.annotation.quality`'s ``cost_mm``) are refined on the points within
+   ``refine_near`` x d, and the best by that cost is kept. The fit score counts every point near
+   the model, whoever's it is; the rendering sees where the depth goes past the model.
+3. Along the axis, then polish: the pose slides along the part's axis (parts stacked on one another
+   share an outline there) and then moves in halving steps, to the lowest depth cost.
+
+Every comparison puts a small price on the distance from the given pose (``move_cost``), so that
+between poses the depth fits alike the nearer one wins. A snap is kept only when it fits the
+depth better than the given pose. It never moves the part's axis farther than ``max_move`` x d or
+``max_move_m``, whichever is larger, and the result's text states the bound: a larger jump is more
+likely a wrong basin than a correction, and an annotator must see it rather than have it happen.
+A pose the depth does not contradict and sees on only a few pixels is left alone.
 """
 
 from __future__ import annotations
@@ -31,7 +41,14 @@ class SnapSettings:
     near_m: float = 0.02        # first pass: observed points within this of the model (a drop is within ~2 cm)
     near_d: float = 0.3         # ... plus this x d
     refine_near: float = 0.08   # second pass, after the first fit: within this x d
-    max_move: float = 0.5       # x d: the farthest a kept snap moves the part's axis
+    max_move: float = 0.5       # x d: the farthest a kept snap moves the part's axis ...
+    max_move_m: float = 0.03    # ... or this, the larger: a drop 2 cm and 20 degrees off a small part
+    finalists: int = 3          # coarse fits given the fine pass, the one the depth fits best kept
+    axial_step_mm: float = 3.0  # the slide along the part's axis, tried in these steps up to the bound
+    polish_mm: float = 2.0      # the last steps on the depth's cost, from this ...
+    polish_min_mm: float = 0.25  # ... halving down to this (0 polish_mm: none)
+    move_cost: float = 0.02     # mm of depth cost per mm moved: between poses the depth fits alike, the nearer
+    min_seen_px: int = 50       # a pose the depth does not contradict, seen on fewer pixels, is left alone
     table_distance_m: float = 0.004  # points this close to the frame's table plane are the table's
     agreement_drop: float = 0.02  # a snap after which the depth agrees with less of the part is refused
     refine: RefineSettings = field(default_factory=lambda: SNAP_REFINE)
@@ -151,14 +168,17 @@ class Snapper:
 
         sym = symmetry_axis(part)
         axis, point = (sym[0], sym[1]) if sym is not None else (np.array([0.0, 0.0, 1.0]), part.mesh.bounding_box.centroid)
+        if search and T is not T0 and s.polish_mm:  # a fine snap keeps to ICP: its pose is the prior
+            T = self._polish(sample, part_name, T, axis)
         move = axis_move_m(T, T0, axis, point, d / 2)
         if T is T0:
             note = f"not moved: {info.get('reason', 'no better fit')} ({n} points)"
             return SnapResult(T0, False, 0.0, n, before, after, note)
-        if move > s.max_move * d:
+        bound = self.bound_m(d)
+        if move > bound:
             return SnapResult(T0, False, move, n, before, after,
                               f"refused: it would move the part {move * 1000:.0f} mm (more than the bound, "
-                              f"{s.max_move:g} d = {s.max_move * d * 1000:.0f} mm)")
+                              f"{bound * 1000:.0f} mm)")
         # The fit score counts the points near the model, whoever's they are: a part mostly hidden
         # under others can fit its neighbours better than its own few pixels. The depth decides.
         q_was, q_now = self.quality(sample, part_name, T0), self.quality(sample, part_name, T)
@@ -167,8 +187,56 @@ class Snapper:
             return SnapResult(T0, False, move, n, before, after,
                               f"refused: the depth agrees less after it ({0 if now is None else now:.0%} of the "
                               f"part's pixels, {was:.0%} before)", q_was, q_now)
+        seen, against = int(q_was.agreeing.sum()), int(q_was.contradicting.sum())
+        if against == 0 and seen < s.min_seen_px:
+            return SnapResult(T0, False, move, n, before, after,
+                              f"not moved: the depth does not contradict it and sees only {seen} of its pixels "
+                              f"(a move of {move * 1000:.0f} mm would rest on nothing but its neighbours' points)",
+                              q_was, q_now)
+        if q_was.cost_mm is not None and q_now.cost_mm is not None \
+                and q_now.cost_mm + s.move_cost * move * 1000.0 >= q_was.cost_mm:
+            return SnapResult(T0, False, move, n, before, after,
+                              f"not moved: the depth fits it no better {move * 1000:.0f} mm away ({q_now.cost_mm:.2f} mm "
+                              f"against {q_was.cost_mm:.2f} mm)", q_was, q_now)
         return SnapResult(T, True, move, n, before, after, f"snapped: moved {move * 1000:.1f} mm on {n} points",
                           q_was, q_now)
+
+    def _polish(self, sample, part_name: str, T: np.ndarray, axis: np.ndarray) -> np.ndarray:
+        """The pose moved, in steps halving from ``polish_mm``, along the part's axis and two
+        directions across it, to where the rendered model fits the depth best (quality.cost_mm).
+        ICP's points near the model include its neighbours': a part under one of the same outline
+        (the motor under the housing) is pulled along its axis by the other's points, several
+        millimetres, while the rendering's depth says where it ends."""
+        a = T[:3, :3] @ (axis / np.linalg.norm(axis))
+        b = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        b /= np.linalg.norm(b)
+        directions = (a, b, np.cross(a, b))
+
+        def cost(T_try):
+            c = self.quality(sample, part_name, T_try).cost_mm
+            return np.inf if c is None else c
+
+        best, best_cost = T, cost(T)
+        step = self.settings.polish_mm / 1000.0
+        while step >= self.settings.polish_min_mm / 1000.0 - 1e-12:
+            for _ in range(4):  # a few passes at this step, while one direction still helps
+                improved = False
+                for direction in directions:
+                    for sign in (1.0, -1.0):
+                        T_try = best.copy()
+                        T_try[:3, 3] += sign * step * direction
+                        c = cost(T_try)
+                        if c < best_cost:
+                            best, best_cost, improved = T_try, c, True
+                            break
+                if not improved:
+                    break
+            step /= 2
+        return best
+
+    def bound_m(self, d: float) -> float:
+        """The farthest a snap moves the axis of a part of diameter ``d`` (metres)."""
+        return max(self.settings.max_move * d, self.settings.max_move_m)
 
     def _search(self, sample, part_name: str, T0: np.ndarray, d: float):
         """The coarse multi-start fit from a drop, then the fine pass: (pose, score after, score
@@ -181,30 +249,80 @@ class Snapper:
         reach_d = (s.near_m + 0.1 * d) / d
         coarse = replace(s.refine, search_distance=max(s.refine.search_distance, reach_d), search_iterations=10,
                          schedule=(max(0.1, reach_d / 2), 0.05), iterations=8)
-        # Coarse: from the drop and from starts shifted by half the drop's reach along each camera
-        # axis, the best fit by the score wins (ICP alone slides into the nearest basin).
         xyz = self.observed_near(sample, part_name, T0, s.near_m + s.near_d * d)
         n = len(xyz)
-        best = None
-        for shift in [np.zeros(3)] + [sign * s.near_m / 2 * axis for axis in np.eye(3) for sign in (-1.0, 1.0)]:
+        from pvra_viz.kits.symmetry import symmetry_axis
+
+        sym = symmetry_axis(sample.kit.parts[part_name])
+        axis, point = (sym[0], sym[1]) if sym is not None else (np.array([0.0, 0.0, 1.0]),
+                                                                  sample.kit.parts[part_name].mesh.bounding_box.centroid)
+        # Starts: the drop, shifted by half its reach along each camera axis, and along the part's
+        # own axis by its whole reach (a part stacked on one of the same outline slides along it).
+        axis_cam = T0[:3, :3] @ axis
+        shifts = [np.zeros(3)] + [sign * s.near_m / 2 * a for a in np.eye(3) for sign in (-1.0, 1.0)] \
+            + [sign * s.near_m * axis_cam for sign in (-1.0, 1.0)]
+        coarse_fits = []
+        for shift in shifts:
             start = T0.copy()
             start[:3, 3] += shift
             T_new, info = self.refiner.refine(sample, part_name, xyz, start, coarse)
             if before is None:
                 before = info.get("score_before")
             score = info.get("score_after") if info.get("kept") else info.get("score_before")
-            if score is not None and (best is None or score < best[0]):
-                best = (score, T_new if info.get("kept") else start, info)
-        if best is not None and before is not None and best[0] < before:
-            T, after = best[1], best[0]
-            xyz = self.observed_near(sample, part_name, T, s.refine_near * d)
-            n = len(xyz)
-            T_new, info = self.refiner.refine(sample, part_name, xyz, T, s.refine)
-            if info.get("kept"):
-                T, after = T_new, info.get("score_after")
-        elif best is not None:
-            info = best[2]
+            if score is not None:
+                coarse_fits.append((score, len(coarse_fits), T_new if info.get("kept") else start, info))
+        if not coarse_fits or before is None or min(c[0] for c in coarse_fits) >= before:
+            return T, after, before, (min(coarse_fits, key=lambda c: c[:2])[3] if coarse_fits else info), n
+        # Fine: the coarse fits the depth fits best (the rendered model against the observed depth,
+        # quality.cost_mm) each refined, then the best of those by the same cost. The fit score counts the
+        # points near the model whoever's they are, so a part slid onto a neighbour of the same
+        # outline (the motor into the housing above it) can score as well as the truth; its
+        # rendering then stands where the depth sees past it.
+        costs = [self.quality(sample, part_name, c[2]).cost_mm for c in coarse_fits]
+        ranked = [c for _, c in sorted(zip([np.inf if x is None else x for x in costs], coarse_fits),
+                                       key=lambda z: (z[0], z[1][1]))]
+        best = None
+        for score, _, T_c, _ in ranked[: s.finalists]:
+            near = self.observed_near(sample, part_name, T_c, s.refine_near * d)
+            T_f, info_f = self.refiner.refine(sample, part_name, near, T_c, s.refine)
+            T_f, score_f = (T_f, info_f.get("score_after")) if info_f.get("kept") else (T_c, score)
+            if axis_move_m(T_f, T0, axis, point, d / 2) > self.bound_m(d):
+                continue
+            cost = self.quality(sample, part_name, T_f).cost_mm
+            # The depth's fit, with a small price on the distance from where the part was put: two
+            # poses the depth cannot tell apart (a part hidden but for a few pixels) keep the nearer.
+            cost = np.inf if cost is None else cost + s.move_cost * axis_move_m(T_f, T0, axis, point, d / 2) * 1000.0
+            if best is None or cost < best[0]:
+                best = (cost, T_f, score_f, info_f, len(near))
+        if best is None:  # every fit past the bound: the nearest coarse one, for snap() to refuse
+            score, _, T_c, info = min(coarse_fits, key=lambda c: c[:2])
+            return T_c, score, before, info, n
+        cost, T, after, info, n = best
+        if s.axial_step_mm:
+            T = self._along_axis(sample, part_name, T, T0, axis, point, d, cost)
         return T, after, before, info, n
+
+    def _along_axis(self, sample, part_name: str, T: np.ndarray, T0: np.ndarray, axis: np.ndarray,
+                    point: np.ndarray, d: float, cost: float) -> np.ndarray:
+        """The fitted pose slid along the part's own axis, within the bound, to where the rendered
+        model fits the depth best (with the same price on the move). Parts stacked on one another
+        share an outline and an axis (the motor and the housing on it): ICP cannot tell how far
+        along it the part is, the rendering can (where the depth sees past the model's end)."""
+        s = self.settings
+        a = T[:3, :3] @ (axis / np.linalg.norm(axis))
+        bound, step = self.bound_m(d), s.axial_step_mm / 1000.0
+        best, best_cost = T, cost
+        for k in range(1, int(bound / step) + 1):
+            for sign in (1.0, -1.0):
+                T_try = T.copy()
+                T_try[:3, 3] += sign * k * step * a
+                move = axis_move_m(T_try, T0, axis, point, d / 2)
+                if move > bound:
+                    continue
+                c = self.quality(sample, part_name, T_try).cost_mm
+                if c is not None and c + s.move_cost * move * 1000.0 < best_cost:
+                    best, best_cost = T_try, c + s.move_cost * move * 1000.0
+        return best
 
 
 def _table_plane(sample, distance_m: float) -> np.ndarray | None:

@@ -13,9 +13,9 @@ from pvra_viz.datasets.gt_info import ModelCaster
 from pvra_viz.metrics.mssd import mssd_m
 
 TRIALS = 100
-# Issue 29's goal is 95 % of 200 trials; measured 58 % (2 cm / 20 degrees) and 70 % (1 cm / 10
-# degrees) on this 320x240 noisy set: the floor below keeps what Snap does, not the goal.
-RECOVERED_FLOOR = 0.5
+# Issue 29's goal is 95 % of 200 trials; measured 82 % of 200 (2 cm / 20 degrees) on this 320x240
+# noisy set (56 % before the depth's cost chose the fits): the floor keeps what Snap does, not the goal.
+RECOVERED_FLOOR = 0.72
 
 
 def _visible_poses(dataset, min_pixels: int = 150):
@@ -78,7 +78,7 @@ def test_a_jump_past_the_bound_is_refused_and_named(noisy_nema17):
 
     sample, part_name = _visible_poses(noisy_nema17)[0]
     T_gt = sample.T_cam_part[part_name]
-    tight = Snapper(SnapSettings(max_move=0.01))  # 1 % of d: any real correction is past it
+    tight = Snapper(SnapSettings(max_move=0.01, max_move_m=0.0))  # 1 % of d: any real correction is past it
     result = tight.snap(sample, part_name, _dropped(T_gt, sample.kit.parts[part_name], np.random.default_rng(3),
                                                     max_m=0.015, max_deg=0))
     assert not result.kept and np.array_equal(result.T_cam_part, _dropped(T_gt, sample.kit.parts[part_name],

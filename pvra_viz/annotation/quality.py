@@ -34,6 +34,8 @@ class DepthAgreement:
     rendered: int             # the model's pixels in the image
     agreeing: np.ndarray      # (H, W) bool
     contradicting: np.ndarray  # (H, W) bool: the pixels to draw in a contrasting colour
+    n_agreeing: int = 0       # agreeing.sum() and contradicting.sum(), counted once
+    n_contradicting: int = 0
     tolerance_mm: float = TOLERANCE_MM
 
     @property
@@ -41,7 +43,7 @@ class DepthAgreement:
         """The mean distance between the depth and the pose over the pixels the depth decides, a
         contradicting pixel counted at the tolerance: lower is a better fit (it weighs the agreement
         and the residual in one number, to choose between two poses of one part)."""
-        n_agree, n_contra = int(self.agreeing.sum()), int(self.contradicting.sum())
+        n_agree, n_contra = self.n_agreeing, self.n_contradicting
         if not n_agree + n_contra:
             return None
         return ((self.residual_mm or 0.0) * n_agree + self.tolerance_mm * n_contra) / (n_agree + n_contra)
@@ -64,13 +66,14 @@ def depth_agreement(caster: ModelCaster, T_cam_part: np.ndarray, K: np.ndarray, 
     rendered = dist_model > 0
     observed = rendered & (dist_observed > 0)
     diff = np.where(observed, dist_observed - dist_model, 0.0)  # > 0: the sensor sees behind the model
+    agreeing_box, contradicting_box = observed & (np.abs(diff) <= tolerance_mm), observed & (diff > tolerance_mm)
     agreeing, contradicting = np.zeros(depth_m.shape, bool), np.zeros(depth_m.shape, bool)
-    agreeing[box] = observed & (np.abs(diff) <= tolerance_mm)
-    contradicting[box] = observed & (diff > tolerance_mm)
-    diff_agreeing = diff[agreeing[box]]
-    n_agree, n_contra = int(agreeing.sum()), int(contradicting.sum())
+    agreeing[box], contradicting[box] = agreeing_box, contradicting_box
+    diff_agreeing = diff[agreeing_box]
+    n_agree, n_contra = int(np.count_nonzero(agreeing_box)), int(np.count_nonzero(contradicting_box))
     decided = n_agree + n_contra
     return DepthAgreement(agreement=n_agree / decided if decided else None,
                           residual_mm=float(np.abs(diff_agreeing).mean()) if n_agree else None,
                           visib_fract=float(info.entry["visib_fract"]), rendered=int(rendered.sum()),
-                          agreeing=agreeing, contradicting=contradicting, tolerance_mm=tolerance_mm)
+                          agreeing=agreeing, contradicting=contradicting, n_agreeing=n_agree,
+                          n_contradicting=n_contra, tolerance_mm=tolerance_mm)

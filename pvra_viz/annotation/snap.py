@@ -187,7 +187,7 @@ class Snapper:
             return SnapResult(T0, False, move, n, before, after,
                               f"refused: the depth agrees less after it ({0 if now is None else now:.0%} of the "
                               f"part's pixels, {was:.0%} before)", q_was, q_now)
-        seen, against = int(q_was.agreeing.sum()), int(q_was.contradicting.sum())
+        seen, against = q_was.n_agreeing, q_was.n_contradicting
         if against == 0 and seen < s.min_seen_px:
             return SnapResult(T0, False, move, n, before, after,
                               f"not moved: the depth does not contradict it and sees only {seen} of its pixels "

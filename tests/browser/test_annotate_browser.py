@@ -162,7 +162,8 @@ def test_propagate_from_the_page_and_go_to_the_flagged_image(app_factory, open_p
 def test_type_a_pose_and_nudge_it_from_the_page(app_factory, open_page, capture):
     """The *Pose (camera frame)* folder: the typed fields show the chosen part's pose; *Set pose*
     puts it exactly there; *Move* +x shifts it by *Nudge (mm)* along the camera's x; *Turn* +z
-    turns it by *Nudge (deg)* about the camera's z through its centre; each is one undoable edit."""
+    turns it by *Nudge (deg)* about the camera's z through its centre; each is one undoable edit.
+    Then *From the previous frame* carries the pose to the next image and snaps it there."""
     from scipy.spatial.transform import Rotation
 
     app = app_factory(annotate_data=capture["out"])
@@ -213,6 +214,20 @@ def test_type_a_pose_and_nudge_it_from_the_page(app_factory, open_page, capture)
     wait_until(lambda: abs(panel.pose_controls.pose_mm.value[0] - turned[0, 3] * 1000) < 1e-2, what="the fields follow")
     page.get_by_role("button", name="Undo").click()
     wait_until(lambda: np.allclose(store.get(scene).pose(image, "carrier").T, moved), what="the turn undone")
+
+    # The next image: *From the previous frame* starts the carrier at its pose in this one, snapped there.
+    app.poses.set_pose(scene, image, "carrier", T_true, "snapped")
+    images = panel.recording.images[panel.frame.step]
+    set_slider(page, "Image", "ArrowRight")
+    wait_until(lambda: panel.frame.image == images[1], timeout_s=60, what="the scene's second image")
+    page.get_by_role("button", name="From the previous frame").click()
+    wait_until(lambda: store.get(scene).pose(images[1], "carrier") is not None, timeout_s=60, what="the carried pose")
+    tracked = store.get(scene).pose(images[1], "carrier")
+    assert tracked.source == "propagated"
+    # (this capture's images are separate layouts, not a moving camera: what is checked is that
+    # the pose is the previous image's, snapped in this one)
+    expected = panel.snapper().snap(panel.frame, "carrier", T_true)
+    assert np.allclose(tracked.T, expected.T_cam_part, atol=1e-9)
 
 
 def _clicks_on(frame, part, T_cam_part, tries: int = 3):
@@ -304,10 +319,17 @@ def test_a_four_step_recording_annotated_from_the_page_counting_the_actions(app_
                 wait_until(lambda: panel._placing, what="placing armed")
                 session.client.get_render(48, 64, transport_format="jpeg", timeout=60)  # the click callback is there
                 edits = len(store.get(panel.frame.scene).undo)
-                page.mouse.click(*_pixel_of(session, click))
                 act(f"drop {'target' if part == st.target else 'base'}")
-                wait_until(lambda: len(store.get(panel.frame.scene).undo) > edits, timeout_s=30,
-                           what=f"step {step}: {part} dropped")
+                for _ in range(3):  # a click the page dropped before it reached the app is clicked again
+                    page.mouse.click(*_pixel_of(session, click))
+                    try:
+                        wait_until(lambda: len(store.get(panel.frame.scene).undo) > edits, timeout_s=10,
+                                   what=f"step {step}: {part} dropped")
+                        break
+                    except TimeoutError:
+                        assert panel._placing, "the click reached the app and dropped nothing"
+                else:
+                    raise TimeoutError(f"step {step}: three clicks on {part} dropped nothing")
                 done = len(snaps)
                 page.get_by_role("button", name="Snap").click()
                 act(f"snap {'target' if part == st.target else 'base'}")

@@ -195,6 +195,39 @@ def test_type_a_pose_and_nudge_it_from_the_page(app_factory, open_page, capture)
     assert abs(T[2, 3] * 1000 - typed_z) < 1e-3 and np.allclose(T[:2, 3], T_true[:2, 3], atol=1e-6)
     assert np.allclose(T[:3, :3], T_true[:3, :3], atol=1e-4)
 
+    # The gizmo: a drag on it (near its x arrow, where arrows, squares and rings lie close at this
+    # size) moves the part; the drag's end is one edit, the pose the gizmo shows.
+    edits = len(store.get(scene).undo)
+    before_drag = store.get(scene).pose(image, "carrier").T
+    origin, x_axis = before_drag[:3, 3], before_drag[:3, 0]
+    for reach in (0.45, 0.5, 0.4):
+        u0, v0 = _pixel_of(session, origin + x_axis * 0.08 * reach)
+        u1, v1 = _pixel_of(session, origin + x_axis * 0.08 * (reach + 0.25))
+        page.mouse.move(u0, v0)
+        page.mouse.down()
+        for k in range(1, 11):
+            page.mouse.move(u0 + (u1 - u0) * k / 10, v0 + (v1 - v0) * k / 10)
+        page.mouse.up()
+        try:
+            wait_until(lambda: len(store.get(scene).undo) > edits, timeout_s=5, what="the drag's edit")
+            break
+        except TimeoutError:
+            continue
+    else:
+        raise AssertionError("no drag on the gizmo changed the pose")
+    assert len(store.get(scene).undo) == edits + 1  # the whole drag, one edit
+    dragged = store.get(scene).pose(image, "carrier")
+    gizmo = panel.gizmo
+    assert dragged.source == "manual" and not np.allclose(dragged.T, before_drag)
+    assert np.allclose(dragged.T[:3, 3], gizmo.position, atol=1e-6)
+    w, x, y, z = gizmo.wxyz
+    assert np.allclose(dragged.T[:3, :3], Rotation.from_quat([x, y, z, w]).as_matrix(), atol=1e-6)
+    wait_until(lambda: np.allclose(panel.pose_controls.pose_mm.value, np.round(dragged.T[:3, 3] * 1000, 3)),
+               what="the typed fields follow the drag")
+    page.get_by_role("button", name="Undo").click()
+    wait_until(lambda: np.allclose(store.get(scene).pose(image, "carrier").T, before_drag), what="the drag undone")
+    T = before_drag
+
     # Move +x by the nudge (2 mm), then Turn +z by 5 degrees: the centre stays where it was.
     edits = len(store.get(scene).undo)
     move = page.get_by_text("Move", exact=True).locator("xpath=ancestor::*[.//button][1]")

@@ -46,6 +46,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="share of each epoch's views read through a random corruption and severity "
                              "(pvra-viz robustness --list; default 0)")
     parser.add_argument("--corruptions", default=None, metavar="NAME,NAME", help="the corruptions drawn from (default all)")
+    parser.add_argument("--workers", type=int, default=0, metavar="N",
+                        help="loader processes drawing points and augmentation beside training (persistent; "
+                             "pinned memory on CUDA); they also prepare missing views. The same weights with any N "
+                             "on CPU (default 0: on the training thread)")
+    parser.add_argument("--cache", default=None, metavar="DIR",
+                        help="where the prepared views are kept and read memory-mapped (pvra-viz prepare; default "
+                             "$PVRA_VIZ_CACHE/prepared or ~/.cache/pvra-viz/prepared); 'none' keeps them in memory")
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"],
+                        help="bf16: the forward pass under bfloat16 autocast (the loss, gradients and checkpoints "
+                             "stay float32; default fp32)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -131,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
 
     from pvra_viz.datasets import DatasetError
     from pvra_viz.models.checkpoint import CheckpointError
+    from pvra_viz.models.prepared import PreparedError
     from pvra_viz.models.targets import KeypointsMissingError
     from pvra_viz.training.trainer import TrainOptions, train
 
@@ -166,11 +177,12 @@ def run(args: argparse.Namespace) -> int:
                             out=args.out, resume=args.resume, device=args.device, limit=args.limit,
                             val_limit=args.val_limit, max_minutes=args.max_minutes, cnn_weights=args.cnn_weights,
                             init=args.init, threads=args.threads, overrides=_overrides(args.set), quiet=args.quiet,
-                            corruption_rate=args.corruption_rate,
+                            corruption_rate=args.corruption_rate, workers=args.workers, cache=args.cache,
+                            precision=args.precision,
                             corruptions=tuple(c.strip() for c in args.corruptions.split(",") if c.strip())
                             if args.corruptions else None)
         out = train(opts)
-    except (DatasetError, KeypointsMissingError, CheckpointError, ValueError) as e:
+    except (DatasetError, KeypointsMissingError, CheckpointError, PreparedError, ValueError) as e:
         print(f"pvra-viz train: {e}", file=sys.stderr)
         return 2
     finally:

@@ -12,6 +12,7 @@ import contextvars
 import io as _pyio
 import json
 import math
+import os
 import re
 from pathlib import Path
 
@@ -89,6 +90,16 @@ def background(fn, *args):
 
         _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="pvra-decode")
     return _POOL.submit(fn, *args)
+
+
+def _forget_pool_in_child() -> None:
+    """A forked child (a DataLoader worker) inherits the pool object but not its threads: the pool
+    would count them as running and never start new ones, and every read would wait forever."""
+    global _POOL
+    _POOL = None
+
+
+os.register_at_fork(after_in_child=_forget_pool_in_child)
 
 
 def read_rgb(path: Path) -> np.ndarray:

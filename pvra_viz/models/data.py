@@ -1,7 +1,8 @@
 """Training examples from any dataset reader (6DAPose, BOP, generated) and the kit's keypoints.
 
 Each view's candidates (:func:`preprocess.candidates`: plane removal, normals, the resized image)
-are computed once and cached in memory; every epoch then draws its own N points and
+are computed once: prepared on disk and read memory-mapped (:mod:`pvra_viz.models.prepared`, what
+the trainer does), or kept in memory; every epoch then draws its own N points and
 augmentation from them: colour jitter (per-channel gain and offset, the same on the points and
 the image), point jitter (Gaussian, 1 mm) and random point dropout (up to 20 % of the points
 replaced by copies of others, as PointNet++ trains).
@@ -72,12 +73,20 @@ class TrainingViews(torch.utils.data.Dataset):
         self.dataset, self.cfg, self.keypoints = dataset, cfg, keypoints
         self.augment, self.seed, self.epoch = augment, seed, 0
         keys = list(dataset.keys())
+        positions = list(range(len(keys)))
         if limit is not None and limit < len(keys):
-            pick = np.random.default_rng(seed).choice(len(keys), limit, replace=False)
-            keys = [keys[i] for i in sorted(pick)]
-        self.keys = keys
+            positions = sorted(int(i) for i in np.random.default_rng(seed).choice(len(keys), limit, replace=False))
+        self.keys = [keys[i] for i in positions]
+        self.positions = positions  # each view's place in the dataset: it seeds the view's candidates
+        self.prepared = None
         self._cache: dict[int, View | None] = {}
         self.skipped: list[str] = []
+
+    def use_prepared(self, prepared) -> None:
+        """Read the views from a :class:`~pvra_viz.models.prepared.PreparedViews` cache (memory-mapped,
+        nothing kept per view) instead of computing and keeping them in memory."""
+        self.prepared = prepared
+        self.skipped = prepared.skipped(self.positions)
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -86,10 +95,13 @@ class TrainingViews(torch.utils.data.Dataset):
         self.epoch = epoch
 
     def view(self, i: int) -> View | None:
+        if self.prepared is not None:
+            return self.prepared.view(self.positions[i])
         if i not in self._cache:
             step, index = self.keys[i]
             try:
-                self._cache[i] = make_view(self.dataset.sample(step, index), self.cfg, self.keypoints, seed=i)
+                self._cache[i] = make_view(self.dataset.sample(step, index), self.cfg, self.keypoints,
+                                           seed=self.positions[i])
             except SampleError as e:  # one bad sample never stops training
                 self._cache[i] = None
                 self.skipped.append(str(e))
@@ -111,11 +123,18 @@ class TrainingViews(torch.utils.data.Dataset):
         step, index = self.keys[i]
         try:
             sample = corrupt(self.dataset.sample(step, index), name, severity, seed=self.seed * 1000 + self.epoch)
-            return make_view(sample, self.cfg, self.keypoints, seed=i)
+            return make_view(sample, self.cfg, self.keypoints, seed=self.positions[i])
         except (SampleError, CorruptionError):  # a bad sample, or one the corruption cannot take: clean
             return None
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor] | None:
+    def __getitem__(self, item) -> dict[str, torch.Tensor] | None:
+        """Example ``item``: a view's index (this epoch's draw, :meth:`set_epoch`), or (epoch,
+        index) as :class:`EpochSampler` gives them, so that loader workers that outlive an epoch
+        draw the same as the main process would."""
+        if isinstance(item, tuple):
+            self.epoch, i = item
+        else:
+            i = item
         chosen = self.corruption_of(i)
         v = self._corrupted_view(i, *chosen) if chosen is not None else None
         v = v if v is not None else self.view(i)
@@ -123,6 +142,25 @@ class TrainingViews(torch.utils.data.Dataset):
             return None
         rng = np.random.default_rng((self.seed, self.epoch if self.augment else 0, i))
         return example(v, self.cfg, rng, self.augment)
+
+
+class EpochSampler(torch.utils.data.Sampler):
+    """``sampler``'s indices as (epoch, index): the epoch travels with each index to the loader's
+    persistent workers, whose copy of the views never sees :meth:`TrainingViews.set_epoch`."""
+
+    def __init__(self, sampler) -> None:
+        self.sampler, self.epoch = sampler, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        if hasattr(self.sampler, "set_epoch"):
+            self.sampler.set_epoch(epoch)
+
+    def __iter__(self):
+        return ((self.epoch, int(i)) for i in self.sampler)
+
+    def __len__(self) -> int:
+        return len(self.sampler)
 
 
 def example(v: View, cfg: ModelConfig, rng: np.random.Generator, augment: bool) -> dict[str, torch.Tensor]:

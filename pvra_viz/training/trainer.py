@@ -49,6 +49,9 @@ class TrainOptions:
     overrides: dict = field(default_factory=dict)  # ModelConfig fields
     corruption_rate: float = 0.0      # share of each epoch's views read through a random corruption and severity
     corruptions: tuple[str, ...] | None = None  # the corruptions drawn from (default all)
+    workers: int = 0                  # DataLoader worker processes drawing points and augmentation
+    cache: str | None = None          # prepared views' root (default ~/.cache/pvra-viz/prepared); "none": in memory
+    precision: str = "fp32"           # "bf16": the forward pass under bfloat16 autocast (weights stay float32)
     quiet: bool = False
 
 
@@ -133,7 +136,7 @@ def train(opts: TrainOptions) -> Path:
     from pvra_viz.datasets import open_dataset
     from pvra_viz.models.checkpoint import load_checkpoint, load_state_checked, save_checkpoint
     from pvra_viz.models.config import ModelConfig
-    from pvra_viz.models.data import TrainingViews, collate
+    from pvra_viz.models.data import EpochSampler, TrainingViews, collate
     from pvra_viz.models.loss import pvra_loss
     from pvra_viz.models.network import PvraNet, count_parameters
     from pvra_viz.models.targets import load_kit_keypoints
@@ -154,6 +157,21 @@ def train(opts: TrainOptions) -> Path:
     keypoints = load_kit_keypoints(kit, opts.annotations, cfg.k_keypoints)
     views = TrainingViews(dataset, cfg, keypoints, augment=True, seed=opts.seed, limit=opts.limit,
                           corruption_rate=opts.corruption_rate, corruptions=opts.corruptions)
+    if opts.precision not in ("fp32", "bf16"):
+        raise ValueError(f"--precision {opts.precision!r}: expected fp32 or bf16")
+    if opts.workers < 0:
+        raise ValueError(f"--workers {opts.workers}: expected 0 or more")
+    if opts.cache != "none":
+        # Every process asks for the views it trains on; the first to take the lock prepares what is
+        # missing (on --workers processes), the others wait and then find it done.
+        from pvra_viz.models.prepared import prepare
+
+        prepared = prepare(dataset, cfg, keypoints, root=opts.cache, indices=views.positions,
+                           jobs=max(1, opts.workers), progress=is_main and not opts.quiet, data=opts.data, kit=opts.kit)
+        views.use_prepared(prepared)
+        if is_main and views.skipped:
+            print(f"skipping {len(views.skipped)} sample(s) that could not be read: " + "; ".join(views.skipped[:5]),
+                  file=sys.stderr)
     val = open_dataset(opts.val, kit=kit) if opts.val else None
 
     net = PvraNet(cfg).to(device)
@@ -191,10 +209,17 @@ def train(opts: TrainOptions) -> Path:
     model = net
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[local_rank] if device.type == "cuda" else None)
-    sampler = DistributedSampler(views, num_replicas=world, rank=rank, shuffle=True, seed=opts.seed) if world > 1 else None
-    generator = torch.Generator().manual_seed(opts.seed)
-    loader = DataLoader(views, batch_size=opts.batch, shuffle=sampler is None, sampler=sampler, collate_fn=collate,
-                        num_workers=0, generator=generator, drop_last=False)
+    # The order's generator is the sampler's alone: the loader draws a seed for its workers from its own
+    # generator once per epoch without workers and once in all with persistent ones, and a shared
+    # generator would make the order depend on --workers.
+    order = torch.Generator().manual_seed(opts.seed)
+    base = DistributedSampler(views, num_replicas=world, rank=rank, shuffle=True, seed=opts.seed) if world > 1 \
+        else torch.utils.data.RandomSampler(views, generator=order)
+    sampler = EpochSampler(base)  # each index carries its epoch to the workers: the same draws with any --workers
+    loader = DataLoader(views, batch_size=opts.batch, sampler=sampler, collate_fn=collate, num_workers=opts.workers,
+                        persistent_workers=opts.workers > 0, pin_memory=device.type == "cuda",
+                        generator=torch.Generator().manual_seed(opts.seed + 1), drop_last=False)
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=opts.precision == "bf16")
 
     config = {"model": cfg.to_dict(), "kit": {"name": kit.name, "order": list(kit.order)},
               "keypoints": keypoints.to_config(), "offset_normalisation": cfg.offset_normalisation,
@@ -218,8 +243,7 @@ def train(opts: TrainOptions) -> Path:
     planned = opts.epochs  # --max-minutes can only shorten this
     for epoch in range(start_epoch, opts.epochs):
         views.set_epoch(epoch)
-        if sampler is not None:
-            sampler.set_epoch(epoch)
+        sampler.set_epoch(epoch)
         model.train()
         sums = {"loss": 0.0, "seg": 0.0, "kpof": 0.0, "akpof": 0.0, **({"twist": 0.0} if cfg.twist_code else {})}
         n_batches = 0
@@ -234,8 +258,11 @@ def train(opts: TrainOptions) -> Path:
                 continue
             for g in optimizer.param_groups:
                 g["lr"] = lr_at(it)
-            batch = {k: v.to(device) for k, v in batch.items()}
-            outputs = model(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
+            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            with autocast:
+                outputs = model(batch["xyz"], batch["features"], batch["uv"], batch["image"], batch["step"])
+            # The loss in float32 whatever the forward pass ran in (its sums and logs need the range).
+            outputs = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in outputs.items()}
             losses = pvra_loss(outputs, batch, cfg.seg_role_weights, cfg.twist_loss_weight)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()

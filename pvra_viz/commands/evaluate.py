@@ -49,6 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="score N samples spread over the (chosen) steps")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (new, empty, or a previous evaluate output)")
     parser.add_argument("--jobs", type=_positive, default=1, metavar="N", help="worker processes (default 1)")
+    parser.add_argument("--batch", type=_positive, default=1, metavar="B",
+                        help="samples each method runs on at once: a checkpoint's network sees B views as one batch "
+                             "(the same poses as one at a time, within float tolerance; default 1)")
+    parser.add_argument("--device", default="cpu", metavar="DEVICE",
+                        help="where checkpoints' networks run: cpu (default), cuda, cuda:N (untested on a GPU)")
     parser.add_argument("--accuracy-interval", choices=("wilson", "clopper-pearson"), default="wilson",
                         help="the 95 %% interval of each accuracy: Wilson's score interval (default) or "
                              "Clopper-Pearson's exact one (wider, never below 95 %% coverage)")
@@ -85,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
     for w in getattr(dataset, "warnings", []):
         print(f"pvra-viz evaluate: warning: {w}", file=sys.stderr)
     try:
+        from pvra_viz.predictors.pvra import use_device
+
+        use_device(args.device)  # before the methods are resolved: their networks load there
         keys = select_keys(dataset, args.steps, args.limit)
         methods = resolve_methods(args.pred, dataset, allow_plugins=True)  # the user typed it
     except (MethodError, ValueError) as e:
@@ -107,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         result = evaluate(dataset, methods, steps=args.steps, limit=args.limit, jobs=args.jobs, progress=progress,
-                          allow_plugins=True)  # the user typed these --pred on the command line
+                          allow_plugins=True,  # the user typed these --pred on the command line
+                          batch=args.batch, device=args.device)
         tiles = worst_tiles(result, dataset, methods)  # report.html's images, drawn while the methods are open
     except KeyboardInterrupt:
         return fail("interrupted; nothing written")

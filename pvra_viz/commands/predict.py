@@ -30,6 +30,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--votes", action="store_true", help="also store per-point votes and inliers (large)")
     parser.add_argument("--out", required=True, help="records file to write (.jsonl; its .npz goes beside it)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing records file")
+    parser.add_argument("--batch", type=int, default=1, metavar="B",
+                        help="samples the method runs on at once (a checkpoint's network: one batch; default 1)")
+    parser.add_argument("--device", default="cpu", metavar="DEVICE",
+                        help="where a checkpoint's network runs: cpu (default), cuda, cuda:N (untested on a GPU)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -62,9 +66,15 @@ def run(args: argparse.Namespace) -> int:
         spec = args.pred
     else:
         spec = f"{args.name or 'pvra'}={args.checkpoint}" if args.checkpoint else "pvra"
+    if args.batch < 1:
+        print(f"pvra-viz predict: --batch {args.batch}: expected 1 or more samples", file=sys.stderr)
+        return 2
     try:
+        from pvra_viz.predictors.pvra import use_device
+
+        use_device(args.device)  # before the method is resolved: its network loads there
         method = resolve_method(spec, dataset, allow_plugins=True)  # the user typed it
-    except MethodError as e:
+    except (MethodError, ValueError) as e:
         print(f"pvra-viz predict: {e}", file=sys.stderr)
         return 2
     arrays = DEFAULT_ARRAYS + (("xyz", "votes_target_cam", "votes_assembled_cam", "voters_target",
@@ -72,15 +82,19 @@ def run(args: argparse.Namespace) -> int:
     keys = select_keys(dataset, steps, args.limit)
     n_fail = 0
     with RecordWriter(out, arrays=arrays) as writer:
-        for step, index in tqdm(keys, desc=f"predict {method.name}", disable=args.quiet, file=sys.stderr):
-            try:
-                sample = dataset.sample(step, index)
-            except SampleError as e:
-                print(f"skipping {dataset.global_id(step, index)}: {e}", file=sys.stderr)
-                continue
-            pred = method.prediction(sample)
-            n_fail += pred.failure is not None
-            writer.add(pred)
+        bar = tqdm(total=len(keys), desc=f"predict {method.name}", disable=args.quiet, file=sys.stderr)
+        for start in range(0, len(keys), args.batch):
+            samples = []
+            for step, index in keys[start:start + args.batch]:
+                try:
+                    samples.append(dataset.sample(step, index))
+                except SampleError as e:
+                    print(f"skipping {dataset.global_id(step, index)}: {e}", file=sys.stderr)
+            for pred in method.predictions(samples):
+                n_fail += pred.failure is not None
+                writer.add(pred)
+            bar.update(min(args.batch, len(keys) - start))
+        bar.close()
         try:
             check_records_target(out, args.overwrite)  # again: predicting takes a while, someone may have written there
         except RecordError as e:

@@ -104,42 +104,69 @@ def select_keys(dataset, steps: Sequence[int] | None = None, limit: int | None =
 def score_key(dataset, methods, key: tuple[int, int]) -> tuple[list[SampleScore], str | None, str | None]:
     """(scores of every method, unreadable sample id, its error) for one sample; never raises for
     a bad sample or method."""
+    return score_keys(dataset, methods, [key])[0][1:]
+
+
+def _unreadable(dataset, methods, key, e) -> tuple[list[SampleScore], str, str]:
+    step, index = key
+    sample_id = dataset.global_id(step, index)
+    st = dataset.kit.step(step)
+    error = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
+    return ([SampleScore(sample_id=sample_id, method=m.name, step=step, target=st.target, base=st.base,
+                         failure=f"the sample could not be read: {error}", roles_failure="the sample could not be read",
+                         readable=False) for m in methods], sample_id, error)
+
+
+def score_keys(dataset, methods, keys: list[tuple[int, int]]) -> list[tuple[tuple[int, int], list[SampleScore],
+                                                                           str | None, str | None]]:
+    """(key, scores of every method, unreadable sample id, its error) for each of ``keys``, each
+    method run on the readable samples together (a network runs them as one batch); never raises
+    for a bad sample or method."""
     from pvra_viz.datasets import SampleError
 
-    step, index = key
-    try:
-        sample = dataset.sample(step, index)
-        ground_truth_poses(sample)  # a sample without its target's or base's pose cannot be scored
-    except (SampleError, KeyError) as e:
-        sample_id = dataset.global_id(step, index)
-        st = dataset.kit.step(step)
-        error = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
-        return ([SampleScore(sample_id=sample_id, method=m.name, step=step, target=st.target, base=st.base,
-                             failure=f"the sample could not be read: {error}", roles_failure="the sample could not be read",
-                             readable=False) for m in methods], sample_id, error)
-    out = []
-    done: dict = {}  # this sample's predictions by method name
+    read: dict = {}
+    unreadable: dict = {}
+    for key in keys:
+        try:
+            sample = dataset.sample(*key)
+            ground_truth_poses(sample)  # a sample without its target's or base's pose cannot be scored
+            read[key] = sample
+        except (SampleError, KeyError) as e:
+            unreadable[key] = _unreadable(dataset, methods, key, e)
+    samples = list(read.values())
+    position = {key: i for i, key in enumerate(read)}
+    done: dict = {}  # method name -> its predictions of ``samples``
     for m in methods:
         masks_from = getattr(m, "masks_from", None)
         if masks_from in done and hasattr(m, "prediction_with_masks"):
             # icp-X beside X: reuse X's roles instead of running X (a network) a second time.
-            prediction = m.prediction_with_masks(sample, done[masks_from])
+            done[m.name] = [m.prediction_with_masks(s, p) for s, p in zip(samples, done[masks_from])]
         else:
-            prediction = m.prediction(sample)
-        done[m.name] = prediction
-        try:
-            out.append(score_sample(sample, prediction))
-        except Exception as e:  # a prediction the metrics cannot use (e.g. a singular matrix) is its failure
-            out.append(SampleScore(sample_id=sample.id, method=m.name, step=sample.step, target=sample.target,
-                                   base=sample.base, time_s=prediction.time_s,
-                                   failure=f"cannot be scored: {type(e).__name__}: {e}",
-                                   roles_failure="cannot be scored"))
-    return out, None, None
+            done[m.name] = m.predictions(samples) if len(samples) > 1 else [m.prediction(s) for s in samples]
+    out = []
+    for key in keys:
+        if key in unreadable:
+            out.append((key, *unreadable[key]))
+            continue
+        i = position[key]
+        sample, scores = read[key], []
+        for m in methods:
+            prediction = done[m.name][i]
+            try:
+                scores.append(score_sample(sample, prediction))
+            except Exception as e:  # a prediction the metrics cannot use (e.g. a singular matrix) is its failure
+                scores.append(SampleScore(sample_id=sample.id, method=m.name, step=sample.step, target=sample.target,
+                                          base=sample.base, time_s=prediction.time_s,
+                                          failure=f"cannot be scored: {type(e).__name__}: {e}",
+                                          roles_failure="cannot be scored"))
+        out.append((key, scores, None, None))
+    return out
 
 
 def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, limit: int | None = None,
              jobs: int = 1, progress: ProgressFn | None = None, stop=None, kit=None,
-             split: str | None = None, allow_plugins: bool = False) -> EvaluationResult:
+             split: str | None = None, allow_plugins: bool = False, batch: int = 1,
+             device: str | None = None) -> EvaluationResult:
     """Score every method on the dataset's samples.
 
     ``dataset``: a Dataset or a folder (opened with ``kit`` and ``split``). ``methods``: Method
@@ -150,13 +177,21 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
     threading.Event) ends the run early: the result holds what was scored and ``stopped`` is True.
     ``allow_plugins``: whether a spec may import code (``package.module:factory``), the caller's
     decision (True only for what a user typed on a command line); the worker processes of
-    ``jobs`` resolve the specs under the same decision, never a wider one.
+    ``jobs`` resolve the specs under the same decision, never a wider one. ``batch``: samples
+    each method runs on at once (a checkpoint's network sees them as one batch); ``device``: where
+    the networks of checkpoints named by spec run (default cpu).
     """
     from pvra_viz.datasets import open_dataset
     from pvra_viz.predictors.method_types import Method, MethodError
     from pvra_viz.predictors.methods import method_from_predictor, resolve_methods
 
     t0 = time.perf_counter()
+    if batch < 1:
+        raise ValueError(f"batch {batch}: expected 1 or more samples")
+    if device is not None:
+        from pvra_viz.predictors.pvra import use_device
+
+        use_device(device)
     if isinstance(dataset, (str, os.PathLike)):
         dataset = open_dataset(dataset, kit=kit, split=split)
     specs = [m for m in methods if isinstance(m, str)]
@@ -182,18 +217,21 @@ def evaluate(dataset, methods: Sequence, steps: Sequence[int] | None = None, lim
             if plugins and not allow_plugins:
                 raise MethodError(f"jobs > 1 imports the code of {', '.join(plugins)} again in each worker process, "
                                   "and this caller did not allow plugins (allow_plugins); run it with jobs=1")
-            _run_parallel(dataset, [m.spec for m in method_objs], keys, jobs, result, progress, stop, allow_plugins)
+            _run_parallel(dataset, [m.spec for m in method_objs], keys, jobs, result, progress, stop, allow_plugins,
+                          batch, device)
         else:
-            for done, key in enumerate(keys, start=1):
+            done = 0
+            for start in range(0, len(keys), batch):
                 if _stop_requested(stop):
                     result.stopped = True
                     break
-                scores, bad_id, error = score_key(dataset, method_objs, key)
-                result.scores.extend(scores)
-                if bad_id is not None:
-                    result.unreadable[bad_id] = error
-                if progress is not None:
-                    progress(done, len(keys))
+                for _, scores, bad_id, error in score_keys(dataset, method_objs, keys[start:start + batch]):
+                    result.scores.extend(scores)
+                    if bad_id is not None:
+                        result.unreadable[bad_id] = error
+                    done += 1
+                    if progress is not None:
+                        progress(done, len(keys))
     finally:
         for m in resolved:  # the methods evaluate resolved itself (files it opened)
             m.close()
@@ -208,7 +246,7 @@ _WORKER: dict = {}
 
 
 def _worker_init(root: str, kit, split: str | None, specs: list[str], allow_plugins: bool,
-                 corruption: tuple[str, int, int] | None = None) -> None:
+                 corruption: tuple[str, int, int] | None = None, batch: int = 1, device: str | None = None) -> None:
     from pvra_viz.allocator import keep_freed_memory
     from pvra_viz.datasets import open_dataset
     from pvra_viz.predictors.methods import resolve_methods
@@ -219,7 +257,11 @@ def _worker_init(root: str, kit, split: str | None, specs: list[str], allow_plug
         from pvra_viz.datasets.corrupted import CorruptedDataset
 
         dataset = CorruptedDataset(dataset, *corruption)
-    _WORKER["dataset"] = dataset
+    _WORKER["dataset"], _WORKER["batch"] = dataset, batch
+    if device is not None:
+        from pvra_viz.predictors.pvra import use_device
+
+        use_device(device)
     # The parent's caller decided whether a spec may import code; the decision travels here with
     # the specs (a worker never widens it).
     _WORKER["methods"] = resolve_methods(specs, dataset, allow_plugins=allow_plugins)
@@ -232,12 +274,12 @@ def corruption_of(dataset) -> tuple[str, int, int] | None:
 
 
 def _worker_run(keys: list[tuple[int, int]]) -> list[tuple[tuple[int, int], list[SampleScore], str | None, str | None]]:
-    dataset, methods = _WORKER["dataset"], _WORKER["methods"]
-    return [(key, *score_key(dataset, methods, key)) for key in keys]
+    dataset, methods, batch = _WORKER["dataset"], _WORKER["methods"], _WORKER["batch"]
+    return [row for i in range(0, len(keys), batch) for row in score_keys(dataset, methods, keys[i:i + batch])]
 
 
 def _run_parallel(dataset, specs: list[str], keys, jobs: int, result: EvaluationResult, progress, stop,
-                  allow_plugins: bool) -> None:
+                  allow_plugins: bool, batch: int = 1, device: str | None = None) -> None:
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
@@ -248,7 +290,7 @@ def _run_parallel(dataset, specs: list[str], keys, jobs: int, result: Evaluation
     done = 0
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(chunks)), mp_context=ctx, initializer=_worker_init,
                                initargs=(str(dataset.root), dataset.kit, getattr(dataset, "split", None), specs,
-                                         allow_plugins, corruption_of(dataset)))
+                                         allow_plugins, corruption_of(dataset), batch, device))
     try:
         try:
             pending = {pool.submit(_worker_run, c) for c in chunks}

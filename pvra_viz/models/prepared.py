@@ -231,6 +231,12 @@ def _worker_init(data: str, kit, cfg: dict, keypoints: dict) -> None:
                    keypoints=KitKeypoints.from_config(keypoints))
 
 
+def _forked_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # the jobs are the parallelism
+
+
 def _prepare_in_worker(folder: str, items: list[tuple[int, tuple[int, int]]]) -> int:
     return _prepare_views(Path(folder), _WORKER["dataset"], _WORKER["cfg"], _WORKER["keypoints"], items)
 
@@ -281,23 +287,31 @@ def prepare(dataset, cfg: ModelConfig, keypoints, root: str | Path | None = None
                         bar.update(n)
             else:
                 _prepare_in_processes(prepared.folder, items, jobs, bar, data or str(dataset.root),
-                                      None if kit is None else str(kit), cfg, keypoints)
+                                      None if kit is None else str(kit), dataset, cfg, keypoints)
         finally:
             if bar is not None:
                 bar.close()
     return prepared
 
 
-def _prepare_in_processes(folder: Path, items, jobs: int, bar, data: str, kit, cfg: ModelConfig, keypoints) -> None:
+def _prepare_in_processes(folder: Path, items, jobs: int, bar, data: str, kit, dataset, cfg: ModelConfig,
+                          keypoints) -> None:
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     # Chunks of a few views: the progress bar moves and the jobs stay balanced to the end.
     chunk = max(1, min(16, len(items) // (jobs * 8) or 1))
     chunks = [items[k:k + chunk] for k in range(0, len(items), chunk)]
-    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked torch / open3d threads
-    with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_worker_init,
-                             initargs=(data, kit, cfg.to_dict(), keypoints.to_config())) as pool:
+    if "fork" in multiprocessing.get_all_start_methods():
+        # Forked, the jobs start in milliseconds with this process's dataset and modules (a spawned
+        # interpreter spends seconds importing torch and open3d again, as long as 150 views take).
+        # The decode pool forgets its threads in a child (datasets/files.py) and open3d runs on one.
+        _WORKER.update(dataset=dataset, cfg=cfg, keypoints=keypoints)
+        ctx, init, initargs = multiprocessing.get_context("fork"), _forked_init, ()
+    else:
+        ctx, init = multiprocessing.get_context("spawn"), _worker_init
+        initargs = (data, kit, cfg.to_dict(), keypoints.to_config())
+    with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=init, initargs=initargs) as pool:
         pending = {pool.submit(_prepare_in_worker, str(folder), c) for c in chunks}
         try:
             while pending:
@@ -310,3 +324,5 @@ def _prepare_in_processes(folder: Path, items, jobs: int, bar, data: str, kit, c
             for f in pending:
                 f.cancel()
             raise
+        finally:
+            _WORKER.clear()  # the forked jobs' copy of the dataset: not kept alive in this process

@@ -60,6 +60,10 @@ class Method:
     def predict(self, sample) -> Prediction:  # the Predictor protocol
         return self.prediction(sample)
 
+    def predictions(self, samples: list) -> list[Prediction]:
+        """The predictions of several samples, never raising (a method that batches runs them at once)."""
+        return [self.prediction(s) for s in samples]
+
     def _predict(self, sample) -> Prediction:
         raise NotImplementedError
 
@@ -87,6 +91,20 @@ class PredictorMethod(Method):
             p.time_s = time.perf_counter() - t0
         return p
 
+    def predictions(self, samples: list) -> list[Prediction]:
+        batch = getattr(self.predictor, "predict_batch", None)
+        if batch is None or len(samples) < 2:
+            return super().predictions(samples)
+        try:
+            out = batch(samples)
+            if len(out) != len(samples) or not all(isinstance(p, Prediction) for p in out):
+                raise TypeError("predict_batch did not return one Prediction per sample")
+        except Exception:  # whatever broke the batch, each sample on its own says which one it was
+            return super().predictions(samples)
+        for p in out:
+            p.method = self.name
+        return out
+
 
 class DerivedMethod(Method):
     """A method computed from another Method's prediction of the same sample (``icp-X``,
@@ -105,6 +123,9 @@ class DerivedMethod(Method):
 
     def _predict(self, sample) -> Prediction:
         return self.derive(sample, self.masks.prediction(sample))
+
+    def predictions(self, samples: list) -> list[Prediction]:
+        return [self.prediction_with_masks(s, p) for s, p in zip(samples, self.masks.predictions(samples))]
 
     def prediction_with_masks(self, sample, source_prediction: Prediction) -> Prediction:
         try:

@@ -22,6 +22,23 @@ from pvra_viz.roles import ROLE_BASE, ROLE_TARGET
 DEMO_CHECKPOINT = Path(__file__).resolve().parent.parent / "models" / "demo" / "pvra_demo_small.pth.tar"
 
 
+_DEVICE = ["cpu"]  # where a checkpoint made without a device runs (use_device: --device of evaluate / predict)
+
+
+def use_device(device: str) -> None:
+    """Run the networks of checkpoints loaded from now on in this process on ``device`` ('cpu',
+    'cuda', 'cuda:1'): the registry builds them from ``--pred`` text, which names no device."""
+    import torch
+
+    try:
+        torch.device(device)
+    except RuntimeError as e:  # a malformed name, said now rather than at the first sample
+        raise ValueError(f"--device {device!r}: {e}") from None
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: this torch has no CUDA device (torch {torch.__version__})")
+    _DEVICE[0] = device
+
+
 def demo_checkpoint_path() -> Path:
     """The checkpoint shipped with the package (trained on the demo kit; see docs/models-and-training.md)."""
     return DEMO_CHECKPOINT
@@ -86,7 +103,7 @@ def _turn_by_twist_code(T_cam_target: np.ndarray, codes: np.ndarray, part, cfg, 
 class PvraPredictor:
     """A trained PVRA checkpoint as a :class:`~pvra_viz.predictors.Predictor`."""
 
-    def __init__(self, checkpoint, name: str = "pvra", device: str = "cpu", seed: int = 0):
+    def __init__(self, checkpoint, name: str = "pvra", device: str | None = None, seed: int = 0):
         import torch
 
         from pvra_viz.models.checkpoint import Checkpoint, load_checkpoint, load_state_checked
@@ -94,6 +111,7 @@ class PvraPredictor:
         from pvra_viz.models.network import PvraNet
         from pvra_viz.models.targets import KitKeypoints
 
+        device = device or _DEVICE[0]
         ck = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint, map_location=device)
         where = str(ck.path or "checkpoint")
         self.checkpoint = ck
@@ -147,10 +165,10 @@ class PvraPredictor:
             out = self.net(t["xyz"], t["features"], t["uv"], t["image"], step)
             return [{k: v[i].float().cpu().numpy() for k, v in out.items()} for i in range(len(inputs))]
 
-    def predict(self, sample) -> Prediction:
+    def _inputs(self, sample):
+        """(NetInput, its candidates) of a sample, or the failed Prediction that says why not."""
         from pvra_viz.models import preprocess
 
-        t0 = time.perf_counter()
         problem = self._kit_problem(sample.kit)
         if problem:
             return failed(sample, self.name, problem)
@@ -160,12 +178,38 @@ class PvraPredictor:
         if len(c) == 0:
             return failed(sample, self.name, "no depth in the image")
         idx = preprocess.draw(c, self.cfg.n_points, np.random.default_rng(self.seed))
-        x = preprocess.net_input(c, idx, sample.step, self.cfg.image_scale)
-        t1 = time.perf_counter()
-        out = self.run_network([x])[0]
-        t2 = time.perf_counter()
-        pred = decode(out, x.xyz, x.pixel, sample, self.keypoints, self.cfg, self.name)
-        t3 = time.perf_counter()
-        pred.time_s = t3 - t0
-        pred.info.update(preprocess_s=t1 - t0, network_s=t2 - t1, voting_s=t3 - t2, n_off_plane=c.n_off)
-        return pred
+        return preprocess.net_input(c, idx, sample.step, self.cfg.image_scale), c
+
+    def predict(self, sample) -> Prediction:
+        return self.predict_batch([sample])[0]
+
+    def predict_batch(self, samples: list) -> list[Prediction]:
+        """The predictions of several samples, the network run once on all of them (a batch: what a
+        GPU needs to be busy). Each pose is the one :meth:`predict` gives alone, within float
+        tolerance (batch norm uses its running statistics; every other layer is per view).
+        ``time_s`` of each: its own preprocessing and voting, and its share of the network's time."""
+        times, inputs, out_of = [], [], {}
+        preds: list[Prediction | None] = []
+        for s in samples:
+            t0 = time.perf_counter()
+            got = self._inputs(s)
+            times.append(time.perf_counter() - t0)
+            if isinstance(got, Prediction):
+                preds.append(got)
+                continue
+            out_of[len(preds)] = len(inputs)
+            inputs.append(got)
+            preds.append(None)
+        if inputs:
+            t1 = time.perf_counter()
+            outs = self.run_network([x for x, _ in inputs])
+            network_s = (time.perf_counter() - t1) / len(inputs)
+            for i, j in out_of.items():
+                (x, c), t2 = inputs[j], time.perf_counter()
+                pred = decode(outs[j], x.xyz, x.pixel, samples[i], self.keypoints, self.cfg, self.name)
+                voting_s = time.perf_counter() - t2
+                pred.time_s = times[i] + network_s + voting_s
+                pred.info.update(preprocess_s=times[i], network_s=network_s, voting_s=voting_s, n_off_plane=c.n_off,
+                                 batch=len(inputs))
+                preds[i] = pred
+        return preds

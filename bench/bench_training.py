@@ -1,6 +1,6 @@
 """Benchmark of training at scale (issue 30): one JSON line per figure.
 
-    .venv/bin/python bench/bench_training.py [--only prepare,epoch,memory] [--work DIR]
+    .venv/bin/python bench/bench_training.py [--only prepare,epoch,evaluate,memory] [--work DIR]
                                              [--memory-views 1000,8620] [--memory-size 320x240]
 
 Figures (the datasets are generated under --work once and reused by later runs):
@@ -11,6 +11,8 @@ Figures (the datasets are generated under --work once and reused by later runs):
   validation): the time of an epoch over a prepared cache against the second epoch of the
   in-memory trainer (``--cache none``; its first epoch makes the views), and the same over the
   cache with ``--workers 2`` beside it. Goal: <= 1.1.
+- evaluate_batch8_ratio: ``evaluate`` of the demo checkpoint (``pvra``) on 48 of those views with
+  ``batch=8`` against ``batch=1`` (the best of two runs each). Goal: <= 1.0 on CPU.
 - train_private_mb_<N>: the peak private memory (``RssAnon + RssShmem`` of every process of the
   run summed, sampled every 20 ms; a memory-mapped cache's file pages do not count) of the
   trainer's data path over one whole epoch of N generated views at the ``paper`` preset, read
@@ -96,6 +98,29 @@ def bench_epoch(work: Path) -> None:
     emit("epoch_cached", cached, "s", epochs_s=runs["cached"])
     emit("epoch_cached_ratio", cached / ref, "x", goal="<= 1.1", reference="epoch_memory_second")
     emit("epoch_cached_workers2_ratio", min(runs["cached_workers2"]) / ref, "x", epochs_s=runs["cached_workers2"],
+         load_average_1min=round(os.getloadavg()[0], 2))
+
+
+def bench_evaluate(work: Path) -> None:
+    """`evaluate` of the demo checkpoint on 48 views, one at a time and 8 at once (pairs, alternating)."""
+    import torch
+
+    from pvra_viz.metrics.evaluate import evaluate
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    data = dataset(work, "epoch96", 24, (640, 480), 3200)
+    evaluate(data, ["pvra"], limit=8)  # warm-up: the checkpoint, the first decode
+    times = {1: [], 8: []}
+    for _ in range(2):
+        for batch in (1, 8):
+            t0 = time.perf_counter()
+            r = evaluate(data, ["pvra"], limit=48, batch=batch)
+            times[batch].append(time.perf_counter() - t0)
+            assert len(r.scores) == 48
+    one, eight = min(times[1]), min(times[8])
+    emit("evaluate_batch1", one, "s", views=48, method="pvra", runs_s=[round(t, 2) for t in times[1]])
+    emit("evaluate_batch8", eight, "s", views=48, runs_s=[round(t, 2) for t in times[8]])
+    emit("evaluate_batch8_ratio", eight / one, "x", goal="<= 1.0", reference="evaluate_batch1",
          load_average_1min=round(os.getloadavg()[0], 2))
 
 
@@ -225,7 +250,7 @@ def bench_memory(work: Path, counts: list[int], size: tuple[int, int]) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--only", default="prepare,epoch,memory")
+    parser.add_argument("--only", default="prepare,epoch,evaluate,memory")
     parser.add_argument("--work", default=str(Path(tempfile.gettempdir()) / "pvra-bench-training"))
     parser.add_argument("--memory-views", default="1000,8620")
     parser.add_argument("--memory-size", default="320x240")
@@ -241,6 +266,8 @@ def main() -> None:
         bench_prepare(work)
     if "epoch" in only:
         bench_epoch(work)
+    if "evaluate" in only:
+        bench_evaluate(work)
     if "memory" in only:
         w, h = (int(x) for x in args.memory_size.split("x"))
         bench_memory(work, [int(x) for x in args.memory_views.split(",")], (w, h))

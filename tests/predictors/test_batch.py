@@ -32,7 +32,7 @@ def test_a_batch_gives_the_poses_and_roles_of_one_view_at_a_time(demo_small):
         if a.failure is None:
             np.testing.assert_allclose(b.T_cam_target, a.T_cam_target, atol=1e-4)
             np.testing.assert_allclose(b.T_cam_assembled, a.T_cam_assembled, atol=1e-4)
-            assert np.mean(np.asarray(a.roles) == np.asarray(b.roles)) > 0.999
+            assert np.array_equal(a.pixel, b.pixel) and np.mean(a.role == b.role) > 0.999
 
 
 def test_evaluate_and_predict_with_batch_4_score_what_batch_1_scores(demo_small, tmp_path, capsys):
@@ -56,8 +56,10 @@ def test_evaluate_and_predict_with_batch_4_score_what_batch_1_scores(demo_small,
             assert "could not be read" in r["failure"] and "could not be read" in s["failure"]
             continue
         assert r["pass"] == s["pass"], key
+        assert r["failure"] == s["failure"], key
         for column in ("e_target", "e_assembly", "e_step"):
-            assert abs(float(r[column]) - float(s[column])) < 1e-4, (key, column)
+            if r[column] or s[column]:  # empty where the method gave no pose
+                assert abs(float(r[column]) - float(s[column])) < 1e-4, (key, column)
     for batch in ("1", "3"):
         assert main(["predict", "--data", str(data), "--batch", batch, "--out", str(tmp_path / f"p{batch}.jsonl"),
                      "--quiet"]) == 0
@@ -66,7 +68,9 @@ def test_evaluate_and_predict_with_batch_4_score_what_batch_1_scores(demo_small,
     a, b = read_records(tmp_path / "p1.jsonl"), read_records(tmp_path / "p3.jsonl")
     assert [p.sample_id for p in a] == [p.sample_id for p in b] and len(a) == 7
     for p, q in zip(a, b):
-        np.testing.assert_allclose(q.T_cam_target, p.T_cam_target, atol=1e-4)
+        assert (p.T_cam_target is None) == (q.T_cam_target is None) and p.failure == q.failure
+        if p.T_cam_target is not None:
+            np.testing.assert_allclose(q.T_cam_target, p.T_cam_target, atol=1e-4)
 
 
 def test_a_device_this_torch_lacks_and_a_bad_batch_are_one_line(demo_small, tmp_path, capsys):

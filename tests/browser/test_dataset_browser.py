@@ -15,6 +15,12 @@ W, H = 320, 240
 CAMERA = (np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))  # the sample camera: the origin of the view's frame
 
 
+def _shown_corruption(panel) -> dict | None:
+    """The shown sample's corruption, read once (the shown sample is None for a moment while the next loads)."""
+    shown = panel.shown.sample
+    return None if shown is None else shown.extras.get("corruption")
+
+
 def _points(img, rgb):
     """Pixels of points drawn in a role colour. Points are flat-shaded, so the colour is exact and
     bright; the dimmed background (a brown table can share the target's hue) stays below."""
@@ -213,7 +219,7 @@ def test_a_corruption_chosen_in_the_page_shows_what_the_sensor_gave(app_factory,
     assert clean_target > 30
     assert panel.severity.disabled  # nothing to set until a corruption is chosen
     _pick(page, "Corruption", "occlusion")
-    wait_until(lambda: panel.shown.sample is not None and panel.shown.sample.extras.get("corruption"),
+    wait_until(lambda: _shown_corruption(panel),
                timeout_s=60, what="the occluded sample")
     assert not panel.severity.disabled and panel.severity.value == 3
     for_id = page.locator('label:text-is("Severity")').first.get_attribute("for")
@@ -221,8 +227,7 @@ def test_a_corruption_chosen_in_the_page_shows_what_the_sensor_gave(app_factory,
     wait_until(lambda: thumb.get_attribute("aria-disabled") != "true" and thumb.is_enabled(), timeout_s=30,
                what="the Severity slider enabled in the page")
     set_slider(page, "Severity", "End")
-    wait_until(lambda: (panel.shown.sample is not None
-                        and (panel.shown.sample.extras.get("corruption") or {}).get("severity") == 5),
+    wait_until(lambda: (_shown_corruption(panel) or {}).get("severity") == 5,
                timeout_s=60, what="severity 5")
     page.get_by_text("read through occlusion at severity 5", exact=False).first.wait_for(timeout=30_000)
     page.get_by_text("60% of the target's visible pixels", exact=False).first.wait_for(timeout=30_000)
@@ -232,7 +237,7 @@ def test_a_corruption_chosen_in_the_page_shows_what_the_sensor_gave(app_factory,
     target = _points(img, roles.TARGET_RGB).sum()
     assert target < 0.6 * clean_target, (target, clean_target)  # 60 % of its pixels are the occluder's
     _pick(page, "Corruption", "none (clean)")
-    wait_until(lambda: panel.shown.sample is not None and not panel.shown.sample.extras.get("corruption"),
+    wait_until(lambda: panel.shown.sample is not None and not _shown_corruption(panel),
                timeout_s=60, what="the clean sample again")
     img = render(session, H, W, CAMERA, _fov(panel.shown.sample))
     assert _points(img, roles.TARGET_RGB).sum() > 0.8 * clean_target

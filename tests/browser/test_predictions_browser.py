@@ -23,6 +23,12 @@ W, H = 320, 240          # the dataset's images
 RW, RH, FOV = 640, 480, 0.7  # renders: a camera close to the target, so box edges are long lines
 
 
+def _shown_corruption(panel) -> dict | None:
+    """The shown sample's corruption, read once (the shown sample is None for a moment while the next loads)."""
+    shown = panel.shown.sample
+    return None if shown is None else shown.extras.get("corruption")
+
+
 @pytest.fixture
 def annotations(tmp_path) -> Path:
     """The demo kit's committed keypoints, copied (the app may write drafts into its folder)."""
@@ -444,15 +450,19 @@ def test_a_corrupted_sample_keeps_the_clean_prediction_one_toggle_away(app_facto
     wait_until(lambda: not preds.rows["centroid"]["cad"].value, what="the method's CAD off")
 
     _pick(page, "Corruption", "depth_scale")
-    wait_until(lambda: panel.shown.sample is not None and panel.shown.sample.extras.get("corruption"), timeout_s=60,
+    wait_until(lambda: _shown_corruption(panel), timeout_s=60,
                what="the corrupted sample")
     for_id = page.locator('label:text-is("Severity")').first.get_attribute("for")
     thumb = page.locator(f'[id="{for_id}"] [role="slider"]')
     wait_until(lambda: thumb.get_attribute("aria-disabled") != "true" and thumb.is_enabled(), timeout_s=30,
                what="the Severity slider enabled in the page")
     set_slider(page, "Severity", "End")  # every depth 5 % too far
-    wait_until(lambda: (panel.shown.sample.extras.get("corruption") or {}).get("severity") == 5
-               and "centroid" in preds.results, timeout_s=60, what="severity 5 and its prediction")
+    def at_severity_5() -> bool:  # the shown sample is None for a moment while the next one loads
+        shown = panel.shown.sample
+        return shown is not None and (shown.extras.get("corruption") or {}).get("severity") == 5 \
+            and "centroid" in preds.results
+
+    wait_until(at_severity_5, timeout_s=60, what="severity 5 and its prediction")
     corrupted = preds.results["centroid"].prediction
     clean = method.predict(clean_sample)
     move_mm = np.linalg.norm(clean.T_cam_target[:3, 3] - corrupted.T_cam_target[:3, 3]) * 1e3

@@ -47,8 +47,7 @@ def test_prepare_writes_every_view_as_training_would_make_it(demo_small, demo_sm
     assert prepared.missing() == []
     for i, (step, index) in enumerate(demo_small_dataset.keys()):
         got = prepared.view(i)
-        assert isinstance(got.cands.xyz.base, np.memmap) or isinstance(got.cands.xyz, np.memmap) \
-            or _backed_by_memmap(got.cands.xyz)
+        assert _backed_by_memmap(got.cands.xyz) and _backed_by_memmap(got.cands.image)  # the file's pages
         _views_equal(got, make_view(demo_small_dataset.sample(step, index), tiny_config(), demo_keypoints, seed=i))
 
 

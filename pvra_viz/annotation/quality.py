@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pvra_viz.datasets.gt_info import DELTA_MM, ModelCaster, distance_image, pose_info
+from pvra_viz.datasets.gt_info import DELTA_MM, ModelCaster, distance_image, pose_info, ray_norms
 
 TOLERANCE_MM = 10.0
 
@@ -77,3 +77,24 @@ def depth_agreement(caster: ModelCaster, T_cam_part: np.ndarray, K: np.ndarray, 
                           visib_fract=float(info.entry["visib_fract"]), rendered=int(rendered.sum()),
                           agreeing=agreeing, contradicting=contradicting, n_agreeing=n_agree,
                           n_contradicting=n_contra, tolerance_mm=tolerance_mm)
+
+
+def depth_cost_mm(caster: ModelCaster, T_cam_part: np.ndarray, K: np.ndarray, dist_observed_mm: np.ndarray,
+                  tolerance_mm: float = TOLERANCE_MM, stride: int = 1) -> float | None:
+    """:attr:`DepthAgreement.cost_mm` of the pose, and only that: the same number from the model's
+    rendered pixels alone, without the images and BOP's counts (Snap compares about a hundred poses).
+    ``stride`` > 1: on every stride-th pixel of each row and column only (an estimate)."""
+    height, width = dist_observed_mm.shape
+    u, v, depth_m = caster.render_depth(K, width, height, T_cam_part, pad=False, stride=stride)
+    if not len(u):
+        return None
+    dist_model = depth_m.astype(np.float64) * 1000.0 * ray_norms(K, u, v)
+    dist_observed = dist_observed_mm[v, u]
+    observed = dist_observed > 0
+    diff = dist_observed[observed] - dist_model[observed]  # > 0: the sensor sees behind the model
+    agreeing = np.abs(diff) <= tolerance_mm
+    n_agree, n_contra = int(np.count_nonzero(agreeing)), int(np.count_nonzero(diff > tolerance_mm))
+    if not n_agree + n_contra:
+        return None
+    residual = float(np.abs(diff[agreeing]).mean()) if n_agree else 0.0
+    return (residual * n_agree + tolerance_mm * n_contra) / (n_agree + n_contra)

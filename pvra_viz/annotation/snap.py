@@ -51,6 +51,7 @@ class SnapSettings:
     min_seen_px: int = 50       # a pose the depth does not contradict, seen on fewer pixels, is left alone
     table_distance_m: float = 0.004  # points this close to the frame's table plane are the table's
     agreement_drop: float = 0.02  # a snap after which the depth agrees with less of the part is refused
+    search_width_px: int = 320  # the search's depth cost renders on a grid of about this many pixels across
     refine: RefineSettings = field(default_factory=lambda: SNAP_REFINE)
 
 
@@ -84,14 +85,32 @@ class Snapper:
     def quality(self, sample, part_name: str, T_cam_part: np.ndarray):
         """The pose's :class:`~pvra_viz.annotation.quality.DepthAgreement` with the sample's depth."""
         from pvra_viz.annotation.quality import depth_agreement
+
+        return depth_agreement(self._caster(sample, part_name), T_cam_part, sample.K, sample.depth_m,
+                               dist_observed_mm=self._per_depth(sample, "distance", _distance_mm))
+
+    def cost(self, sample, part_name: str, T_cam_part: np.ndarray, coarse: bool = False) -> float:
+        """The pose's depth cost (quality's ``cost_mm``, inf where no pixel decides), computed lean:
+        the search compares about a hundred poses and needs this number alone. ``coarse``: on a
+        grid of about ``search_width_px`` pixels across whatever the image's size (ranking fits
+        and sliding along the axis cost what they cost at 320x240; the polish and snap()'s
+        verdicts see every pixel: at 640x480 the coarse polish recovered 84.5 % of the drops
+        against 88 %)."""
+        from pvra_viz.annotation.quality import depth_cost_mm
+
+        dist = self._per_depth(sample, "distance", _distance_mm)
+        stride = max(1, int(round(dist.shape[1] / self.settings.search_width_px))) if coarse else 1
+        c = depth_cost_mm(self._caster(sample, part_name), T_cam_part, sample.K, dist, stride=stride)
+        return np.inf if c is None else c
+
+    def _caster(self, sample, part_name: str):
         from pvra_viz.datasets.gt_info import ModelCaster
 
         caster = self._casters.get(part_name)
         part = sample.kit.parts[part_name]
         if caster is None or caster[0] is not part:
             caster = self._casters[part_name] = (part, ModelCaster.of_mesh(part.mesh))
-        return depth_agreement(caster[1], T_cam_part, sample.K, sample.depth_m,
-                               dist_observed_mm=self._per_depth(sample, "distance", _distance_mm))
+        return caster[1]
 
     def table_plane(self, sample) -> np.ndarray | None:
         """The frame's table plane (n, d; n . p + d = 0), found once per depth image: its points
@@ -169,7 +188,7 @@ class Snapper:
         sym = symmetry_axis(part)
         axis, point = (sym[0], sym[1]) if sym is not None else (np.array([0.0, 0.0, 1.0]), part.mesh.bounding_box.centroid)
         if search and T is not T0 and s.polish_mm:  # a fine snap keeps to ICP: its pose is the prior
-            T = self._polish(sample, part_name, T, axis)
+            T = self._polish(sample, part_name, T, axis, part.mesh.bounding_box.centroid, d)
         move = axis_move_m(T, T0, axis, point, d / 2)
         if T is T0:
             note = f"not moved: {info.get('reason', 'no better fit')} ({n} points)"
@@ -201,31 +220,40 @@ class Snapper:
         return SnapResult(T, True, move, n, before, after, f"snapped: moved {move * 1000:.1f} mm on {n} points",
                           q_was, q_now)
 
-    def _polish(self, sample, part_name: str, T: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    def _polish(self, sample, part_name: str, T: np.ndarray, axis: np.ndarray, centre_part: np.ndarray,
+                d: float) -> np.ndarray:
         """The pose moved, in steps halving from ``polish_mm``, along the part's axis and two
-        directions across it, to where the rendered model fits the depth best (quality.cost_mm).
-        ICP's points near the model include its neighbours': a part under one of the same outline
-        (the motor under the housing) is pulled along its axis by the other's points, several
-        millimetres, while the rendering's depth says where it ends."""
+        directions across it, and turned about the same three directions through the part's centre
+        (by the angle that moves its rim, d / 2 out, as far as the step), to where the rendered
+        model fits the depth best (quality.cost_mm). ICP's points near the model include its
+        neighbours': a part under one of the same outline (the motor under the housing) is pulled
+        along its axis by the other's points, several millimetres, and tilted by them, while the
+        rendering's depth says where it ends."""
+        from pvra_viz.geometry import rotation_about_axis
+
         a = T[:3, :3] @ (axis / np.linalg.norm(axis))
         b = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
         b /= np.linalg.norm(b)
         directions = (a, b, np.cross(a, b))
 
-        def cost(T_try):
-            c = self.quality(sample, part_name, T_try).cost_mm
-            return np.inf if c is None else c
+        def moved(T_from, kind, direction, signed_step):
+            if kind == "shift":
+                T_to = T_from.copy()
+                T_to[:3, 3] += signed_step * direction
+                return T_to
+            centre = T_from[:3, :3] @ centre_part + T_from[:3, 3]
+            return rotation_about_axis(direction, signed_step / (d / 2), centre) @ T_from
 
-        best, best_cost = T, cost(T)
+        moves = [(kind, direction) for kind in ("shift", "turn") for direction in directions]
+        best, best_cost = T, self.cost(sample, part_name, T)
         step = self.settings.polish_mm / 1000.0
         while step >= self.settings.polish_min_mm / 1000.0 - 1e-12:
-            for _ in range(4):  # a few passes at this step, while one direction still helps
+            for _ in range(4):  # a few passes at this step, while one move still helps
                 improved = False
-                for direction in directions:
+                for kind, direction in moves:
                     for sign in (1.0, -1.0):
-                        T_try = best.copy()
-                        T_try[:3, 3] += sign * step * direction
-                        c = cost(T_try)
+                        T_try = moved(best, kind, direction, sign * step)
+                        c = self.cost(sample, part_name, T_try)
                         if c < best_cost:
                             best, best_cost, improved = T_try, c, True
                             break
@@ -261,11 +289,12 @@ class Snapper:
         axis_cam = T0[:3, :3] @ axis
         shifts = [np.zeros(3)] + [sign * s.near_m / 2 * a for a in np.eye(3) for sign in (-1.0, 1.0)] \
             + [sign * s.near_m * axis_cam for sign in (-1.0, 1.0)]
-        coarse_fits = []
+        starts = []
         for shift in shifts:
-            start = T0.copy()
-            start[:3, 3] += shift
-            T_new, info = self.refiner.refine(sample, part_name, xyz, start, coarse)
+            starts.append(T0.copy())
+            starts[-1][:3, 3] += shift
+        coarse_fits = []
+        for start, (T_new, info) in zip(starts, self.refiner.refine_starts(sample, part_name, xyz, starts, coarse)):
             if before is None:
                 before = info.get("score_before")
             score = info.get("score_after") if info.get("kept") else info.get("score_before")
@@ -278,8 +307,8 @@ class Snapper:
         # points near the model whoever's they are, so a part slid onto a neighbour of the same
         # outline (the motor into the housing above it) can score as well as the truth; its
         # rendering then stands where the depth sees past it.
-        costs = [self.quality(sample, part_name, c[2]).cost_mm for c in coarse_fits]
-        ranked = [c for _, c in sorted(zip([np.inf if x is None else x for x in costs], coarse_fits),
+        costs = [self.cost(sample, part_name, c[2], coarse=True) for c in coarse_fits]
+        ranked = [c for _, c in sorted(zip(costs, coarse_fits),
                                        key=lambda z: (z[0], z[1][1]))]
         best = None
         for score, _, T_c, _ in ranked[: s.finalists]:
@@ -288,10 +317,9 @@ class Snapper:
             T_f, score_f = (T_f, info_f.get("score_after")) if info_f.get("kept") else (T_c, score)
             if axis_move_m(T_f, T0, axis, point, d / 2) > self.bound_m(d):
                 continue
-            cost = self.quality(sample, part_name, T_f).cost_mm
             # The depth's fit, with a small price on the distance from where the part was put: two
             # poses the depth cannot tell apart (a part hidden but for a few pixels) keep the nearer.
-            cost = np.inf if cost is None else cost + s.move_cost * axis_move_m(T_f, T0, axis, point, d / 2) * 1000.0
+            cost = self.cost(sample, part_name, T_f, coarse=True) + s.move_cost * axis_move_m(T_f, T0, axis, point, d / 2) * 1000.0
             if best is None or cost < best[0]:
                 best = (cost, T_f, score_f, info_f, len(near))
         if best is None:  # every fit past the bound: the nearest coarse one, for snap() to refuse
@@ -319,8 +347,8 @@ class Snapper:
                 move = axis_move_m(T_try, T0, axis, point, d / 2)
                 if move > bound:
                     continue
-                c = self.quality(sample, part_name, T_try).cost_mm
-                if c is not None and c + s.move_cost * move * 1000.0 < best_cost:
+                c = self.cost(sample, part_name, T_try, coarse=True)
+                if c + s.move_cost * move * 1000.0 < best_cost:
                     best, best_cost = T_try, c + s.move_cost * move * 1000.0
         return best
 

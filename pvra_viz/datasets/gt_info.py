@@ -65,9 +65,11 @@ class ModelCaster:
         return self._scene
 
     def render_depth(self, K: np.ndarray, width: int, height: int, T_cam_obj: np.ndarray,
-                     pad: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     pad: bool = True, stride: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(u, v, depth_m) of every pixel where the model at ``T_cam_obj`` is seen, u and v in image
-        coordinates; with ``pad`` on the canvas of 3 x the image (u in -W .. 2W - 1), else the image."""
+        coordinates; with ``pad`` on the canvas of 3 x the image (u in -W .. 2W - 1), else the image.
+        ``stride`` > 1: only the pixels whose u and v are multiples of it (a coarser rendering on
+        the same grid for every pose)."""
         import open3d as o3d
 
         K = np.asarray(K, float)
@@ -83,7 +85,11 @@ class ModelCaster:
             lo_v, hi_v = max(lo_v, int(np.floor(uv[:, 1].min()))), min(hi_v, int(np.ceil(uv[:, 1].max())))
         if lo_u > hi_u or lo_v > hi_v:
             return empty
-        u, v = np.meshgrid(np.arange(lo_u, hi_u + 1), np.arange(lo_v, hi_v + 1))
+        if stride > 1:
+            lo_u, lo_v = -(-lo_u // stride) * stride, -(-lo_v // stride) * stride  # up to the grid
+            if lo_u > hi_u or lo_v > hi_v:
+                return empty
+        u, v = np.meshgrid(np.arange(lo_u, hi_u + 1, stride), np.arange(lo_v, hi_v + 1, stride))
         u, v = u.ravel(), v.ravel()
         d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.size)], 1)  # optical z = 1
         T_obj_cam = geometry.invert_T(T_cam_obj)
@@ -103,6 +109,14 @@ def distance_image(depth: np.ndarray, K: np.ndarray, u0: int = 0, v0: int = 0) -
     xn = (np.arange(u0, u0 + w) - K[0, 2]) / K[0, 0]
     yn = (np.arange(v0, v0 + h) - K[1, 2]) / K[1, 1]
     return depth * np.sqrt(xn[None, :] ** 2 + yn[:, None] ** 2 + 1.0)
+
+
+def ray_norms(K: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Distance from the camera centre per unit of depth at pixels (u, v): what
+    :func:`distance_image` multiplies by, for scattered pixels."""
+    K = np.asarray(K, float)
+    xn, yn = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+    return np.sqrt(xn ** 2 + yn ** 2 + 1.0)
 
 
 def bbox_2d(xs: np.ndarray, ys: np.ndarray) -> list[int]:

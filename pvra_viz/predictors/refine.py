@@ -85,12 +85,18 @@ class CadRefiner:
         """(pose, info): the refined pose of ``part_name`` from ``T_cam_part`` on its observed
         points ``xyz`` (camera frame, m), or ``T_cam_part`` itself where refining does not help.
         ``settings``: this call's, instead of the refiner's (Snap's coarse pass reaches farther)."""
+        return self.refine_starts(sample, part_name, xyz, [T_cam_part], settings)[0]
+
+    def refine_starts(self, sample, part_name: str, xyz: np.ndarray, starts: list[np.ndarray],
+                      settings: RefineSettings | None = None) -> list[tuple[np.ndarray, dict]]:
+        """:meth:`refine` from each of ``starts`` on the same points, in one batch: each start's
+        result is the one :meth:`refine` gives from it alone (the poses of a batch are solved
+        independently), at a fraction of the calls (Snap refines from nine starts)."""
         s = settings or self.settings
         part = sample.kit.parts[part_name]
-        info: dict = {"points": int(len(xyz)), "kept": False}
         if len(xyz) < s.min_points:
-            info["reason"] = f"too few points ({len(xyz)} < {s.min_points})"
-            return T_cam_part, info
+            return [(T, {"points": int(len(xyz)), "kept": False,
+                         "reason": f"too few points ({len(xyz)} < {s.min_points})"}) for T in starts]
         model = self.icp.model(part)
         d = model.diameter_m
         floor = self.icp.settings.min_distance_m
@@ -107,30 +113,35 @@ class CadRefiner:
         else:
             axis, point, n = sym
             angles = np.zeros(1) if n == 0 else np.linspace(0, 2 * math.pi / n, s.yaw_steps, endpoint=False)
-        T0 = np.asarray(T_cam_part, np.float64)
-        cands = np.stack([T0 @ rotation_about_axis(axis, a, point) for a in angles])
+        T0s = [np.asarray(T, np.float64) for T in starts]
+        turns = [rotation_about_axis(axis, a, point) for a in angles]
+        cands = np.stack([T0 @ turn for T0 in T0s for turn in turns])
         # ICP works on T_model_cam (observed points into the model frame).
-        T_mc = invert_batch(cands)
-        T_mc = batched_icp(obs, model, T_mc, max(s.search_distance * d, floor), s.search_iterations)
-        scores = batched_scores(invert_batch(T_mc), obs, model, free, self.icp.settings)
-        best = T_mc[int(np.argmin(scores))][None]
+        T_mc = batched_icp(obs, model, invert_batch(cands), max(s.search_distance * d, floor), s.search_iterations)
+        scores = batched_scores(invert_batch(T_mc), obs, model, free, self.icp.settings).reshape(len(T0s), len(angles))
+        best = T_mc.reshape(len(T0s), len(angles), 4, 4)[np.arange(len(T0s)), np.argmin(scores, axis=1)]
         for dist in s.schedule:
             best = batched_icp(obs, model, best, max(dist * d, floor), s.iterations)
-        T_ref = invert_batch(best)[0]
-        before, after = batched_scores(np.stack([T0, T_ref]), obs, model, free, self.icp.settings)
-        move = axis_move_m(T_ref, T0, axis, point, d / 2)
-        info.update(score_before=float(before), score_after=float(after), move_d=move / d,
-                    yaw_candidates=int(len(angles)))
-        if not np.all(np.isfinite(T_ref)):
-            info["reason"] = "the refinement diverged"
-        elif after >= before * (1 - s.min_gain):
-            info["reason"] = "no better fit than the method's pose"
-        elif move > s.max_move * d:
-            info["reason"] = f"moved {move / d:.2f} d (> {s.max_move} d)"
-        else:
-            info["kept"] = True
-            return T_ref, info
-        return T0, info
+        T_refs = invert_batch(best)
+        before_after = batched_scores(np.stack([T for pair in zip(T0s, T_refs) for T in pair]), obs, model, free,
+                                      self.icp.settings).reshape(len(T0s), 2)
+        out = []
+        for T0, T_ref, (before, after) in zip(T0s, T_refs, before_after):
+            move = axis_move_m(T_ref, T0, axis, point, d / 2)
+            info = {"points": int(len(xyz)), "kept": False, "score_before": float(before),
+                    "score_after": float(after), "move_d": move / d, "yaw_candidates": int(len(angles))}
+            if not np.all(np.isfinite(T_ref)):
+                info["reason"] = "the refinement diverged"
+            elif after >= before * (1 - s.min_gain):
+                info["reason"] = "no better fit than the method's pose"
+            elif move > s.max_move * d:
+                info["reason"] = f"moved {move / d:.2f} d (> {s.max_move} d)"
+            else:
+                info["kept"] = True
+                out.append((T_ref, info))
+                continue
+            out.append((T0, info))
+        return out
 
 
 class RefinePredictor:

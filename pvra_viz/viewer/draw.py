@@ -30,7 +30,9 @@ def add_mesh(scene: viser.SceneApi, name: str, mesh: trimesh.Trimesh, T_world_pa
         np.asarray(mesh.faces, dtype=np.uint32),
         color=color,
         opacity=opacity,
-        side="double" if opacity is not None and opacity < 1 else "front",
+        # Front faces only, also when see-through: a double-sided transparent mesh is drawn in two
+        # passes, and a software-rendered tab (no GPU) spent a core on five such CAD overlays.
+        side="front",
         wxyz=geometry.wxyz_from_matrix(T_world_part[:3, :3]),
         position=T_world_part[:3, 3],
         visible=visible,

@@ -4,6 +4,7 @@ stays within the noise; a jump past the bound is refused and says so."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from pvra_viz import geometry
@@ -13,9 +14,10 @@ from pvra_viz.datasets.gt_info import ModelCaster
 from pvra_viz.metrics.mssd import mssd_m
 
 TRIALS = 100
-# Issue 29's goal is 95 % of 200 trials; measured 82 % of 200 (2 cm / 20 degrees) on this 320x240
-# noisy set (56 % before the depth's cost chose the fits): the floor keeps what Snap does, not the goal.
-RECOVERED_FLOOR = 0.72
+# Issue 29's goal is 95 % of 200 trials; measured 86 % of 200 (2 cm / 20 degrees) on this 320x240
+# noisy set (82 % before the polish turned as well as shifted, 56 % before the depth's cost chose
+# the fits): the floor keeps what Snap does, not the goal.
+RECOVERED_FLOOR = 0.78
 
 
 def _visible_poses(dataset, min_pixels: int = 150):
@@ -84,3 +86,31 @@ def test_a_jump_past_the_bound_is_refused_and_named(noisy_nema17):
     assert not result.kept and np.array_equal(result.T_cam_part, _dropped(T_gt, sample.kit.parts[part_name],
                                                                           np.random.default_rng(3), 0.015, 0))
     assert "refused" in result.note and "bound" in result.note
+
+
+def test_the_search_cost_is_the_quality_meters_cost_and_a_batch_of_starts_refines_as_each_alone(noisy_nema17):
+    """Snap's lean cost gives the quality meter's number (every pixel) or an estimate on a grid;
+    the coarse pass's batch of starts gives each start what refining from it alone gives."""
+    from pvra_viz.annotation.quality import depth_cost_mm
+    from pvra_viz.datasets.gt_info import distance_image
+
+    snapper = Snapper()
+    rng = np.random.default_rng(5)
+    for sample, part_name in _visible_poses(noisy_nema17)[:6]:
+        part = sample.kit.parts[part_name]
+        caster = ModelCaster.of_mesh(part.mesh)
+        dist = distance_image(sample.depth_m.astype(np.float64) * 1000.0, sample.K)
+        T = _dropped(sample.T_cam_part[part_name], part, rng, max_m=0.005, max_deg=5)
+        full = depth_agreement(caster, T, sample.K, sample.depth_m).cost_mm
+        assert depth_cost_mm(caster, T, sample.K, dist) == pytest.approx(full, rel=1e-12)
+        u, v, _ = caster.render_depth(sample.K, sample.width, sample.height, T, pad=False, stride=2)
+        assert len(u) and (u % 2 == 0).all() and (v % 2 == 0).all()
+        assert depth_cost_mm(caster, T, sample.K, dist, stride=2) == pytest.approx(full, abs=1.0)
+        xyz = snapper.observed_near(sample, part_name, T, 0.02)
+        starts = [_dropped(sample.T_cam_part[part_name], part, rng, 0.01, 10) for _ in range(3)]
+        batch = snapper.refiner.refine_starts(sample, part_name, xyz, starts)
+        for start, (T_batch, info_batch) in zip(starts, batch):
+            T_alone, info_alone = snapper.refiner.refine(sample, part_name, xyz, start)
+            np.testing.assert_allclose(T_batch, T_alone, atol=1e-6)
+            assert info_batch["kept"] == info_alone["kept"]
+            assert info_batch["score_after"] == pytest.approx(info_alone["score_after"], rel=1e-5)

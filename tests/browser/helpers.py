@@ -36,12 +36,14 @@ def project(points_world, wxyz, position, fov_rad: float, height: int, width: in
 
 def render(session, height: int = 480, width: int = 640, camera=None, fov_rad: float = 0.8,
            settle_s: float = 0.3) -> np.ndarray:
-    """What the browser draws, (H, W, 3) uint8. Rendered twice: nodes fade in, so the first
-    frame after a change can look pale."""
+    """What the browser draws, (H, W, 3) uint8. A small frame first: it returns once the browser has
+    taken every message sent before it, and ``settle_s`` gives what those start off the frame
+    (geometry uploads) time to land, so the frame judged is the scene as sent; small, because a
+    software-rendered frame of the whole page costs seconds and the first one is thrown away."""
     kwargs = {}
     if camera is not None:
         kwargs = {"wxyz": camera[0], "position": camera[1], "fov": fov_rad}
-    session.client.get_render(height, width, transport_format="png", timeout=60, **kwargs)
+    session.client.get_render(max(height // 8, 16), max(width // 8, 16), transport_format="png", timeout=60, **kwargs)
     time.sleep(settle_s)
     img = session.client.get_render(height, width, transport_format="png", timeout=60, **kwargs)
     return img[..., :3] if img.shape[-1] == 4 else img

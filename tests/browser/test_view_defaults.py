@@ -194,12 +194,19 @@ def test_dataset_view_untouched_defaults(app_factory, open_page):
     # Colour by RGB in the page: both clouds take the new colours. The parts lose their role
     # colours, and the table, dimmed as the background of role colouring, comes out brighter.
     table = ~_box_mask(target_box, base_box, margin=30) & (img.sum(2) > 0)
+    layers = panel.layers
+    role_colours = [np.array(h.colors) for h in (layers.cloud_handle, layers.grid_handle)]
     page.get_by_label("Colour points by").click()
     page.get_by_role("option", name="rgb", exact=True).click()
-    wait_until(lambda: panel.colour_by.value == "rgb", what="the colouring switch")
+    # The dropdown's value changes before its callback sends the colours: wait for both clouds'.
+    wait_until(lambda: panel.colour_by.value == "rgb" and all(
+        not np.array_equal(h.colors, was) for h, was in zip((layers.cloud_handle, layers.grid_handle), role_colours)),
+        what="both clouds recoloured")
     rgb_img = render(session, H, W, camera, fov)
     # (The demo's sun gear is painted orange-ish itself: fewer of its pixels keep the role's hue.)
-    assert _points(rgb_img, roles.BASE_RGB).sum() < 5
+    # The CAD overlays keep their role colours: where a part's see-through mesh reaches past its
+    # points, a rim of a pixel or two stays blue (26 px here against the base's thousands).
+    assert _points(rgb_img, roles.BASE_RGB).sum() < 0.02 * _points(img, roles.BASE_RGB).sum()
     assert _points(rgb_img, roles.TARGET_RGB).sum() < 0.5 * _points(img, roles.TARGET_RGB).sum()
     dim, bright = img[table].astype(float).mean(), rgb_img[table].astype(float).mean()
     assert bright > 1.3 * dim, (dim, bright)

@@ -51,7 +51,10 @@ def browser():
             pytest.fail(f"browser tests must run in CI: {reason}")
         pytest.skip(reason)
     with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
+        # Without WebGL's multisampling: the software renderer spent most of the suite's CPU on
+        # drawing every frame four times over (the predictions tests: its process used 84 of 87 s,
+        # 52 without). The tests judge colours, shapes and positions, which do not depend on it.
+        b = p.chromium.launch(executable_path=path, args=[*CHROMIUM_ARGS, "--webgl-antialiasing-mode=none"])
         yield b
         b.close()
 

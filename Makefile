@@ -11,8 +11,10 @@ ARGS   ?=
 run: $(STAMP) system
 	$(PY) app.py $(ARGS)
 
+# Two pytest processes (pytest-xdist), one test file each at a time: 535 s against 709 s in one on
+# 2 cores (2026-12-23); the browser tests wait on Chromium's software rendering as much as they compute.
 test: $(STAMP) system
-	$(PY) -m pytest $(ARGS)
+	$(PY) -m pytest -n 2 --dist loadfile $(ARGS)
 
 bench: $(STAMP) system
 	$(PY) bench/run_all.py

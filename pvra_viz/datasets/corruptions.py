@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import re
+import threading
 import zlib
 from dataclasses import dataclass
 from typing import Callable
@@ -63,6 +64,9 @@ class Corruption:
     measure: Callable[[Sample, object, np.random.Generator], tuple[Sample, Paint | None]] | None = None
     colour: Callable[[np.ndarray, object, np.random.Generator], np.ndarray] | None = None
     needs: tuple[str, ...] = ()  # what a sample must have: "colour" (a colour image), "target" (visible target pixels)
+    # A colour corruption whose first draw is ``rng.bytes(H x W x 3)``: a reader draws it on its own
+    # thread while the colour image decodes (the same bytes, off the decoding thread's path).
+    draws_bytes_first: bool = False
 
     def __post_init__(self):
         if (self.measure is None) == (self.colour is None):
@@ -454,7 +458,7 @@ CORRUPTIONS: dict[str, Corruption] = {c.name: c for c in (
                "light of {level:.0f} K with the camera balanced for 6,500 K daylight", colour=_white_balance, needs=("colour",)),
     Corruption("low_light", "lighting and colour", (1.0, 2.0, 3.0, 4.0, 5.0), "stops",
                "{level:g} stops less light, gained back: shot and read noise of a 4,000 e- sensor", colour=_low_light,
-               needs=("colour",)),
+               needs=("colour",), draws_bytes_first=True),
     Corruption("motion_blur", "lighting and colour", (3, 5, 9, 13, 19), "px",
                "the colour image blurred along a random direction over {level} px (camera motion)", colour=_motion_blur,
                needs=("colour",)),
@@ -548,21 +552,32 @@ class ReadThrough:
         self._paint: Paint | None = None
         self._colourless = False  # the colour corruption met a constant image
         self.colour = self._colour if c.colour is not None else None
+        self._drawn: _FirstBytes | None = None  # the colour corruption's first draw, made ahead
+        self._draw_lock = threading.Lock()
 
     def __call__(self, depth, K, labels):
         c = self.corruption
         if c.measure is None:
+            if c.draws_bytes_first:  # on the reading thread, while the colour image decodes
+                self._first_bytes(int(np.prod(depth.shape[:2])) * 3)
             return depth, K, labels
         stub = Sample(id=self._id, step=self._step, index=self._index, kit=self._kit, rgb=None, depth_m=depth, K=K,
                       T_cam_part={}, labels=labels, source=self._id)
         out, self._paint = c.measure(stub, self._level, self._rng)
         return out.depth_m, out.K, out.labels
 
+    def _first_bytes(self, n: int) -> _FirstBytes:
+        with self._draw_lock:  # whichever thread comes first draws; the other finds them
+            if self._drawn is None:
+                self._drawn = _FirstBytes(self._rng, self._rng.bytes(n))
+            return self._drawn
+
     def _colour(self, rgb: np.ndarray) -> np.ndarray:
         if not has_colour(rgb):
             self._colourless = True
             return rgb
-        return self.corruption.colour(rgb, self._level, self._rng)
+        rng = self._first_bytes(rgb.size) if self.corruption.draws_bytes_first else self._rng
+        return self.corruption.colour(rgb, self._level, rng)
 
     def finish(self, sample: Sample) -> bool:
         c = self.corruption
@@ -575,6 +590,22 @@ class ReadThrough:
             return False
         sample.rgb = self._paint(sample.rgb)
         return True
+
+
+class _FirstBytes:
+    """A generator whose first ``bytes(n)`` were drawn already (by :class:`ReadThrough`'s reading
+    thread): handed out once when the size matches; every other draw is the generator's own. (A
+    colour image of another size than its depth is that sample's error whatever it draws.)"""
+
+    def __init__(self, rng: np.random.Generator, first: bytes) -> None:
+        self._rng, self._first = rng, first
+
+    def bytes(self, n: int) -> bytes:
+        first, self._first = self._first, None
+        return first if first is not None and len(first) == n else self._rng.bytes(n)
+
+    def __getattr__(self, name):
+        return getattr(self._rng, name)
 
 
 def corrupt(sample: Sample, name: str, severity: int, seed: int = 0) -> Sample:

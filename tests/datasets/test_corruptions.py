@@ -287,3 +287,20 @@ def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("corrupt") / "demo"
     generate(demo_kit(), out, SynthConfig(views_per_step=1, width=160, height=120, seed=3), progress=False)
     return open_dataset(out)
+
+
+def test_low_lights_noise_is_drawn_ahead_on_the_reading_thread_with_the_same_bytes_either_way(kit):
+    """The reader draws low light's noise bytes while the colour image decodes; whichever thread
+    gets there first, the image is corrupt()'s."""
+    from pvra_viz.datasets.corruptions import ReadThrough
+
+    s = frame(kit)
+    expected = corrupt(s, "low_light", 3, seed=4).rgb
+    ahead = ReadThrough("low_light", 3, 4, s.id, kit, s.step, s.index)
+    ahead(s.depth_m, s.K, s.labels)  # the reading thread first: the bytes are drawn here
+    assert ahead._drawn is not None
+    np.testing.assert_array_equal(ahead.colour(s.rgb), expected)
+    late = ReadThrough("low_light", 3, 4, s.id, kit, s.step, s.index)
+    np.testing.assert_array_equal(late.colour(s.rgb), expected)  # the decoding thread first: it draws them
+    late(s.depth_m, s.K, s.labels)  # and the reading thread then draws nothing more
+    assert not np.array_equal(corrupt(s, "low_light", 3, seed=5).rgb, expected)

@@ -51,6 +51,7 @@ class SnapSettings:
     min_seen_px: int = 50       # a pose the depth does not contradict, seen on fewer pixels, is left alone
     table_distance_m: float = 0.004  # points this close to the frame's table plane are the table's
     agreement_drop: float = 0.02  # a snap after which the depth agrees with less of the part is refused
+    placed_m: float = 0.004  # observed points this close to a part already placed are that part's
     search_width_px: int = 320  # the search's depth cost renders on a grid of about this many pixels across
     refine: RefineSettings = field(default_factory=lambda: SNAP_REFINE)
 
@@ -132,9 +133,11 @@ class Snapper:
             self._per_image[key] = (weakref.ref(depth), value)
         return value
 
-    def observed_near(self, sample, part_name: str, T_cam_part: np.ndarray, radius_m: float) -> np.ndarray:
+    def observed_near(self, sample, part_name: str, T_cam_part: np.ndarray, radius_m: float,
+                      placed: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """(N, 3) camera-frame points of the depth within ``radius_m`` of the model at the pose,
-        the table's points left out."""
+        the table's points left out, and those within ``placed_m`` of a part in ``placed`` (other
+        parts' poses already known: their points are theirs)."""
         model = self.refiner.icp.model(sample.kit.parts[part_name])
         depth, K = np.asarray(sample.depth_m), np.asarray(sample.K, float)
         h, w = depth.shape
@@ -161,9 +164,17 @@ class Snapper:
         plane = self.table_plane(sample)
         if plane is not None:
             xyz = xyz[xyz @ plane[:3] + plane[3] > self.settings.table_distance_m]
+        for other, T_other in (placed or {}).items():
+            if other == part_name or not len(xyz):
+                continue
+            other_model = self.refiner.icp.model(sample.kit.parts[other])
+            R_o, t_o = T_other[:3, :3], T_other[:3, 3]
+            dist_o, _ = other_model.tree.query((xyz - t_o) @ R_o, distance_upper_bound=self.settings.placed_m)
+            xyz = xyz[~np.isfinite(dist_o)]
         return xyz
 
-    def snap(self, sample, part_name: str, T_cam_part: np.ndarray, search: bool = True) -> SnapResult:
+    def snap(self, sample, part_name: str, T_cam_part: np.ndarray, search: bool = True,
+             placed: dict[str, np.ndarray] | None = None) -> SnapResult:
         """The pose of ``part_name`` fitted to the depth from ``T_cam_part``. ``search=False``: the
         fine pass alone, for a pose already within a few millimetres (one carried to another
         image through the camera poses); the bounds and the depth's veto are the same."""
@@ -175,9 +186,9 @@ class Snapper:
         T, info, n = T0, {}, 0
         before = after = None
         if search:
-            T, after, before, info, n = self._search(sample, part_name, T0, d)
+            T, after, before, info, n = self._search(sample, part_name, T0, d, placed)
         else:
-            xyz = self.observed_near(sample, part_name, T0, s.refine_near * d)
+            xyz = self.observed_near(sample, part_name, T0, s.refine_near * d, placed)
             n = len(xyz)
             T_new, info = self.refiner.refine(sample, part_name, xyz, T0, s.refine)
             before = info.get("score_before")
@@ -266,7 +277,7 @@ class Snapper:
         """The farthest a snap moves the axis of a part of diameter ``d`` (metres)."""
         return max(self.settings.max_move * d, self.settings.max_move_m)
 
-    def _search(self, sample, part_name: str, T0: np.ndarray, d: float):
+    def _search(self, sample, part_name: str, T0: np.ndarray, d: float, placed: dict[str, np.ndarray] | None = None):
         """The coarse multi-start fit from a drop, then the fine pass: (pose, score after, score
         before, the last refinement's info, points fitted); the pose is ``T0`` where nothing fit better."""
         s = self.settings
@@ -277,7 +288,7 @@ class Snapper:
         reach_d = (s.near_m + 0.1 * d) / d
         coarse = replace(s.refine, search_distance=max(s.refine.search_distance, reach_d), search_iterations=10,
                          schedule=(max(0.1, reach_d / 2), 0.05), iterations=8)
-        xyz = self.observed_near(sample, part_name, T0, s.near_m + s.near_d * d)
+        xyz = self.observed_near(sample, part_name, T0, s.near_m + s.near_d * d, placed)
         n = len(xyz)
         from pvra_viz.kits.symmetry import symmetry_axis
 
@@ -312,7 +323,7 @@ class Snapper:
                                        key=lambda z: (z[0], z[1][1]))]
         best = None
         for score, _, T_c, _ in ranked[: s.finalists]:
-            near = self.observed_near(sample, part_name, T_c, s.refine_near * d)
+            near = self.observed_near(sample, part_name, T_c, s.refine_near * d, placed)
             T_f, info_f = self.refiner.refine(sample, part_name, near, T_c, s.refine)
             T_f, score_f = (T_f, info_f.get("score_after")) if info_f.get("kept") else (T_c, score)
             if axis_move_m(T_f, T0, axis, point, d / 2) > self.bound_m(d):

@@ -114,3 +114,27 @@ def test_the_search_cost_is_the_quality_meters_cost_and_a_batch_of_starts_refine
             np.testing.assert_allclose(T_batch, T_alone, atol=1e-6)
             assert info_batch["kept"] == info_alone["kept"]
             assert info_batch["score_after"] == pytest.approx(info_alone["score_after"], rel=1e-5)
+
+
+def test_the_points_of_parts_placed_already_are_left_to_them(noisy_nema17):
+    """Snap with other parts' poses known (the Annotate view passes those placed) fits only the
+    points none of them explains."""
+    snapper = Snapper()
+    neighboured = 0
+    for sample, part_name in _visible_poses(noisy_nema17):
+        T = sample.T_cam_part[part_name]
+        placed = {p: T_p for p, T_p in sample.T_cam_part.items() if p != part_name}
+        radius = 0.02 + 0.3 * sample.kit.parts[part_name].diameter_m
+        every = snapper.observed_near(sample, part_name, T, radius)
+        own = snapper.observed_near(sample, part_name, T, radius, placed=placed)
+        assert 0 < len(own) <= len(every)
+        if len(own) < 0.8 * len(every):  # a part among others: the motor under the housing, a gear on it
+            neighboured += 1
+            break
+    assert neighboured
+    for other, T_other in placed.items():
+        model = snapper.refiner.icp.model(sample.kit.parts[other])
+        dist, _ = model.tree.query((own - T_other[:3, 3]) @ T_other[:3, :3])
+        assert dist.min() > snapper.settings.placed_m
+    result = snapper.snap(sample, part_name, T, placed=placed)
+    assert mssd_m(sample.kit.parts[part_name], result.T_cam_part, T) <= 0.02 * sample.kit.parts[part_name].diameter_m

@@ -123,3 +123,32 @@ def test_propagate_fills_the_scenes_other_images_and_flags_the_one_to_look_at(ap
         # One undoable edit per pose: Undo takes back the last propagated one, not the user's.
         panel._history(back=True)
         assert sum(store.pose(bad, p) is not None for p in truth[images[0]]) == len(truth[images[0]]) - 1
+
+
+def test_snap_in_the_view_leaves_the_placed_parts_points_to_them(app, nema17_bop, tmp_path):  # noqa: F811
+    capture = import_capture(nema17_bop, tmp_path)
+    viewer = app(annotate_data=capture["out"])
+    with headless_tab(viewer) as a:
+        panel = a.panels["Annotate"]
+        a.view.value = "Annotate"
+        _wait(lambda: panel.frame is not None, "the first frame")
+        kit, image = panel.recording.kit, panel.frame.image
+        from pvra_viz.datasets.bop import bop_obj_ids
+
+        in_image = {e["obj_id"] for e in capture["truth"][str(image)]}
+        names = [n for n, oid in bop_obj_ids(kit).items() if oid in in_image][:2]
+        first, second = names
+        for name in names:
+            T_true = true_pose(capture, kit, image, name)
+            centre = T_true[:3, :3] @ kit.parts[name].mesh.bounding_box.centroid + T_true[:3, 3]
+            assert panel.drop(name, centre + np.array([0.004, -0.003, 0.0]))
+        seen = []
+        snapper = panel.snapper()
+        real_snap = snapper.snap
+        snapper.snap = lambda *args, **kw: seen.append(kw.get("placed")) or real_snap(*args, **kw)
+        try:
+            panel.snap(second)
+        finally:
+            snapper.snap = real_snap
+        assert list(seen[0]) == [first]  # the other part placed, at its pose in the view
+        np.testing.assert_array_equal(seen[0][first], panel.poses()[first])

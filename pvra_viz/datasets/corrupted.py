@@ -8,9 +8,12 @@ consumer (evaluate, predict, the viewer) reads it as it reads the clean one. A s
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
-from pvra_viz.datasets.corruptions import CorruptionError, ReadThrough, check_severity, get_corruption
+from pvra_viz.datasets.corruptions import (CorruptionError, Paint, check_severity, get_corruption, has_colour,
+                                           missing_input, sample_rng, with_changes)
 from pvra_viz.datasets.sample import Dataset, PointCloud, Sample, SampleError
 
 
@@ -21,6 +24,85 @@ def parse_corruption(spec: str) -> tuple[str, int]:
         raise CorruptionError(f"corruption {spec!r}: write NAME:SEVERITY, e.g. depth_noise:3")
     get_corruption(name.strip())
     return name.strip(), check_severity(int(severity))
+
+
+class ReadThrough:
+    """One sample's corruption as a reader applies it (``Dataset._sample(..., measured=this)``):
+
+    - ``this(depth, K, labels)`` on the reading thread, before the back-projection: the depth,
+      intrinsics and labels the corruption makes (unchanged for a colour corruption);
+    - ``this.colour(rgb)`` on the thread that decodes the colour image (None unless the corruption
+      is of the colour alone); a constant image is left as it is, for :meth:`finish` to name;
+    - ``this.finish(sample)`` after the read: raises CorruptionError for what the sample lacks,
+      paints what the depth corruption paints (highlights, an occluder) into the sample's own
+      image and says whether it did (so a cloud made before must take the new colours).
+
+    The same bytes as :func:`corrupt` on the clean sample: the same draws in the same order.
+    """
+
+    def __init__(self, name: str, severity: int, seed: int, sample_id: str, kit, step: int, index: int) -> None:
+        self.corruption = c = get_corruption(name)
+        self.severity, self.seed = check_severity(severity), int(seed)
+        self._level = c.level(self.severity)
+        self._rng = sample_rng(sample_id, c.name, self.severity, self.seed)
+        self._id, self._kit, self._step, self._index = sample_id, kit, step, index
+        self._paint: Paint | None = None
+        self._colourless = False  # the colour corruption met a constant image
+        self.colour = self._colour if c.colour is not None else None
+        self._drawn: _FirstBytes | None = None  # the colour corruption's first draw, made ahead
+        self._draw_lock = threading.Lock()
+
+    def __call__(self, depth, K, labels):
+        c = self.corruption
+        if c.measure is None:
+            if c.draws_bytes_first:  # on the reading thread, while the colour image decodes
+                self._first_bytes(int(np.prod(depth.shape[:2])) * 3)
+            return depth, K, labels
+        stub = Sample(id=self._id, step=self._step, index=self._index, kit=self._kit, rgb=None, depth_m=depth, K=K,
+                      T_cam_part={}, labels=labels, source=self._id)
+        out, self._paint = c.measure(stub, self._level, self._rng)
+        return out.depth_m, out.K, out.labels
+
+    def _first_bytes(self, n: int) -> _FirstBytes:
+        with self._draw_lock:  # whichever thread comes first draws; the other finds them
+            if self._drawn is None:
+                self._drawn = _FirstBytes(self._rng, self._rng.bytes(n))
+            return self._drawn
+
+    def _colour(self, rgb: np.ndarray) -> np.ndarray:
+        if not has_colour(rgb):
+            self._colourless = True
+            return rgb
+        rng = self._first_bytes(rgb.size) if self.corruption.draws_bytes_first else self._rng
+        return self.corruption.colour(rgb, self._level, rng)
+
+    def finish(self, sample: Sample) -> bool:
+        c = self.corruption
+        missing = missing_input(c, with_changes(sample, rgb=None)) if self._colourless else \
+            missing_input(c, sample) if self._paint is not None else None
+        if missing is not None:
+            raise CorruptionError(missing)
+        sample.extras = {**sample.extras, "corruption": {"name": c.name, "severity": self.severity, "seed": self.seed}}
+        if self._paint is None:
+            return False
+        sample.rgb = self._paint(sample.rgb)
+        return True
+
+
+class _FirstBytes:
+    """A generator whose first ``bytes(n)`` were drawn already (by :class:`ReadThrough`'s reading
+    thread): handed out once when the size matches; every other draw is the generator's own. (A
+    colour image of another size than its depth is that sample's error whatever it draws.)"""
+
+    def __init__(self, rng: np.random.Generator, first: bytes) -> None:
+        self._rng, self._first = rng, first
+
+    def bytes(self, n: int) -> bytes:
+        first, self._first = self._first, None
+        return first if first is not None and len(first) == n else self._rng.bytes(n)
+
+    def __getattr__(self, name):
+        return getattr(self._rng, name)
 
 
 class CorruptedDataset(Dataset):
@@ -72,4 +154,4 @@ class CorruptedDataset(Dataset):
         return f"<CorruptedDataset {self.spec} seed {self.seed} of {self.inner!r}>"
 
 
-__all__ = ["CorruptedDataset", "CorruptionError", "parse_corruption"]
+__all__ = ["CorruptedDataset", "CorruptionError", "ReadThrough", "parse_corruption"]

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import re
-import threading
 import zlib
 from dataclasses import dataclass
 from typing import Callable
@@ -46,7 +45,7 @@ Paint = Callable[[np.ndarray], np.ndarray]  # the colour a depth corruption pain
 @dataclass(frozen=True)
 class Corruption:
     """One corruption at level ``levels[s - 1]``, in one of two forms, so that a reader can apply it
-    where it costs least (:class:`ReadThrough`):
+    where it costs least (:class:`pvra_viz.datasets.corrupted.ReadThrough`):
 
     - ``measure(sample, level, rng) -> (sample, paint)``: a new depth, K and labels from the
       sample's depth, K and labels (its ``rgb`` may be None: a reader runs this before the colour
@@ -78,9 +77,9 @@ class Corruption:
     def apply(self, sample: Sample, level, rng: np.random.Generator) -> Sample:
         """The corrupted sample (``sample`` itself unchanged)."""
         if self.colour is not None:
-            return _with(sample, rgb=self.colour(sample.rgb, level, rng))
+            return with_changes(sample, rgb=self.colour(sample.rgb, level, rng))
         out, paint = self.measure(sample, level, rng)
-        return out if paint is None else _with(out, rgb=paint(sample.rgb.copy()))
+        return out if paint is None else with_changes(out, rgb=paint(sample.rgb.copy()))
 
 
 def _depth_only(fn: Callable[[Sample, object, np.random.Generator], Sample]):
@@ -94,11 +93,11 @@ def _depth_only(fn: Callable[[Sample, object, np.random.Generator], Sample]):
 
 # -- helpers ----------------------------------------------------------------------------------------
 
-def _rng(sample_id: str, name: str, severity: int, seed: int) -> np.random.Generator:
+def sample_rng(sample_id: str, name: str, severity: int, seed: int) -> np.random.Generator:
     return np.random.default_rng([seed, zlib.crc32(str(sample_id).encode()), zlib.crc32(name.encode()), severity])
 
 
-def _with(sample: Sample, **changes) -> Sample:
+def with_changes(sample: Sample, **changes) -> Sample:
     return dataclasses.replace(sample, **changes)
 
 
@@ -151,12 +150,12 @@ def _depth_noise(s: Sample, sigma_mm: float, rng) -> Sample:
     noise += z
     np.maximum(noise, np.float32(1e-4), out=noise)
     noise[z <= 0] = 0  # no measurement stays none
-    return _with(s, depth_m=noise)
+    return with_changes(s, depth_m=noise)
 
 
 def _edge_dropout(s: Sample, width_px: int, rng) -> Sample:
     band = _band(depth_edges(s.depth_m, EDGE_JUMP_M), width_px)
-    return _with(s, depth_m=np.where(band, np.float32(0), s.depth_m).astype(np.float32))
+    return with_changes(s, depth_m=np.where(band, np.float32(0), s.depth_m).astype(np.float32))
 
 
 def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
@@ -168,7 +167,7 @@ def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
     idx = idx[rng.random(idx.size, dtype=np.float32) < np.float32(fraction)]
     a = rng.random(idx.size, dtype=np.float32)
     if not idx.size:
-        return _with(s, depth_m=z.copy())
+        return with_changes(s, depth_m=z.copy())
     # The far and near side: the largest depth and the smallest valid one in the pixel's 5x5
     # window, by morphology on the chosen pixels' box (2 px wider: every window lies inside it).
     H, W = z.shape
@@ -184,17 +183,17 @@ def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
     flat_out = out.reshape(-1)
     flat_near = np.where(flat_near > 1e8, flat_out[idx], flat_near)
     flat_out[idx] = flat_near + a * (flat_far - flat_near)
-    return _with(s, depth_m=out)
+    return with_changes(s, depth_m=out)
 
 
 def _holes_random(s: Sample, fraction: float, rng) -> Sample:
     drop = rng.random(s.depth_m.shape, dtype=np.float32) < np.float32(fraction)
-    return _with(s, depth_m=np.where(drop, np.float32(0), s.depth_m).astype(np.float32))
+    return with_changes(s, depth_m=np.where(drop, np.float32(0), s.depth_m).astype(np.float32))
 
 
 def _holes_blobs(s: Sample, fraction: float, rng) -> Sample:
     drop = _blobs(s.depth_m.shape, fraction, rng, size_px=24.0)
-    return _with(s, depth_m=np.where(drop, np.float32(0), s.depth_m).astype(np.float32))
+    return with_changes(s, depth_m=np.where(drop, np.float32(0), s.depth_m).astype(np.float32))
 
 
 def _disparity_steps(s: Sample, step_px: float, rng) -> Sample:
@@ -206,11 +205,11 @@ def _disparity_steps(s: Sample, step_px: float, rng) -> Sample:
         steps = np.maximum(np.rint(fb_steps / z), np.float32(1))  # the disparity, in whole steps
     out = fb_steps / steps
     out[~valid] = 0
-    return _with(s, depth_m=out.astype(np.float32, copy=False))
+    return with_changes(s, depth_m=out.astype(np.float32, copy=False))
 
 
 def _depth_scale(s: Sample, percent: float, rng) -> Sample:
-    return _with(s, depth_m=(s.depth_m * np.float32(1 + percent / 100.0)).astype(np.float32))
+    return with_changes(s, depth_m=(s.depth_m * np.float32(1 + percent / 100.0)).astype(np.float32))
 
 
 # -- reflections ------------------------------------------------------------------------------------
@@ -285,7 +284,7 @@ def _specular(s: Sample, fraction: float, rng) -> tuple[Sample, Paint | None]:
         flat[at] = np.clip(flat[at].astype(np.float32) * (1 - g) + np.float32(255.0) * g, 0, 255).astype(np.uint8)
         return rgb
 
-    return _with(s, depth_m=depth.astype(np.float32, copy=False)), paint
+    return with_changes(s, depth_m=depth.astype(np.float32, copy=False)), paint
 
 
 # -- calibration ------------------------------------------------------------------------------------
@@ -294,7 +293,7 @@ def _focal(s: Sample, percent: float, rng) -> Sample:
     K = s.K.copy()
     K[0, 0] *= 1 + percent / 100.0
     K[1, 1] *= 1 + percent / 100.0
-    return _with(s, K=K)
+    return with_changes(s, K=K)
 
 
 def _principal_point(s: Sample, shift_px: float, rng) -> Sample:
@@ -302,7 +301,7 @@ def _principal_point(s: Sample, shift_px: float, rng) -> Sample:
     K = s.K.copy()
     K[0, 2] += shift_px * np.cos(angle)
     K[1, 2] += shift_px * np.sin(angle)
-    return _with(s, K=K)
+    return with_changes(s, K=K)
 
 
 def _colour_shift(rgb: np.ndarray, shift_px: float, rng) -> np.ndarray:
@@ -417,7 +416,7 @@ def _occlusion(s: Sample, fraction: float, rng) -> tuple[Sample, Paint | None]:
         rgb[rows, cols][region] = grey[:, None]
         return rgb
 
-    return _with(s, depth_m=depth, labels=labels), paint
+    return with_changes(s, depth_m=depth, labels=labels), paint
 
 
 # -- the registry -----------------------------------------------------------------------------------
@@ -529,85 +528,6 @@ def has_colour(rgb: np.ndarray | None) -> bool:
     return bool(sparse.min() != sparse.max() or flat.min() != flat.max())
 
 
-class ReadThrough:
-    """One sample's corruption as a reader applies it (``Dataset._sample(..., measured=this)``):
-
-    - ``this(depth, K, labels)`` on the reading thread, before the back-projection: the depth,
-      intrinsics and labels the corruption makes (unchanged for a colour corruption);
-    - ``this.colour(rgb)`` on the thread that decodes the colour image (None unless the corruption
-      is of the colour alone); a constant image is left as it is, for :meth:`finish` to name;
-    - ``this.finish(sample)`` after the read: raises CorruptionError for what the sample lacks,
-      paints what the depth corruption paints (highlights, an occluder) into the sample's own
-      image and says whether it did (so a cloud made before must take the new colours).
-
-    The same bytes as :func:`corrupt` on the clean sample: the same draws in the same order.
-    """
-
-    def __init__(self, name: str, severity: int, seed: int, sample_id: str, kit, step: int, index: int) -> None:
-        self.corruption = c = get_corruption(name)
-        self.severity, self.seed = check_severity(severity), int(seed)
-        self._level = c.level(self.severity)
-        self._rng = _rng(sample_id, c.name, self.severity, self.seed)
-        self._id, self._kit, self._step, self._index = sample_id, kit, step, index
-        self._paint: Paint | None = None
-        self._colourless = False  # the colour corruption met a constant image
-        self.colour = self._colour if c.colour is not None else None
-        self._drawn: _FirstBytes | None = None  # the colour corruption's first draw, made ahead
-        self._draw_lock = threading.Lock()
-
-    def __call__(self, depth, K, labels):
-        c = self.corruption
-        if c.measure is None:
-            if c.draws_bytes_first:  # on the reading thread, while the colour image decodes
-                self._first_bytes(int(np.prod(depth.shape[:2])) * 3)
-            return depth, K, labels
-        stub = Sample(id=self._id, step=self._step, index=self._index, kit=self._kit, rgb=None, depth_m=depth, K=K,
-                      T_cam_part={}, labels=labels, source=self._id)
-        out, self._paint = c.measure(stub, self._level, self._rng)
-        return out.depth_m, out.K, out.labels
-
-    def _first_bytes(self, n: int) -> _FirstBytes:
-        with self._draw_lock:  # whichever thread comes first draws; the other finds them
-            if self._drawn is None:
-                self._drawn = _FirstBytes(self._rng, self._rng.bytes(n))
-            return self._drawn
-
-    def _colour(self, rgb: np.ndarray) -> np.ndarray:
-        if not has_colour(rgb):
-            self._colourless = True
-            return rgb
-        rng = self._first_bytes(rgb.size) if self.corruption.draws_bytes_first else self._rng
-        return self.corruption.colour(rgb, self._level, rng)
-
-    def finish(self, sample: Sample) -> bool:
-        c = self.corruption
-        missing = missing_input(c, _with(sample, rgb=None)) if self._colourless else \
-            missing_input(c, sample) if self._paint is not None else None
-        if missing is not None:
-            raise CorruptionError(missing)
-        sample.extras = {**sample.extras, "corruption": {"name": c.name, "severity": self.severity, "seed": self.seed}}
-        if self._paint is None:
-            return False
-        sample.rgb = self._paint(sample.rgb)
-        return True
-
-
-class _FirstBytes:
-    """A generator whose first ``bytes(n)`` were drawn already (by :class:`ReadThrough`'s reading
-    thread): handed out once when the size matches; every other draw is the generator's own. (A
-    colour image of another size than its depth is that sample's error whatever it draws.)"""
-
-    def __init__(self, rng: np.random.Generator, first: bytes) -> None:
-        self._rng, self._first = rng, first
-
-    def bytes(self, n: int) -> bytes:
-        first, self._first = self._first, None
-        return first if first is not None and len(first) == n else self._rng.bytes(n)
-
-    def __getattr__(self, name):
-        return getattr(self._rng, name)
-
-
 def corrupt(sample: Sample, name: str, severity: int, seed: int = 0) -> Sample:
     """``sample`` read through corruption ``name`` at ``severity`` (0: the sample itself)."""
     c = get_corruption(name)
@@ -617,6 +537,6 @@ def corrupt(sample: Sample, name: str, severity: int, seed: int = 0) -> Sample:
     missing = missing_input(c, sample)
     if missing is not None:
         raise CorruptionError(missing)
-    out = c.apply(sample, c.level(severity), _rng(sample.id, name, severity, seed))
+    out = c.apply(sample, c.level(severity), sample_rng(sample.id, name, severity, seed))
     out.extras = {**sample.extras, "corruption": {"name": name, "severity": severity, "seed": seed}}
     return out

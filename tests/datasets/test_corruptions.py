@@ -292,7 +292,7 @@ def tiny_dataset(tmp_path_factory):
 def test_low_lights_noise_is_drawn_ahead_on_the_reading_thread_with_the_same_bytes_either_way(kit):
     """The reader draws low light's noise bytes while the colour image decodes; whichever thread
     gets there first, the image is corrupt()'s."""
-    from pvra_viz.datasets.corruptions import ReadThrough
+    from pvra_viz.datasets.corrupted import ReadThrough
 
     s = frame(kit)
     expected = corrupt(s, "low_light", 3, seed=4).rgb

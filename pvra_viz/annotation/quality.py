@@ -43,10 +43,7 @@ class DepthAgreement:
         """The mean distance between the depth and the pose over the pixels the depth decides, a
         contradicting pixel counted at the tolerance: lower is a better fit (it weighs the agreement
         and the residual in one number, to choose between two poses of one part)."""
-        n_agree, n_contra = self.n_agreeing, self.n_contradicting
-        if not n_agree + n_contra:
-            return None
-        return ((self.residual_mm or 0.0) * n_agree + self.tolerance_mm * n_contra) / (n_agree + n_contra)
+        return _cost_mm(self.residual_mm, self.n_agreeing, self.n_contradicting, self.tolerance_mm)
 
     def summary(self) -> str:
         if self.agreement is None:
@@ -94,7 +91,12 @@ def depth_cost_mm(caster: ModelCaster, T_cam_part: np.ndarray, K: np.ndarray, di
     diff = dist_observed[observed] - dist_model[observed]  # > 0: the sensor sees behind the model
     agreeing = np.abs(diff) <= tolerance_mm
     n_agree, n_contra = int(np.count_nonzero(agreeing)), int(np.count_nonzero(diff > tolerance_mm))
+    residual = float(np.abs(diff[agreeing]).mean()) if n_agree else None
+    return _cost_mm(residual, n_agree, n_contra, tolerance_mm)
+
+
+def _cost_mm(residual_mm: float | None, n_agree: int, n_contra: int, tolerance_mm: float) -> float | None:
+    """The mean distance over the pixels the depth decides, a contradicting one counted at the tolerance."""
     if not n_agree + n_contra:
         return None
-    residual = float(np.abs(diff[agreeing]).mean()) if n_agree else 0.0
-    return (residual * n_agree + tolerance_mm * n_contra) / (n_agree + n_contra)
+    return ((residual_mm or 0.0) * n_agree + tolerance_mm * n_contra) / (n_agree + n_contra)

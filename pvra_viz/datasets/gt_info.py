@@ -104,16 +104,13 @@ class ModelCaster:
 def distance_image(depth: np.ndarray, K: np.ndarray, u0: int = 0, v0: int = 0) -> np.ndarray:
     """Depth (along the optical axis) to distance from the camera centre, per pixel, same unit
     (``depth`` may be a crop of the image whose top-left pixel is (u0, v0))."""
-    K = np.asarray(K, float)
     h, w = depth.shape
-    xn = (np.arange(u0, u0 + w) - K[0, 2]) / K[0, 0]
-    yn = (np.arange(v0, v0 + h) - K[1, 2]) / K[1, 1]
-    return depth * np.sqrt(xn[None, :] ** 2 + yn[:, None] ** 2 + 1.0)
+    return depth * ray_norms(K, np.arange(u0, u0 + w)[None, :], np.arange(v0, v0 + h)[:, None])
 
 
 def ray_norms(K: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Distance from the camera centre per unit of depth at pixels (u, v): what
-    :func:`distance_image` multiplies by, for scattered pixels."""
+    """Distance from the camera centre per unit of depth at pixels (u, v) (arrays that broadcast:
+    scattered pixels, or a row and a column of an image)."""
     K = np.asarray(K, float)
     xn, yn = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
     return np.sqrt(xn ** 2 + yn ** 2 + 1.0)

@@ -6,13 +6,20 @@ label under check) put it.
    (:class:`pvra_viz.predictors.refine.CadRefiner`: starts over the part's symmetry period, the
    best by CAD-ICP-PCA's fit score, then robust point-to-plane ICP) from 9 starts: the drop, the
    drop shifted by half its reach along each camera axis, and by its whole reach along the
-   part's own axis.
-2. Fine: the ``finalists`` coarse fits that the rendered model fits the depth best
+   part's own axis; and from ``template_starts`` more, where the model's depth rendered at the
+   drop and shifted over the image matches the observed depth best (:func:`depth_template_starts`:
+   a small part dropped most of its size away is found there, not by ICP).
+2. Fine: of the coarse fits within the bound (and the template matches as found), the
+   ``finalists`` that the rendered model fits the depth best
    (:mod:`pvra_viz.annotation.quality`'s ``cost_mm``) are refined on the points within
    ``refine_near`` x d, and the best by that cost is kept. The fit score counts every point near
    the model, whoever's it is; the rendering sees where the depth goes past the model.
 3. Along the axis, then polish: the pose slides along the part's axis (parts stacked on one another
    share an outline there) and then moves in halving steps, to the lowest depth cost.
+4. On the table: a part that ends nearly flat on the frame's table plane and within a few mm of
+   it is set down on it (:func:`set_down`) and slid and turned within the plane, where the depth
+   fits that no worse than its noise: along the motor's sides, under the housing of the same
+   outline, the depth cannot tell 4 mm up from resting, nor a 2-degree tilt; the table can.
 
 Every comparison puts a small price on the distance from the given pose (``move_cost``), so that
 between poses the depth fits alike the nearer one wins. A snap is kept only when it fits the
@@ -47,12 +54,17 @@ class SnapSettings:
     axial_step_mm: float = 3.0  # the slide along the part's axis, tried in these steps up to the bound
     polish_mm: float = 2.0      # the last steps on the depth's cost, from this ...
     polish_min_mm: float = 0.25  # ... halving down to this (0 polish_mm: none)
+    polish_fine_mm: float = 1.0  # steps larger than this judged on the search's grid, the rest on every pixel
     move_cost: float = 0.02     # mm of depth cost per mm moved: between poses the depth fits alike, the nearer
     min_seen_px: int = 50       # a pose the depth does not contradict, seen on fewer pixels, is left alone
     table_distance_m: float = 0.004  # points this close to the frame's table plane are the table's
     agreement_drop: float = 0.02  # a snap after which the depth agrees with less of the part is refused
     placed_m: float = 0.004  # observed points this close to a part already placed are that part's
     search_width_px: int = 320  # the search's depth cost renders on a grid of about this many pixels across
+    template_starts: int = 3    # starts from matching the model's rendered depth across the image near the drop
+    rest_gap_mm: float = 12.0   # a part whose lowest point ends within this of the table plane ...
+    rest_tilt_deg: float = 6.0  # ... with a face of its hull within this of flat is set down on the table ...
+    rest_tolerance_mm: float = 0.25  # ... where the depth's cost rises no more than this (its noise)
     refine: RefineSettings = field(default_factory=lambda: SNAP_REFINE)
 
 
@@ -78,6 +90,7 @@ class Snapper:
         self._per_image: dict[tuple, tuple] = {}  # (what, id(depth image)) -> (weakref to it, its table plane / distances)
         self._lock = threading.Lock()
         self._casters: dict[str, tuple] = {}  # part name -> (the Part, its ModelCaster)
+        self._hulls: dict[str, tuple] = {}  # part name -> (the Part, its convex hull's facet normals and vertices)
 
     def agreement(self, sample, part_name: str, T_cam_part: np.ndarray) -> float | None:
         """The share of the part's pixels whose depth agrees with the pose (quality.py)."""
@@ -198,8 +211,13 @@ class Snapper:
 
         sym = symmetry_axis(part)
         axis, point = (sym[0], sym[1]) if sym is not None else (np.array([0.0, 0.0, 1.0]), part.mesh.bounding_box.centroid)
+        centre_part = part.mesh.bounding_box.centroid
         if search and T is not T0 and s.polish_mm:  # a fine snap keeps to ICP: its pose is the prior
-            T = self._polish(sample, part_name, T, axis, part.mesh.bounding_box.centroid, d)
+            T = self._polish(sample, part_name, T, T0, _free_moves(T[:3, :3] @ (axis / np.linalg.norm(axis))),
+                             centre_part, axis, point, d)
+        rested = False
+        if s.rest_gap_mm:  # the given pose as well, where nothing fitted better: a drop a little off the table
+            T, rested = self._rest_on_table(sample, part_name, T, T0, centre_part, axis, point, d)
         move = axis_move_m(T, T0, axis, point, d / 2)
         if T is T0:
             note = f"not moved: {info.get('reason', 'no better fit')} ({n} points)"
@@ -223,29 +241,25 @@ class Snapper:
                               f"not moved: the depth does not contradict it and sees only {seen} of its pixels "
                               f"(a move of {move * 1000:.0f} mm would rest on nothing but its neighbours' points)",
                               q_was, q_now)
+        slack = s.rest_tolerance_mm if rested else 0.0  # resting on the table, where the depth cannot tell
         if q_was.cost_mm is not None and q_now.cost_mm is not None \
-                and q_now.cost_mm + s.move_cost * move * 1000.0 >= q_was.cost_mm:
+                and q_now.cost_mm + s.move_cost * move * 1000.0 >= q_was.cost_mm + slack:
             return SnapResult(T0, False, move, n, before, after,
                               f"not moved: the depth fits it no better {move * 1000:.0f} mm away ({q_now.cost_mm:.2f} mm "
                               f"against {q_was.cost_mm:.2f} mm)", q_was, q_now)
-        return SnapResult(T, True, move, n, before, after, f"snapped: moved {move * 1000:.1f} mm on {n} points",
-                          q_was, q_now)
+        return SnapResult(T, True, move, n, before, after, f"snapped: moved {move * 1000:.1f} mm on {n} points"
+                          + (", set down on the table" if rested else ""), q_was, q_now)
 
-    def _polish(self, sample, part_name: str, T: np.ndarray, axis: np.ndarray, centre_part: np.ndarray,
-                d: float) -> np.ndarray:
-        """The pose moved, in steps halving from ``polish_mm``, along the part's axis and two
-        directions across it, and turned about the same three directions through the part's centre
-        (by the angle that moves its rim, d / 2 out, as far as the step), to where the rendered
-        model fits the depth best (quality.cost_mm). ICP's points near the model include its
-        neighbours': a part under one of the same outline (the motor under the housing) is pulled
-        along its axis by the other's points, several millimetres, and tilted by them, while the
-        rendering's depth says where it ends."""
+    def _polish(self, sample, part_name: str, T: np.ndarray, T0: np.ndarray, moves: list[tuple[str, np.ndarray]],
+                centre_part: np.ndarray, axis: np.ndarray, point: np.ndarray, d: float) -> np.ndarray:
+        """The pose moved by ``moves`` (("shift" or "turn", a camera-frame direction): a shift along
+        it, or a turn about it through the part's centre by the angle that moves its rim, d / 2
+        out, as far as the step), in steps halving from ``polish_mm``, to where the rendered model
+        fits the depth best (quality.cost_mm), never past the bound from ``T0``. ICP's points near
+        the model include its neighbours': a part under one of the same outline (the motor under
+        the housing) is pulled along its axis by the other's points, several millimetres, and
+        tilted by them, while the rendering's depth says where it ends."""
         from pvra_viz.geometry import rotation_about_axis
-
-        a = T[:3, :3] @ (axis / np.linalg.norm(axis))
-        b = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        b /= np.linalg.norm(b)
-        directions = (a, b, np.cross(a, b))
 
         def moved(T_from, kind, direction, signed_step):
             if kind == "shift":
@@ -255,16 +269,19 @@ class Snapper:
             centre = T_from[:3, :3] @ centre_part + T_from[:3, 3]
             return rotation_about_axis(direction, signed_step / (d / 2), centre) @ T_from
 
-        moves = [(kind, direction) for kind in ("shift", "turn") for direction in directions]
-        best, best_cost = T, self.cost(sample, part_name, T)
-        step = self.settings.polish_mm / 1000.0
+        bound = self.bound_m(d)
+        best, step = T, self.settings.polish_mm / 1000.0
         while step >= self.settings.polish_min_mm / 1000.0 - 1e-12:
+            coarse = step > self.settings.polish_fine_mm / 1000.0 + 1e-12
+            best_cost = self.cost(sample, part_name, best, coarse=coarse)
             for _ in range(4):  # a few passes at this step, while one move still helps
                 improved = False
                 for kind, direction in moves:
                     for sign in (1.0, -1.0):
                         T_try = moved(best, kind, direction, sign * step)
-                        c = self.cost(sample, part_name, T_try)
+                        if axis_move_m(T_try, T0, axis, point, d / 2) > bound:
+                            continue
+                        c = self.cost(sample, part_name, T_try, coarse=coarse)
                         if c < best_cost:
                             best, best_cost, improved = T_try, c, True
                             break
@@ -272,6 +289,42 @@ class Snapper:
                     break
             step /= 2
         return best
+
+    def _rest_on_table(self, sample, part_name: str, T: np.ndarray, T0: np.ndarray, centre_part: np.ndarray,
+                       axis: np.ndarray, point: np.ndarray, d: float) -> tuple[np.ndarray, bool]:
+        """(pose, whether it was set down): ``T`` set down on the frame's table where it nearly rests there: a face of the part's
+        convex hull within ``rest_tilt_deg`` of flat and its lowest point within ``rest_gap_mm``
+        of the plane (above or below). The depth of a part standing on the table rarely says how
+        far along its sides it reaches (the motor under the housing, of the same outline, fits
+        its sides as well 4 mm up as on the table, and tilted by 2 degrees); the table does. The
+        part is then slid and turned within the plane to the depth's best fit, and kept where
+        the depth's cost rises no more than ``rest_tolerance_mm`` over ``T``'s: a part held above
+        the table, with depth that says so, stays where the depth puts it."""
+        s = self.settings
+        plane = self.table_plane(sample)
+        if plane is None:
+            return T, False
+        normals, vertices = self._hull(sample, part_name)
+        T_rest = set_down(T, normals, vertices, centre_part, plane, s.rest_tilt_deg, s.rest_gap_mm / 1000.0)
+        if T_rest is None or axis_move_m(T_rest, T0, axis, point, d / 2) > self.bound_m(d):
+            return T, False
+        n = plane[:3]
+        b = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        b /= np.linalg.norm(b)
+        T_rest = self._polish(sample, part_name, T_rest, T0, [("shift", b), ("shift", np.cross(n, b)), ("turn", n)],
+                              centre_part, axis, point, d)
+        if self.cost(sample, part_name, T_rest) <= self.cost(sample, part_name, T) + s.rest_tolerance_mm:
+            return T_rest, True
+        return T, False
+
+    def _hull(self, sample, part_name: str) -> tuple[np.ndarray, np.ndarray]:
+        """The part's convex hull: its facets' outward normals and its vertices (part frame)."""
+        part = sample.kit.parts[part_name]
+        hit = self._hulls.get(part_name)
+        if hit is None or hit[0] is not part:
+            hull = part.mesh.convex_hull
+            hit = self._hulls[part_name] = (part, np.asarray(hull.facets_normal, float), np.asarray(hull.vertices, float))
+        return hit[1], hit[2]
 
     def bound_m(self, d: float) -> float:
         """The farthest a snap moves the axis of a part of diameter ``d`` (metres)."""
@@ -304,6 +357,13 @@ class Snapper:
         for shift in shifts:
             starts.append(T0.copy())
             starts[-1][:3, 3] += shift
+        # ICP from a drop a large fraction of d away (the sun gear, 27 mm across, dropped 2 cm off)
+        # fits whatever surface is nearest; matching the rendered depth finds where the part is.
+        matched = []
+        if s.template_starts:
+            matched = depth_template_starts(self._caster(sample, part_name), sample.K, sample.depth_m, T0,
+                                            s.near_m + 0.1 * d, k=s.template_starts, spacing_m=0.15 * d)
+            starts += matched
         coarse_fits = []
         for start, (T_new, info) in zip(starts, self.refiner.refine_starts(sample, part_name, xyz, starts, coarse)):
             if before is None:
@@ -313,13 +373,17 @@ class Snapper:
                 coarse_fits.append((score, len(coarse_fits), T_new if info.get("kept") else start, info))
         if not coarse_fits or before is None or min(c[0] for c in coarse_fits) >= before:
             return T, after, before, (min(coarse_fits, key=lambda c: c[:2])[3] if coarse_fits else info), n
+        for T_m in matched:  # a match as found, as well as after the coarse ICP (which can drag it off)
+            coarse_fits.append((before, len(coarse_fits), T_m, {}))
         # Fine: the coarse fits the depth fits best (the rendered model against the observed depth,
         # quality.cost_mm) each refined, then the best of those by the same cost. The fit score counts the
         # points near the model whoever's they are, so a part slid onto a neighbour of the same
         # outline (the motor into the housing above it) can score as well as the truth; its
         # rendering then stands where the depth sees past it.
-        costs = [self.cost(sample, part_name, c[2], coarse=True) for c in coarse_fits]
-        ranked = [c for _, c in sorted(zip(costs, coarse_fits),
+        bound = self.bound_m(d)
+        within = [c for c in coarse_fits if axis_move_m(c[2], T0, axis, point, d / 2) <= bound]
+        costs = [self.cost(sample, part_name, c[2], coarse=True) for c in within]
+        ranked = [c for _, c in sorted(zip(costs, within),
                                        key=lambda z: (z[0], z[1][1]))]
         best = None
         for score, _, T_c, _ in ranked[: s.finalists]:
@@ -362,6 +426,94 @@ class Snapper:
                 if c + s.move_cost * move * 1000.0 < best_cost:
                     best, best_cost = T_try, c + s.move_cost * move * 1000.0
         return best
+
+
+def depth_template_starts(caster, K: np.ndarray, depth_m: np.ndarray, T0: np.ndarray, reach_m: float,
+                          k: int = 3, spacing_m: float = 0.005, tolerance_mm: float = 10.0,
+                          max_pixels: int = 400, steps: int = 8) -> list[np.ndarray]:
+    """Up to ``k`` poses near ``T0`` (its rotation; moved up to ``reach_m`` across the image and in
+    depth) where the model's depth, rendered once at ``T0`` and shifted over the image, matches the
+    observed depth best, at least ``spacing_m`` apart. Each pixel shift (a grid of ``steps`` each
+    way) is scored by the mean of |observed - model| capped at ``tolerance_mm``, after the model is
+    moved in depth by the median difference: in front of the depth or behind it, a surface that is
+    not there costs the cap (a pose hidden behind a surface does not fit better, as it does on
+    quality's one-sided cost). The first move of a search, before ICP: about 20 ms at 320x240."""
+    K = np.asarray(K, float)
+    depth_mm = np.asarray(depth_m, float) * 1000.0
+    height, width = depth_mm.shape
+    z_centre = float(T0[2, 3])
+    if z_centre <= 1e-3:
+        return []
+    u, v, z = caster.render_depth(K, width, height, T0, pad=True)
+    if len(u) < 20:
+        return []
+    pick = np.linspace(0, len(u) - 1, min(len(u), max_pixels)).astype(int)
+    u, v, z_mm = u[pick], v[pick], z[pick].astype(float) * 1000.0
+    reach_px = K[0, 0] * reach_m / z_centre
+    offsets = np.unique(np.round(np.linspace(-reach_px, reach_px, 2 * steps + 1)).astype(int))
+    du, dv = (g.ravel() for g in np.meshgrid(offsets, offsets))
+    uu, vv = u[None, :] + du[:, None], v[None, :] + dv[:, None]
+    inside = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
+    observed = np.where(inside, depth_mm[np.clip(vv, 0, height - 1), np.clip(uu, 0, width - 1)], 0.0)
+    have = observed > 0
+    diff = observed - z_mm[None, :]
+    near = have & (np.abs(diff) < reach_m * 1000.0)
+    enough = near.sum(1) >= 20
+    if not enough.any():
+        return []
+    with np.errstate(all="ignore"):
+        dz = np.nanmedian(np.where(near[enough], diff[enough], np.nan), axis=1)
+    cost = (np.minimum(np.abs(diff[enough] - dz[:, None]), tolerance_mm) * have[enough]).sum(1) / have[enough].sum(1)
+    out: list[np.ndarray] = []
+    for i in np.argsort(cost, kind="stable"):
+        z_new = z_centre + dz[i] / 1000.0
+        T = T0.copy()  # the pixel shift and the depth move as a translation of the part, at its depth
+        T[:3, 3] = T0[:3, 3] * (z_new / z_centre)
+        T[0, 3] += du[enough][i] * z_new / K[0, 0]
+        T[1, 3] += dv[enough][i] * z_new / K[1, 1]
+        if all(np.linalg.norm(T[:3, 3] - other[:3, 3]) >= spacing_m for other in out):
+            out.append(T)
+            if len(out) >= k:
+                break
+    return out
+
+
+def _free_moves(axis_cam: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """The polish's moves of a free part: shifts along its axis and two directions across it, and
+    turns about the same three."""
+    b = np.cross(axis_cam, [1.0, 0.0, 0.0] if abs(axis_cam[0]) < 0.9 else [0.0, 1.0, 0.0])
+    b /= np.linalg.norm(b)
+    directions = (axis_cam, b, np.cross(axis_cam, b))
+    return [(kind, direction) for kind in ("shift", "turn") for direction in directions]
+
+
+def set_down(T_cam_part: np.ndarray, facet_normals: np.ndarray, hull_vertices: np.ndarray, centre_part: np.ndarray,
+             plane: np.ndarray, max_tilt_deg: float, max_gap_m: float) -> np.ndarray | None:
+    """The pose turned (about the part's centre) by the least rotation that lays the hull facet
+    facing the plane most squarely flat on it, then moved along the plane's normal until its
+    lowest vertex touches the plane; None when no facet is within ``max_tilt_deg`` of flat or the
+    lowest vertex was farther than ``max_gap_m`` from the plane. ``plane``: (n, d), n . p + d = 0
+    in the camera frame, n pointing to the side the part is on."""
+    from scipy.spatial.transform import Rotation
+
+    n = plane[:3] / np.linalg.norm(plane[:3])
+    R, t = T_cam_part[:3, :3], T_cam_part[:3, 3]
+    normals_cam = facet_normals @ R.T
+    facing = normals_cam @ -n
+    i = int(np.argmax(facing))
+    if facing[i] < np.cos(np.radians(max_tilt_deg)):
+        return None
+    turn_axis = np.cross(normals_cam[i], -n)
+    sin = np.linalg.norm(turn_axis)
+    R_turn = np.eye(3) if sin < 1e-12 else Rotation.from_rotvec(turn_axis / sin * np.arctan2(sin, facing[i])).as_matrix()
+    centre = R @ centre_part + t
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R_turn @ R, R_turn @ (t - centre) + centre
+    gap = float(((hull_vertices @ T[:3, :3].T + T[:3, 3]) @ n).min() + plane[3] / np.linalg.norm(plane[:3]))
+    if abs(gap) > max_gap_m:
+        return None
+    T[:3, 3] -= gap * n
+    return T
 
 
 def _table_plane(sample, distance_m: float) -> np.ndarray | None:

@@ -14,10 +14,10 @@ from pvra_viz.datasets.gt_info import ModelCaster
 from pvra_viz.metrics.mssd import mssd_m
 
 TRIALS = 100
-# Issue 29's goal is 95 % of 200 trials; measured 86 % of 200 (2 cm / 20 degrees) on this 320x240
-# noisy set (82 % before the polish turned as well as shifted, 56 % before the depth's cost chose
-# the fits): the floor keeps what Snap does, not the goal.
-RECOVERED_FLOOR = 0.78
+# Issue 29's goal is 95 % of 200 trials (2 cm / 20 degrees); measured on this 320x240 noisy set:
+# 97 % of 200 and 96 of these 100 (86 % before the depth template's starts and the table, 56 %
+# before the depth's cost chose the fits). The floor leaves a trial or two of margin.
+RECOVERED_FLOOR = 0.94
 
 
 def _visible_poses(dataset, min_pixels: int = 150):
@@ -138,3 +138,78 @@ def test_the_points_of_parts_placed_already_are_left_to_them(noisy_nema17):
         assert dist.min() > snapper.settings.placed_m
     result = snapper.snap(sample, part_name, T, placed=placed)
     assert mssd_m(sample.kit.parts[part_name], result.T_cam_part, T) <= 0.02 * sample.kit.parts[part_name].diameter_m
+
+
+def test_set_down_lays_a_nearly_flat_part_on_the_plane_and_leaves_a_tilted_or_distant_one():
+    import trimesh
+
+    from pvra_viz.annotation.snap import set_down
+
+    box = trimesh.creation.box(extents=(0.04, 0.03, 0.02))
+    hull = box.convex_hull
+    normals, vertices = np.asarray(hull.facets_normal), np.asarray(hull.vertices)
+    plane = np.array([0.0, -np.sin(0.3), -np.cos(0.3), 0.5])  # a table seen from above, 0.5 m off, normal up
+    n = plane[:3]
+
+    def resting(tilt_deg, gap_m):
+        """The box flat on the plane, then turned by ``tilt_deg`` about its centre and lifted by ``gap_m``."""
+        R_flat = Rotation.align_vectors([[0.0, 0.0, -1.0]], [-n])[0].as_matrix().T  # its -z face down
+        T = geometry.make_T(R_flat, -n * plane[3] + n * 0.01)  # centre 10 mm above the plane
+        T = geometry.rotation_about_axis(np.cross(n, [1.0, 0.0, 0.0]), np.radians(tilt_deg), T[:3, 3]) @ T
+        lowest = ((vertices @ T[:3, :3].T + T[:3, 3]) @ n + plane[3]).min()
+        T[:3, 3] += n * (gap_m - lowest)
+        return T
+
+    T = set_down(resting(4.0, 0.003), normals, vertices, np.zeros(3), plane, max_tilt_deg=6.0, max_gap_m=0.012)
+    heights = (vertices @ T[:3, :3].T + T[:3, 3]) @ n + plane[3]
+    assert heights.min() == pytest.approx(0.0, abs=1e-9)
+    assert np.sort(heights)[:4] == pytest.approx(np.zeros(4), abs=1e-9)  # a whole face on the table
+    assert T[:3, :3] @ [0.0, 0.0, -1.0] == pytest.approx(-n, abs=1e-9)
+    below = set_down(resting(2.0, -0.004), normals, vertices, np.zeros(3), plane, 6.0, 0.012)
+    assert ((vertices @ below[:3, :3].T + below[:3, 3]) @ n + plane[3]).min() == pytest.approx(0.0, abs=1e-9)
+    assert set_down(resting(10.0, 0.0), normals, vertices, np.zeros(3), plane, 6.0, 0.012) is None  # tilted
+    assert set_down(resting(1.0, 0.02), normals, vertices, np.zeros(3), plane, 6.0, 0.012) is None  # held above
+
+
+def test_a_motor_lifted_along_its_sides_is_set_down_on_the_table(noisy_nema17):
+    """Under the housing of the same outline the depth cannot tell the motor 4 mm up its axis from
+    resting on the table: Snap sets it down and says so."""
+    from pvra_viz.kits.symmetry import symmetry_axis
+
+    snapper = Snapper()
+    motors = [(s, p) for s, p in _visible_poses(noisy_nema17) if p == "Nema17" and "housing" in s.T_cam_part]
+    assert len(motors) >= 3
+    for sample, part_name in motors:
+        part = sample.kit.parts[part_name]
+        T_gt = sample.T_cam_part[part_name]
+        lifted = T_gt.copy()
+        lifted[:3, 3] += 0.004 * (T_gt[:3, :3] @ symmetry_axis(part)[0])
+        result = snapper.snap(sample, part_name, lifted)
+        assert mssd_m(part, result.T_cam_part, T_gt) <= 0.01 * part.diameter_m, (sample.id, result.note)
+        assert result.kept and "set down on the table" in result.note
+
+
+def test_the_depth_template_finds_a_small_part_dropped_most_of_its_size_away(noisy_nema17):
+    """The sun gear (27 mm) dropped 15-20 mm off: ICP fits the motor's face beside it; the rendered
+    depth shifted over the image finds it within a few millimetres."""
+    from pvra_viz.annotation.snap import depth_template_starts
+
+    gears = [(s, p) for s, p in _visible_poses(noisy_nema17) if p == "sun_gear"]
+    assert gears
+    rng = np.random.default_rng(1)
+    found = tries = 0
+    for trial in range(12):
+        sample, part_name = gears[trial % len(gears)]
+        part = sample.kit.parts[part_name]
+        T_gt = sample.T_cam_part[part_name]
+        direction = rng.normal(size=3)
+        T0 = T_gt.copy()
+        T0[:3, 3] += direction / np.linalg.norm(direction) * rng.uniform(0.015, 0.02)
+        matches = depth_template_starts(ModelCaster.of_mesh(part.mesh), sample.K, sample.depth_m, T0,
+                                        0.02 + 0.1 * part.diameter_m, k=3, spacing_m=0.004)
+        assert 1 <= len(matches) <= 3
+        for T in matches:
+            assert np.array_equal(T[:3, :3], T0[:3, :3])  # a translation of the drop
+        tries += 1
+        found += min(np.linalg.norm(T[:3, 3] - T_gt[:3, 3]) for T in matches) <= 0.004
+    assert found >= 0.75 * tries, (found, tries)

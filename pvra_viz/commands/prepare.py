@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from pvra_viz.commands.train import _overrides
     from pvra_viz.datasets import DatasetError, open_dataset
     from pvra_viz.models.config import ModelConfig
-    from pvra_viz.models.data import TrainingViews
+    from pvra_viz.models.views import drawn_positions
     from pvra_viz.models.prepared import PreparedError, prepare
     from pvra_viz.models.targets import KeypointsMissingError, load_kit_keypoints
 
@@ -54,14 +54,14 @@ def run(args: argparse.Namespace) -> int:
         dataset = open_dataset(args.data, kit=args.kit)
         cfg = ModelConfig.from_preset(args.preset, n_steps=dataset.kit.n_steps, **_overrides(args.set))
         keypoints = load_kit_keypoints(dataset.kit, args.annotations, cfg.k_keypoints)
-        views = TrainingViews(dataset, cfg, keypoints, seed=args.seed, limit=args.limit)
+        positions = drawn_positions(len(list(dataset.keys())), args.limit, args.seed)  # those train takes
         t0 = time.perf_counter()
-        prepared = prepare(dataset, cfg, keypoints, root=args.cache, indices=views.positions, jobs=jobs,
+        prepared = prepare(dataset, cfg, keypoints, root=args.cache, indices=positions, jobs=jobs,
                            progress=not args.quiet, data=args.data, kit=args.kit)
     except (DatasetError, KeypointsMissingError, PreparedError, ValueError) as e:
         return fail(str(e))
-    skipped = prepared.skipped(views.positions)
-    n = len(views.positions)
+    skipped = prepared.skipped(positions)
+    n = len(positions)
     print(f"{n - len(skipped)} of {n} views prepared in {prepared.folder} ({time.perf_counter() - t0:.1f} s)")
     for reason in skipped:
         print(f"skipped: {reason}", file=sys.stderr)

@@ -34,7 +34,7 @@ import numpy as np
 
 from pvra_viz.models import preprocess
 from pvra_viz.models.config import ModelConfig
-from pvra_viz.models.data import View, make_view
+from pvra_viz.models.views import View, make_view
 
 FORMAT = "pvra-viz-prepared-views"
 VERSION = 1
@@ -219,22 +219,22 @@ _WORKER: dict = {}
 
 
 def _worker_init(data: str, kit, cfg: dict, keypoints: dict) -> None:
-    import torch
-
     from pvra_viz.allocator import keep_freed_memory
     from pvra_viz.datasets import open_dataset
     from pvra_viz.models.targets import KitKeypoints
 
     keep_freed_memory()
-    torch.set_num_threads(1)
+    _forked_init()
     _WORKER.update(dataset=open_dataset(data, kit=kit), cfg=ModelConfig.from_dict(cfg),
                    keypoints=KitKeypoints.from_config(keypoints))
 
 
 def _forked_init() -> None:
-    import torch
-
-    torch.set_num_threads(1)  # the jobs are the parallelism
+    # The jobs are the parallelism. Making a view needs no torch (models/views.py); a job forked
+    # from a training process has it, and its threads would then contend with the other jobs'.
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
 
 
 def _prepare_in_worker(folder: str, items: list[tuple[int, tuple[int, int]]]) -> int:

@@ -210,3 +210,19 @@ def test_an_unknown_precision_is_one_line(demo_small, tmp_path, value, capsys):
     with pytest.raises(SystemExit):
         main(["train", "--data", str(demo_small), "--precision", value, "--out", str(tmp_path / "r")])
     assert "--precision" in capsys.readouterr().err
+
+
+def test_prepare_never_imports_torch(demo_small, tmp_path):
+    """Making views needs no torch (models/views.py): a prepare in a fresh interpreter fills the
+    cache without importing it (1.3 s of a prepare's fixed 3.7 s, measured)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom pvra_viz.cli import main\n"
+            f"rc = main(['prepare', {str(demo_small)!r}, '--annotations', {str(ANNOTATIONS)!r}, '--jobs', '1', "
+            f"'--limit', '4', '--cache', {str(tmp_path / 'cache')!r}, '--quiet'])\n"
+            "print(rc, 'torch' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-2:] == ["0", "False"], out.stdout + out.stderr
+    assert len(list((tmp_path / "cache").rglob("*.view"))) == 4

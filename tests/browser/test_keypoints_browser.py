@@ -134,6 +134,9 @@ def test_sphere_click_selects_gizmo_snaps_fps_asks_before_overwriting_zip_downlo
     ann = store.get(kit, PART)
     kp = ann.state.keypoints[3]
     assert panel.selected_uid != kp.uid
+    # The spheres must be in the browser's scene before the click: under load (the full suite on
+    # two workers) a click sent as soon as the camera was reported once found none and was lost.
+    _browser_caught_up(session)
     page.mouse.click(*_pixel_of(cam, kp.position))
     _wait(lambda: panel.selected_uid == kp.uid and panel.keypoint.value.startswith("#3"),
           what="a click on sphere #3 to select it in the list")

@@ -366,13 +366,26 @@ def _low_light_table(stops: float) -> np.ndarray:
 def _motion_blur(rgb: np.ndarray, length_px: int, rng) -> np.ndarray:
     """The colour camera moving ``length_px`` during its exposure (the depth camera's global
     shutter is taken as sharp)."""
-    angle = rng.uniform(0, 180)
-    k = np.zeros((length_px, length_px), np.float32)
-    k[length_px // 2, :] = 1.0
-    R = cv2.getRotationMatrix2D(((length_px - 1) / 2, (length_px - 1) / 2), angle, 1.0)
-    k = cv2.warpAffine(k, R, (length_px, length_px))
-    k /= max(float(k.sum()), 1e-6)
-    return cv2.filter2D(rgb, -1, k, borderType=cv2.BORDER_REPLICATE)
+    return cv2.filter2D(rgb, -1, line_kernel(length_px, rng.uniform(0, 180)), borderType=cv2.BORDER_REPLICATE)
+
+
+def line_kernel(length_px: int, angle_deg: float, samples_per_px: int = 8) -> np.ndarray:
+    """The point spread of a camera moving ``length_px`` pixels along ``angle_deg`` (from the image's
+    x axis, counter-clockwise as seen) during the exposure: a line of that length through the
+    centre, each pixel weighted by the share of the line in it (the line sampled
+    ``samples_per_px`` times a pixel), cropped to the pixels it touches. Cropped, its box is at
+    most half the square of its length, so OpenCV's ``filter2D`` convolves it directly, over the
+    line's pixels alone, up to 13 px at any angle (it moves to a DFT at about 11 x 11
+    coefficients): 1.0 ms at 9 px on a 640x480 image, against 2.2-2.5 ms for the rotated,
+    bilinear kernel this replaced."""
+    n = int(length_px) * samples_per_px
+    along = (np.arange(n) + 0.5) / n * length_px - length_px / 2  # px from the centre, symmetric
+    theta = np.radians(angle_deg)
+    dx, dy = np.round(along * np.cos(theta)).astype(int), np.round(-along * np.sin(theta)).astype(int)
+    rx, ry = int(np.abs(dx).max()), int(np.abs(dy).max())
+    kernel = np.zeros((2 * ry + 1, 2 * rx + 1), np.float32)
+    np.add.at(kernel, (dy + ry, dx + rx), 1.0)
+    return kernel / kernel.sum()
 
 
 # -- occlusion --------------------------------------------------------------------------------------

@@ -176,6 +176,31 @@ def test_motion_blur_smooths_the_colour_only(kit):
     np.testing.assert_array_equal(out.depth_m, s.depth_m)
 
 
+@pytest.mark.parametrize("severity", [1, 3, 5])
+def test_motion_blur_spreads_a_point_into_a_line_of_the_stated_length(kit, severity):
+    """The point spread is the camera's path: a white dot on black becomes a line of the level's
+    length in pixels, through the dot, its light kept."""
+    s = frame(kit)
+    dots = [(H // 4, W // 4), (H // 2, W // 2), (3 * H // 4, 3 * W // 4)]  # farther apart than any blur
+    s.rgb = np.zeros_like(s.rgb)
+    for v, u in dots:
+        s.rgb[v, u] = 255
+    length = get_corruption("motion_blur").level(severity)
+    out = corrupt(s, "motion_blur", severity, seed=2).rgb[..., 0].astype(float)
+    for v, u in dots:
+        r = length
+        patch = out[v - r:v + r + 1, u - r:u + r + 1]
+        assert patch.sum() == pytest.approx(255, abs=length / 2 + 1)  # each pixel rounded once
+        ys, xs = np.nonzero(patch > 0)
+        pts = np.stack([xs - r, ys - r], 1).astype(float)
+        extent = max(np.linalg.norm(a - b) for a in pts for b in pts)
+        assert length - 2 <= extent <= length + 1, (severity, extent)  # its ends rounded to pixels
+        direction = pts[np.argmax(np.linalg.norm(pts, axis=1))]
+        direction /= np.linalg.norm(direction)
+        across = np.abs(pts @ np.array([-direction[1], direction[0]]))
+        assert across.max() <= 1.0, across.max()  # one line through the dot
+
+
 def test_specular_highlights_take_the_stated_share_of_the_parts_pixels(kit):
     s = frame(kit)
     parts = s.labels > 0

@@ -1,5 +1,6 @@
 """Propagation: the poses annotated in one image of a scene carried to its other images and snapped
 there, so that a recording is annotated once, not once per frame (LabelFusion's "align once").
+Each part is snapped with the others where they are (Snap's ``placed``): their points are theirs.
 
 A part is static in the world while the camera moves, so where both images have a camera pose
 (``scene_camera.json``'s ``cam_R_w2c`` / ``cam_t_w2c``) the pose is carried exactly:
@@ -109,12 +110,12 @@ def propagate(recording, snapper, step: int, source: int, poses: dict[str, np.nd
         exact = frame.T_world_cam is not None and cameras.get(source) is not None
         kept: dict[str, np.ndarray] = {}
         entries = []
-        for part, T_src in reached[source].items() if exact else reached[neighbour].items():
+        starts = reached[source] if exact else reached[neighbour]
+        how = "camera poses" if exact else "previous image"
+        carried_all = {part: carry_through_cameras(cameras[source], frame.T_world_cam, T_src) if exact else T_src
+                       for part, T_src in starts.items()}
+        for part, carried in carried_all.items():
             part_d = recording.kit.parts[part].diameter_m
-            if exact:
-                carried, how = carry_through_cameras(cameras[source], frame.T_world_cam, T_src), "camera poses"
-            else:
-                carried, how = T_src, "previous image"
             if exact:
                 before = snapper.quality(frame, part, carried)
                 if before.agreement is not None and before.agreement >= SETTLED_AGREEMENT \
@@ -123,7 +124,10 @@ def propagate(recording, snapper, step: int, source: int, poses: dict[str, np.nd
                     entries.append(PropagatedPose(image, part, carried, carried, how,
                                                   f"carried, not snapped: {before.summary()}", None))
                     continue
-            snap = snapper.snap(frame, part, carried, search=not exact)
+            # The other parts where they are (snapped already, or carried): their points are theirs,
+            # so a part among them (the sun gear in the housing) is not pulled onto a neighbour.
+            placed = {other: kept.get(other, T_other) for other, T_other in carried_all.items() if other != part}
+            snap = snapper.snap(frame, part, carried, search=not exact, placed=placed)
             before = snap.quality_given or snapper.quality(frame, part, carried)
             moved = snap.kept and not np.array_equal(snap.T_cam_part, carried)
             after = (snap.quality_snapped or snapper.quality(frame, part, snap.T_cam_part)) if moved else before

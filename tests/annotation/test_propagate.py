@@ -90,3 +90,30 @@ def test_an_unreadable_image_is_that_images_error(moving_camera, tmp_path):
     done = propagate(rec, Snapper(), STEP, images[0], truth[images[0]], images[1:])
     assert list(done.errors) == [images[1]] and "depth" in done.errors[images[1]]
     assert sorted(done.poses) == images[2:]
+
+
+def test_each_part_is_snapped_with_the_others_where_they_are(moving_camera, tmp_path):
+    """The other parts go to Snap as placed: those snapped already in this image at their snapped
+    poses, the rest where they were carried (their points are theirs: a sun gear in the housing is
+    not pulled onto it)."""
+    root, truth = unannotated_copy(moving_camera, tmp_path, STEP, drop_camera_poses=True)  # every part snapped
+    rec = Recording(root)
+    images = rec.images[STEP]
+    snapper = Snapper()
+    calls = []
+    real_snap = snapper.snap
+
+    def spy(frame, part, T, search=True, placed=None):
+        result = real_snap(frame, part, T, search=search, placed=placed)
+        calls.append((frame.image, part, T, placed, result.T_cam_part))
+        return result
+
+    snapper.snap = spy
+    done = propagate(rec, snapper, STEP, images[0], truth[images[0]], images[1:2])
+    entries = {p.part: p for p in done.poses[images[1]]}
+    assert len(calls) == len(truth[images[0]]) >= 3
+    for k, (image, part, T, placed, _) in enumerate(calls):
+        assert set(placed) == set(truth[images[0]]) - {part}
+        for other, T_other in placed.items():
+            earlier = [c for c in calls[:k] if c[1] == other]
+            np.testing.assert_array_equal(T_other, entries[other].T_cam_part if earlier else entries[other].carried)

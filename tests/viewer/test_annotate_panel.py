@@ -152,3 +152,42 @@ def test_snap_in_the_view_leaves_the_placed_parts_points_to_them(app, nema17_bop
             snapper.snap = real_snap
         assert list(seen[0]) == [first]  # the other part placed, at its pose in the view
         np.testing.assert_array_equal(seen[0][first], panel.poses()[first])
+
+
+def test_from_the_previous_frame_snaps_each_part_with_the_others_placed(app, moving_camera, tmp_path):  # noqa: F811
+    """*From the previous frame* gives Snap the other parts where they are: snapped here already,
+    or at their poses in the previous image."""
+    from tests.annotation.capture import unannotated_copy
+
+    step = 3
+    root, truth = unannotated_copy(moving_camera, tmp_path, step, drop_camera_poses=True)
+    viewer = app(annotate_data=root)
+    with headless_tab(viewer) as tab:
+        tab.view.value = "Annotate"
+        panel = tab.panels["Annotate"]
+        _wait(lambda: panel.frame is not None, "the first frame")
+        panel.show(step, 0)
+        first = panel.frame.image
+        for part, T in truth[first].items():
+            viewer.poses.set_pose(panel.frame.scene, first, part, T, "manual")
+        panel.show(step, 1)
+        seen = []
+        snapper = panel.snapper()
+        real_snap = snapper.snap
+
+        def spy(frame, part, T, **kw):
+            result = real_snap(frame, part, T, **kw)
+            seen.append((part, kw.get("placed"), result.T_cam_part))
+            return result
+
+        snapper.snap = spy
+        try:
+            assert panel.from_previous()
+        finally:
+            snapper.snap = real_snap
+        assert [part for part, _, _ in seen] == list(truth[first])
+        for k, (part, placed, _) in enumerate(seen):
+            assert set(placed) == set(truth[first]) - {part}
+            done_here = {p: T for p, _, T in seen[:k]}
+            for other, T_other in placed.items():
+                np.testing.assert_array_equal(T_other, done_here.get(other, truth[first][other]))

@@ -456,8 +456,12 @@ class AnnotatePanel:
             self.session.notify("No previous frame", "this is the scene's first image", error=True)
             return False
         previous = self.app.poses.get(self.frame.scene).frames.get(images[k - 1], {})
+        snapped: dict[str, np.ndarray] = {}
         for name, entry in previous.items():
-            result = self.snapper().snap(self.frame, name, entry.T)
+            # The others where they are (snapped here already, or as they were): their points are theirs.
+            placed = {other: snapped.get(other, e.T) for other, e in previous.items() if other != name}
+            result = self.snapper().snap(self.frame, name, entry.T, placed=placed)
+            snapped[name] = result.T_cam_part
             if not self._set(name, result.T_cam_part, "propagated", self._quality_of(name, result.T_cam_part)):
                 return False
         return True

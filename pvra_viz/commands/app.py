@@ -13,6 +13,7 @@ import threading
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from pvra_viz.commands.evaluate import _positive  # evaluate's --batch, the same check
     parser.add_argument("--kit", default="demo",
                         help="kit to show: 'demo' (built in), an assembly spec .json, or a 6DAPose dataset folder (default: demo)")
     parser.add_argument("--data", default=None,
@@ -41,6 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "also off with --evaluation)")
     parser.add_argument("--evaluation", default=None, metavar="DIR",
                         help="a pvra-viz evaluate output folder for the Failures view to open")
+    parser.add_argument("--device", default="cpu", metavar="DEVICE",
+                        help="where checkpoints' networks run: cpu (default), cuda, cuda:N (untested on a GPU)")
+    parser.add_argument("--batch", type=_positive, default=1, metavar="B",
+                        help="samples each method runs on at once in the app's evaluations (the start-up one and "
+                             "the Evaluation view's): a checkpoint's network sees B views as one batch (default 1)")
     parser.add_argument("--annotate", default=None, metavar="DATA",
                         help="a BOP dataset of captures (pvra-viz import-frames) for the Annotate view; the app "
                              "writes its drafts and scene_gt.json there")
@@ -123,6 +129,13 @@ def run(args: argparse.Namespace) -> int:
     except KitError as e:
         print(f"pvra-viz: cannot load kit: {e}", file=sys.stderr)
         return 2
+    try:
+        from pvra_viz.predictors.pvra import use_device
+
+        use_device(args.device)  # before any method loads: their networks are built there
+    except ValueError as e:
+        print(f"pvra-viz: {e}", file=sys.stderr)
+        return 2
     if not is_loopback(args.host):
         print(f"pvra-viz: WARNING: listening on {args.host}: anyone who can reach this machine and has the URL "
               "with its token can open the app and read the files it can read (plain HTTP: keep it to a "
@@ -131,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         app = ViewerApp(kit, host=args.host, port=args.port, data=args.data, annotations_root=args.annotations,
                         token=args.token, evaluations_root=args.evaluations,
                         evaluation_dir=args.evaluation,  # the Failures view opens it on first use
-                        annotate_data=args.annotate)
+                        annotate_data=args.annotate, evaluation_batch=args.batch)
     except (PortBusyError, SeamChangedError, ValueError) as e:  # ValueError: a --token that cannot travel in a URL
         print(f"pvra-viz: {e}", file=sys.stderr)
         return 2

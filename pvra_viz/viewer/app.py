@@ -68,15 +68,20 @@ class ViewerApp:
     def __init__(self, kit: Kit, *, host: str = "127.0.0.1", port: int = 8080, data: str | Path | None = None,
                  annotations_root: str | Path = "annotations", token: str | None = None,
                  evaluations_root: str | Path | None = None, evaluation_dir: str | Path | None = None,
-                 annotate_data: str | Path | None = None) -> None:
+                 annotate_data: str | Path | None = None, evaluation_batch: int = 1) -> None:
         """``token``: required of every request (generated when ``host`` is not loopback and none
         is given). ``evaluations_root``: where the Evaluation view writes (default: the user
         cache's evaluations/). ``evaluation_dir``: a folder the Failures view opens first (from
         the command line, so its tags may be saved there). ``annotate_data``: a BOP dataset of
-        captures the Annotate view opens and writes into (drafts, scene_gt.json)."""
+        captures the Annotate view opens and writes into (drafts, scene_gt.json).
+        ``evaluation_batch``: samples each method runs on at once in the app's evaluations (the
+        start-up one and the Evaluation view's; ``evaluate --batch``)."""
         from pvra_viz.keypoints.store import KeypointStore
         from pvra_viz.viewer.security import RequestGuard, WriteRoots, check_token, is_loopback, new_token
 
+        if int(evaluation_batch) < 1:
+            raise ValueError(f"evaluation batch {evaluation_batch}: expected 1 or more samples")
+        self.evaluation_batch = int(evaluation_batch)
         self.lock = threading.RLock()
         self.kit = kit
         self.data = data

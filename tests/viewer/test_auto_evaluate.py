@@ -65,3 +65,40 @@ def test_command_line_turns_it_off():
     assert auto_evaluate_wanted(parser.parse_args([]))  # `python app.py`: on
     assert not auto_evaluate_wanted(parser.parse_args(["--no-auto-evaluate"]))
     assert not auto_evaluate_wanted(parser.parse_args(["--evaluation", "somewhere"]))  # the caller's own
+
+
+def test_the_apps_batch_reaches_the_methods_and_scores_as_one_at_a_time(tiny_6dapose, tmp_path):  # noqa: F811
+    """``python app.py --batch B``: the background evaluation hands each method B samples at once
+    (a checkpoint's network runs them as one batch), with the rows of a one-at-a-time run."""
+    class Batching(PerturbedPredictor):
+        sizes: list[int] = []
+
+        def predict_batch(self, samples):
+            Batching.sizes.append(len(samples))
+            return [self.predict(s) for s in samples]
+
+    rows = {}
+    for batch in (1, 3):
+        app = _App(tmp_path / f"evaluations{batch}")
+        app.evaluation_batch = batch
+        app.methods.add(Batching(n_points=500, annotations_root="annotations"), "test")
+        Batching.sizes = []
+        job = start_auto_evaluation(app, open_dataset(tiny_6dapose))
+        job.thread.join(timeout=300)
+        try:
+            assert job.state == "done", job.error
+            rows[batch] = sorted((r.sample_id, r.step, r.e_step, r.mssd_target_mm, r.iou_target)
+                                 for r in triage.read_samples_csv(job.out_dir / "samples.csv"))
+        finally:
+            app.methods.stop()
+        if batch == 3:
+            assert max(Batching.sizes) == 3 and sum(Batching.sizes) == len(rows[3])
+    assert rows[1] == rows[3]
+
+
+def test_the_app_refuses_a_device_it_cannot_use_in_one_line(capsys):
+    from pvra_viz.cli import main
+
+    assert main(["app", "--device", "nonsense-device", "--port", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--device 'nonsense-device'" in err[0]

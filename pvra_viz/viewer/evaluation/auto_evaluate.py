@@ -27,8 +27,9 @@ LOWEST_PRIORITY = 19
 class AutoEvaluation:
     """One background evaluation and its state, shared by every tab (``app.auto_evaluation``)."""
 
-    def __init__(self, dataset, methods: list, out_dir: Path, names: list[str]) -> None:
+    def __init__(self, dataset, methods: list, out_dir: Path, names: list[str], batch: int = 1) -> None:
         self.dataset = dataset
+        self.batch = batch  # samples each method runs on at once (a checkpoint's network: one batch)
         self.methods = methods
         self.names = names
         self.out_dir = Path(out_dir)
@@ -103,7 +104,7 @@ class AutoEvaluation:
         except (AttributeError, OSError):
             pass
         try:
-            result = evaluate(self.dataset, self.methods, progress=self._progress, stop=self._stop)
+            result = evaluate(self.dataset, self.methods, progress=self._progress, stop=self._stop, batch=self.batch)
             if result.n_done == 0:
                 raise RuntimeError("stopped before any sample was scored")
             write_report(result, self.out_dir)
@@ -139,7 +140,7 @@ def start_auto_evaluation(app, dataset) -> AutoEvaluation | None:
         return None
     out = default_output_dir(dataset.root, evaluation_root(app), prefix="auto-")
     job = AutoEvaluation(dataset, [method_from_predictor(m.predictor, m.name) for m in loaded], out,
-                         [m.name for m in loaded])
+                         [m.name for m in loaded], batch=getattr(app, "evaluation_batch", 1))
     app.auto_evaluation = job
     with app.lock:
         sessions = list(app.sessions.values())

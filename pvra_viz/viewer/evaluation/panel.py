@@ -340,7 +340,8 @@ class EvaluationPanel:
         t0 = time.perf_counter()
         try:
             result = evaluate(dataset, methods, steps=steps, limit=limit,
-                              progress=lambda d, n: self._progress(d, n, t0), stop=self._stop)
+                              progress=lambda d, n: self._progress(d, n, t0), stop=self._stop,
+                              batch=getattr(self.app, "evaluation_batch", 1))
             write_report(result, out, tiles=worst_tiles(result, dataset, methods))  # report.html's images
         except Exception as e:  # a bad --pred spec, an unwritable folder: said in the panel, the app runs on
             self.error = f"{type(e).__name__}: {e}" if not isinstance(e, ValueError) else str(e)

@@ -292,14 +292,15 @@ class Snapper:
 
     def _rest_on_table(self, sample, part_name: str, T: np.ndarray, T0: np.ndarray, centre_part: np.ndarray,
                        axis: np.ndarray, point: np.ndarray, d: float) -> tuple[np.ndarray, bool]:
-        """(pose, whether it was set down): ``T`` set down on the frame's table where it nearly rests there: a face of the part's
-        convex hull within ``rest_tilt_deg`` of flat and its lowest point within ``rest_gap_mm``
-        of the plane (above or below). The depth of a part standing on the table rarely says how
-        far along its sides it reaches (the motor under the housing, of the same outline, fits
-        its sides as well 4 mm up as on the table, and tilted by 2 degrees); the table does. The
-        part is then slid and turned within the plane to the depth's best fit, and kept where
-        the depth's cost rises no more than ``rest_tolerance_mm`` over ``T``'s: a part held above
-        the table, with depth that says so, stays where the depth puts it."""
+        """(pose, whether it was set down): ``T`` set down on the frame's table where it nearly
+        rests there: a face of the part's convex hull within ``rest_tilt_deg`` of flat and its
+        lowest point within ``rest_gap_mm`` of the plane (above or below). The depth of a part
+        standing on the table rarely says how far along its sides it reaches (the motor under the
+        housing, of the same outline, fits its sides as well 4 mm up as on the table, and tilted
+        by 2 degrees); the table does. The part is then slid and turned within the plane to the
+        depth's best fit, and kept where the depth's cost rises no more than
+        ``rest_tolerance_mm`` over ``T``'s: a part held above the table, with depth that says
+        so, stays where the depth puts it."""
         s = self.settings
         plane = self.table_plane(sample)
         if plane is None:
@@ -308,9 +309,8 @@ class Snapper:
         T_rest = set_down(T, normals, vertices, centre_part, plane, s.rest_tilt_deg, s.rest_gap_mm / 1000.0)
         if T_rest is None or axis_move_m(T_rest, T0, axis, point, d / 2) > self.bound_m(d):
             return T, False
-        n = plane[:3]
-        b = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-        b /= np.linalg.norm(b)
+        n = plane[:3] / np.linalg.norm(plane[:3])
+        b = _perpendicular(n)
         T_rest = self._polish(sample, part_name, T_rest, T0, [("shift", b), ("shift", np.cross(n, b)), ("turn", n)],
                               centre_part, axis, point, d)
         if self.cost(sample, part_name, T_rest) <= self.cost(sample, part_name, T) + s.rest_tolerance_mm:
@@ -323,7 +323,8 @@ class Snapper:
         hit = self._hulls.get(part_name)
         if hit is None or hit[0] is not part:
             hull = part.mesh.convex_hull
-            hit = self._hulls[part_name] = (part, np.asarray(hull.facets_normal, float), np.asarray(hull.vertices, float))
+            hit = self._hulls[part_name] = (part, np.asarray(hull.facets_normal, float),
+                                            np.asarray(hull.vertices, float))
         return hit[1], hit[2]
 
     def bound_m(self, d: float) -> float:
@@ -464,13 +465,14 @@ def depth_template_starts(caster, K: np.ndarray, depth_m: np.ndarray, T0: np.nda
     with np.errstate(all="ignore"):
         dz = np.nanmedian(np.where(near[enough], diff[enough], np.nan), axis=1)
     cost = (np.minimum(np.abs(diff[enough] - dz[:, None]), tolerance_mm) * have[enough]).sum(1) / have[enough].sum(1)
+    du, dv = du[enough], dv[enough]
     out: list[np.ndarray] = []
     for i in np.argsort(cost, kind="stable"):
         z_new = z_centre + dz[i] / 1000.0
         T = T0.copy()  # the pixel shift and the depth move as a translation of the part, at its depth
         T[:3, 3] = T0[:3, 3] * (z_new / z_centre)
-        T[0, 3] += du[enough][i] * z_new / K[0, 0]
-        T[1, 3] += dv[enough][i] * z_new / K[1, 1]
+        T[0, 3] += du[i] * z_new / K[0, 0]
+        T[1, 3] += dv[i] * z_new / K[1, 1]
         if all(np.linalg.norm(T[:3, 3] - other[:3, 3]) >= spacing_m for other in out):
             out.append(T)
             if len(out) >= k:
@@ -481,10 +483,15 @@ def depth_template_starts(caster, K: np.ndarray, depth_m: np.ndarray, T0: np.nda
 def _free_moves(axis_cam: np.ndarray) -> list[tuple[str, np.ndarray]]:
     """The polish's moves of a free part: shifts along its axis and two directions across it, and
     turns about the same three."""
-    b = np.cross(axis_cam, [1.0, 0.0, 0.0] if abs(axis_cam[0]) < 0.9 else [0.0, 1.0, 0.0])
-    b /= np.linalg.norm(b)
+    b = _perpendicular(axis_cam)
     directions = (axis_cam, b, np.cross(axis_cam, b))
     return [(kind, direction) for kind in ("shift", "turn") for direction in directions]
+
+
+def _perpendicular(a: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to the unit vector ``a``."""
+    b = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    return b / np.linalg.norm(b)
 
 
 def set_down(T_cam_part: np.ndarray, facet_normals: np.ndarray, hull_vertices: np.ndarray, centre_part: np.ndarray,
@@ -505,7 +512,8 @@ def set_down(T_cam_part: np.ndarray, facet_normals: np.ndarray, hull_vertices: n
         return None
     turn_axis = np.cross(normals_cam[i], -n)
     sin = np.linalg.norm(turn_axis)
-    R_turn = np.eye(3) if sin < 1e-12 else Rotation.from_rotvec(turn_axis / sin * np.arctan2(sin, facing[i])).as_matrix()
+    R_turn = np.eye(3) if sin < 1e-12 else \
+        Rotation.from_rotvec(turn_axis / sin * np.arctan2(sin, facing[i])).as_matrix()
     centre = R @ centre_part + t
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R_turn @ R, R_turn @ (t - centre) + centre

@@ -4,6 +4,8 @@ opens as a frame to annotate."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -76,6 +78,17 @@ def test_a_capture_outside_the_write_roots_is_refused(app, nema17_bop, tmp_path)
         assert panel.recording is None
 
 
+@contextlib.contextmanager
+def _annotate_view(viewer, step: int):
+    """A headless tab on the Annotate view, showing the first image of ``step``."""
+    with headless_tab(viewer) as tab:
+        tab.view.value = "Annotate"
+        panel = tab.panels["Annotate"]
+        _wait(lambda: panel.frame is not None, "the first frame")
+        panel.show(step, 0)
+        yield panel
+
+
 def test_propagate_fills_the_scenes_other_images_and_flags_the_one_to_look_at(app, moving_camera, tmp_path):  # noqa: F811
     """This image's poses reach every other image of the scene without poses, through the camera
     poses, snapped; an image with a pose already is left as it is; an image whose recorded camera
@@ -93,11 +106,7 @@ def test_propagate_fills_the_scenes_other_images_and_flags_the_one_to_look_at(ap
     cams[str(bad)]["cam_t_w2c"][1] += 40.0  # mm: this image's camera pose 4 cm off
     (scene / "scene_camera.json").write_text(json.dumps(cams))
     viewer = app(annotate_data=root)
-    with headless_tab(viewer) as tab:
-        tab.view.value = "Annotate"
-        panel = tab.panels["Annotate"]
-        _wait(lambda: panel.frame is not None, "the first frame")
-        panel.show(step, 0)
+    with _annotate_view(viewer, step) as panel:
         assert panel.frame.image == images[0]
         for part, T in truth[images[0]].items():
             viewer.poses.set_pose(panel.frame.scene, images[0], part, T, "manual")
@@ -162,11 +171,7 @@ def test_from_the_previous_frame_snaps_each_part_with_the_others_placed(app, mov
     step = 3
     root, truth = unannotated_copy(moving_camera, tmp_path, step, drop_camera_poses=True)
     viewer = app(annotate_data=root)
-    with headless_tab(viewer) as tab:
-        tab.view.value = "Annotate"
-        panel = tab.panels["Annotate"]
-        _wait(lambda: panel.frame is not None, "the first frame")
-        panel.show(step, 0)
+    with _annotate_view(viewer, step) as panel:
         first = panel.frame.image
         for part, T in truth[first].items():
             viewer.poses.set_pose(panel.frame.scene, first, part, T, "manual")

@@ -84,24 +84,72 @@ def check_sample(sample, snapper: Snapper, casters: dict) -> list[LabelCheck]:
     return out
 
 
-def check_labels(dataset, limit: int | None = None, progress: bool = False) -> tuple[list[LabelCheck], list[str]]:
-    """(every pose checked, worst first; the samples that could not be read, one line each)."""
+def check_labels(dataset, limit: int | None = None, progress: bool = False,
+                 jobs: int = 1) -> tuple[list[LabelCheck], list[str]]:
+    """(every pose checked, worst first; the samples that could not be read, one line each).
+    ``jobs`` > 1: that many forked processes, each with its own Snapper, a few samples at a time
+    (the same rows: a snap depends on its sample alone)."""
     from tqdm import tqdm
 
     from pvra_viz.datasets.check import pick_keys
 
-    snapper, casters = Snapper(), {}
+    keys = list(pick_keys(dataset, limit))
     rows, errors = [], []
-    for step, index in tqdm(pick_keys(dataset, limit), desc="check-labels", unit="sample", disable=not progress,
-                            leave=False):
+    bar = tqdm(total=len(keys), desc="check-labels", unit="sample", disable=not progress, leave=False)
+    try:
+        for chunk_rows, chunk_errors, n in _checked_chunks(dataset, keys, jobs):
+            rows += chunk_rows
+            errors += chunk_errors
+            bar.update(n)
+    finally:
+        bar.close()
+    rows.sort(key=lambda r: (-r.suspicion, r.sample_id, r.part))
+    return rows, errors
+
+
+CHUNK = 4  # samples a job checks at a time, at most: the bar moves and the jobs stay balanced to the end
+
+
+def _checked_chunks(dataset, keys: list, jobs: int):
+    """(rows, errors, samples) of each chunk of ``keys``, in the processes ``jobs`` asks for."""
+    size = max(1, min(CHUNK, len(keys) // (4 * jobs)))  # small sets: one sample at a time, balanced
+    chunks = [keys[i:i + size] for i in range(0, len(keys), size)]
+    if jobs <= 1 or len(chunks) <= 1:
+        snapper, casters = Snapper(), {}
+        for chunk in chunks:
+            yield _check_chunk(chunk, dataset, snapper, casters)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # Forked, the jobs start at once with this process's dataset and modules; each makes its own
+    # Snapper (its model caches), so nothing is shared while they work.
+    with ProcessPoolExecutor(min(jobs, len(chunks)), mp_context=multiprocessing.get_context("fork"),
+                             initializer=_forked_init, initargs=(dataset,)) as pool:
+        yield from pool.map(_check_in_worker, chunks)
+
+
+_WORKER: dict = {}  # a job's dataset, Snapper and model casters
+
+
+def _forked_init(dataset) -> None:
+    _WORKER.update(dataset=dataset, snapper=Snapper(), casters={})
+
+
+def _check_in_worker(keys: list) -> tuple[list[LabelCheck], list[str], int]:
+    return _check_chunk(keys, _WORKER["dataset"], _WORKER["snapper"], _WORKER["casters"])
+
+
+def _check_chunk(keys: list, dataset, snapper: Snapper, casters: dict) -> tuple[list[LabelCheck], list[str], int]:
+    rows, errors = [], []
+    for step, index in keys:
         try:
             sample = dataset.sample(step, index)
         except SampleError as e:
             errors.append(str(e))
             continue
         rows += check_sample(sample, snapper, casters)
-    rows.sort(key=lambda r: (-r.suspicion, r.sample_id, r.part))
-    return rows, errors
+    return rows, errors, len(keys)
 
 
 def labels_csv(rows: list[LabelCheck]) -> str:

@@ -23,6 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default=None, help="BOP split folder (default: train, else the one that exists)")
     parser.add_argument("--limit", type=int, default=None, metavar="N", help="check N samples spread over the dataset")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (new, empty, or a previous run's)")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="processes (default 1); the same rows with any N")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -41,12 +43,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.limit is not None and args.limit < 1:
         return fail("--limit must be >= 1")
+    if args.jobs < 1:
+        return fail(f"--jobs {args.jobs}: expected 1 or more")
     try:
         out = check_replaceable(Path(args.out), "check-labels")
         dataset = open_dataset(args.data, kit=args.kit, split=args.split)
     except (OutputDirError, DatasetError) as e:
         return fail(str(e))
-    rows, errors = check_labels(dataset, limit=args.limit, progress=not args.quiet)
+    rows, errors = check_labels(dataset, limit=args.limit, progress=not args.quiet, jobs=args.jobs)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "labels.csv", labels_csv(rows))
     record_folder(out, "check-labels")

@@ -50,6 +50,13 @@ def test_a_shifted_label_is_ranked_first_and_flagged(nema17_bop, tmp_path):
     assert float(rows[0]["suspicion"]) >= max(float(row["suspicion"]) for row in rows[1:])
     assert _hashes(data) == before  # the dataset is only read
 
+    # Two processes: the same labels.csv, byte for byte; a count of none is one line.
+    r = _run(data, "--out", tmp_path / "check2", "--jobs", 2)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "check2" / "labels.csv").read_bytes() == (out / "labels.csv").read_bytes()
+    r = _run(data, "--out", tmp_path / "check0", "--jobs", 0)
+    assert r.returncode == 2 and r.stderr.strip() == "pvra-viz check-labels: --jobs 0: expected 1 or more"
+
     # The same --out again: its own folder; a folder of someone else's files: refused.
     assert _run(data, "--out", out, "--limit", 1).returncode == 0
     foreign = tmp_path / "foreign"

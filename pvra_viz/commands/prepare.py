@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         dataset = open_dataset(args.data, kit=args.kit)
         cfg = ModelConfig.from_preset(args.preset, n_steps=dataset.kit.n_steps, **_overrides(args.set))
         keypoints = load_kit_keypoints(dataset.kit, args.annotations, cfg.k_keypoints)
-        positions = drawn_positions(len(list(dataset.keys())), args.limit, args.seed)  # those train takes
+        positions = drawn_positions(len(dataset), args.limit, args.seed)  # those train takes
         t0 = time.perf_counter()
         prepared = prepare(dataset, cfg, keypoints, root=args.cache, indices=positions, jobs=jobs,
                            progress=not args.quiet, data=args.data, kit=args.kit)

@@ -107,6 +107,10 @@ def check_labels(dataset, limit: int | None = None, progress: bool = False,
     return rows, errors
 
 
+class CheckLabelsError(RuntimeError):
+    """The check could not finish (a worker process stopped); said in one line."""
+
+
 CHUNK = 4  # samples a job checks at a time, at most: the bar moves and the jobs stay balanced to the end
 
 
@@ -121,12 +125,16 @@ def _checked_chunks(dataset, keys: list, jobs: int):
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
     # Forked, the jobs start at once with this process's dataset and modules; each makes its own
     # Snapper (its model caches), so nothing is shared while they work.
     with ProcessPoolExecutor(min(jobs, len(chunks)), mp_context=multiprocessing.get_context("fork"),
                              initializer=_forked_init, initargs=(dataset,)) as pool:
-        yield from pool.map(_check_in_worker, chunks)
+        try:
+            yield from pool.map(_check_in_worker, chunks)
+        except BrokenProcessPool as e:  # a job killed (out of memory) or unable to start
+            raise CheckLabelsError(f"a process of --jobs {jobs} stopped: {e}; run with --jobs 1 to see why") from None
 
 
 _WORKER: dict = {}  # a job's dataset, Snapper and model casters

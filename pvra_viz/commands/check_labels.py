@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     """``pvra-viz check-labels``: the labels most likely wrong, first."""
     from pathlib import Path
 
-    from pvra_viz.annotation.check_labels import check_labels, labels_csv
+    from pvra_viz.annotation.check_labels import CheckLabelsError, check_labels, labels_csv
     from pvra_viz.datasets import DatasetError, open_dataset
     from pvra_viz.io import atomic_write_text
     from pvra_viz.manifest import OutputDirError, check_replaceable, record_folder
@@ -50,7 +50,10 @@ def run(args: argparse.Namespace) -> int:
         dataset = open_dataset(args.data, kit=args.kit, split=args.split)
     except (OutputDirError, DatasetError) as e:
         return fail(str(e))
-    rows, errors = check_labels(dataset, limit=args.limit, progress=not args.quiet, jobs=args.jobs)
+    try:
+        rows, errors = check_labels(dataset, limit=args.limit, progress=not args.quiet, jobs=args.jobs)
+    except CheckLabelsError as e:  # a worker process that stopped: one line, nothing written
+        return fail(str(e))
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "labels.csv", labels_csv(rows))
     record_folder(out, "check-labels")

@@ -84,3 +84,21 @@ def test_labels_csv_reads_back_and_a_bad_cell_is_named(tmp_path):
     path.write_text("sample_id,part\n000003/000000,housing\n")
     with pytest.raises(LabelsError, match=r"line 1: no column 'suspicion', 'flagged'"):
         read_labels_csv(path)
+
+
+def _die(keys):
+    import os
+
+    os._exit(1)  # a job killed (out of memory, say)
+
+
+def test_a_job_that_dies_is_one_line_not_a_hang(nema17_bop, monkeypatch):
+    """A worker process killed mid-check ends the run with the reason, never a hang."""
+    import pytest
+
+    from pvra_viz.annotation import check_labels as module
+    from pvra_viz.datasets import open_dataset
+
+    monkeypatch.setattr(module, "_check_in_worker", _die)  # what each job runs
+    with pytest.raises(module.CheckLabelsError, match="--jobs 2 stopped"):
+        module.check_labels(open_dataset(nema17_bop), limit=4, jobs=2)

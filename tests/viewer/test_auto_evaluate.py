@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import threading
 
+import pytest
+
 from pvra_viz import triage
 from pvra_viz.datasets import open_dataset
 from pvra_viz.viewer.evaluation.auto_evaluate import start_auto_evaluation
@@ -102,3 +104,29 @@ def test_the_app_refuses_a_device_it_cannot_use_in_one_line(capsys):
     assert main(["app", "--device", "nonsense-device", "--port", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--device 'nonsense-device'" in err[0]
+
+
+def test_the_evaluation_views_run_hands_the_engine_the_apps_batch(tiny_6dapose, tmp_path, monkeypatch):  # noqa: F811
+    """The Evaluation view's *Run* goes through ``evaluate`` with the app's ``--batch``."""
+    from pvra_viz.kits.demo import demo_kit
+    from pvra_viz.metrics import evaluate as engine
+    from pvra_viz.viewer.app import ViewerApp
+    from tests.viewer.headless_tab import headless_tab
+
+    seen = []
+    real = engine.evaluate
+    monkeypatch.setattr(engine, "evaluate", lambda *a, **kw: seen.append(kw.get("batch")) or real(*a, **kw))
+    app = ViewerApp(demo_kit(), port=0, data=str(tiny_6dapose), annotations_root=tmp_path / "annotations",
+                    evaluations_root=tmp_path / "evaluations", evaluation_batch=3)
+    try:
+        with headless_tab(app) as session:
+            panel = session.panels["Evaluation"]
+            panel.gt_box.value = True
+            assert panel.start()
+            panel._thread.join(timeout=120)
+            assert seen == [3], (seen, panel.status.content)
+            assert "Evaluation failed" not in panel.status.content
+    finally:
+        app.stop()
+    with pytest.raises(ValueError, match="evaluation batch 0"):
+        ViewerApp(demo_kit(), port=0, annotations_root=tmp_path / "annotations", evaluation_batch=0)

@@ -31,13 +31,17 @@ class ReadThrough:
 
     - ``this(depth, K, labels)`` on the reading thread, before the back-projection: the depth,
       intrinsics and labels the corruption makes (unchanged for a colour corruption);
-    - ``this.colour(rgb)`` on the thread that decodes the colour image (None unless the corruption
-      is of the colour alone); a constant image is left as it is, for :meth:`finish` to name;
+    - ``this.colour(rgb)`` on the thread that decodes the colour image: a colour corruption's new
+      image; for a depth corruption that paints (highlights, an occluder), the decoded image,
+      painted there if the depth is measured already. Whichever thread comes second paints, so
+      the painting overlaps the reading thread's back-projection instead of following it. A
+      constant image is left as it is, for :meth:`finish` to name;
     - ``this.finish(sample)`` after the read: raises CorruptionError for what the sample lacks,
-      paints what the depth corruption paints (highlights, an occluder) into the sample's own
-      image and says whether it did (so a cloud made before must take the new colours).
+      paints what was not painted yet (a reader that has no decoding thread) and says whether
+      it did (so a cloud made before must take the new colours).
 
-    The same bytes as :func:`corrupt` on the clean sample: the same draws in the same order.
+    The same bytes as :func:`corrupt` on the clean sample: the same draws in the same order (a
+    paint draws after the measure, and the reading thread draws nothing after the measure).
     """
 
     def __init__(self, name: str, severity: int, seed: int, sample_id: str, kit, step: int, index: int) -> None:
@@ -46,11 +50,17 @@ class ReadThrough:
         self._level = c.level(self.severity)
         self._rng = sample_rng(sample_id, c.name, self.severity, self.seed)
         self._id, self._kit, self._step, self._index = sample_id, kit, step, index
-        self._paint: Paint | None = None
-        self._colourless = False  # the colour corruption met a constant image
-        self.colour = self._colour if c.colour is not None else None
+        self._colourless = False  # the corruption needs colour and met a constant image
+        self.colour = self._colour if c.colour is not None else self._decoded
         self._drawn: _FirstBytes | None = None  # the colour corruption's first draw, made ahead
         self._draw_lock = threading.Lock()
+        # A depth corruption's paint: set by the measure; applied by whichever of the two threads
+        # comes second (the other has left its part under the lock), once, to the decoded image.
+        self._paint: Paint | None = None
+        self._measured_shape: tuple[int, int] | None = None
+        self._image: np.ndarray | None = None  # the decoded image, once the decoding thread has it
+        self._painted: np.ndarray | None = None  # the image painted, once it is
+        self._paint_lock = threading.Lock()
 
     def __call__(self, depth, K, labels):
         c = self.corruption
@@ -60,7 +70,12 @@ class ReadThrough:
             return depth, K, labels
         stub = Sample(id=self._id, step=self._step, index=self._index, kit=self._kit, rgb=None, depth_m=depth, K=K,
                       T_cam_part={}, labels=labels, source=self._id)
-        out, self._paint = c.measure(stub, self._level, self._rng)
+        out, paint = c.measure(stub, self._level, self._rng)
+        with self._paint_lock:
+            self._paint, self._measured_shape = paint, out.depth_m.shape[:2]
+            image = self._image  # decoded already: this thread paints it
+        if image is not None:
+            self._paint_image(image)
         return out.depth_m, out.K, out.labels
 
     def _first_bytes(self, n: int) -> _FirstBytes:
@@ -76,15 +91,34 @@ class ReadThrough:
         rng = self._first_bytes(rgb.size) if self.corruption.draws_bytes_first else self._rng
         return self.corruption.colour(rgb, self._level, rng)
 
+    def _decoded(self, rgb: np.ndarray) -> np.ndarray:
+        """On the decoding thread: paint ``rgb`` (its own new array) if the measure is done."""
+        with self._paint_lock:
+            self._image = rgb
+            measured = self._measured_shape is not None
+        if measured:
+            self._paint_image(rgb)
+        return rgb
+
+    def _paint_image(self, rgb: np.ndarray) -> None:
+        """Paint the decoded image in place; left for the reader and :meth:`finish` to judge where it
+        is not this depth's size (the reader names that) or is constant and colour is needed."""
+        if self._paint is None or rgb.shape[:2] != self._measured_shape or not rgb.flags.c_contiguous:
+            return
+        if "colour" in self.corruption.needs and not has_colour(rgb):
+            self._colourless = True
+            return
+        self._painted = self._paint(rgb)
+
     def finish(self, sample: Sample) -> bool:
         c = self.corruption
         missing = missing_input(c, with_changes(sample, rgb=None)) if self._colourless else \
-            missing_input(c, sample) if self._paint is not None else None
+            missing_input(c, sample) if self._paint is not None and self._painted is None else None
         if missing is not None:
             raise CorruptionError(missing)
         sample.extras = {**sample.extras, "corruption": {"name": c.name, "severity": self.severity, "seed": self.seed}}
-        if self._paint is None:
-            return False
+        if self._paint is None or (self._painted is not None and self._painted is sample.rgb):
+            return False  # nothing to paint, or painted before the cloud took its colours
         sample.rgb = self._paint(sample.rgb)
         return True
 

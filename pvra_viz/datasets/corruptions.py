@@ -136,7 +136,7 @@ def _band(edges: np.ndarray, width_px: int) -> np.ndarray:
     if width_px <= 1:
         return edges
     k = np.ones((2 * width_px - 1, 2 * width_px - 1), np.uint8)
-    return cv2.dilate(edges.view(np.uint8), k).astype(bool)
+    return cv2.dilate(edges.view(np.uint8), k).view(bool)  # 0 / 1 bytes: a bool image as it is
 
 
 # -- depth sensor -----------------------------------------------------------------------------------
@@ -178,7 +178,8 @@ def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
     at = (r - rows.start) * crop.shape[1] + (c - cols.start)
     k = np.ones((5, 5), np.uint8)
     flat_far = cv2.dilate(crop, k).reshape(-1)[at]
-    flat_near = cv2.erode(np.where(crop > 0, crop, np.float32(1e9)), k).reshape(-1)[at]
+    no_depth = cv2.threshold(crop, 0, 1e9, cv2.THRESH_BINARY_INV)[1]  # 1e9 where z <= 0, else 0
+    flat_near = cv2.erode(cv2.max(crop, no_depth), k).reshape(-1)[at]  # the nearest pixel with depth
     out = z.copy()
     flat_out = out.reshape(-1)
     flat_near = np.where(flat_near > 1e8, flat_out[idx], flat_near)
@@ -227,11 +228,19 @@ def _first_stable(values: np.ndarray, n: int) -> np.ndarray:
 
 
 def _box(mask: np.ndarray, margin: int) -> tuple[slice, slice]:
-    """The rows and columns of ``mask``'s bounding box, ``margin`` pixels wider (clipped)."""
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    """The rows and columns of (non-empty) ``mask``'s bounding box, ``margin`` pixels wider (clipped)."""
+    x, y, w, h = cv2.boundingRect(np.ascontiguousarray(mask).view(np.uint8))  # no column reduction in numpy
     H, W = mask.shape
-    return (slice(max(rows[0] - margin, 0), min(rows[-1] + margin + 1, H)),
-            slice(max(cols[0] - margin, 0), min(cols[-1] + margin + 1, W)))
+    return (slice(max(y - margin, 0), min(y + h + margin, H)), slice(max(x - margin, 0), min(x + w + margin, W)))
+
+
+def _inside(inner: tuple[slice, slice], outer: tuple[slice, slice]) -> tuple[slice, slice]:
+    """Box ``inner`` (of the same image as ``outer``) in the coordinates of box ``outer``."""
+    return tuple(slice(i.start - o.start, i.stop - o.start) for i, o in zip(inner, outer))
+
+
+GLOW_SIGMA_PX = 1.5  # a highlight's glow: a Gaussian of this sigma ...
+GLOW_REACH_PX = 6  # ... whose kernel reaches this far (OpenCV's own size for the sigma, 13 x 13)
 
 
 def _specular(s: Sample, fraction: float, rng) -> tuple[Sample, Paint | None]:
@@ -273,15 +282,20 @@ def _specular(s: Sample, fraction: float, rng) -> tuple[Sample, Paint | None]:
     flat_depth[rim] += rng.uniform(0.01, 0.03, size=rim.size).astype(np.float32)
 
     def paint(rgb: np.ndarray) -> np.ndarray:
-        hit_f = hit.astype(np.float32)
-        glow = np.maximum(hit_f, cv2.GaussianBlur(hit_f, (0, 0), 1.5)).reshape(-1)
-        lit = np.flatnonzero(glow > 0)  # blended where it glows (elsewhere the blend is the pixel itself)
-        r, c = np.divmod(lit, W)
-        at = ((r + rows.start) * rgb.shape[1] + (c + cols.start)) * 3  # the first of the pixel's 3 bytes
-        at = (at[:, None] + np.arange(3)).reshape(-1)
-        g = np.repeat(glow[lit], 3)
-        flat = rgb.reshape(-1)
-        flat[at] = np.clip(flat[at].astype(np.float32) * (1 - g) + np.float32(255.0) * g, 0, 255).astype(np.uint8)
+        if not flat.size:
+            return rgb
+        # The glow is 0 beyond GLOW_REACH_PX of a highlight, where the blend leaves the pixel as it
+        # is: blend the highlights' box that much wider, blurred on a box twice as wide (so its
+        # values are those of the blur of the whole parts' box: no window reaches its border).
+        near, wide = _box(hit, GLOW_REACH_PX), _box(hit, 2 * GLOW_REACH_PX)
+        hit_f = hit[wide].astype(np.float32)
+        glow = cv2.GaussianBlur(hit_f, (2 * GLOW_REACH_PX + 1,) * 2, GLOW_SIGMA_PX)
+        glow = np.maximum(hit_f, glow)[_inside(near, wide)]
+        g = cv2.merge([glow, glow, glow])
+        pixels = rgb[rows.start + near[0].start: rows.start + near[0].stop,
+                     cols.start + near[1].start: cols.start + near[1].stop]  # a view: painted in place
+        blend = cv2.add(cv2.multiply(pixels.astype(np.float32), 1 - g), g * np.float32(255.0))
+        pixels[...] = np.clip(blend, 0, 255).astype(np.uint8)
         return rgb
 
     return with_changes(s, depth_m=depth.astype(np.float32, copy=False)), paint

@@ -61,12 +61,14 @@ def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
     z = np.ascontiguousarray(depth, dtype=np.float32)
     spread = cv2.dilate(z, _K3)
     lo = cv2.erode(z, _K3)
+    # A window mixes pixels with depth (z > 0) and without where its largest depth is > 0 and its
+    # smallest <= 0 (no separate morphology of a validity mask).
+    edge = spread > 0
+    edge &= lo <= 0
     np.subtract(spread, lo, out=spread)  # in place: a frame's temporaries cost page faults
     limit = np.multiply(z, np.float32(0.02), out=lo)
     limit += np.float32(jump)
-    edge = spread > limit
-    valid = (z > 0).view(np.uint8)
-    edge |= cv2.dilate(valid, _K3) != cv2.erode(valid, _K3)
+    edge |= spread > limit
     return edge
 
 

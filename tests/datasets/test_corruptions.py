@@ -329,3 +329,51 @@ def test_low_lights_noise_is_drawn_ahead_on_the_reading_thread_with_the_same_byt
     np.testing.assert_array_equal(late.colour(s.rgb), expected)  # the decoding thread first: it draws them
     late(s.depth_m, s.K, s.labels)  # and the reading thread then draws nothing more
     assert not np.array_equal(corrupt(s, "low_light", 3, seed=5).rgb, expected)
+
+
+@pytest.mark.parametrize("name", ["specular", "occlusion"])
+def test_a_paint_goes_on_in_whichever_thread_comes_second_once_with_the_bytes_of_corrupt(kit, name):
+    """A depth corruption that paints (highlights, an occluder) paints the decoded image on the
+    decoding thread when the depth is measured first, on the reading thread when the image decoded
+    first, and in finish() for a reader with no decoding thread: the same image each time, once."""
+    from pvra_viz.datasets.corrupted import ReadThrough
+
+    s = frame(kit)
+    expected = corrupt(s, name, 3, seed=2).rgb
+    assert not np.array_equal(expected, s.rgb)
+
+    def through():
+        return ReadThrough(name, 3, 2, s.id, kit, s.step, s.index)
+
+    measured_first = through()
+    measured_first(s.depth_m, s.K, s.labels)
+    image = measured_first.colour(s.rgb.copy())  # the decoding thread, second: it paints
+    np.testing.assert_array_equal(image, expected)
+    sample = Sample(**{**s.__dict__, "rgb": image})
+    assert measured_first.finish(sample) is False  # painted before the cloud took its colours
+    np.testing.assert_array_equal(sample.rgb, expected)  # and not painted twice
+
+    decoded_first = through()
+    image = decoded_first.colour(s.rgb.copy())
+    np.testing.assert_array_equal(image, s.rgb)  # nothing measured yet: the image as decoded
+    decoded_first(s.depth_m, s.K, s.labels)  # the reading thread, second: it paints that image
+    np.testing.assert_array_equal(image, expected)
+    assert decoded_first.finish(Sample(**{**s.__dict__, "rgb": image})) is False
+
+    no_hook = through()
+    no_hook(s.depth_m, s.K, s.labels)
+    sample = Sample(**{**s.__dict__, "rgb": s.rgb.copy()})
+    assert no_hook.finish(sample) is True  # painted here: a cloud made before takes the new colours
+    np.testing.assert_array_equal(sample.rgb, expected)
+
+
+def test_specular_on_a_constant_image_decoded_second_is_still_one_clear_line(kit):
+    from pvra_viz.datasets.corrupted import ReadThrough
+
+    s = frame(kit)
+    grey = np.full_like(s.rgb, 128)
+    rt = ReadThrough("specular", 3, 0, s.id, kit, s.step, s.index)
+    rt(s.depth_m, s.K, s.labels)
+    np.testing.assert_array_equal(rt.colour(grey), 128)  # left unpainted
+    with pytest.raises(CorruptionError, match="specular needs a colour image"):
+        rt.finish(Sample(**{**s.__dict__, "rgb": grey}))

@@ -131,3 +131,25 @@ def test_empty_target_is_counted_not_fatal(nema17_6dapose, tmp_path, copy_of):
     assert not np.any(pc.part == 1)
     result = check_dataset(ds, progress=False)
     assert result["empty_target"] == 1 and result["steps"][1]["empty_target"] == 1 and result["ok"]
+
+
+def test_depth_edges_is_its_definition_window_by_window():
+    """A pixel is an edge where its 3x3 window (cut at the image's border) spans more than the jump
+    plus 2 % of its depth, or mixes pixels with depth and without: checked window by window on
+    a frame with steps, slopes, holes and a hole at the border."""
+    rng = np.random.default_rng(4)
+    z = np.full((40, 50), 0.5, np.float32)
+    z[10:25, 12:30] = 0.47  # a step of 3 cm
+    z[:, 35:] += np.linspace(0, 0.02, 15, dtype=np.float32)  # a slope: no edge
+    z += rng.normal(0, 0.002, z.shape).astype(np.float32)
+    z[rng.random(z.shape) < 0.05] = 0  # holes
+    z[0, :5] = 0  # at the border
+    jump = 0.01
+    expected = np.zeros(z.shape, bool)
+    for r in range(z.shape[0]):
+        for c in range(z.shape[1]):
+            win = z[max(r - 1, 0): r + 2, max(c - 1, 0): c + 2]
+            valid = win > 0
+            expected[r, c] = (win.max() - win.min() > jump + 0.02 * z[r, c]) or (valid.any() and not valid.all())
+    np.testing.assert_array_equal(depth_edges(z, jump), expected)
+    assert expected[10, 20] and not expected[30, 40]  # the step's edge is one, the slope is not

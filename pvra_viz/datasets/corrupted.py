@@ -14,6 +14,7 @@ import numpy as np
 
 from pvra_viz.datasets.corruptions import (CorruptionError, Paint, check_severity, get_corruption, has_colour,
                                            missing_input, sample_rng, with_changes)
+from pvra_viz.datasets.noise import random_bytes
 from pvra_viz.datasets.sample import Dataset, PointCloud, Sample, SampleError
 
 
@@ -81,7 +82,7 @@ class ReadThrough:
     def _first_bytes(self, n: int) -> _FirstBytes:
         with self._draw_lock:  # whichever thread comes first draws; the other finds them
             if self._drawn is None:
-                self._drawn = _FirstBytes(self._rng, self._rng.bytes(n))
+                self._drawn = _FirstBytes(self._rng, random_bytes(self._rng, n))
             return self._drawn
 
     def _colour(self, rgb: np.ndarray) -> np.ndarray:
@@ -128,12 +129,12 @@ class _FirstBytes:
     thread): handed out once when the size matches; every other draw is the generator's own. (A
     colour image of another size than its depth is that sample's error whatever it draws.)"""
 
-    def __init__(self, rng: np.random.Generator, first: bytes) -> None:
+    def __init__(self, rng: np.random.Generator, first: np.ndarray) -> None:
         self._rng, self._first = rng, first
 
-    def bytes(self, n: int) -> bytes:
+    def bytes(self, n: int) -> np.ndarray:  # (n,) uint8, as :func:`random_bytes` gives them
         first, self._first = self._first, None
-        return first if first is not None and len(first) == n else self._rng.bytes(n)
+        return first if first is not None and len(first) == n else random_bytes(self._rng, n)
 
     def __getattr__(self, name):
         return getattr(self._rng, name)

@@ -26,7 +26,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from pvra_viz.datasets.noise import depth_edges, fast_normal, normal_quantiles
+from pvra_viz.datasets.noise import depth_edges, fast_normal, normal_quantiles, random_bytes
 from pvra_viz.datasets.sample import Sample, facing_at
 
 SEVERITIES = (1, 2, 3, 4, 5)
@@ -358,7 +358,7 @@ def _low_light(rgb: np.ndarray, stops: float, rng) -> np.ndarray:
     shot noise (Poisson, as a normal) and read noise of 2^-stops fewer photons."""
     # One random byte per value picks the noise's quantile (as fast_normal does); the output for
     # every (level, byte) pair is a table of 256 x 256, so the image costs one draw and one lookup.
-    bits = np.frombuffer(rng.bytes(rgb.size), dtype=np.uint8).reshape(rgb.shape)
+    bits = random_bytes(rng, rgb.size).reshape(rgb.shape)
     index = np.ascontiguousarray(rgb).astype(np.uint16)
     index <<= 8
     index |= bits

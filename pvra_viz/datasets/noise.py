@@ -9,6 +9,7 @@ All draws come from the generator passed in, so a seed reproduces the same bytes
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import cv2
@@ -43,12 +44,26 @@ def normal_quantiles() -> np.ndarray:
     return _NORMAL_TABLE.reshape(-1)
 
 
+def random_bytes(rng, n: int) -> np.ndarray:
+    """(n,) uint8: ``rng.bytes(n)``, the same bytes and the same generator state after, at twice the
+    speed where that can be shown: numpy's ``Generator.bytes`` draws 32-bit words, each 64-bit
+    output of PCG64 giving its low then its high half, so when nothing is buffered and ``n`` is a
+    multiple of 8 the raw outputs' little-endian bytes are those bytes (tests check it, so a numpy
+    that draws them otherwise is caught). Anything else (another generator, an object with its own
+    ``bytes``) is asked for ``bytes(n)``."""
+    bg = getattr(rng, "bit_generator", None)
+    if (type(rng) is np.random.Generator and type(bg) is np.random.PCG64 and n > 0 and n % 8 == 0
+            and sys.byteorder == "little" and not bg.state["has_uint32"]):
+        return bg.random_raw(n // 8).view(np.uint8)
+    return np.frombuffer(rng.bytes(n), dtype=np.uint8)
+
+
 def fast_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     """Zero-mean unit-variance float32 noise: 8 random bits per value through the inverse normal CDF
     (256 levels, tails at 2.9 sigma) - several times faster than ``standard_normal`` for images,
     and as good for sensor noise."""
     n = int(np.prod(shape))
-    bits = np.frombuffer(rng.bytes(n), dtype=np.uint8).reshape(n, 1)
+    bits = random_bytes(rng, n).reshape(n, 1)
     return cv2.LUT(bits, _NORMAL_TABLE).reshape(shape)
 
 

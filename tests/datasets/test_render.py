@@ -153,3 +153,23 @@ def test_depth_edges_is_its_definition_window_by_window():
             expected[r, c] = (win.max() - win.min() > jump + 0.02 * z[r, c]) or (valid.any() and not valid.all())
     np.testing.assert_array_equal(depth_edges(z, jump), expected)
     assert expected[10, 20] and not expected[30, 40]  # the step's edge is one, the slope is not
+
+
+def test_random_bytes_are_the_generators_own_bytes_and_leave_it_where_bytes_would():
+    """The fast path draws the same bytes as ``Generator.bytes`` and leaves the same state, for any
+    length and after a half-used 32-bit word (where it must fall back); a numpy that draws bytes
+    otherwise fails here, not in a robustness table."""
+    from pvra_viz.datasets.noise import random_bytes
+
+    for n in (0, 8, 16, 24, 307200, 921600, 7, 13, 1001):
+        for prime in (None, "uint32", "double"):
+            a, b = np.random.default_rng(n + 1), np.random.default_rng(n + 1)
+            for g in (a, b):
+                if prime == "uint32":
+                    g.integers(0, 2 ** 32, dtype=np.uint32)  # leaves half a 64-bit output buffered
+                elif prime == "double":
+                    g.random()
+            expected = np.frombuffer(a.bytes(n), np.uint8)
+            np.testing.assert_array_equal(random_bytes(b, n), expected)
+            assert a.random() == b.random() and a.integers(0, 2 ** 32, dtype=np.uint32) == b.integers(
+                0, 2 ** 32, dtype=np.uint32)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pvra_viz.datasets.gt_info import DELTA_MM, ModelCaster, distance_image, pose_info, ray_norms
+from pvra_viz.datasets.gt_info import DELTA_MM, ModelCaster, distance_image, image_rays, pose_info
 
 TOLERANCE_MM = 10.0
 
@@ -85,7 +85,7 @@ def depth_cost_mm(caster: ModelCaster, T_cam_part: np.ndarray, K: np.ndarray, di
     u, v, depth_m = caster.render_depth(K, width, height, T_cam_part, pad=False, stride=stride)
     if not len(u):
         return None
-    dist_model = depth_m.astype(np.float64) * 1000.0 * ray_norms(K, u, v)
+    dist_model = depth_m.astype(np.float64) * 1000.0 * image_rays(K, width, height).norms[v, u]
     dist_observed = dist_observed_mm[v, u]
     observed = dist_observed > 0
     diff = dist_observed[observed] - dist_model[observed]  # > 0: the sensor sees behind the model

@@ -89,16 +89,58 @@ class ModelCaster:
             lo_u, lo_v = -(-lo_u // stride) * stride, -(-lo_v // stride) * stride  # up to the grid
             if lo_u > hi_u or lo_v > hi_v:
                 return empty
-        u, v = np.meshgrid(np.arange(lo_u, hi_u + 1, stride), np.arange(lo_v, hi_v + 1, stride))
-        u, v = u.ravel(), v.ravel()
-        d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.size)], 1)  # optical z = 1
+        if pad:
+            u, v = np.meshgrid(np.arange(lo_u, hi_u + 1, stride), np.arange(lo_v, hi_v + 1, stride))
+            u, v = u.ravel(), v.ravel()
+            d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.size)], 1)  # optical z = 1
+        else:  # the image's rays, made once per camera (Snap renders a hundred poses in one image)
+            d_cam = image_rays(K, width, height).directions[lo_v: hi_v + 1: stride, lo_u: hi_u + 1: stride]
+            box_width = d_cam.shape[1]
+            d_cam = d_cam.reshape(-1, 3)
         T_obj_cam = geometry.invert_T(T_cam_obj)
-        rays = np.empty((u.size, 6), np.float32)
+        rays = np.empty((len(d_cam), 6), np.float32)
         rays[:, :3] = T_obj_cam[:3, 3]
         rays[:, 3:] = d_cam @ T_obj_cam[:3, :3].T  # the ray parameter stays the optical depth
         t_hit = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
         hit = np.isfinite(t_hit) & (t_hit > 0)
-        return u[hit], v[hit], t_hit[hit].astype(np.float32)
+        if pad:
+            return u[hit], v[hit], t_hit[hit].astype(np.float32)
+        row, col = np.divmod(np.flatnonzero(hit), box_width)  # the pixels hit, from their place in the box
+        return lo_u + col * stride, lo_v + row * stride, t_hit[hit].astype(np.float32)
+
+
+@dataclass(frozen=True)
+class ImageRays:
+    """Per pixel of an image (pixel centres at integers): ``directions`` (H, W, 3), the ray at
+    optical depth 1 (``((u - cx) / fx, (v - cy) / fy, 1)``), and ``norms`` (H, W), its length (the
+    distance from the camera centre per unit of depth); float64, read-only."""
+
+    directions: np.ndarray
+    norms: np.ndarray
+
+
+_IMAGE_RAYS: dict[tuple, ImageRays] = {}
+_IMAGE_RAYS_KEPT = 4  # cameras (an image at 640x480 takes 9.8 MB)
+
+
+def image_rays(K: np.ndarray, width: int, height: int) -> ImageRays:
+    """The image's :class:`ImageRays`, made once per (K, size) and shared (by every thread: a race
+    makes them twice, with the same values)."""
+    K = np.asarray(K, float)
+    key = (K.tobytes(), int(width), int(height))
+    rays = _IMAGE_RAYS.get(key)
+    if rays is None:
+        u, v = np.arange(width)[None, :], np.arange(height)[:, None]
+        # The same float64 arithmetic, element for element, as render_depth's and ray_norms' own.
+        xn, yn = np.broadcast_arrays((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1])
+        directions = np.stack([xn, yn, np.ones(xn.shape)], -1)
+        norms = ray_norms(K, u, v)
+        directions.flags.writeable = norms.flags.writeable = False
+        rays = ImageRays(directions, norms)
+        if len(_IMAGE_RAYS) >= _IMAGE_RAYS_KEPT:
+            _IMAGE_RAYS.clear()
+        _IMAGE_RAYS[key] = rays
+    return rays
 
 
 def distance_image(depth: np.ndarray, K: np.ndarray, u0: int = 0, v0: int = 0) -> np.ndarray:

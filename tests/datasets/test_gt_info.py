@@ -182,6 +182,34 @@ def test_a_pose_cut_by_the_image_border_counts_its_pixels_outside():
     assert info.entry["bbox_visib"][0] == 0
 
 
+def test_the_images_render_is_the_canvas_render_cut_to_the_image_at_every_stride():
+    """render_depth on the image (Snap's, from rays made once per camera) gives the very pixels
+    and depths of the canvas render (rays made per pose) that lie in the image, on the stride's
+    grid; the cached rays are the image's and change with K."""
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    from pvra_viz.datasets.gt_info import image_rays
+
+    cube = trimesh.creation.box(extents=(0.05, 0.04, 0.03))
+    K = np.array([[200.0, 0, 80.5], [0, 210.0, 59.5], [0, 0, 1]])
+    caster = ModelCaster.of_mesh(cube)
+    for T in (geometry.make_T(np.eye(3), np.array([-0.16, 0.0, 0.4])),  # across the left border
+              geometry.make_T(Rotation.from_rotvec([0.5, 0.5, 0.0]).as_matrix(), np.array([0.01, 0.02, 0.3]))):
+        U, V, D = caster.render_depth(K, 160, 120, T)  # the canvas: 3 x the image
+        for stride in (1, 2, 3):
+            u, v, d = caster.render_depth(K, 160, 120, T, pad=False, stride=stride)
+            keep = (U >= 0) & (U < 160) & (V >= 0) & (V < 120) & (U % stride == 0) & (V % stride == 0)
+            assert len(u) > 30
+            np.testing.assert_array_equal(u, U[keep])
+            np.testing.assert_array_equal(v, V[keep])
+            np.testing.assert_array_equal(d, D[keep])
+    rays = image_rays(K, 160, 120)
+    np.testing.assert_allclose(rays.directions[59, 120], [(120 - 80.5) / 200.0, (59 - 59.5) / 210.0, 1.0])
+    np.testing.assert_allclose(rays.norms, np.linalg.norm(rays.directions, axis=-1))
+    assert image_rays(K * [[1.1], [1], [1]], 160, 120).directions[59, 120, 0] != rays.directions[59, 120, 0]
+
+
 # -- the command ------------------------------------------------------------------------------------
 
 def test_gt_info_writes_what_the_dataset_view_reads_and_never_replaces_foreign_files(nema17_bop, tmp_path):

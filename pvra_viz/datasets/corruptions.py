@@ -33,6 +33,7 @@ SEVERITIES = (1, 2, 3, 4, 5)
 REFERENCE_DEPTH_M = 0.5  # depth noise is stated at this distance (it grows with z^2)
 STEREO_BASELINE_M = 0.05  # a D435's
 EDGE_JUMP_M = 0.01  # a neighbour this much (+ 2 % of z) nearer or farther marks a depth discontinuity
+_K3 = np.ones((3, 3), np.uint8)
 
 
 class CorruptionError(ValueError):
@@ -159,31 +160,35 @@ def _edge_dropout(s: Sample, width_px: int, rng) -> Sample:
 
 
 def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
-    """On the 2-px band of each discontinuity, ``fraction`` of the pixels take a depth between the
-    near and the far side (a time-of-flight or stereo sensor averaging both)."""
+    """On the 2-px band of each depth jump (a 3x3 window whose measured depths span more than
+    EDGE_JUMP_M + 2 % of z: two surfaces), ``fraction`` of the pixels take a depth between the
+    near and the far side (a time-of-flight or stereo sensor averaging both). A hole is no jump:
+    beside a pixel without depth there is one surface, and nothing to average."""
     z = np.ascontiguousarray(s.depth_m, dtype=np.float32)
-    band = _band(depth_edges(z, EDGE_JUMP_M), 2) & (z > 0)
+    far3 = cv2.dilate(z, _K3)  # each 3x3 window's farthest depth (0: none measured)
+    measured = cv2.max(z, cv2.threshold(z, 0, 1e9, cv2.THRESH_BINARY_INV)[1])  # no depth -> 1e9
+    near3 = cv2.erode(measured, _K3)  # ... and its nearest measured one (1e9: none)
+    limit = np.multiply(z, np.float32(0.02))
+    limit += np.float32(EDGE_JUMP_M)
+    jump = np.subtract(far3, near3) > limit  # (a window with nothing measured: 0 - 1e9)
+    band = _band(jump, 2)
+    band &= z > 0
     idx = np.flatnonzero(band)  # draws for the band's pixels only, not for the frame
     idx = idx[rng.random(idx.size, dtype=np.float32) < np.float32(fraction)]
     a = rng.random(idx.size, dtype=np.float32)
+    out = z.copy()
     if not idx.size:
-        return with_changes(s, depth_m=z.copy())
-    # The far and near side: the largest depth and the smallest valid one in the pixel's 5x5
-    # window, by morphology on the chosen pixels' box (2 px wider: every window lies inside it).
+        return with_changes(s, depth_m=out)
+    # The far and near side: the 5x5 window's farthest and nearest measured depth, as the 3x3 of
+    # the 3x3 windows', on the chosen pixels' box (1 px wider: every window lies inside it).
     H, W = z.shape
     r, c = np.divmod(idx, W)
-    rows = slice(max(int(r.min()) - 2, 0), min(int(r.max()) + 3, H))
-    cols = slice(max(int(c.min()) - 2, 0), min(int(c.max()) + 3, W))
-    crop = np.ascontiguousarray(z[rows, cols])
-    at = (r - rows.start) * crop.shape[1] + (c - cols.start)
-    k = np.ones((5, 5), np.uint8)
-    flat_far = cv2.dilate(crop, k).reshape(-1)[at]
-    no_depth = cv2.threshold(crop, 0, 1e9, cv2.THRESH_BINARY_INV)[1]  # 1e9 where z <= 0, else 0
-    flat_near = cv2.erode(cv2.max(crop, no_depth), k).reshape(-1)[at]  # the nearest pixel with depth
-    out = z.copy()
-    flat_out = out.reshape(-1)
-    flat_near = np.where(flat_near > 1e8, flat_out[idx], flat_near)
-    flat_out[idx] = flat_near + a * (flat_far - flat_near)
+    rows = slice(max(int(r.min()) - 1, 0), min(int(r.max()) + 2, H))
+    cols = slice(max(int(c.min()) - 1, 0), min(int(c.max()) + 2, W))
+    at = (r - rows.start) * (cols.stop - cols.start) + (c - cols.start)
+    far = cv2.dilate(np.ascontiguousarray(far3[rows, cols]), _K3).reshape(-1)[at]
+    near = cv2.erode(np.ascontiguousarray(near3[rows, cols]), _K3).reshape(-1)[at]  # <= z: the pixel is measured
+    out.reshape(-1)[idx] = near + a * (far - near)
     return with_changes(s, depth_m=out)
 
 
@@ -455,7 +460,8 @@ CORRUPTIONS: dict[str, Corruption] = {c.name: c for c in (
     Corruption("edge_dropout", "depth sensor", (1, 2, 3, 4, 6), "px",
                "no depth within {level} px of a depth discontinuity (a jump > 1 cm + 2 % of z)", measure=_depth_only(_edge_dropout)),
     Corruption("flying_pixels", "depth sensor", (0.2, 0.4, 0.6, 0.8, 1.0), "",
-               "{level:.0%} of the pixels within 2 px of a discontinuity take a depth between its near and far side",
+               "{level:.0%} of the pixels within 2 px of a depth jump (> 1 cm + 2 % of z) take a depth between its near "
+               "and far side (not beside a hole: one surface there)",
                measure=_depth_only(_flying_pixels)),
     Corruption("holes_random", "depth sensor", (0.02, 0.05, 0.10, 0.20, 0.35), "",
                "{level:.0%} of the pixels lose their depth at random", measure=_depth_only(_holes_random)),

@@ -101,6 +101,23 @@ def test_flying_pixels_lie_between_the_near_and_the_far_side(kit):
     assert not moved[:, :100].any()  # far from any discontinuity nothing moves
 
 
+def test_flying_pixels_take_the_stated_share_of_a_jumps_band_and_none_beside_a_hole(kit):
+    """The 2-px band of the target's outline (its jump of 5 cm to the table) is the band: at
+    severity 3 about 60 % of it flies, each pixel between the 5x5 window's near and far side; a
+    hole in a sloping patch of the table is no jump, and the table around it keeps its depth."""
+    s = frame(kit)
+    s.depth_m[20:44, 30:54] += np.float32(0.0005) * np.arange(24, dtype=np.float32)  # a gentle slope, no jump
+    s.depth_m[30:34, 40:44] = 0  # with a hole in it, far from the target
+    inside = np.zeros((H, W), bool)
+    inside[BOX[0].start - 2: BOX[0].stop + 2, BOX[1].start - 2: BOX[1].stop + 2] = True
+    inside[BOX[0].start + 2: BOX[0].stop - 2, BOX[1].start + 2: BOX[1].stop - 2] = False  # the outline's 2-px band, both sides
+    out = corrupt(s, "flying_pixels", 3, seed=1)
+    moved = out.depth_m != s.depth_m
+    assert not (moved & ~inside).any()  # the hole's surroundings and everything else as measured
+    assert moved[inside].mean() == pytest.approx(get_corruption("flying_pixels").level(3), abs=0.05)
+    assert ((out.depth_m[moved] > TARGET_M) & (out.depth_m[moved] < TABLE_M)).mean() > 0.95
+
+
 def test_disparity_steps_grow_with_the_stated_disparity_step(kit):
     s = frame(kit, target=False)
     ramp = np.linspace(0.45, 0.55, W, dtype=np.float32)[None, :].repeat(H, 0)

@@ -26,14 +26,13 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from pvra_viz.datasets.noise import depth_edges, fast_normal, normal_quantiles, random_bytes
+from pvra_viz.datasets.noise import WINDOW_3X3, depth_edges, fast_normal, normal_quantiles, random_bytes
 from pvra_viz.datasets.sample import Sample, facing_at
 
 SEVERITIES = (1, 2, 3, 4, 5)
 REFERENCE_DEPTH_M = 0.5  # depth noise is stated at this distance (it grows with z^2)
 STEREO_BASELINE_M = 0.05  # a D435's
 EDGE_JUMP_M = 0.01  # a neighbour this much (+ 2 % of z) nearer or farther marks a depth discontinuity
-_K3 = np.ones((3, 3), np.uint8)
 
 
 class CorruptionError(ValueError):
@@ -165,9 +164,9 @@ def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
     near and the far side (a time-of-flight or stereo sensor averaging both). A hole is no jump:
     beside a pixel without depth there is one surface, and nothing to average."""
     z = np.ascontiguousarray(s.depth_m, dtype=np.float32)
-    far3 = cv2.dilate(z, _K3)  # each 3x3 window's farthest depth (0: none measured)
+    far3 = cv2.dilate(z, WINDOW_3X3)  # each 3x3 window's farthest depth (0: none measured)
     measured = cv2.max(z, cv2.threshold(z, 0, 1e9, cv2.THRESH_BINARY_INV)[1])  # no depth -> 1e9
-    near3 = cv2.erode(measured, _K3)  # ... and its nearest measured one (1e9: none)
+    near3 = cv2.erode(measured, WINDOW_3X3)  # ... and its nearest measured one (1e9: none)
     limit = np.multiply(z, np.float32(0.02))
     limit += np.float32(EDGE_JUMP_M)
     jump = np.subtract(far3, near3) > limit  # (a window with nothing measured: 0 - 1e9)
@@ -186,8 +185,8 @@ def _flying_pixels(s: Sample, fraction: float, rng) -> Sample:
     rows = slice(max(int(r.min()) - 1, 0), min(int(r.max()) + 2, H))
     cols = slice(max(int(c.min()) - 1, 0), min(int(c.max()) + 2, W))
     at = (r - rows.start) * (cols.stop - cols.start) + (c - cols.start)
-    far = cv2.dilate(np.ascontiguousarray(far3[rows, cols]), _K3).reshape(-1)[at]
-    near = cv2.erode(np.ascontiguousarray(near3[rows, cols]), _K3).reshape(-1)[at]  # <= z: the pixel is measured
+    far = cv2.dilate(np.ascontiguousarray(far3[rows, cols]), WINDOW_3X3).reshape(-1)[at]
+    near = cv2.erode(np.ascontiguousarray(near3[rows, cols]), WINDOW_3X3).reshape(-1)[at]  # <= z: the pixel is measured
     out.reshape(-1)[idx] = near + a * (far - near)
     return with_changes(s, depth_m=out)
 

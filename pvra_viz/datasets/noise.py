@@ -67,15 +67,15 @@ def fast_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     return cv2.LUT(bits, _NORMAL_TABLE).reshape(shape)
 
 
-_K3 = np.ones((3, 3), np.uint8)
+WINDOW_3X3 = np.ones((3, 3), np.uint8)  # a 3x3 window, as OpenCV's morphology takes it
 
 
 def depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
     """(H, W) bool: pixels whose 3x3 neighbourhood spans more than ``jump + 2 % of z`` in depth, or
     mixes pixels with and without depth (a discontinuity and the pixels on both sides of it)."""
     z = np.ascontiguousarray(depth, dtype=np.float32)
-    spread = cv2.dilate(z, _K3)
-    lo = cv2.erode(z, _K3)
+    spread = cv2.dilate(z, WINDOW_3X3)
+    lo = cv2.erode(z, WINDOW_3X3)
     # A window mixes pixels with depth (z > 0) and without where its largest depth is > 0 and its
     # smallest <= 0 (no separate morphology of a validity mask).
     edge = spread > 0

@@ -292,14 +292,13 @@ def _specular(s: Sample, fraction: float, rng) -> tuple[Sample, Paint | None]:
         # is: blend the highlights' box that much wider, blurred on a box twice as wide (so its
         # values are those of the blur of the whole parts' box: no window reaches its border).
         near, wide = _box(hit, GLOW_REACH_PX), _box(hit, 2 * GLOW_REACH_PX)
-        hit_f = hit[wide].astype(np.float32)
-        glow = cv2.GaussianBlur(hit_f, (2 * GLOW_REACH_PX + 1,) * 2, GLOW_SIGMA_PX)
-        glow = np.maximum(hit_f, glow)[_inside(near, wide)]
-        g = cv2.merge([glow, glow, glow])
+        lit = hit[wide].view(np.uint8) * np.uint8(255)
+        glow = cv2.max(lit, cv2.GaussianBlur(lit, (2 * GLOW_REACH_PX + 1,) * 2, GLOW_SIGMA_PX))[_inside(near, wide)]
+        # x (1 - g) + 255 g = x + g (255 - x), in 8 bits: the glow g as a weight of 255.
+        alpha = cv2.merge([glow, glow, glow])
         pixels = rgb[rows.start + near[0].start: rows.start + near[0].stop,
                      cols.start + near[1].start: cols.start + near[1].stop]  # a view: painted in place
-        blend = cv2.add(cv2.multiply(pixels.astype(np.float32), 1 - g), g * np.float32(255.0))
-        pixels[...] = np.clip(blend, 0, 255).astype(np.uint8)
+        pixels[...] = cv2.add(pixels, cv2.multiply(cv2.bitwise_not(pixels), alpha, scale=1 / 255.0))
         return rgb
 
     return with_changes(s, depth_m=depth.astype(np.float32, copy=False)), paint

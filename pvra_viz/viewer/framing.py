@@ -165,6 +165,14 @@ def _near(position, framing: Framing, tol_m: float) -> bool:
     return float(np.linalg.norm(np.asarray(position, float) - framing.position)) < tol_m
 
 
+def _at(camera, framing: Framing, tol_m: float) -> bool:
+    """The camera is at the framing: its position *and* the point it looks at. A position alone
+    misses a camera that landed rotated about the origin (the Annotate view's camera sits at the
+    frame's origin, which a rotation leaves where it is)."""
+    return _near(camera.position, framing, tol_m) and \
+        float(np.linalg.norm(np.asarray(camera.look_at, float) - framing.look_at)) < tol_m
+
+
 class CameraPlacer:
     """Puts a tab's camera where a view wants it and sees that the browser got there: one per
     tab, shared by every view (the last placement wins).
@@ -173,7 +181,8 @@ class CameraPlacer:
     it stands, while an up-direction change (each view switch sends one) takes effect a frame
     later: a camera sent with a switch lands rotated (seen: the position (x, y, z) reported back as
     (x, -z, y) after +z -> -y up), and stays there. So until the browser reports the placed
-    camera, a report from elsewhere sends it again, a few times at most (a report from before the
+    camera (its position and the point it looks at: a camera at the origin keeps its position when
+    it lands rotated), a report from elsewhere sends it again, a few times at most (a report from before the
     placement costs one). :meth:`reported` goes on the camera's ``on_update``, which runs on the
     browser's reports only."""
 
@@ -206,7 +215,7 @@ class CameraPlacer:
         f = self.framing
         if f is None or self._confirmed:
             return
-        if _near(camera.position, f, self.TOLERANCE_M):
+        if _at(camera, f, self.TOLERANCE_M):
             self._confirmed = True
         elif self._resends > 0:
             self._resends -= 1

@@ -88,8 +88,10 @@ class _Camera:
             self.sent.append(tuple(value))
         object.__setattr__(self, name, value)
 
-    def report(self, position) -> None:
+    def report(self, position, look_at=None) -> None:
         object.__setattr__(self, "position", tuple(position))
+        if look_at is not None:
+            object.__setattr__(self, "look_at", tuple(look_at))
 
 
 def test_the_placer_sends_again_until_the_browser_reports_the_placed_camera():
@@ -112,6 +114,25 @@ def test_the_placer_sends_again_until_the_browser_reports_the_placed_camera():
     camera.report((0.5, 0.5, 0.5))  # the user's orbit afterwards: never fought
     placer.reported(camera)
     assert len(camera.sent) == 2 and placer.confirmed(f)
+
+
+def test_a_camera_at_the_origin_that_landed_rotated_is_sent_again():
+    """The Annotate view puts the camera at the frame's origin looking down +z: the rotated landing
+    keeps the position (0, 0, 0), so only the point it looks at tells it (CI, 2026-12-23: a click
+    computed for the frame's camera fell 1967 px to the right)."""
+    from pvra_viz.viewer.framing import CameraPlacer, Framing
+
+    camera = _Camera()
+    placer = CameraPlacer(camera)
+    f = Framing.looking_at((0.0, 0.0, 0.0), (0.0, 0.0, 0.5), up=(0.0, -1.0, 0.0))
+    placer.place(f)
+    x, y, z = f.look_at
+    camera.report((0.0, 0.0, 0.0), look_at=(x, -z, y))  # (x, y, z) -> (x, -z, y), as seen
+    placer.reported(camera)
+    assert not placer.confirmed() and len(camera.sent) == 2 and np.allclose(camera.look_at, f.look_at)
+    camera.report((0.0, 0.0, 0.0), look_at=f.look_at)
+    placer.reported(camera)
+    assert placer.confirmed(f)
 
 
 def test_the_placer_gives_up_after_a_few_resends_and_a_new_placement_wins():

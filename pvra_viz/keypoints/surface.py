@@ -2,7 +2,8 @@
 
 Rays are intersected with every triangle in float64 (Moller-Trumbore, vectorised). For closest
 points, open3d's RaycastingScene (float32, BVH) gives a first answer that bounds the distance;
-the triangles within that bound are then tested exactly in float64. Every result lies on the
+the triangles within that bound are then tested exactly in float64 (without open3d: every
+triangle, exactly). Every result lies on the
 mesh to float64 precision and carries its face index and barycentric coordinates.
 """
 
@@ -105,7 +106,10 @@ class MeshSurface:
             return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
         if not np.all(np.isfinite(q)):
             raise ValueError("cannot find the surface point nearest to a NaN or infinite coordinate")
-        import open3d as o3d
+        try:
+            import open3d as o3d
+        except ImportError:  # a machine without open3d (a GPU image reading keypoint files to train)
+            return self._closest_exhaustive(q)
 
         with self._lock:
             ans = self._raycasting_scene().compute_closest_points(o3d.core.Tensor(q.astype(np.float32)))
@@ -125,6 +129,18 @@ class MeshSurface:
             j = int(np.argmin(cd))
             if cd[j] < dist[i]:
                 pts[i], bary[i], faces[i], dist[i] = cp[j], cb[j], cand[j], cd[j]
+        return pts, faces, bary, dist
+
+    def _closest_exhaustive(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`closest` by testing every triangle in float64 (the first of equally near ones):
+        the same points and distances, without open3d's first guess (about 1 ms a query per 1,000 triangles)."""
+        pts, faces = np.empty((len(q), 3)), np.empty(len(q), np.int64)
+        bary, dist = np.empty((len(q), 3)), np.empty(len(q))
+        for i in range(len(q)):
+            cp, cb = closest_on_triangles(np.broadcast_to(q[i], (len(self._tri), 3)), self._tri)
+            cd = np.linalg.norm(cp - q[i], axis=1)
+            j = int(np.argmin(cd))
+            pts[i], bary[i], faces[i], dist[i] = cp[j], cb[j], j, cd[j]
         return pts, faces, bary, dist
 
     def closest_point(self, point) -> SurfacePoint:

@@ -37,7 +37,7 @@ from pvra_viz.models.config import ModelConfig
 from pvra_viz.models.views import View, make_view
 
 FORMAT = "pvra-viz-prepared-views"
-VERSION = 1
+VERSION = 2  # 2: the table plane from numpy's MSAC, not open3d's RANSAC (other candidates: a new key)
 ROOT_MARKER = ".pvra-viz-cache.json"
 _MAGIC = b"PVRAVIEW"
 _ALIGN = 64

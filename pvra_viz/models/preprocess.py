@@ -2,8 +2,11 @@
 
 At N = 2048 points sampled uniformly from a table-top view, the target keeps only a handful of
 points (the table fills most of the image). So the dominant plane is found first (RANSAC,
-open3d's ``segment_plane``, on a few thousand pixels), and the N points are drawn from the pixels
+on a few thousand pixels), and the N points are drawn from the pixels
 off that plane; only when there are fewer than N of those is the rest filled with table pixels.
+The plane's RANSAC is numpy's (:func:`find_table_plane`): the network's data path needs numpy,
+OpenCV and torch alone, so it trains and predicts on a machine without open3d (a GPU image, where
+its 400 MB wheel cannot be carried), and gives the same bits on any number of threads.
 
 Two stages, so training can cache the first: :func:`candidates` (deterministic per view: plane,
 off-plane pixels with their xyz, normals and colours, the resized image) and :func:`draw` (which
@@ -18,7 +21,6 @@ import numpy as np
 
 from pvra_viz.datasets.sample import _ray_images, backproject, depth_normals
 from pvra_viz.models.config import ModelConfig
-from pvra_viz.open3d_threads import single_threaded
 
 
 @dataclass
@@ -39,24 +41,51 @@ class Candidates:
         return int(self.pixel.size)
 
 
-def find_table_plane(xyz: np.ndarray, distance_m: float, seed: int = 0) -> np.ndarray | None:
+def find_table_plane(xyz: np.ndarray, distance_m: float, seed: int = 0, iterations: int = 200) -> np.ndarray | None:
     """The dominant plane of ``xyz`` (RANSAC), oriented towards the camera; None if it holds
-    fewer than 15 % of the points (no table in view)."""
-    import open3d as o3d
+    fewer than 15 % of the points (no table in view).
 
+    ``iterations`` planes through 3 points drawn with ``seed``; the one whose points' distances,
+    capped at ``distance_m``, sum the least wins (MSAC), and is fitted again by least squares to the
+    points within ``distance_m`` of it (as open3d's ``segment_plane`` refits its inliers). All in
+    numpy: the same bits on any thread count. 4,000 points x 200 planes: about 1 ms, as open3d's."""
+    import cv2
+
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
     if len(xyz) < 50:
         return None
-    o3d.utility.random.seed(seed)  # segment_plane draws its hypotheses from open3d's global generator
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
-    # RANSAC's iterations run in parallel and the best of tied hypotheses depends on thread order:
-    # one thread makes the plane a function of the seed (training is reproducible; 4,000 points
-    # x 200 iterations take about a millisecond).
-    with single_threaded():
-        plane, inliers = pcd.segment_plane(distance_threshold=distance_m, ransac_n=3, num_iterations=200)
+    rng = np.random.default_rng(seed)
+    # Three distinct points per hypothesis: a second draw from the n - 1 others, a third from the n - 2.
+    n = len(xyz)
+    a = rng.integers(0, n, iterations)
+    b = (a + 1 + rng.integers(0, n - 1, iterations)) % n
+    c = rng.integers(0, n - 2, iterations)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    c = c + (c >= lo)
+    c = c + (c >= hi)
+    normal = np.cross(xyz[b] - xyz[a], xyz[c] - xyz[a])
+    length = np.linalg.norm(normal, axis=1)
+    ok = length > 1e-12  # three points on a line span no plane
+    if not ok.any():
+        return None
+    normal = normal[ok] / length[ok, None]
+    offset = -np.einsum("ij,ij->i", normal, xyz[a[ok]])
+    # Each plane's cost: its points' distances capped at distance_m (MSAC: the most points within
+    # it, then the closest), as (hypotheses, points) in float32 (a tenth of a micrometre at a
+    # metre). Homogeneous points, C-ordered (an F-ordered operand makes the product 20x slower),
+    # so one product gives n . p + d; then in place (OpenCV's cap: 5x numpy's minimum): 0.5 ms.
+    planes = np.hstack([normal, offset[:, None]]).astype(np.float32)
+    points = np.ascontiguousarray(np.vstack([xyz.T, np.ones((1, n))]), dtype=np.float32)
+    dist = planes @ points
+    np.abs(dist, out=dist)
+    cv2.threshold(dist, float(distance_m), 0.0, cv2.THRESH_TRUNC, dst=dist)
+    best = int(np.argmin(cv2.reduce(dist, 1, cv2.REDUCE_SUM)[:, 0]))  # ties: the first drawn
+    inliers = xyz[np.abs(xyz @ normal[best] + offset[best]) < distance_m]
     if len(inliers) < 0.15 * len(xyz):
         return None
-    plane = np.asarray(plane, np.float64)
-    plane /= np.linalg.norm(plane[:3])
+    centre = inliers.mean(axis=0)
+    normal_ls = np.linalg.svd(inliers - centre, full_matrices=False)[2][-1]  # least squares: the least-spread direction
+    plane = np.append(normal_ls, -normal_ls @ centre)
     return -plane if plane[3] < 0 else plane
 
 

@@ -70,6 +70,30 @@ def test_closest_points_match_brute_force_also_on_sliver_triangles(nema17):
     assert s.distance(on).max() < 1e-12
 
 
+def test_closest_points_without_open3d_are_the_same(nema17, monkeypatch):
+    """Where open3d cannot be imported (a training machine's image), every triangle is tested:
+    the same points and distances (a point on an edge may name the neighbouring face)."""
+    import builtins
+
+    mesh = nema17.parts["housing"].mesh
+    s = MeshSurface(mesh)
+    rng = np.random.default_rng(2)
+    q = mesh.bounds[0] + rng.uniform(-0.1, 1.1, (60, 3)) * (mesh.bounds[1] - mesh.bounds[0])
+    with_open3d = s.closest(q)
+    real_import = builtins.__import__
+
+    def no_open3d(name, *args, **kwargs):
+        if name.split(".")[0] == "open3d":
+            raise ImportError("No module named 'open3d' (blocked by the test)")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_open3d)
+    pts, faces, bary, dist = s.closest(q)
+    np.testing.assert_array_equal(dist, with_open3d[3])
+    np.testing.assert_allclose(pts, with_open3d[0], atol=1e-15)
+    np.testing.assert_allclose(s.point_at(faces, bary), pts, atol=1e-15)
+
+
 def test_closest_on_triangle_regions():
     tri = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]] * 4)
     q = np.array([[0.2, 0.2, 1.0],  # above the interior

@@ -12,7 +12,8 @@ here and travel with the wheel:
     #   run(command="bash bench/device_check.sh", carry=[".device"], timeout_s=480)
     .venv/bin/python bench/bench_device.py --data .device/views --devices cpu   # the same figures here, CPU only
 
-Figures (each device in its own process, after a warm-up; ``--devices cpu,cuda`` by default):
+Figures (each device in its own process, after a warm-up; ``--devices cpu,cuda`` by default where
+torch sees a GPU, else ``cpu``; views not staged yet are staged first):
 - evaluate_views_per_s_<device>: ``evaluate`` of the demo checkpoint on every staged view with
   ``batch=8``, the best of two runs (torch threads = the cores). ``evaluate_cuda_speedup``: cuda
   against cpu in the same run. Goal (issue 30): >= 10.
@@ -115,7 +116,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--stage", metavar="DIR", help="make the folder the device call carries, and stop")
     parser.add_argument("--data", default=str(ROOT / ".device" / "views"), help="the staged views")
-    parser.add_argument("--devices", default="cpu,cuda")
+    parser.add_argument("--devices", default=None, help="default: cpu,cuda where torch sees a GPU, else cpu")
     parser.add_argument("--iterations", type=int, default=300, help="training iterations on a GPU")
     parser.add_argument("--out", default=os.environ.get("OUT", "/tmp/pvra-bench-device"))
     parser.add_argument("--child-evaluate", nargs=2, metavar=("DATA", "DEVICE"), help=argparse.SUPPRESS)
@@ -128,8 +129,10 @@ def main() -> None:
         return
     import torch
 
-    devices = args.devices.split(",")
+    devices = (args.devices or ("cpu,cuda" if torch.cuda.is_available() else "cpu")).split(",")
     data, out = Path(args.data), Path(args.out)
+    if not (data / ".pvra-viz-synth.json").is_file():  # here (run_all.py): staged first; there it travels
+        stage(data.parent)
     out.mkdir(parents=True, exist_ok=True)
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
     emit("machine", os.cpu_count() or 1, "cores", torch=torch.__version__, gpu=gpu)

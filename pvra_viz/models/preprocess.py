@@ -48,9 +48,7 @@ def find_table_plane(xyz: np.ndarray, distance_m: float, seed: int = 0, iteratio
     ``iterations`` planes through 3 points drawn with ``seed``; the one whose points' distances,
     capped at ``distance_m``, sum the least wins (MSAC), and is fitted again by least squares to the
     points within ``distance_m`` of it (as open3d's ``segment_plane`` refits its inliers). All in
-    numpy: the same bits on any thread count. 4,000 points x 200 planes: about 1 ms, as open3d's."""
-    import cv2
-
+    numpy: the same bits on any thread count. 4,000 points x 200 planes: about 2 ms (open3d's: 1.3 ms)."""
     xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
     if len(xyz) < 50:
         return None
@@ -72,19 +70,22 @@ def find_table_plane(xyz: np.ndarray, distance_m: float, seed: int = 0, iteratio
     offset = -np.einsum("ij,ij->i", normal, xyz[a[ok]])
     # Each plane's cost: its points' distances capped at distance_m (MSAC: the most points within
     # it, then the closest), as (hypotheses, points) in float32 (a tenth of a micrometre at a
-    # metre). Homogeneous points, C-ordered (an F-ordered operand makes the product 20x slower),
-    # so one product gives n . p + d; then in place (OpenCV's cap: 5x numpy's minimum): 0.5 ms.
+    # metre); homogeneous points, so one product gives n . p + d. In numpy's own loops (einsum,
+    # not matmul; not OpenCV): OpenBLAS and OpenCV run work of this size on every core, and beside
+    # the thread that decodes the next view they spin (prepare --jobs 1: 9 s of system time in 15).
     planes = np.hstack([normal, offset[:, None]]).astype(np.float32)
     points = np.ascontiguousarray(np.vstack([xyz.T, np.ones((1, n))]), dtype=np.float32)
-    dist = planes @ points
+    dist = np.einsum("hc,cp->hp", planes, points)
     np.abs(dist, out=dist)
-    cv2.threshold(dist, float(distance_m), 0.0, cv2.THRESH_TRUNC, dst=dist)
-    best = int(np.argmin(cv2.reduce(dist, 1, cv2.REDUCE_SUM)[:, 0]))  # ties: the first drawn
-    inliers = xyz[np.abs(xyz @ normal[best] + offset[best]) < distance_m]
+    np.minimum(dist, np.full(n, distance_m, np.float32), out=dist)  # a row, not a scalar: 3x faster here
+    best = int(np.argmin(dist.sum(axis=1)))  # ties: the first drawn
+    inliers = xyz[np.abs(np.einsum("pc,c->p", xyz, normal[best]) + offset[best]) < distance_m]
     if len(inliers) < 0.15 * len(xyz):
         return None
     centre = inliers.mean(axis=0)
-    normal_ls = np.linalg.svd(inliers - centre, full_matrices=False)[2][-1]  # least squares: the least-spread direction
+    spread = inliers - centre
+    # Least squares: the direction of least spread, the eigenvector of the 3 x 3 scatter's smallest eigenvalue.
+    normal_ls = np.linalg.eigh(np.einsum("pi,pj->ij", spread, spread))[1][:, 0]
     plane = np.append(normal_ls, -normal_ls @ centre)
     return -plane if plane[3] < 0 else plane
 

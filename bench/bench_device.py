@@ -7,7 +7,7 @@ train, evaluate) needs trimesh alone of those (docs/models-and-training.md), so 
 here and travel with the wheel:
 
     echo /.device/ >> .git/info/exclude
-    .venv/bin/python bench/bench_device.py --stage .device        # here: 40 unseen views + the trimesh wheel (~45 MB)
+    .venv/bin/python bench/bench_device.py --stage .device        # here: 40 unseen views + the trimesh wheel (42 MB)
     # then one call of the device tool (a few minutes of work; the limit leaves room for a rerun):
     #   run(command="bash bench/device_check.sh", carry=[".device"], timeout_s=480)
     .venv/bin/python bench/bench_device.py --data .device/views --devices cpu   # the same figures here, CPU only
@@ -22,9 +22,9 @@ torch sees a GPU, else ``cpu``; views not staged yet are staged first):
 - train_views_per_s_<device>: ``pvra-viz train`` of a fresh ``small`` network on the staged
   views (batch 8; on cuda ``--precision bf16``, 4 loader workers, ``--iterations`` iterations; on
   cpu one epoch), from log.jsonl's last epoch. ``train_cuda_speedup``: their ratio.
-- cuda_checkpoint_scores_on_cpu: the checkpoint trained on cuda with bf16, evaluated on CPU:
-  the views it scored and the roles' SSA (the issue: "a checkpoint trained this way loads and
-  scores on CPU").
+- cuda_checkpoint_scores_on_cpu: the checkpoint trained on cuda with bf16, evaluated on CPU
+  (8 views): the views whose roles it scored and the views that failed with an error (the issue:
+  "a checkpoint trained this way loads and scores on CPU").
 """
 
 from __future__ import annotations

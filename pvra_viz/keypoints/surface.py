@@ -1,10 +1,10 @@
 """Exact surface queries on a triangle mesh: ray hits and nearest surface points. Metres.
 
 Rays are intersected with every triangle in float64 (Moller-Trumbore, vectorised). For closest
-points, open3d's RaycastingScene (float32, BVH) gives a first answer that bounds the distance;
-the triangles within that bound are then tested exactly in float64 (without open3d: every
-triangle, exactly). Every result lies on the
-mesh to float64 precision and carries its face index and barycentric coordinates.
+points, the nearest vertex bounds the distance and KD-trees of the vertices and face centroids
+(scipy's) find the triangles within that bound, which are tested exactly in float64. Every result lies on the mesh to float64 precision and
+carries its face index and barycentric coordinates. No open3d: a training machine reads the
+keypoint files without it, and without the 0.8 s its import costs at every start.
 """
 
 from __future__ import annotations
@@ -38,18 +38,8 @@ class MeshSurface:
         self._tri = self.vertices[self.faces]  # (F, 3, 3)
         self._lo = self._tri.min(axis=1)  # per-face bounding boxes, for exact closest points
         self._hi = self._tri.max(axis=1)
-        self._lock = threading.Lock()
-        self._scene = None
-
-    def _raycasting_scene(self):
-        if self._scene is None:
-            import open3d as o3d
-
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
-                                o3d.core.Tensor(self.faces.astype(np.uint32)))
-            self._scene = scene
-        return self._scene
+        self._lock = threading.Lock()  # guards the lazily built search trees
+        self._search = None
 
     # -- points from surface locations ---------------------------------------------------------
 
@@ -99,48 +89,47 @@ class MeshSurface:
 
     # -- closest points ------------------------------------------------------------------------
 
+    def _trees(self):
+        """KD-trees of the vertices and of the face centroids, and the largest centroid-to-vertex
+        distance (built on the first query; scipy's KD-tree, a few ms for 40k faces)."""
+        if self._search is None:
+            from scipy.spatial import cKDTree
+
+            with self._lock:
+                if self._search is None:
+                    centroids = self._tri.mean(axis=1)
+                    reach = float(np.linalg.norm(self._tri - centroids[:, None], axis=2).max())
+                    self._search = (cKDTree(self.vertices), cKDTree(centroids), reach)
+        return self._search
+
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Nearest surface points of (N, 3) queries: (points, faces, barycentrics, distances)."""
+        """Nearest surface points of (N, 3) queries: (points, faces, barycentrics, distances).
+
+        Exact in float64, and the first of equally near triangles. The nearest vertex bounds the
+        distance (vertices lie on the surface); a triangle that comes nearer has its centroid
+        within that bound plus the largest centroid-to-vertex distance, and its bounding box
+        within the bound. Those few triangles are tested exactly. No BVH to build and no open3d:
+        the keypoint files are read this way at every training start, on machines without it.
+        """
         q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if len(q) == 0:
             return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
         if not np.all(np.isfinite(q)):
             raise ValueError("cannot find the surface point nearest to a NaN or infinite coordinate")
-        try:
-            import open3d as o3d
-        except ImportError:  # a machine without open3d (a GPU image reading keypoint files to train)
-            return self._closest_exhaustive(q)
-
-        with self._lock:
-            ans = self._raycasting_scene().compute_closest_points(o3d.core.Tensor(q.astype(np.float32)))
-        faces = ans["primitive_ids"].numpy().astype(np.int64)
-        pts, bary = closest_on_triangles(q, self._tri[faces])
-        dist = np.linalg.norm(pts - q, axis=1)
-        # open3d searches in float32 and may return a neighbour of the nearest triangle (by
-        # microns, on sliver triangles). Its answer bounds the distance; every triangle whose
-        # bounding box is within that bound is then tested exactly in float64.
-        for i in range(len(q)):
-            lb = np.linalg.norm(np.maximum(np.maximum(self._lo - q[i], q[i] - self._hi), 0.0), axis=1)
-            cand = np.where(lb <= dist[i] + 1e-15)[0]
-            if len(cand) <= 1:
-                continue
-            cp, cb = closest_on_triangles(np.broadcast_to(q[i], (len(cand), 3)), self._tri[cand])
-            cd = np.linalg.norm(cp - q[i], axis=1)
-            j = int(np.argmin(cd))
-            if cd[j] < dist[i]:
-                pts[i], bary[i], faces[i], dist[i] = cp[j], cb[j], cand[j], cd[j]
-        return pts, faces, bary, dist
-
-    def _closest_exhaustive(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`closest` by testing every triangle in float64 (the first of equally near ones):
-        the same points and distances, without open3d's first guess (about 1 ms a query per 1,000 triangles)."""
+        vertex_tree, centroid_tree, reach = self._trees()
+        bound, _ = vertex_tree.query(q)
+        bound = bound * (1.0 + 1e-12) + 1e-15  # rounding must not drop the nearest triangle
+        near = centroid_tree.query_ball_point(q, bound + reach)
         pts, faces = np.empty((len(q), 3)), np.empty(len(q), np.int64)
         bary, dist = np.empty((len(q), 3)), np.empty(len(q))
         for i in range(len(q)):
-            cp, cb = closest_on_triangles(np.broadcast_to(q[i], (len(self._tri), 3)), self._tri)
+            cand = np.sort(np.asarray(near[i], dtype=np.int64))
+            lower = np.linalg.norm(np.maximum(np.maximum(self._lo[cand] - q[i], q[i] - self._hi[cand]), 0.0), axis=1)
+            cand = cand[lower <= bound[i]]
+            cp, cb = closest_on_triangles(np.broadcast_to(q[i], (len(cand), 3)), self._tri[cand])
             cd = np.linalg.norm(cp - q[i], axis=1)
             j = int(np.argmin(cd))
-            pts[i], bary[i], faces[i], dist[i] = cp[j], cb[j], j, cd[j]
+            pts[i], bary[i], faces[i], dist[i] = cp[j], cb[j], cand[j], cd[j]
         return pts, faces, bary, dist
 
     def closest_point(self, point) -> SurfacePoint:

@@ -70,28 +70,48 @@ def test_closest_points_match_brute_force_also_on_sliver_triangles(nema17):
     assert s.distance(on).max() < 1e-12
 
 
-def test_closest_points_without_open3d_are_the_same(nema17, monkeypatch):
-    """Where open3d cannot be imported (a training machine's image), every triangle is tested:
-    the same points and distances (a point on an edge may name the neighbouring face)."""
-    import builtins
-
+def test_closest_points_are_the_first_nearest_triangle_everywhere(nema17):
+    """On the housing (4,708 faces), for queries on the surface, near it and far outside its box,
+    closest() gives brute force's point, distance and face: the first of equally near triangles
+    (a point on an edge names the lower face index)."""
     mesh = nema17.parts["housing"].mesh
     s = MeshSurface(mesh)
     rng = np.random.default_rng(2)
-    q = mesh.bounds[0] + rng.uniform(-0.1, 1.1, (60, 3)) * (mesh.bounds[1] - mesh.bounds[0])
-    with_open3d = s.closest(q)
-    real_import = builtins.__import__
-
-    def no_open3d(name, *args, **kwargs):
-        if name.split(".")[0] == "open3d":
-            raise ImportError("No module named 'open3d' (blocked by the test)")
-        return real_import(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", no_open3d)
+    tri = np.asarray(mesh.vertices)[mesh.faces]
+    lo, hi = mesh.bounds
+    on_faces = rng.integers(0, len(tri), 40)
+    on = s.point_at(on_faces, rng.dirichlet([1, 1, 1], 40))
+    edges = 0.5 * (tri[on_faces, 0] + tri[on_faces, 1])  # on an edge: two faces are equally near
+    q = np.concatenate([on, on + rng.normal(0, 0.0005, on.shape), edges, np.asarray(mesh.vertices)[:20],
+                        lo + rng.uniform(-2.0, 3.0, (40, 3)) * (hi - lo)])
     pts, faces, bary, dist = s.closest(q)
-    np.testing.assert_array_equal(dist, with_open3d[3])
-    np.testing.assert_allclose(pts, with_open3d[0], atol=1e-15)
+    for i in range(len(q)):
+        cp, _ = closest_on_triangles(np.broadcast_to(q[i], (len(tri), 3)), tri)
+        d = np.linalg.norm(cp - q[i], axis=1)
+        assert dist[i] == d.min() and faces[i] == int(np.argmin(d)), (i, dist[i], d.min(), faces[i])
+        np.testing.assert_array_equal(pts[i], cp[faces[i]])
     np.testing.assert_allclose(s.point_at(faces, bary), pts, atol=1e-15)
+    assert dist[:40].max() < 1e-12
+
+
+def test_reading_keypoint_files_imports_no_open3d(tmp_path):
+    """A training machine's image has no open3d, and its import costs 0.8 s at every start:
+    reading a kit's keypoint files (which attaches each point to its mesh) must not import it."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    annotations = Path(__file__).resolve().parents[2] / "annotations"
+    code = (
+        "import sys\n"
+        "from pvra_viz.kits.catalog import load_kit\n"
+        "from pvra_viz.models.targets import load_kit_keypoints\n"
+        f"kp = load_kit_keypoints(load_kit('demo'), {str(annotations)!r}, 8)\n"
+        "print(len(kp.points), 'open3d' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["5", "False"], out.stdout
 
 
 def test_closest_on_triangle_regions():

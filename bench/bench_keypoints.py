@@ -72,7 +72,7 @@ def main() -> None:
          "ms", mesh=label, what="30k surface samples + FPS + face/barycentrics")
 
     surface = MeshSurface(part.mesh)
-    surface.closest(pts[:1])  # build the BVH once, as the app does on first use
+    surface.closest(pts[:1])  # build the KD-trees once, as the app does on first use
     centre = (part.bbox_min + part.bbox_max) / 2
     origin = centre + np.array([0.09, -0.11, 0.09])
     emit("ray_hit_click", median_ms(lambda: surface.cast_ray(origin, centre - origin), args.repeats), "ms",

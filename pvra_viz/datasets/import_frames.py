@@ -135,6 +135,60 @@ def _read_pair(frame: Frame, width: int, height: int) -> np.ndarray:
     return depth
 
 
+def _split_name(split: str) -> str:
+    from pvra_viz.io import UnsafePathError, check_name
+
+    try:
+        return check_name(split, "--split")
+    except UnsafePathError as e:
+        raise DatasetError(f"{e}. Nothing was changed.") from None
+
+
+def _check_same_camera(out: Path, width: int, height: int) -> None:
+    try:
+        camera_now = files.read_json(out / "camera.json", "camera file")
+    except SampleError as e:
+        raise DatasetError(f"{e}; it was written by the first import into {out}. Nothing was changed.") from None
+    if not isinstance(camera_now, dict) or [camera_now.get(k) for k in ("width", "height")] != [width, height]:
+        got = f"{camera_now.get('width')}x{camera_now.get('height')}" if isinstance(camera_now, dict) else "not an object"
+        raise DatasetError(f"{out / 'camera.json'}: the folder's camera is {got}, these frames {width}x{height}: "
+                           "import them into another folder. Nothing was changed.")
+
+
+def _check_same_kit(out: Path, kit) -> None:
+    """Every scene of one output shares its kit.json and models/ (the obj ids): a later import with
+    another kit would silently renumber the parts of the scenes annotated before."""
+    from pvra_viz.datasets.bop import KIT_FILE, bop_obj_ids
+
+    path = out / KIT_FILE
+    if not path.is_file():
+        return
+    try:
+        spec = files.read_json(path, "kit file")
+        had = (spec["name"], {p["name"]: int(p["obj_id"]) for p in spec["parts"]})
+    except (SampleError, KeyError, TypeError, ValueError) as e:
+        raise DatasetError(f"{path}: cannot read the kit the first import wrote ({e}). Nothing was changed.") from None
+    now = (kit.name, {name: int(oid) for name, oid in bop_obj_ids(kit).items()})
+    if had != now:
+        raise DatasetError(f"{path}: {out} was imported with kit '{had[0]}' (parts {', '.join(had[1])}), not "
+                           f"kit '{now[0]}' (parts {', '.join(now[1])}): import these frames into another folder. "
+                           "Nothing was changed.")
+
+
+def _check_only_imported(out: Path, scene: Path) -> None:
+    """--overwrite replaces the frames an import wrote; a scene that holds more (poses annotated
+    since, gt-info's masks, a draft) is refused, so that an import never deletes a user's work."""
+    from pvra_viz import manifest
+
+    rels = [p.relative_to(out).as_posix() for p in sorted(scene.rglob("*")) if p.is_file()]
+    theirs = manifest.foreign_files(out, "import-frames", rels)
+    if theirs:
+        shown = ", ".join(r.split("/", 2)[-1] for r in theirs[:4]) + (f" and {len(theirs) - 4} more" if len(theirs) > 4 else "")
+        raise DatasetError(f"{scene}: holds files import-frames did not write or that changed since ({shown}): "
+                           "annotations or masks made on these frames. --overwrite would delete them; move the "
+                           "scene aside first, or import into another --split or folder. Nothing was changed.")
+
+
 def import_frames(folder: Path, camera: Path, out: Path, kit, step: int, split: str = "train",
                   depth_scale: float | None = None, overwrite: bool = False) -> ImportResult:
     """Import a recording folder as scene ``step`` of the BOP dataset ``out`` (new, or a previous
@@ -144,6 +198,7 @@ def import_frames(folder: Path, camera: Path, out: Path, kit, step: int, split: 
 
     if step not in range(1, kit.n_steps + 1):
         raise DatasetError(f"--step {step}: kit '{kit.name}' has assembly steps 1..{kit.n_steps}")
+    _split_name(split)
     frames = find_frames(folder)
     K, width, height, scale = read_camera(camera)
     if depth_scale is not None:
@@ -171,12 +226,13 @@ def import_frames(folder: Path, camera: Path, out: Path, kit, step: int, split: 
         if scene.exists() and not overwrite:
             raise DatasetError(f"{scene}: step {step} was imported already; pass --overwrite to import it again. "
                                "Nothing was changed.")
-        camera_now = json.loads((out / "camera.json").read_text())
-        if [camera_now.get(k) for k in ("width", "height")] != [width, height]:
-            raise DatasetError(f"{out}: its camera is {camera_now.get('width')}x{camera_now.get('height')}, these "
-                               f"frames {width}x{height}: import them into another folder")
-    if scene.exists():
-        shutil.rmtree(scene)
+        _check_same_camera(out, width, height)
+        _check_same_kit(out, kit)
+        if scene.exists():
+            _check_only_imported(out, scene)
+    staging = scene.parent / f".{scene.name}.importing"  # the new scene, renamed into place when complete
+    if staging.exists():
+        shutil.rmtree(staging)  # a stopped import's
     BopWriter(out, kit, depth_scale=scale, split=split)  # models/, kit.json
     files.write_json(out / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": scale,
                                            "fx": float(K[0, 0]), "fy": float(K[1, 1]), "height": height,
@@ -185,15 +241,24 @@ def import_frames(folder: Path, camera: Path, out: Path, kit, step: int, split: 
     for im, frame in enumerate(f for f in frames if f.stem in depths):
         ext = frame.colour.suffix.lower().replace(".jpeg", ".jpg")
         for rel, source in ((f"rgb/{im:06d}{ext}", frame.colour), (f"depth/{im:06d}.png", frame.depth)):
-            files.write_bytes(scene / rel, source.read_bytes())
+            files.write_bytes(staging / rel, source.read_bytes())
             written.append(f"{split}/{step:06d}/{rel}")
         cameras[str(im)] = {"cam_K": [float(x) for x in K.reshape(-1)], "depth_scale": scale}
         origins[str(im)] = {"colour": str(frame.colour.resolve()), "depth": str(frame.depth.resolve())}
     from pvra_viz.datasets.bop import save_bop_json
 
-    save_bop_json(scene / "scene_camera.json", cameras)
-    save_bop_json(scene / "scene_gt.json", {})
-    files.write_json(scene / "frames.json", {"source": str(Path(folder).resolve()), "step": step, "images": origins})
+    save_bop_json(staging / "scene_camera.json", cameras)
+    save_bop_json(staging / "scene_gt.json", {})
+    files.write_json(staging / "frames.json", {"source": str(Path(folder).resolve()), "step": step, "images": origins})
+    if scene.exists():  # --overwrite of a scene that holds only what the last import wrote
+        old = scene.parent / f".{scene.name}.replaced"
+        if old.exists():
+            shutil.rmtree(old)
+        scene.rename(old)
+        staging.rename(scene)
+        shutil.rmtree(old)
+    else:
+        staging.rename(scene)
     # Only what it wrote is listed: gt-info's masks and the annotations added later are not its.
     written += [f"{split}/{step:06d}/{name}" for name in ("scene_camera.json", "scene_gt.json", "frames.json")]
     written += ["camera.json", "kit.json", *(p.relative_to(out).as_posix() for p in (out / "models").iterdir())]

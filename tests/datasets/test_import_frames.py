@@ -121,3 +121,47 @@ def test_bad_intrinsics_and_sizes_are_named(recording, tmp_path):
              "--step", 3, "--out", tmp_path / "out_sizes")
     assert r.returncode == 1 and "frame_2.png is 80x60" in r.stderr
     assert json.loads(r.stdout.strip().splitlines()[-1])["frames"] == 2
+
+
+def test_an_import_never_deletes_annotations_nor_writes_outside_its_folder(recording, tmp_path):
+    def imp(*extra, out=tmp_path / "captured", spec=recording["spec"]):
+        return _run("import-frames", recording["folder"], "--camera", recording["camera"], "--kit", spec,
+                    "--step", 3, "--out", out, *extra)
+
+    out = tmp_path / "captured"
+    assert imp().returncode == 0
+    scene = out / "train" / "000003"
+    # --overwrite of a scene as it was imported: imported again.
+    (recording["folder"] / "rgb" / "frame_3.png").unlink()
+    r = imp("--overwrite")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (scene / "rgb").iterdir()) == ["000000.png", "000001.png"]
+    assert not list(scene.parent.glob(".*"))  # no staging folder left beside it
+    # Poses saved on it since: --overwrite is refused, and they stay.
+    poses = (recording["scene"] / "scene_gt.json").read_bytes()
+    (scene / "scene_gt.json").write_bytes(poses)
+    r = imp("--overwrite")
+    assert r.returncode == 2 and "scene_gt.json" in r.stderr and "Nothing was changed" in r.stderr, r.stderr
+    assert (scene / "scene_gt.json").read_bytes() == poses
+
+    # A split that is a path: refused before anything is read or written.
+    r = imp("--split", "../elsewhere", out=tmp_path / "other")
+    assert r.returncode == 2 and "--split '../elsewhere'" in r.stderr, r.stderr
+    assert not (tmp_path / "elsewhere").exists() and not (tmp_path / "other").exists()
+
+    # Another kit into the same folder would renumber the parts of the scenes annotated before.
+    spec = json.loads(recording["spec"].read_text())
+    spec["name"] = "another_kit"
+    shutil.copytree(recording["spec"].parent / "models", tmp_path / "kit2" / "models")
+    (tmp_path / "kit2" / "kit.json").write_text(json.dumps(spec))
+    kit_before = (out / "kit.json").read_bytes()
+    r = _run("import-frames", recording["folder"], "--camera", recording["camera"], "--kit",
+             tmp_path / "kit2" / "kit.json", "--step", 2, "--out", out)
+    assert r.returncode == 2 and "another_kit" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert (out / "kit.json").read_bytes() == kit_before and not (out / "train" / "000002").exists()
+
+    # The folder's camera file damaged: named, one line.
+    (out / "camera.json").write_text("{not json")
+    r = _run("import-frames", recording["folder"], "--camera", recording["camera"], "--kit", recording["spec"],
+             "--step", 2, "--out", out)
+    assert r.returncode == 2 and "camera.json" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

@@ -99,7 +99,10 @@ class MeshSurface:
                 if self._search is None:
                     centroids = self._tri.mean(axis=1)
                     reach = float(np.linalg.norm(self._tri - centroids[:, None], axis=2).max())
-                    self._search = (cKDTree(self.vertices), cKDTree(centroids), reach)
+                    # Only the vertices of faces lie on the surface (a mesh built with
+                    # process=False may keep stray ones, which would bound the distance wrongly).
+                    on_surface = self.vertices[np.unique(self.faces)]
+                    self._search = (cKDTree(on_surface), cKDTree(centroids), reach)
         return self._search
 
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -118,14 +121,19 @@ class MeshSurface:
             raise ValueError("cannot find the surface point nearest to a NaN or infinite coordinate")
         vertex_tree, centroid_tree, reach = self._trees()
         bound, _ = vertex_tree.query(q)
-        bound = bound * (1.0 + 1e-12) + 1e-15  # rounding must not drop the nearest triangle
-        near = centroid_tree.query_ball_point(q, bound + reach)
+        # Rounding (the trees', the norms') must not drop the nearest triangle: generous margins,
+        # which cost a few more candidates and never a wrong answer.
+        scale = np.abs(q).max(axis=1) + float(np.abs(self.vertices).max())
+        bound = bound * (1.0 + 1e-9) + 1e-12 * scale
+        near = centroid_tree.query_ball_point(q, (bound + reach) * (1.0 + 1e-9) + 1e-12 * scale)
         pts, faces = np.empty((len(q), 3)), np.empty(len(q), np.int64)
         bary, dist = np.empty((len(q), 3)), np.empty(len(q))
         for i in range(len(q)):
             cand = np.sort(np.asarray(near[i], dtype=np.int64))
             lower = np.linalg.norm(np.maximum(np.maximum(self._lo[cand] - q[i], q[i] - self._hi[cand]), 0.0), axis=1)
             cand = cand[lower <= bound[i]]
+            if not len(cand):  # cannot happen but by rounding beyond the margins: every triangle
+                cand = np.arange(len(self._tri))
             cp, cb = closest_on_triangles(np.broadcast_to(q[i], (len(cand), 3)), self._tri[cand])
             cd = np.linalg.norm(cp - q[i], axis=1)
             j = int(np.argmin(cd))

@@ -123,3 +123,25 @@ def test_closest_on_triangle_regions():
     p, b = closest_on_triangles(q, tri)
     np.testing.assert_allclose(p, [[0.2, 0.2, 0], [0, 0, 0], [0.5, 0, 0], [0.5, 0.5, 0]], atol=1e-15)
     np.testing.assert_allclose(b.sum(1), 1)
+
+
+def test_closest_points_on_large_triangles_and_with_stray_vertices():
+    """A mesh left in mm (triangles of 10-1000 units) with queries on its vertices, and a mesh
+    holding a vertex no face uses (trimesh keeps it with process=False): still brute force's answer."""
+    rng = np.random.default_rng(5)
+    for scale in (10.0, 100.0, 1000.0):
+        for _ in range(50):
+            tri = rng.normal(0, scale, (1, 3, 3))
+            s = MeshSurface(trimesh.Trimesh(tri[0], [[0, 1, 2]], process=False))
+            pts, faces, _, dist = s.closest(tri[0])  # each vertex
+            assert np.all(faces == 0) and dist.max() <= 1e-9 * scale
+    vertices = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [3, 0, 1], [3, 1, 1], [0.5, 0, 0.2]])
+    mesh = trimesh.Trimesh(vertices, [[0, 1, 2], [1, 3, 4]], process=False)  # vertex 5: stray
+    s = MeshSurface(mesh)
+    q = np.array([[0.5, 0.0, 0.25], [0.5, 0.1, 0.2], [2.0, 0.5, 2.0]])
+    pts, faces, _, dist = s.closest(q)
+    tri = vertices[mesh.faces]
+    for i in range(len(q)):
+        cp, _ = closest_on_triangles(np.broadcast_to(q[i], (2, 3)), tri)
+        d = np.linalg.norm(cp - q[i], axis=1)
+        assert dist[i] == d.min() and faces[i] == int(np.argmin(d))

@@ -223,6 +223,9 @@ class PoseStore:
     def _step(self, scene: Path, back: bool) -> Edit | None:
         scene = scene.resolve()
         with self.lock:
+            known = self.get(scene)
+            if not (known.undo if back else known.redo):
+                return None  # nothing to take back: no new draft (it would make the other app's edit stale)
             with self._draft_guard(scene) as annotation:
                 source, target = (annotation.undo, annotation.redo) if back else (annotation.redo, annotation.undo)
                 if not source:
@@ -279,8 +282,17 @@ class PoseStore:
 
         scene = Path(scene).resolve()
         ids = bop_obj_ids(kit)
-        with self.lock:
+        with self.lock, file_lock(scene / DRAFT_NAME):
             annotation = self.get(scene, kit)
+            # Another app's edits since this one read the scene: saving this state would write over
+            # the poses it saved. Its draft is adopted (shown) and nothing is written.
+            on_disk = self._disk_generation(scene / DRAFT_NAME)
+            if on_disk is not None and on_disk != annotation.generation:
+                adopted = self._read_draft(scene)
+                if adopted is not None:
+                    self._scenes[scene] = adopted
+                raise StaleDraftError(f"{scene / DRAFT_NAME}: another app changed this scene's annotation since "
+                                      "this one read it; its poses are shown now and nothing was saved")
             gt, provenance = {}, {}
             for im, poses in sorted(annotation.frames.items()):
                 gt[str(im)] = []

@@ -22,7 +22,6 @@ frame's error: listed, left out, the others imported.
 
 from __future__ import annotations
 
-import json
 import math
 import re
 import shutil

@@ -80,3 +80,33 @@ def test_an_unreadable_draft_is_kept_aside_and_named(scene, nema17_kit):
     assert annotation.pose(0, "housing").source == "loaded"
     assert any("could not be read" in n and "unreadable" in n for n in store.notes[scene.resolve()])
     assert any(p.name.startswith(DRAFT_NAME + ".unreadable-") for p in scene.iterdir())
+
+
+def test_a_stale_app_cannot_save_over_the_poses_another_app_saved(scene, nema17_kit):
+    import json
+
+    from pvra_viz.datasets.bop import bop_obj_ids
+
+    a, b = PoseStore(), PoseStore()
+    a.get(scene, nema17_kit)
+    b.get(scene, nema17_kit)
+    b.set_pose(scene, 0, "housing", _T(0.2))
+    written = b.save(scene, nema17_kit)
+    saved = written.read_bytes()
+    with pytest.raises(StaleDraftError, match="nothing was saved"):
+        a.save(scene, nema17_kit)  # a never saw b's edit: its empty state would have replaced it
+    assert written.read_bytes() == saved
+    assert np.allclose(a.get(scene).pose(0, "housing").T, _T(0.2))  # a shows b's work now ...
+    assert a.save(scene, nema17_kit) == written  # ... and saving it saves b's poses, as they were
+    assert written.read_bytes() == saved
+    housing = {e["obj_id"]: e for e in json.loads(saved)["0"]}[bop_obj_ids(nema17_kit)["housing"]]
+    assert np.allclose(housing["cam_t_m2c"], _T(0.2)[:3, 3] * 1000.0)
+
+
+def test_an_undo_with_nothing_to_undo_leaves_the_other_app_free_to_edit(scene, nema17_kit):
+    a, b = PoseStore(), PoseStore()
+    a.get(scene, nema17_kit)
+    b.get(scene, nema17_kit)
+    assert a.undo(scene) is None and a.redo(scene) is None
+    b.set_pose(scene, 1, "cover", _T(0.3))  # no StaleDraftError: a changed nothing
+    assert np.allclose(PoseStore().get(scene).pose(1, "cover").T, _T(0.3))

@@ -196,3 +196,36 @@ def test_from_the_previous_frame_snaps_each_part_with_the_others_placed(app, mov
             done_here = {p: T for p, _, T in seen[:k]}
             for other, T_other in placed.items():
                 np.testing.assert_array_equal(T_other, done_here.get(other, truth[first][other]))
+
+
+def test_a_snap_lands_on_its_image_when_the_view_moves_on_meanwhile(app, moving_camera, tmp_path):  # noqa: F811
+    """Snap runs on one of viser's threads for about a second; the Image slider moved meanwhile
+    must not put the result on the image shown by then."""
+    from tests.annotation.capture import unannotated_copy
+
+    step = 3
+    root, truth = unannotated_copy(moving_camera, tmp_path, step, drop_camera_poses=True)
+    viewer = app(annotate_data=root)
+    with _annotate_view(viewer, step) as panel:
+        first = panel.frame.image
+        part, T = next(iter(truth[first].items()))
+        T_drop = T.copy()
+        T_drop[:3, 3] += [0.004, -0.003, 0.002]
+        viewer.poses.set_pose(panel.frame.scene, first, part, T_drop, "manual")
+        snapper = panel.snapper()
+        real_snap = snapper.snap
+
+        def slow_snap(*args, **kw):
+            result = real_snap(*args, **kw)
+            panel.show(step, 1)  # the user moved on while it ran
+            return result
+
+        snapper.snap = slow_snap
+        try:
+            assert panel.snap(part)
+        finally:
+            snapper.snap = real_snap
+        assert panel.frame.image != first
+        annotation = viewer.poses.get(panel.frame.scene)
+        assert annotation.pose(first, part).source == "snapped"
+        assert annotation.pose(panel.frame.image, part) is None  # nothing put on the image shown

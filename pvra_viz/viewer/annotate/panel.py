@@ -227,9 +227,11 @@ class AnnotatePanel:
             if self.frame is not None and Path(scene) == self.frame.scene.resolve() and image == self.frame.image:
                 self._redraw()
 
-    def poses(self) -> dict[str, np.ndarray]:
-        annotation = self.app.poses.get(self.frame.scene)
-        return {part: entry.T for part, entry in annotation.frames.get(self.frame.image, {}).items()}
+    def poses(self, frame=None) -> dict[str, np.ndarray]:
+        """The poses of ``frame``'s image (default: the image shown)."""
+        frame = frame or self.frame
+        annotation = self.app.poses.get(frame.scene)
+        return {part: entry.T for part, entry in annotation.frames.get(frame.image, {}).items()}
 
     def _redraw(self) -> None:
         from pvra_viz.annotation.quality import depth_agreement
@@ -319,7 +321,8 @@ class AnnotatePanel:
 
     def _gizmo_moved(self, phase: str) -> None:
         """While dragging the part follows the gizmo; the drag's end is one edit."""
-        if getattr(self, "_gizmo_syncing", False) or self.frame is None:
+        frame = self.frame
+        if getattr(self, "_gizmo_syncing", False) or frame is None:
             return
         from scipy.spatial.transform import Rotation
 
@@ -330,14 +333,18 @@ class AnnotatePanel:
             if part in self.meshes:
                 draw.set_pose(self.meshes[part], T)
             return
-        self._set(part, T, "manual")
+        self._set(part, T, "manual", frame=frame)
 
     # -- edits ------------------------------------------------------------------------------------------
-    def _set(self, part: str, T: np.ndarray, source: str, quality=None) -> bool:
+    def _set(self, part: str, T: np.ndarray, source: str, quality=None, frame=None) -> bool:
+        """One edit of ``frame``'s image (default: the image shown). Callbacks run on viser's
+        threads: one that took a second (a snap) passes the frame it started on, so that moving the
+        Image slider meanwhile cannot put the result on another image."""
         from pvra_viz.annotation.pose_store import PoseEditError
 
+        frame = frame or self.frame
         try:
-            self.app.poses.set_pose(self.frame.scene, self.frame.image, part, T, source,
+            self.app.poses.set_pose(frame.scene, frame.image, part, T, source,
                                     residual_mm=getattr(quality, "residual_mm", None),
                                     agreement=getattr(quality, "agreement", None))
         except PoseEditError as e:  # StaleDraftError: another app's work is shown now
@@ -398,7 +405,7 @@ class AnnotatePanel:
         centre = model.mesh.bounding_box.centroid
         ray = point_cam / np.linalg.norm(point_cam)
         target = point_cam + ray * model.diameter_m / 4  # the surface seen is the front of the part
-        return self._set(part, geometry.make_T(R, target - R @ centre), "manual")
+        return self._set(part, geometry.make_T(R, target - R @ centre), "manual", frame=f)
 
     def snapper(self):
         if self._snapper is None:
@@ -408,61 +415,65 @@ class AnnotatePanel:
         return self._snapper
 
     def snap(self, part: str) -> bool:
-        T = self.poses().get(part) if self.frame is not None else None
+        frame = self.frame
+        T = self.poses(frame).get(part) if frame is not None else None
         if T is None:
             self.session.notify("Nothing to snap", f"place {part} first (Place on click)", error=True)
             return False
         # The parts placed already keep their points: the part snapped is not pulled into them
         # (a sun gear dropped beside the motor it sits on; 86 % -> 89.5 % of drops recovered).
-        placed = {name: T_other for name, T_other in self.poses().items() if name != part}
-        result = self.snapper().snap(self.frame, part, T, placed=placed)
+        placed = {name: T_other for name, T_other in self.poses(frame).items() if name != part}
+        result = self.snapper().snap(frame, part, T, placed=placed)
         if not result.kept:
             self.session.notify("Snap", f"{part}: {result.note}", error=not result.note.startswith("not moved"))
             return False
         self.session.notify("Snapped", f"{part}: {result.note}")
-        return self._set(part, result.T_cam_part, "snapped", self._quality_of(part, result.T_cam_part))
+        return self._set(part, result.T_cam_part, "snapped", self._quality_of(part, result.T_cam_part, frame), frame)
 
-    def _quality_of(self, part: str, T: np.ndarray):
+    def _quality_of(self, part: str, T: np.ndarray, frame):
         from pvra_viz.annotation.quality import depth_agreement
         from pvra_viz.datasets.gt_info import ModelCaster
 
         caster = self._casters.setdefault(part, ModelCaster.of_mesh(self.recording.kit.parts[part].mesh))
-        return depth_agreement(caster, T, self.frame.K, self.frame.depth_m)
+        return depth_agreement(caster, T, frame.K, frame.depth_m)
 
     def place_assembled(self) -> bool:
         from pvra_viz.annotation.assembly import snap_assembled
 
-        if self.frame is None:
+        frame = self.frame
+        if frame is None:
             return False
-        st = self.recording.kit.step(self.frame.step)
-        T_base = self.poses().get(st.base)
+        st = self.recording.kit.step(frame.step)
+        T_base = self.poses(frame).get(st.base)
         if T_base is None:
             self.session.notify("Place the base first", f"{st.base} is the base of step {st.step}", error=True)
             return False
-        result = snap_assembled(self.snapper(), self.frame, self.frame.step, T_base)
+        result = snap_assembled(self.snapper(), frame, frame.step, T_base)
         for name, T in result.poses.items():
-            if not self._set(name, T, "placed", self._quality_of(name, T)):
+            if not self._set(name, T, "placed", self._quality_of(name, T, frame), frame):
                 return False
         self.session.notify("Placed on the base", f"{', '.join(result.poses)}: {result.group.note}")
         return True
 
     def from_previous(self) -> bool:
         """Every part of the previous image, at its pose there, snapped here (tracking)."""
-        if self.frame is None:
+        frame = self.frame
+        if frame is None:
             return False
-        images = self.recording.images[self.frame.step]
-        k = images.index(self.frame.image)
+        images = self.recording.images[frame.step]
+        k = images.index(frame.image)
         if k == 0:
             self.session.notify("No previous frame", "this is the scene's first image", error=True)
             return False
-        previous = self.app.poses.get(self.frame.scene).frames.get(images[k - 1], {})
+        previous = self.app.poses.get(frame.scene).frames.get(images[k - 1], {})
         snapped: dict[str, np.ndarray] = {}
         for name, entry in previous.items():
             # The others where they are (snapped here already, or as they were): their points are theirs.
             placed = {other: snapped.get(other, e.T) for other, e in previous.items() if other != name}
-            result = self.snapper().snap(self.frame, name, entry.T, placed=placed)
+            result = self.snapper().snap(frame, name, entry.T, placed=placed)
             snapped[name] = result.T_cam_part
-            if not self._set(name, result.T_cam_part, "propagated", self._quality_of(name, result.T_cam_part)):
+            if not self._set(name, result.T_cam_part, "propagated", self._quality_of(name, result.T_cam_part, frame),
+                             frame):
                 return False
         return True
 
@@ -538,10 +549,16 @@ class AnnotatePanel:
                 self.show(self.frame.step, images.index(edit.image))  # go where the change is
 
     def save(self) -> Path | None:
+        from pvra_viz.annotation.pose_store import StaleDraftError
+
         if self.frame is None:
             return None
         try:
             written = self.app.poses.save(self.frame.scene, self.recording.kit)
+        except StaleDraftError as e:  # another app's poses are shown now; saving again saves them
+            self.session.notify("Not saved", str(e), error=True)
+            self._redraw()
+            return None
         except Exception as e:  # a full disk or a read-only folder: said, the draft keeps the work
             self.session.notify("Cannot save", f"{type(e).__name__}: {e}", error=True)
             return None
@@ -556,7 +573,9 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a, b = np.asarray(a, float) / np.linalg.norm(a), np.asarray(b, float) / np.linalg.norm(b)
     axis = np.cross(a, b)
     s, c = np.linalg.norm(axis), float(a @ b)
-    if s < 1e-9:
-        return np.eye(3) if c > 0 else Rotation.from_rotvec(np.pi * np.array([1.0, 0, 0]) if abs(a[0]) < 0.9
-                                                            else np.pi * np.array([0, 1.0, 0])).as_matrix()
+    if s < 1e-9:  # parallel, or opposite: half a turn about any direction across a
+        if c > 0:
+            return np.eye(3)
+        across = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return Rotation.from_rotvec(np.pi * across / np.linalg.norm(across)).as_matrix()
     return Rotation.from_rotvec(axis / s * np.arctan2(s, c)).as_matrix()

@@ -73,7 +73,11 @@ class Recording:
         not checked against its size): what propagation and Snap need, which read only the depth."""
         scene = self.scenes[step]
         if step not in self._cameras:
-            self._cameras[step] = files.read_json(scene / "scene_camera.json", "scene_camera.json")
+            cameras = files.read_json(scene / "scene_camera.json", "scene_camera.json")
+            if not isinstance(cameras, dict):
+                raise SampleError(f"{scene / 'scene_camera.json'}: expected an object keyed by image id, "
+                                  f"got {type(cameras).__name__}")
+            self._cameras[step] = cameras
         cam = self._cameras[step].get(str(image))
         where = f"{scene / 'scene_camera.json'} image {image}"
         if cam is None:

@@ -78,7 +78,7 @@ def _scene_images(scene: Path) -> tuple[dict, dict]:
 def _outputs(gt: dict) -> list[str]:
     rels = ["scene_gt_info.json"]
     for im, poses in gt.items():
-        n = len(poses) if isinstance(poses, list) else 0
+        n = len(poses) if isinstance(poses, list) and str(im).isdigit() else 0  # a bad key: that image's error
         rels += [f"{folder}/{int(im):06d}_{j:06d}.png" for j in range(n) for folder in ("mask", "mask_visib")]
     return rels
 
@@ -96,6 +96,9 @@ def write_gt_info(root: str | Path, split: str, kit=None, delta_mm: float = DELT
     if not scenes:
         raise DatasetError(f"{root / split}: no <scene:06d>/ folder with scene_gt.json (expected a BOP split)")
     scenes = [s for s in scenes if (s / "scene_gt.json").is_file()]
+    if not scenes:
+        raise DatasetError(f"{root / split}: no scene has a scene_gt.json (poses to render); annotate or import "
+                           "poses first")
     plans = []
     refused = []
     for scene in scenes:
@@ -123,6 +126,9 @@ def write_gt_info(root: str | Path, split: str, kit=None, delta_mm: float = DELT
                 bar.update(1)
                 where = f"{scene} image {im_key}"
                 try:
+                    if not str(im_key).isdigit():
+                        raise SampleError(f"{scene / 'scene_gt.json'}: key {im_key!r}: expected an image id "
+                                          "(a whole number, as BOP writes it)")
                     im = int(im_key)
                     poses = gt[im_key]
                     if not isinstance(poses, list):

@@ -92,6 +92,19 @@ def test_an_unreadable_image_is_that_images_error(moving_camera, tmp_path):
     assert sorted(done.poses) == images[2:]
 
 
+def test_a_scene_camera_file_that_is_no_object_is_named(moving_camera, tmp_path):
+    import pytest
+
+    from pvra_viz.datasets.sample import SampleError
+
+    root, _ = unannotated_copy(moving_camera, tmp_path, STEP)
+    rec = Recording(root)
+    cameras = root / "train" / f"{STEP:06d}" / "scene_camera.json"
+    cameras.write_text("[1, 2]")
+    with pytest.raises(SampleError, match="scene_camera.json: expected an object keyed by image id, got list"):
+        rec.frame(STEP, rec.images[STEP][0])
+
+
 def test_each_part_is_snapped_with_the_others_where_they_are(moving_camera, tmp_path):
     """The other parts go to Snap as placed: those snapped already in this image at their snapped
     poses, the rest where they were carried (their points are theirs: a sun gear in the housing is

@@ -268,6 +268,22 @@ def test_one_unreadable_depth_image_is_that_images_error(nema17_bop, tmp_path):
     assert json.loads(r.stdout.strip().splitlines()[-1])["failed"] == 1
 
 
+def test_an_image_key_that_is_no_id_is_that_keys_error_and_a_split_without_poses_is_named(nema17_bop, tmp_path):
+    capture = _strip_to_a_capture(nema17_bop, tmp_path / "capture")
+    gt_path = capture / "train" / "000002" / "scene_gt.json"
+    gt = json.loads(gt_path.read_text())
+    gt["first"] = gt["0"]
+    gt_path.write_text(json.dumps(gt))
+    r = _run(capture)
+    assert r.returncode == 1 and "key 'first': expected an image id" in r.stderr, r.stderr
+    info = json.loads((capture / "train" / "000002" / "scene_gt_info.json").read_text())
+    assert "first" not in info and "0" in info
+    for scene in (capture / "train").iterdir():
+        (scene / "scene_gt.json").unlink()
+    r = _run(capture, "--overwrite")
+    assert r.returncode == 2 and "no scene has a scene_gt.json" in r.stderr, r.stderr
+
+
 def test_bad_input_is_one_line(tmp_path, nema17_bop):
     assert "no such folder" in _run(tmp_path / "missing").stderr
     r = _run(nema17_bop, "--split", "test")

@@ -190,8 +190,10 @@ class AnnotatePanel:
                 self._syncing = False
             try:
                 self.frame = rec.frame(step, images[position])
-            except SampleError as e:
+            except Exception as e:  # SampleError names the file; anything else is that frame's too
                 self.frame = None
+                if not isinstance(e, SampleError):
+                    e = f"{type(e).__name__}: {e}"
                 self.session.notify("Cannot read the frame", str(e), error=True)
                 self.meter.content = f"**Cannot read the frame**: {md_text(e, MAX_MESSAGE_CHARS)}"
                 return

@@ -2,7 +2,7 @@
 normals, the resized image), roles and keypoint targets written to a cache on disk that every
 training process reads memory-mapped (pvra_viz/models/prepared.py has the layout).
 
-The cache is keyed by the dataset's files and the settings that shape a view (--preset, --set of
+The cache is keyed by the dataset's files, its split, the kit's contents and the settings that shape a view (--preset, --set of
 those fields, the keypoints): pass the same ones train will get. A stopped run resumes where it
 stopped; `train` prepares whatever is still missing itself. An unreadable sample is listed and
 skipped (exit code 1), as training skips it. Exit code 2 for bad input (one line naming it).

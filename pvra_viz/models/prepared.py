@@ -14,7 +14,8 @@ Layout of a cache root (``--cache``, default :func:`default_cache_root`)::
     <dataset>-<key>/views/<step>_<index>.view   one view: a JSON header, then its arrays (64-byte aligned)
     <dataset>-<key>/views/<step>_<index>.skip   a sample that could not be read: the reason, in words
 
-The key hashes the dataset's files (names, sizes, modification times), the preprocessing settings
+The key hashes the dataset's files (names, sizes, modification times; linked folders followed),
+its BOP split, the kit's contents (:func:`kit_fingerprint`), the preprocessing settings
 (:data:`SETTINGS`), the keypoints and the file format: a changed file or setting makes a new
 folder, never a stale read. Each view is written atomically, so a stopped preparation resumes
 where it stopped; one process prepares at a time (a lock), the others wait and then read.
@@ -61,13 +62,33 @@ def dataset_fingerprint(root: Path) -> str:
     """sha256 of every file under ``root`` (relative name, size, modification time in ns), hidden
     entries left out: a file added, removed or rewritten changes it."""
     h = hashlib.sha256()
-    for dirpath, dirnames, filenames in os.walk(root):
+    seen = set()  # the folders walked, by their real path: a link back up is not walked twice
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):  # the readers follow links too
+        real = os.path.realpath(dirpath)
+        if real in seen:
+            dirnames[:] = []
+            continue
+        seen.add(real)
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
         for name in sorted(f for f in filenames if not f.startswith(".")):
             full = os.path.join(dirpath, name)
-            st = os.stat(full)
-            h.update(f"{os.path.relpath(full, root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+            try:
+                st = os.stat(full)
+                h.update(f"{os.path.relpath(full, root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+            except OSError:  # a broken link: the sample that needs it is skipped, named, when read
+                h.update(f"{os.path.relpath(full, root)}\0missing\n".encode())
     return h.hexdigest()
+
+
+def kit_fingerprint(kit) -> str:
+    """sha256 of what a kit gives a view: the parts' geometry, symmetries, insertion axes and
+    diameters, the assembled poses, the bases. A kit spec kept outside the dataset folder (which
+    the files' fingerprint does not see) edited since makes another cache, never a stale read."""
+    from pvra_viz.kits.spec import kit_to_spec
+
+    spec = kit_to_spec(kit, {name: part.mesh_sha256 for name, part in kit.parts.items()})
+    spec["diameters_m"] = {name: float(part.diameter_m) for name, part in kit.parts.items()}
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
 
 
 def view_settings(cfg: ModelConfig, keypoints) -> dict:
@@ -181,8 +202,9 @@ def open_prepared(dataset, cfg: ModelConfig, keypoints, root: str | Path | None 
     _claim_root(root)
     settings = view_settings(cfg, keypoints)
     fingerprint = dataset_fingerprint(Path(dataset.root))
-    ident = {"layout": dataset.layout, "kit": dataset.kit.name, "order": list(dataset.kit.order),
-             "files": fingerprint, "settings": settings}
+    ident = {"layout": dataset.layout, "split": getattr(dataset, "split", None), "kit": dataset.kit.name,
+             "order": list(dataset.kit.order), "kit_sha256": kit_fingerprint(dataset.kit), "files": fingerprint,
+             "settings": settings}
     key = hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
     stem = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in Path(dataset.root).name)[:40] or "data"
     folder = root / check_name(f"{stem}-{key}", "cache folder")
@@ -206,7 +228,9 @@ def _claim_root(root: Path) -> None:
     marker = root / ROOT_MARKER
     if marker.is_file():
         return
-    if root.exists() and (not root.is_dir() or any(root.iterdir())):
+    # Another process claiming the same new root at this moment: its marker's temporary file.
+    in_progress = f".{ROOT_MARKER}."
+    if root.exists() and (not root.is_dir() or any(not p.name.startswith(in_progress) for p in root.iterdir())):
         raise PreparedError(f"--cache {root}: this folder holds files that are not a pvra-viz cache (no {ROOT_MARKER}); "
                             f"name an empty or new folder")
     root.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pvra_viz.datasets.sample import role_lut
+from pvra_viz.datasets.sample import SampleError, role_lut
 from pvra_viz.models import preprocess
 from pvra_viz.models.config import ModelConfig
 from pvra_viz.models.targets import KitKeypoints, equivalent_keypoints, keypoint_targets
@@ -32,6 +32,8 @@ class View:
 def make_view(sample, cfg: ModelConfig, keypoints: KitKeypoints, seed: int = 0) -> View:
     kit = sample.kit
     c = preprocess.candidates(sample.rgb, sample.depth_m, sample.K, cfg, seed=seed)
+    if len(c) == 0:  # a frame with no depth at all (a dead sensor, a corruption): nothing to learn from
+        raise SampleError(f"sample {sample.id}: no pixel of its depth image has a depth")
     role = role_lut(kit, sample.step)[sample.labels.reshape(-1)[c.pixel]]
     T_t = sample.T_cam_part[sample.target]
     T_b = sample.T_cam_part[sample.base]

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.datasets.conftest import nema17_bop, nema17_kit, nema17_spec_path  # noqa: F401  (fixtures)
 from tests.models.conftest import ANNOTATIONS, TINY, tiny_config, tiny_set_args
 
 
@@ -78,6 +79,83 @@ def test_a_changed_setting_or_file_makes_a_new_cache_never_a_stale_read(demo_sma
     st = image.stat()
     os.utime(image, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))  # the image rewritten
     assert open_prepared(ds, tiny_config(), kp, cache).folder != first
+
+
+def test_a_kit_edited_outside_the_dataset_a_linked_folder_and_the_split_make_new_caches(demo_small, tmp_path):
+    """What the files' fingerprint alone missed: a kit spec kept outside the dataset (its assembled
+    poses shape the keypoint targets), a folder linked into the dataset, and a BOP dataset's split."""
+    import json
+
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.kits.spec import write_kit
+    from pvra_viz.models.prepared import open_prepared
+    from pvra_viz.models.targets import load_kit_keypoints
+
+    data = tmp_path / "data"
+    shutil.copytree(demo_small, data)
+    spec = write_kit(open_dataset(data).kit, tmp_path / "kit")
+    ds = open_dataset(data, kit=str(spec))
+    kp = load_kit_keypoints(ds.kit, ANNOTATIONS, 8)
+    cache = tmp_path / "cache"
+    first = open_prepared(ds, tiny_config(), kp, cache).folder
+    doc = json.loads(spec.read_text())
+    part = next(iter(doc["assembled"]))
+    doc["assembled"][part]["t"] = [x + 1.0 for x in doc["assembled"][part]["t"]]  # 1 mm along each axis
+    spec.write_text(json.dumps(doc))
+    edited = open_dataset(data, kit=str(spec))
+    assert open_prepared(edited, tiny_config(), kp, cache).folder != first
+
+    # A stage's depth folder linked in from elsewhere, rewritten there.
+    depth = data / "stage_1" / "depth"
+    shutil.move(depth, tmp_path / "depth_elsewhere")
+    depth.symlink_to(tmp_path / "depth_elsewhere", target_is_directory=True)
+    linked = open_prepared(open_dataset(data), tiny_config(), kp, cache).folder
+    image = next(iter(sorted((tmp_path / "depth_elsewhere").iterdir())))
+    st = image.stat()
+    os.utime(image, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    assert open_prepared(open_dataset(data), tiny_config(), kp, cache).folder != linked
+
+
+def test_the_split_of_a_bop_dataset_is_in_the_cache_key(nema17_bop, tmp_path):
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.models.prepared import open_prepared
+    from pvra_viz.models.targets import KitKeypoints
+
+    data = tmp_path / "bop"
+    shutil.copytree(nema17_bop, data)
+    shutil.copytree(data / "train", data / "test")  # the same files under another split's name
+    train, test = open_dataset(data, split="train"), open_dataset(data, split="test")
+    kp = KitKeypoints(8, {p: np.zeros((8, 3)) for p in train.kit.parts}, {}, {}, [])
+    cache = tmp_path / "cache"
+    assert open_prepared(train, tiny_config(), kp, cache).folder != open_prepared(test, tiny_config(), kp, cache).folder
+
+
+def test_a_frame_without_any_depth_is_listed_and_skipped(demo_small, tmp_path, capsys):
+    import cv2
+
+    from pvra_viz.cli import main
+
+    data = tmp_path / "data"
+    shutil.copytree(demo_small, data)
+    dead = sorted((data / "stage_3" / "depth").glob("*.png"))[0]
+    shape = cv2.imread(str(dead), cv2.IMREAD_UNCHANGED).shape
+    cv2.imwrite(str(dead), np.zeros(shape, np.uint16))  # a sensor that gave nothing
+    rc = main(["prepare", str(data), "--annotations", str(ANNOTATIONS), "--jobs", "1", "--cache",
+               str(tmp_path / "cache"), "--quiet", *tiny_set_args()])
+    captured = capsys.readouterr()
+    assert rc == 1 and "7 of 8 views prepared" in captured.out
+    assert "no pixel of its depth image has a depth" in captured.err
+
+
+def test_two_processes_claiming_one_new_cache_root_both_succeed(tmp_path):
+    """The first one's marker, half written (its temporary file), is not someone else's file."""
+    from pvra_viz.models.prepared import ROOT_MARKER, _claim_root
+
+    root = tmp_path / "cache"
+    root.mkdir()
+    (root / f".{ROOT_MARKER}.x1y2z3.pvra-tmp").write_text("")
+    _claim_root(root)
+    assert (root / ROOT_MARKER).is_file()
 
 
 def test_a_stopped_preparation_resumes_with_only_what_is_missing(demo_small_dataset, demo_keypoints, tmp_path):

@@ -254,7 +254,12 @@ def train(opts: TrainOptions) -> Path:
 
             bar = tqdm(total=iters_per_epoch, desc=f"epoch {epoch + 1}/{opts.epochs}", file=sys.stderr, leave=False)
         for batch in loader:
-            if batch is None:
+            if world > 1:  # every process skips together, or DDP's gradient all-reduce pairs up wrongly
+                have = torch.tensor([0 if batch is None else 1], device=device)
+                dist.all_reduce(have, op=dist.ReduceOp.MIN)
+                if int(have.item()) == 0:
+                    continue
+            elif batch is None:  # every view of the batch could not be read
                 continue
             for g in optimizer.param_groups:
                 g["lr"] = lr_at(it)
@@ -277,40 +282,44 @@ def train(opts: TrainOptions) -> Path:
         if bar is not None:
             bar.close()
         train_s = time.time() - t_epoch
-        if not is_main:
-            continue
-        record = {"epoch": epoch + 1, "it": it, "lr": lr_at(it), "train_s": round(train_s, 1),
-                  "views_per_s": round(n_batches * opts.batch / max(train_s, 1e-9), 2),
-                  **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()}}
-        ck_state = {"epoch": epoch, "it": it, "model_state": net.state_dict(),
-                    "optimizer_state": optimizer.state_dict(), "config": config}
-        prec = None
-        if val_keys:
-            t_val = time.time()
-            net.eval()
-            predictor = epoch_predictor(net, config, epoch, it, best, str(device))
-            h = headline(validate(predictor, val, val_keys))
-            record.update({f"val_{k}": v for k, v in h.items()}, val_s=round(time.time() - t_val, 1))
-            prec = h["sla_auc"] if h["sla_auc"] is not None else 0.0
-        if prec is not None and prec > best:
-            best = prec
-            save_checkpoint(out / "best.pth.tar", best_prec=best, **ck_state)
-        save_checkpoint(out / "last.pth.tar", best_prec=max(best, 0.0), **ck_state)
-        with open(log_path, "a") as f:
-            f.write(json.dumps(record) + "\n")
-        print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()), flush=True)
+        if is_main:  # the log, the validation and the checkpoints
+            record = {"epoch": epoch + 1, "it": it, "lr": lr_at(it), "train_s": round(train_s, 1),
+                      "views_per_s": round(n_batches * opts.batch / max(train_s, 1e-9), 2),
+                      **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()}}
+            ck_state = {"epoch": epoch, "it": it, "model_state": net.state_dict(),
+                        "optimizer_state": optimizer.state_dict(), "config": config}
+            prec = None
+            if val_keys:
+                t_val = time.time()
+                net.eval()
+                predictor = epoch_predictor(net, config, epoch, it, best, str(device))
+                h = headline(validate(predictor, val, val_keys))
+                record.update({f"val_{k}": v for k, v in h.items()}, val_s=round(time.time() - t_val, 1))
+                prec = h["sla_auc"] if h["sla_auc"] is not None else 0.0
+            if prec is not None and prec > best:
+                best = prec
+                save_checkpoint(out / "best.pth.tar", best_prec=best, **ck_state)
+            save_checkpoint(out / "last.pth.tar", best_prec=max(best, 0.0), **ck_state)
+            with open(log_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+            print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()), flush=True)
         if opts.max_minutes is not None:
             # Fit the schedule to the time budget: as many epochs as the last one's time allows,
-            # and the cosine decay re-planned to end with them (so a cut run still anneals).
+            # and the cosine decay re-planned to end with them (so a cut run still anneals). Rank 0
+            # plans and every process takes its plan: the same learning rates, the same last epoch.
             left_s = opts.max_minutes * 60 - (time.time() - t_start)
-            planned = plan_epochs(epoch + 1, planned, left_s, time.time() - t_epoch)
+            plan = [plan_epochs(epoch + 1, planned, left_s, time.time() - t_epoch)]
+            if world > 1:
+                dist.broadcast_object_list(plan, src=0)
+            planned = plan[0]
             total_iters = max(it, planned * iters_per_epoch)
             if epoch + 1 >= planned:
-                if planned < opts.epochs:
+                if planned < opts.epochs and is_main:
                     print(f"stopping after epoch {epoch + 1}: --max-minutes {opts.max_minutes} reached")
                 break
-    if val_keys is None and is_main and not (out / "best.pth.tar").exists():
-        # Without validation the last checkpoint is the one to use.
+    if val_keys is None and is_main and best <= 0 and (out / "last.pth.tar").is_file():
+        # Without validation (now, and none that chose a best before a --resume) the last
+        # checkpoint is the one to use: a resumed run's best is its new last, not the old one.
         from pvra_viz.io import atomic_write_bytes
 
         atomic_write_bytes(out / "best.pth.tar", (out / "last.pth.tar").read_bytes())

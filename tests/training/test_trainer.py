@@ -124,6 +124,38 @@ def test_torchrun_with_gloo_on_two_cpu_processes_writes_one_checkpoint_that_load
     PvraPredictor(ck)  # the DDP-trained weights load into a plain network
 
 
+def test_torchrun_with_a_skipped_sample_and_max_minutes_ends_on_every_process(demo_small, tmp_path):
+    """Two things that desynchronised the processes: a batch whose one view could not be read
+    (that process skipped its step while the other waited in the gradient all-reduce), and
+    --max-minutes, which rank 0 alone re-planned (the others went on into another epoch)."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(demo_small, data)
+    sorted((data / "stage_2").rglob("*.png"))[0].write_bytes(b"not a png")
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "pvra_viz.cli", "train", "--data", str(data), "--annotations", str(ANNOTATIONS),
+           "--epochs", "3", "--batch", "1", "--max-minutes", "0.001", "--cache", str(tmp_path / "cache"),
+           "--out", str(out), "--quiet", *tiny_set_args()]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "stopping after epoch 1" in proc.stdout
+    assert len((out / "log.jsonl").read_text().splitlines()) == 1
+
+
+def test_a_resumed_run_without_validation_makes_its_last_checkpoint_the_best(demo_small, tmp_path):
+    from pvra_viz.cli import main
+
+    out = tmp_path / "run"
+    common = ["train", "--data", str(demo_small), "--annotations", str(ANNOTATIONS), "--batch", "4", "--limit", "4",
+              "--out", str(out), "--quiet", *tiny_set_args()]
+    assert main([*common, "--epochs", "1"]) == 0
+    assert main([*common, "--epochs", "2", "--resume"]) == 0
+    assert (out / "best.pth.tar").read_bytes() == (out / "last.pth.tar").read_bytes()
+
+
 def test_max_minutes_shortens_the_plan_and_never_lengthens_it_again():
     """The run of BENCHMARKS.md's sixth session: a first epoch of 1026 s (the cache filled too) in a
     50-minute budget plans 2 epochs; a faster second one (884 s) must not plan a third from the

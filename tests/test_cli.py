@@ -84,3 +84,4 @@ def test_malformed_inputs_of_train_and_predict_are_one_line_naming_the_option(tm
         main(["predict", "--pred", "gt", "--data", data, "--steps", "a,b", "--out", str(tmp_path / "p.jsonl")])
     assert e.value.code == 2
     assert "argument --steps: expected step numbers separated by commas" in capsys.readouterr().err
+

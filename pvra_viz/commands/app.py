@@ -13,7 +13,7 @@ import threading
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pvra_viz.commands.evaluate import _positive  # evaluate's --batch, the same check
+    from pvra_viz.commands import positive_int  # evaluate's --batch, the same check
     parser.add_argument("--kit", default="demo",
                         help="kit to show: 'demo' (built in), an assembly spec .json, or a 6DAPose dataset folder (default: demo)")
     parser.add_argument("--data", default=None,
@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a pvra-viz evaluate output folder for the Failures view to open")
     parser.add_argument("--device", default="cpu", metavar="DEVICE",
                         help="where checkpoints' networks run: cpu (default), cuda, cuda:N (untested on a GPU)")
-    parser.add_argument("--batch", type=_positive, default=1, metavar="B",
+    parser.add_argument("--batch", type=positive_int, default=1, metavar="B",
                         help="samples each method runs on at once in the app's evaluations (the start-up one and "
                              "the Evaluation view's): a checkpoint's network sees B views as one batch (default 1)")
     parser.add_argument("--annotate", default=None, metavar="DATA",

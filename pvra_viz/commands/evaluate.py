@@ -14,6 +14,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from pvra_viz.commands import positive_int
+
 
 def _steps(text: str) -> list[int]:
     try:
@@ -23,16 +25,6 @@ def _steps(text: str) -> list[int]:
     if not steps:
         raise argparse.ArgumentTypeError("no step given")
     return steps
-
-
-def _positive(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return n
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,11 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a method to score, repeatable: NAME=FILE.csv (BOP results), NAME=FILE (prediction "
                              "records) or a built-in name (gt)")
     parser.add_argument("--steps", type=_steps, default=None, metavar="1,2,3", help="only these assembly steps")
-    parser.add_argument("--limit", type=_positive, default=None, metavar="N",
+    parser.add_argument("--limit", type=positive_int, default=None, metavar="N",
                         help="score N samples spread over the (chosen) steps")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder (new, empty, or a previous evaluate output)")
-    parser.add_argument("--jobs", type=_positive, default=1, metavar="N", help="worker processes (default 1)")
-    parser.add_argument("--batch", type=_positive, default=1, metavar="B",
+    parser.add_argument("--jobs", type=positive_int, default=1, metavar="N", help="worker processes (default 1)")
+    parser.add_argument("--batch", type=positive_int, default=1, metavar="B",
                         help="samples each method runs on at once: a checkpoint's network sees B views as one batch "
                              "(the same poses as one at a time, within float tolerance; default 1)")
     parser.add_argument("--device", default="cpu", metavar="DEVICE",

@@ -16,7 +16,8 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from pvra_viz.commands.evaluate import _positive, _steps
+    from pvra_viz.commands import positive_int
+    from pvra_viz.commands.evaluate import _steps
 
     parser.add_argument("data", metavar="DATA", help="dataset folder (6DAPose or BOP layout), or 'demo'")
     parser.add_argument("--pred", required=True, metavar="NAME[=FILE]", help="the method, as for evaluate")
@@ -24,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kit", default=None, metavar="SPEC", help="assembly spec .json (as for evaluate)")
     parser.add_argument("--split", default=None, help="BOP split folder")
     parser.add_argument("--steps", type=_steps, default=None, metavar="1,2,3", help="only these assembly steps")
-    parser.add_argument("--limit", type=_positive, default=None, metavar="N", help="N samples spread over the steps")
+    parser.add_argument("--limit", type=positive_int, default=None, metavar="N", help="N samples spread over the steps")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
 
 

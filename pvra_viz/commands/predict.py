@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from pvra_viz.commands import positive_int
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group()
@@ -26,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from pvra_viz.commands.evaluate import _steps
 
     parser.add_argument("--steps", type=_steps, default=None, metavar="1,2,3", help="comma-separated steps (default: all)")
-    parser.add_argument("--limit", type=int, default=None, metavar="N", help="N samples spread over the dataset")
+    parser.add_argument("--limit", type=positive_int, default=None, metavar="N", help="N samples spread over the dataset")
     parser.add_argument("--votes", action="store_true", help="also store per-point votes and inliers (large)")
     parser.add_argument("--out", required=True, help="records file to write (.jsonl; its .npz goes beside it)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing records file")
@@ -70,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"pvra-viz predict: --batch {args.batch}: expected 1 or more samples", file=sys.stderr)
         return 2
     try:
+        keys = select_keys(dataset, steps, args.limit)  # a step the dataset lacks: one line
         from pvra_viz.predictors.pvra import use_device
 
         use_device(args.device)  # before the method is resolved: its network loads there
@@ -79,8 +82,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     arrays = DEFAULT_ARRAYS + (("xyz", "votes_target_cam", "votes_assembled_cam", "voters_target",
                                 "voters_assembled", "inliers_target", "inliers_assembled") if args.votes else ())
-    keys = select_keys(dataset, steps, args.limit)
-    n_fail = 0
+    n_fail = n_written = 0
     with RecordWriter(out, arrays=arrays) as writer:
         bar = tqdm(total=len(keys), desc=f"predict {method.name}", disable=args.quiet, file=sys.stderr)
         for start in range(0, len(keys), args.batch):
@@ -92,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
                     print(f"skipping {dataset.global_id(step, index)}: {e}", file=sys.stderr)
             for pred in method.predictions(samples):
                 n_fail += pred.failure is not None
+                n_written += 1
                 writer.add(pred)
             bar.update(min(args.batch, len(keys) - start))
         bar.close()
@@ -103,5 +106,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"pvra-viz predict: {e}; the predictions were not written", file=sys.stderr)
             return 2
     method.close()
-    print(f"wrote {len(keys)} predictions of {method.name!r} ({n_fail} without a pose) to {out}")
+    skipped = len(keys) - n_written
+    print(f"wrote {n_written} predictions of {method.name!r} ({n_fail} without a pose"
+          + (f", {skipped} sample(s) unreadable" if skipped else "") + f") to {out}")
     return 0

@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from pvra_viz.commands import positive_int
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("data", metavar="DATA", help="dataset folder (6DAPose or BOP layout)")
@@ -22,7 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="small", choices=["small", "paper"], help="network size (default small)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="a model config field train will get, e.g. --set max_candidates=32768 (repeatable)")
-    parser.add_argument("--limit", type=int, default=None, metavar="N",
+    parser.add_argument("--limit", type=positive_int, default=None, metavar="N",
                         help="only the N views train --limit N --seed S draws")
     parser.add_argument("--seed", type=int, default=0, help="with --limit: train's --seed (default 0)")
     parser.add_argument("--jobs", type=int, default=None, metavar="N", help="processes (default: every core)")

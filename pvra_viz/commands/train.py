@@ -12,6 +12,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from pvra_viz.commands import positive_int
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="training dataset folder")
@@ -31,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="OUT holds a previous run: start afresh, removing its log.jsonl, last.pth.tar and "
                             "best.pth.tar (other files are kept); without it such a folder is refused")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    parser.add_argument("--limit", type=int, default=None, metavar="N", help="train on N views of the dataset")
+    parser.add_argument("--limit", type=positive_int, default=None, metavar="N", help="train on N views of the dataset")
     parser.add_argument("--val-limit", type=int, default=100, metavar="N", help="validate on N views (default 100)")
     parser.add_argument("--max-minutes", type=float, default=None, help="stop after the epoch that passes this time")
     parser.add_argument("--cnn-weights", default=None, metavar="FILE",

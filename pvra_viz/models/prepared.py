@@ -144,14 +144,15 @@ def read_view(path: Path) -> View:
         for name, (dtype, shape, offset) in head["arrays"].items():
             count = int(np.prod(shape, dtype=np.int64))
             a[name] = np.frombuffer(buf, np.dtype(dtype), count, start + offset).reshape(shape)
-    except (OSError, ValueError, KeyError, struct.error) as e:
-        raise PreparedError(f"{path}: unreadable prepared view ({e}); delete it and run pvra-viz prepare again") from None
-    cands = preprocess.Candidates(pixel=a["pixel"].astype(np.int64), xyz=a["xyz"], normals=a["normals"], rgb=a["rgb"],
-                                  n_off=head["n_off"], image=a["image"], width=head["width"], height=head["height"],
-                                  plane=np.array(a["plane"]) if "plane" in a else None)
-    # The small arrays copied (tensors are made of them); the large ones stay pages of the file.
-    return View(cands, a["role"], np.array(a["kp_target"]), np.array(a["kp_assembled"]), head["diameter_m"],
-                head["step"], head["sample_id"], np.array(a["twist"]), head["twist_weight"])
+        cands = preprocess.Candidates(pixel=a["pixel"].astype(np.int64), xyz=a["xyz"], normals=a["normals"],
+                                      rgb=a["rgb"], n_off=head["n_off"], image=a["image"], width=head["width"],
+                                      height=head["height"], plane=np.array(a["plane"]) if "plane" in a else None)
+        # The small arrays copied (tensors are made of them); the large ones stay pages of the file.
+        return View(cands, a["role"], np.array(a["kp_target"]), np.array(a["kp_assembled"]), head["diameter_m"],
+                    head["step"], head["sample_id"], np.array(a["twist"]), head["twist_weight"])
+    except (OSError, ValueError, KeyError, TypeError, struct.error) as e:  # KeyError: a field the header lacks
+        raise PreparedError(f"{path}: unreadable prepared view ({type(e).__name__}: {e}); delete it and run "
+                            "pvra-viz prepare again") from None
 
 
 # -- the cache of one dataset -----------------------------------------------------------------------

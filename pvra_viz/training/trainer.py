@@ -121,6 +121,21 @@ def plan_epochs(done: int, planned: int, left_s: float, last_epoch_s: float) -> 
     return min(planned, done + max(0, int(left_s // max(last_epoch_s, 1e-9))))
 
 
+def _check_resumable(ck, kit, cfg) -> None:
+    """--resume continues the run in OUT: with its kit and its network, or not at all (the tensors'
+    shapes may match across kits or settings, and the run would go on silently as another)."""
+    had_kit = ck.config.get("kit", {})
+    if had_kit.get("name") != kit.name or list(had_kit.get("order", [])) != list(kit.order):
+        raise ValueError(f"--resume: {ck.path} trained kit {had_kit.get('name')!r} (parts {had_kit.get('order')}), "
+                         f"not {kit.name!r} (parts {list(kit.order)}); resume with its kit or start a new --out")
+    had, now = ck.config.get("model", {}), cfg.to_dict()
+    changed = sorted(k for k in set(had) | set(now) if had.get(k) != now.get(k))
+    if changed:
+        shown = ", ".join(f"{k}: {had.get(k)!r} -> {now.get(k)!r}" for k in changed[:4])
+        raise ValueError(f"--resume: {ck.path} was trained with other model settings ({shown}); pass its "
+                         "--preset and --set, or start a new --out")
+
+
 def data_summary(dataset) -> dict:
     return {"path": str(dataset.root), "layout": dataset.layout, "kit": dataset.kit.name,
             "samples": {str(s): dataset.count(s) for s in dataset.steps}}
@@ -192,6 +207,7 @@ def train(opts: TrainOptions) -> Path:
     start_epoch, it, best = 0, 0, -1.0
     if opts.resume and (out / "last.pth.tar").is_file():
         ck = load_checkpoint(out / "last.pth.tar", map_location=str(device))
+        _check_resumable(ck, kit, cfg)
         load_state_checked(net, ck.model_state, str(ck.path))
         if ck.optimizer_state:
             optimizer.load_state_dict(ck.optimizer_state)
@@ -215,6 +231,10 @@ def train(opts: TrainOptions) -> Path:
     order = torch.Generator().manual_seed(opts.seed)
     base = DistributedSampler(views, num_replicas=world, rank=rank, shuffle=True, seed=opts.seed) if world > 1 \
         else torch.utils.data.RandomSampler(views, generator=order)
+    if world == 1:
+        for _ in range(start_epoch):  # a resumed run: the orders of the epochs before it drawn again
+            for _ in base:
+                pass
     sampler = EpochSampler(base)  # each index carries its epoch to the workers: the same draws with any --workers
     loader = DataLoader(views, batch_size=opts.batch, sampler=sampler, collate_fn=collate, num_workers=opts.workers,
                         persistent_workers=opts.workers > 0, pin_memory=device.type == "cuda",

@@ -116,7 +116,7 @@ def test_a_kit_edited_outside_the_dataset_a_linked_folder_and_the_split_make_new
     assert open_prepared(open_dataset(data), tiny_config(), kp, cache).folder != linked
 
 
-def test_the_split_of_a_bop_dataset_is_in_the_cache_key(nema17_bop, tmp_path):
+def test_the_split_of_a_bop_dataset_is_in_the_cache_key(nema17_bop, tmp_path):  # noqa: F811
     from pvra_viz.datasets import open_dataset
     from pvra_viz.models.prepared import open_prepared
     from pvra_viz.models.targets import KitKeypoints
@@ -304,3 +304,19 @@ def test_prepare_never_imports_torch(demo_small, tmp_path):
     assert out.returncode == 0, out.stderr
     assert out.stdout.split()[-2:] == ["0", "False"], out.stdout + out.stderr
     assert len(list((tmp_path / "cache").rglob("*.view"))) == 4
+
+
+def test_a_damaged_view_file_is_named_with_what_to_do(tmp_path):
+    import json
+    import struct
+
+    from pvra_viz.models.prepared import _MAGIC, PreparedError, read_view
+
+    header = json.dumps({"arrays": {}, "n_off": 0}).encode()  # a header that lacks the arrays
+    path = tmp_path / "1_000000.view"
+    path.write_bytes(_MAGIC + struct.pack("<I", len(header)) + header + bytes(64))
+    with pytest.raises(PreparedError, match=r"1_000000.view: unreadable prepared view \(KeyError: 'pixel'\); delete it"):
+        read_view(path)
+    path.write_bytes(b"garbage")
+    with pytest.raises(PreparedError, match="not a prepared view"):
+        read_view(path)

@@ -57,3 +57,18 @@ def test_overwrite_replaces_the_old_run_and_keeps_other_files(demo_small, tmp_pa
     assert [json.loads(line)["epoch"] for line in (out / "log.jsonl").read_text().splitlines()] == [1]  # not appended
     assert (out / "best.pth.tar").read_bytes() != b"the best of them"  # no validation: best = the new last
     assert _snapshot(out)["notes.md"] == notes
+
+
+def test_resume_with_other_model_settings_is_refused_and_changes_nothing(demo_small, tmp_path, capsys):
+    from pvra_viz.cli import main
+
+    out = tmp_path / "run"
+    common = ["train", "--data", str(demo_small), "--annotations", str(ANNOTATIONS), "--epochs", "1", "--batch", "4",
+              "--limit", "4", "--out", str(out), "--quiet"]
+    assert main([*common, *tiny_set_args()]) == 0
+    before = (out / "last.pth.tar").read_bytes()
+    capsys.readouterr()
+    rc = main([*common, "--epochs", "2", "--resume", *tiny_set_args(), "--set", "plane_distance_m=0.01"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--resume" in err and "plane_distance_m" in err and len(err.strip().splitlines()) == 1, err
+    assert (out / "last.pth.tar").read_bytes() == before

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 import torch
 
 from tests.models.conftest import ANNOTATIONS, tiny_set_args
@@ -154,6 +155,34 @@ def test_a_resumed_run_without_validation_makes_its_last_checkpoint_the_best(dem
     assert main([*common, "--epochs", "1"]) == 0
     assert main([*common, "--epochs", "2", "--resume"]) == 0
     assert (out / "best.pth.tar").read_bytes() == (out / "last.pth.tar").read_bytes()
+
+
+def test_a_run_stopped_after_an_epoch_and_resumed_ends_with_the_weights_of_one_that_was_not(demo_small, tmp_path,
+                                                                                             monkeypatch):
+    """--resume continues where the run stopped: the same epochs' orders (before, a resumed run
+    drew the first epoch's order again), the same learning rates, so the same weights to the bit."""
+    import pvra_viz.models.checkpoint as checkpoint
+    from pvra_viz.cli import main
+    from pvra_viz.models.checkpoint import load_checkpoint
+
+    common = ["train", "--data", str(demo_small), "--annotations", str(ANNOTATIONS), "--batch", "2", "--limit", "8",
+              "--epochs", "3", "--cache", str(tmp_path / "cache"), "--quiet", *tiny_set_args()]
+    assert main([*common, "--out", str(tmp_path / "whole")]) == 0
+    save = checkpoint.save_checkpoint
+
+    def stop_after_the_first_epoch(path, **fields):
+        save(path, **fields)
+        if path.name == "last.pth.tar":
+            raise KeyboardInterrupt  # what a user's Ctrl-C after epoch 1 leaves
+
+    monkeypatch.setattr(checkpoint, "save_checkpoint", stop_after_the_first_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        main([*common, "--out", str(tmp_path / "stopped")])
+    monkeypatch.setattr(checkpoint, "save_checkpoint", save)
+    assert main([*common, "--out", str(tmp_path / "stopped"), "--resume"]) == 0
+    whole = load_checkpoint(tmp_path / "whole" / "last.pth.tar").model_state
+    resumed = load_checkpoint(tmp_path / "stopped" / "last.pth.tar").model_state
+    assert all(torch.equal(whole[k], resumed[k]) for k in whole)
 
 
 def test_max_minutes_shortens_the_plan_and_never_lengthens_it_again():

@@ -189,29 +189,34 @@ class PoseStore:
 
     # -- edits -------------------------------------------------------------------------------------
     def set_pose(self, scene: str | Path, image: int, part: str, T_cam_part: np.ndarray, source: str = "manual",
-                 residual_mm: float | None = None, agreement: float | None = None, note: str = "") -> PoseEntry:
-        """Put ``part`` of ``image`` at ``T_cam_part`` (one undoable edit, autosaved)."""
+                 residual_mm: float | None = None, agreement: float | None = None, note: str = "",
+                 only_if_absent: bool = False) -> PoseEntry | None:
+        """Put ``part`` of ``image`` at ``T_cam_part`` (one undoable edit, autosaved). With
+        ``only_if_absent``, only where the image has no pose of the part yet, checked under the
+        draft's lock (a propagation never replaces a pose placed meanwhile); None where it had one."""
         T = np.asarray(T_cam_part, float)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)) or geometry.rotation_error(T[:3, :3]) > 1e-3:
             raise PoseEditError(f"{part} in image {image}: not a rigid pose (a finite 4x4 with a rotation)")
         if source not in SOURCES:
             raise PoseEditError(f"source must be one of {SOURCES}, got {source!r}")
         entry = PoseEntry(T.tolist(), source, _now(), residual_mm, agreement, note)
-        self._change(Path(scene), image, part, entry)
-        return entry
+        return entry if self._change(Path(scene), image, part, entry, only_if_absent) else None
 
     def remove_pose(self, scene: str | Path, image: int, part: str) -> None:
         self._change(Path(scene), image, part, None)
 
-    def _change(self, scene: Path, image: int, part: str, entry: PoseEntry | None) -> None:
+    def _change(self, scene: Path, image: int, part: str, entry: PoseEntry | None, only_if_absent: bool = False) -> bool:
         scene = scene.resolve()
         with self.lock:
+            if only_if_absent and self.get(scene).pose(int(image), part) is not None:
+                return False
             with self._draft_guard(scene) as annotation:
                 edit = Edit(int(image), part, annotation.pose(int(image), part), entry)
                 annotation._apply(edit.image, part, entry)
                 annotation.undo = (annotation.undo + [edit])[-MAX_HISTORY:]
                 annotation.redo = []
         self._notify(scene, int(image), part)
+        return True
 
     def undo(self, scene: str | Path) -> Edit | None:
         """Take back the last edit (None if there is none)."""

@@ -110,3 +110,13 @@ def test_an_undo_with_nothing_to_undo_leaves_the_other_app_free_to_edit(scene, n
     assert a.undo(scene) is None and a.redo(scene) is None
     b.set_pose(scene, 1, "cover", _T(0.3))  # no StaleDraftError: a changed nothing
     assert np.allclose(PoseStore().get(scene).pose(1, "cover").T, _T(0.3))
+
+
+def test_only_if_absent_never_replaces_a_pose_placed_meanwhile(scene, nema17_kit):
+    store = PoseStore()
+    store.get(scene, nema17_kit)
+    store.set_pose(scene, 7, "cover", _T(0.3))  # placed by hand while a propagation ran
+    assert store.set_pose(scene, 7, "cover", _T(0.5), "propagated", only_if_absent=True) is None
+    assert np.allclose(store.get(scene).pose(7, "cover").T, _T(0.3))
+    assert [e.part for e in store.get(scene).undo][-1:] == ["cover"] and len(store.get(scene).undo) == 1
+    assert store.set_pose(scene, 7, "carrier", _T(0.5), "propagated", only_if_absent=True) is not None

@@ -229,3 +229,19 @@ def test_a_snap_lands_on_its_image_when_the_view_moves_on_meanwhile(app, moving_
         annotation = viewer.poses.get(panel.frame.scene)
         assert annotation.pose(first, part).source == "snapped"
         assert annotation.pose(panel.frame.image, part) is None  # nothing put on the image shown
+
+
+def test_a_part_takes_its_role_colour_in_each_scene(app, moving_camera, tmp_path):  # noqa: F811
+    """The housing is step 2's target and step 3's base: its overlay changes colour with the scene."""
+    from pvra_viz import roles
+    from tests.annotation.capture import unannotated_copy
+
+    root, _ = unannotated_copy(moving_camera, tmp_path, 4)  # steps 1-3 keep their poses
+    viewer = app(annotate_data=root)
+    with _annotate_view(viewer, 2) as panel:
+        kit = panel.recording.kit
+        assert (kit.step(2).target, kit.step(3).base) == ("housing", "housing")
+        _wait(lambda: "housing" in panel.meshes, "the housing drawn")
+        assert tuple(panel.meshes["housing"].color) == tuple(roles.TARGET_RGB)
+        panel.show(3, 0)
+        assert tuple(panel.meshes["housing"].color) == tuple(roles.BASE_RGB)

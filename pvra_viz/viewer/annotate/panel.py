@@ -261,6 +261,8 @@ class AnnotatePanel:
                 if name not in self.meshes:
                     self.meshes[name] = draw.add_mesh(scene, f"{self.root}/parts/{name}", kit.parts[name].mesh, T, colour,
                                                       opacity=0.6)
+                elif tuple(self.meshes[name].color) != tuple(colour):  # another scene: another role
+                    self.meshes[name].color = colour
                 draw.set_pose(self.meshes[name], T)
                 self.meshes[name].visible = True
                 caster = self._casters.setdefault(name, ModelCaster.of_mesh(kit.parts[name].mesh))
@@ -511,7 +513,9 @@ class AnnotatePanel:
             for image, entries in done.poses.items():
                 for p in entries:
                     note = f"{FLAGGED}{p.flagged}" if p.flagged else f"from image {frame.image} ({p.how}): {p.note}"
-                    self.app.poses.set_pose(frame.scene, image, p.part, p.T_cam_part, "propagated", note=note)
+                    # A pose placed meanwhile (in another tab, during the run) stays: never touched.
+                    self.app.poses.set_pose(frame.scene, image, p.part, p.T_cam_part, "propagated", note=note,
+                                            only_if_absent=True)
         except PoseEditError as e:  # another app's draft took over: what was set stays, said
             self.session.notify("Propagation stopped", str(e), error=True)
         with self._lock:

@@ -10,8 +10,9 @@ A part is static in the world while the camera moves, so where both images have 
 and only the fine pass of Snap runs (the error left is the camera poses' and the annotation's, a
 few millimetres). An image without a camera pose starts from its neighbour's poses, the image
 before it in the direction of travel (tracking), and gets the full Snap. Either way a snap that
-is refused or that moves a part more than ``flag_move`` x d leaves the carried pose in place and
-flags the image for a look: a large correction of a carried pose is more likely a wrong basin
+would move a part more than ``flag_move`` x d (kept, or refused by Snap's own bound) leaves the
+carried pose in place and flags the image for a look (a snap refused for another reason, with a
+smaller move, leaves the carried pose unflagged unless the depth contradicts it, below): a large correction of a carried pose is more likely a wrong basin
 (the part occluded, the camera pose off) than the truth, and an annotator must see it. So is a
 pose the depth contradicts (it agrees on less than ``flag_agreement`` of the part's pixels that
 the depth decides: :mod:`pvra_viz.annotation.quality`, occluded pixels not counted).

@@ -21,8 +21,10 @@ label under check) put it.
    fits that no worse than its noise: along the motor's sides, under the housing of the same
    outline, the depth cannot tell 4 mm up from resting, nor a 2-degree tilt; the table can.
 
-Every comparison puts a small price on the distance from the given pose (``move_cost``), so that
-between poses the depth fits alike the nearer one wins. A snap is kept only when it fits the
+The choice among the finalists, the slide along the axis and the final verdict put a small price
+on the distance from the given pose (``move_cost``), so that between poses the depth fits alike
+the nearer one wins (the ranking of the coarse fits and the polish's steps compare the depth's
+cost alone, within the bound). A snap is kept only when it fits the
 depth better than the given pose. It never moves the part's axis farther than ``max_move`` x d or
 ``max_move_m``, whichever is larger, and the result's text states the bound: a larger jump is more
 likely a wrong basin than a correction, and an annotator must see it rather than have it happen.
@@ -398,7 +400,7 @@ class Snapper:
             cost = self.cost(sample, part_name, T_f, coarse=True) + s.move_cost * axis_move_m(T_f, T0, axis, point, d / 2) * 1000.0
             if best is None or cost < best[0]:
                 best = (cost, T_f, score_f, info_f, len(near))
-        if best is None:  # every fit past the bound: the nearest coarse one, for snap() to refuse
+        if best is None:  # every fit past the bound: the coarse fit that scored best, for snap() to refuse
             score, _, T_c, info = min(coarse_fits, key=lambda c: c[:2])
             return T_c, score, before, info, n
         cost, T, after, info, n = best

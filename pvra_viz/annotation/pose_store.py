@@ -246,18 +246,23 @@ class PoseStore:
         """The scene's annotation under its draft's file lock, written as generation + 1 on
         leaving; StaleDraftError (the other process's draft adopted) if it changed on disk."""
         annotation = self.get(scene)
-        draft = scene / DRAFT_NAME
-        with file_lock(draft):
-            on_disk = self._disk_generation(draft)
-            if on_disk is not None and on_disk != annotation.generation:
-                adopted = self._read_draft(scene)
-                if adopted is not None:
-                    self._scenes[scene] = adopted
-                raise StaleDraftError(f"{draft}: another app wrote this scene's annotation since this one read "
-                                      "it; its poses are shown now and this edit was not applied")
+        with file_lock(scene / DRAFT_NAME):
+            self._refuse_if_stale(scene, annotation, "this edit was not applied")
             yield annotation
             annotation.generation += 1
             self._write_draft(annotation)
+
+    def _refuse_if_stale(self, scene: Path, annotation: SceneAnnotation, what_not_done: str) -> None:
+        """StaleDraftError if another app wrote the scene's draft since this one read it (call under
+        the draft's file lock); its draft is adopted first, so that its poses are what is shown."""
+        draft = scene / DRAFT_NAME
+        on_disk = self._disk_generation(draft)
+        if on_disk is not None and on_disk != annotation.generation:
+            adopted = self._read_draft(scene)
+            if adopted is not None:
+                self._scenes[scene] = adopted
+            raise StaleDraftError(f"{draft}: another app changed this scene's annotation since this one read "
+                                  f"it; its poses are shown now and {what_not_done}")
 
     @staticmethod
     def _disk_generation(draft: Path) -> int | None:
@@ -290,14 +295,8 @@ class PoseStore:
         with self.lock, file_lock(scene / DRAFT_NAME):
             annotation = self.get(scene, kit)
             # Another app's edits since this one read the scene: saving this state would write over
-            # the poses it saved. Its draft is adopted (shown) and nothing is written.
-            on_disk = self._disk_generation(scene / DRAFT_NAME)
-            if on_disk is not None and on_disk != annotation.generation:
-                adopted = self._read_draft(scene)
-                if adopted is not None:
-                    self._scenes[scene] = adopted
-                raise StaleDraftError(f"{scene / DRAFT_NAME}: another app changed this scene's annotation since "
-                                      "this one read it; its poses are shown now and nothing was saved")
+            # the poses it saved.
+            self._refuse_if_stale(scene, annotation, "nothing was saved")
             gt, provenance = {}, {}
             for im, poses in sorted(annotation.frames.items()):
                 gt[str(im)] = []

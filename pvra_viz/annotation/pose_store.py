@@ -68,6 +68,19 @@ class Edit:
     part: str
     before: PoseEntry | None
     after: PoseEntry | None
+    group: int = 0  # edits of one group (a propagation) are undone and redone together; 0: alone
+
+
+def _trimmed(history: list[Edit]) -> list[Edit]:
+    """The last MAX_HISTORY steps of ``history`` (a group is one step, as undo takes it back)."""
+    steps, keep = 0, 0
+    for k in range(len(history) - 1, -1, -1):
+        if k == len(history) - 1 or not history[k].group or history[k].group != history[k + 1].group:
+            steps += 1
+            if steps > MAX_HISTORY:
+                break
+        keep += 1
+    return history[len(history) - keep:]
 
 
 @dataclass
@@ -93,6 +106,17 @@ def _now() -> str:
     return datetime.now().astimezone().isoformat(timespec="seconds")
 
 
+def _new_entry(image: int, part: str, T_cam_part: np.ndarray, source: str, residual_mm: float | None = None,
+               agreement: float | None = None, note: str = "") -> PoseEntry:
+    """A checked PoseEntry made now; PoseEditError for a pose that is not rigid or an unknown source."""
+    T = np.asarray(T_cam_part, float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or geometry.rotation_error(T[:3, :3]) > 1e-3:
+        raise PoseEditError(f"{part} in image {image}: not a rigid pose (a finite 4x4 with a rotation)")
+    if source not in SOURCES:
+        raise PoseEditError(f"source must be one of {SOURCES}, got {source!r}")
+    return PoseEntry(T.tolist(), source, _now(), residual_mm, agreement, note)
+
+
 def _entry(obj: dict) -> PoseEntry:
     T = np.asarray(obj["T_cam_part"], float)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -105,12 +129,12 @@ def _entry(obj: dict) -> PoseEntry:
 
 def _edit_json(e: Edit) -> dict:
     return {"image": e.image, "part": e.part, "before": None if e.before is None else asdict(e.before),
-            "after": None if e.after is None else asdict(e.after)}
+            "after": None if e.after is None else asdict(e.after), **({"group": e.group} if e.group else {})}
 
 
 def _edit(obj: dict) -> Edit:
     return Edit(int(obj["image"]), str(obj["part"]), None if obj["before"] is None else _entry(obj["before"]),
-                None if obj["after"] is None else _entry(obj["after"]))
+                None if obj["after"] is None else _entry(obj["after"]), int(obj.get("group", 0)))
 
 
 class PoseStore:
@@ -194,13 +218,36 @@ class PoseStore:
         """Put ``part`` of ``image`` at ``T_cam_part`` (one undoable edit, autosaved). With
         ``only_if_absent``, only where the image has no pose of the part yet, checked under the
         draft's lock (a propagation never replaces a pose placed meanwhile); None where it had one."""
-        T = np.asarray(T_cam_part, float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)) or geometry.rotation_error(T[:3, :3]) > 1e-3:
-            raise PoseEditError(f"{part} in image {image}: not a rigid pose (a finite 4x4 with a rotation)")
-        if source not in SOURCES:
-            raise PoseEditError(f"source must be one of {SOURCES}, got {source!r}")
-        entry = PoseEntry(T.tolist(), source, _now(), residual_mm, agreement, note)
+        entry = _new_entry(image, part, T_cam_part, source, residual_mm, agreement, note)
         return entry if self._change(Path(scene), image, part, entry, only_if_absent) else None
+
+    def set_poses(self, scene: str | Path, poses: list[tuple[int, str, np.ndarray, str]], source: str,
+                  only_if_absent: bool = False) -> int:
+        """Several poses ((image, part, T_cam_part, note) each) as one edit: one step of the undo
+        history (a propagation over a hundred images is taken back at once, and keeps the manual
+        history before it), one draft written, the listeners told once per image. With
+        ``only_if_absent``, a pose whose part the image has already is left out. Returns how many
+        were set. Every pose is checked before any is applied."""
+        entries = [(int(im), part, _new_entry(im, part, T, source, note=note)) for im, part, T, note in poses]
+        scene = Path(scene).resolve()
+        images: dict[int, str] = {}
+        with self.lock:
+            if only_if_absent:
+                known = self.get(scene)
+                entries = [(im, part, e) for im, part, e in entries if known.pose(im, part) is None]
+            if not entries:
+                return 0
+            with self._draft_guard(scene) as annotation:
+                group = max([e.group for e in annotation.undo + annotation.redo] + [0]) + 1
+                for im, part, entry in entries:
+                    annotation.undo.append(Edit(im, part, annotation.pose(im, part), entry, group))
+                    annotation._apply(im, part, entry)
+                    images.setdefault(im, part)
+                annotation.undo = _trimmed(annotation.undo)
+                annotation.redo = []
+        for im, part in images.items():
+            self._notify(scene, im, part)
+        return len(entries)
 
     def remove_pose(self, scene: str | Path, image: int, part: str) -> None:
         self._change(Path(scene), image, part, None)
@@ -213,13 +260,14 @@ class PoseStore:
             with self._draft_guard(scene) as annotation:
                 edit = Edit(int(image), part, annotation.pose(int(image), part), entry)
                 annotation._apply(edit.image, part, entry)
-                annotation.undo = (annotation.undo + [edit])[-MAX_HISTORY:]
+                annotation.undo = _trimmed(annotation.undo + [edit])
                 annotation.redo = []
         self._notify(scene, int(image), part)
         return True
 
     def undo(self, scene: str | Path) -> Edit | None:
-        """Take back the last edit (None if there is none)."""
+        """Take back the last edit, or the last group of them (a propagation), and return the edit
+        taken back last (None if there is none)."""
         return self._step(Path(scene), back=True)
 
     def redo(self, scene: str | Path) -> Edit | None:
@@ -235,10 +283,16 @@ class PoseStore:
                 source, target = (annotation.undo, annotation.redo) if back else (annotation.redo, annotation.undo)
                 if not source:
                     return None
-                edit = source.pop()
-                annotation._apply(edit.image, edit.part, edit.before if back else edit.after)
-                target.append(edit)
-        self._notify(scene, edit.image, edit.part)
+                images: dict[int, str] = {}
+                while True:  # the whole group: popped last first, so undo and redo apply it in order
+                    edit = source.pop()
+                    annotation._apply(edit.image, edit.part, edit.before if back else edit.after)
+                    target.append(edit)
+                    images.setdefault(edit.image, edit.part)
+                    if not edit.group or not source or source[-1].group != edit.group:
+                        break
+        for image, part in images.items():
+            self._notify(scene, image, part)
         return edit
 
     @contextlib.contextmanager

@@ -120,3 +120,34 @@ def test_only_if_absent_never_replaces_a_pose_placed_meanwhile(scene, nema17_kit
     assert np.allclose(store.get(scene).pose(7, "cover").T, _T(0.3))
     assert [e.part for e in store.get(scene).undo][-1:] == ["cover"] and len(store.get(scene).undo) == 1
     assert store.set_pose(scene, 7, "carrier", _T(0.5), "propagated", only_if_absent=True) is not None
+
+
+def test_several_poses_as_one_edit_one_draft_and_a_history_counted_in_steps(scene, nema17_kit, monkeypatch):
+    import pvra_viz.annotation.pose_store as pose_store
+
+    store = PoseStore()
+    store.get(scene, nema17_kit)
+    store.set_pose(scene, 0, "cover", _T(0.1))  # the user's edit before
+    writes = []
+    real_write = store._write_draft
+    monkeypatch.setattr(store, "_write_draft", lambda a: writes.append(1) or real_write(a))
+    poses = [(im, part, _T(0.01 * im), f"from image 0 ({part})") for im in (21, 22, 23) for part in ("housing", "carrier")]
+    assert store.set_poses(scene, poses, "propagated") == 6
+    assert len(writes) == 1  # one draft, not one a pose
+    again = PoseStore().get(scene)  # the group survives a restart
+    assert [e.group for e in again.undo][-6:] == [again.undo[-1].group] * 6 and again.undo[-1].group
+    store.undo(scene)
+    assert all(store.get(scene).pose(im, "housing") is None for im in (21, 22, 23))
+    assert np.allclose(store.get(scene).pose(0, "cover").T, _T(0.1))  # the edit before stays
+    store.redo(scene)
+    assert np.allclose(store.get(scene).pose(23, "carrier").T, _T(0.23))
+    with pytest.raises(PoseEditError, match="not a rigid pose"):  # checked before anything is applied
+        store.set_poses(scene, [(5, "cover", _T(0.2), ""), (6, "cover", np.full((4, 4), np.nan), "")], "propagated")
+    assert store.get(scene).pose(5, "cover") is None
+    # The history keeps MAX_HISTORY steps, a group counted once.
+    monkeypatch.setattr(pose_store, "MAX_HISTORY", 3)
+    for k in range(3):
+        store.set_pose(scene, 9, "cover", _T(0.2 + 0.01 * k))
+    assert len(store.get(scene).undo) == 3
+    store.set_poses(scene, [(10, "cover", _T(0.3), ""), (11, "cover", _T(0.3), "")], "propagated")
+    assert len(store.get(scene).undo) == 4  # 2 single edits and the group of 2

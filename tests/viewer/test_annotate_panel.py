@@ -129,9 +129,15 @@ def test_propagate_fills_the_scenes_other_images_and_flags_the_one_to_look_at(ap
         assert panel.next_flagged()
         assert panel.frame.image == bad
         assert "flagged for a look" in panel.meter.content
-        # One undoable edit per pose: Undo takes back the last propagated one, not the user's.
+        # The propagation is one edit: Undo takes it all back, and the user's own poses stay.
         panel._history(back=True)
-        assert sum(store.pose(bad, p) is not None for p in truth[images[0]]) == len(truth[images[0]]) - 1
+        for image in (images[1], bad):
+            assert not store.frames.get(image)
+        np.testing.assert_array_equal(store.pose(kept, "housing").T, mine)
+        assert store.pose(images[0], "housing") is not None
+        panel._history(back=False)  # and Redo brings it all back
+        assert store.pose(images[1], "housing").source == "propagated"
+        assert sum(store.pose(bad, p) is not None for p in truth[images[0]]) == len(truth[images[0]])
 
 
 def test_snap_in_the_view_leaves_the_placed_parts_points_to_them(app, nema17_bop, tmp_path):  # noqa: F811

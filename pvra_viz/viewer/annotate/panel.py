@@ -483,7 +483,7 @@ class AnnotatePanel:
 
     def propagate(self) -> int:
         """This image's poses carried to every other image of its scene that has no pose yet
-        (:mod:`pvra_viz.annotation.propagate`), one edit per pose; returns the images reached. An
+        (:mod:`pvra_viz.annotation.propagate`), one edit for them all; returns the images reached. An
         image with a pose already is never touched; a flagged one keeps the carried pose, noted."""
         from pvra_viz.annotation.pose_store import PoseEditError
         from pvra_viz.annotation.propagate import propagate
@@ -509,15 +509,15 @@ class AnnotatePanel:
                              progress=lambda k, n: setattr(notice, "body", f"{k} of {n} images"))
         finally:
             notice.remove()
+        carried = [(image, p.part, p.T_cam_part,
+                    f"{FLAGGED}{p.flagged}" if p.flagged else f"from image {frame.image} ({p.how}): {p.note}")
+                   for image, entries in done.poses.items() for p in entries]
         try:
-            for image, entries in done.poses.items():
-                for p in entries:
-                    note = f"{FLAGGED}{p.flagged}" if p.flagged else f"from image {frame.image} ({p.how}): {p.note}"
-                    # A pose placed meanwhile (in another tab, during the run) stays: never touched.
-                    self.app.poses.set_pose(frame.scene, image, p.part, p.T_cam_part, "propagated", note=note,
-                                            only_if_absent=True)
-        except PoseEditError as e:  # another app's draft took over: what was set stays, said
-            self.session.notify("Propagation stopped", str(e), error=True)
+            # One edit (one Undo takes the propagation back); a pose placed meanwhile, in another
+            # tab during the run, stays: never touched.
+            self.app.poses.set_poses(frame.scene, carried, "propagated", only_if_absent=True)
+        except PoseEditError as e:  # another app's draft took over: nothing was set, said
+            self.session.notify("Propagation not applied", str(e), error=True)
         with self._lock:
             self.flagged = [(frame.step, im) for im in sorted(done.flagged)]
             self.flagged_button.disabled = not self.flagged

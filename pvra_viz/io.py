@@ -176,9 +176,9 @@ def safe_join(root: str | Path, *names: str) -> Path:
 def user_cache_dir() -> Path:
     """Where pvra-viz keeps generated data: $PVRA_VIZ_CACHE, else $XDG_CACHE_HOME/pvra-viz or ~/.cache/pvra-viz."""
     if os.environ.get("PVRA_VIZ_CACHE"):
-        return Path(os.environ["PVRA_VIZ_CACHE"])
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "pvra-viz"
+        return Path(os.environ["PVRA_VIZ_CACHE"]).expanduser()  # "~/x" from an env file that does not expand it
+    base = os.environ.get("XDG_CACHE_HOME")
+    return (Path(base).expanduser() if base else Path.home() / ".cache") / "pvra-viz"
 
 
 def remove_if_empty(folder: str | Path) -> bool:

@@ -146,3 +146,16 @@ def test_file_lock_is_held_until_the_block_ends(tmp_path):
             fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
     with open(str(target) + ".lock") as other:
         fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)  # free again
+
+
+def test_the_cache_folder_from_the_environment_expands_the_home_folder(monkeypatch):
+    """PVRA_VIZ_CACHE=~/pvc from an env file that does not expand '~': the home's pvc folder, for
+    the demo data and the evaluations alike (not a folder named '~' under the working folder)."""
+    from pvra_viz.datasets.demo_data import cache_root
+    from pvra_viz.io import user_cache_dir
+
+    monkeypatch.setenv("PVRA_VIZ_CACHE", "~/pvc")
+    assert user_cache_dir() == Path.home() / "pvc" == cache_root()
+    monkeypatch.delenv("PVRA_VIZ_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", "~/xdg")
+    assert user_cache_dir() == Path.home() / "xdg" / "pvra-viz" == cache_root()

@@ -49,11 +49,15 @@ def run(args: argparse.Namespace) -> int:
 
         bar = tqdm(total=len(dataset), desc="corrupt", unit="sample", file=sys.stderr)
     try:
-        out = write_corrupted_copy(dataset, args.out, None if bar is None else (lambda d, n: bar.update(d - bar.n)))
+        out, skipped = write_corrupted_copy(dataset, args.out,
+                                            None if bar is None else (lambda d, n: bar.update(d - bar.n)))
     except (OutputDirError, CorruptionError, SampleError, ValueError, OSError) as e:
         return fail(str(e))
     finally:
         if bar is not None:
             bar.close()
-    print(f"wrote {len(dataset)} samples of {dataset.root} read through {dataset.spec} (seed {args.seed}) to {out}")
-    return 0
+    print(f"wrote {len(dataset) - len(skipped)} samples of {dataset.root} read through {dataset.spec} "
+          f"(seed {args.seed}) to {out}")
+    for reason in skipped:  # copied as they were: unreadable there as here
+        print(f"skipped: {reason}", file=sys.stderr)
+    return 1 if skipped else 0

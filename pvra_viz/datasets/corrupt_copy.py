@@ -21,6 +21,7 @@ import numpy as np
 from pvra_viz import manifest
 from pvra_viz.datasets.corrupted import CorruptedDataset
 from pvra_viz.datasets.files import write_bytes
+from pvra_viz.datasets.sample import SampleError
 from pvra_viz.datasets.gt_info import bbox_2d
 
 MANIFEST_COMMAND = "corrupt"
@@ -45,6 +46,7 @@ def _image_bytes(rgb: np.ndarray, path: Path) -> bytes:
 
 def _depth_bytes(depth_m: np.ndarray, depth_scale: float) -> bytes:
     raw = np.rint(np.asarray(depth_m, np.float64) * 1000.0 / depth_scale)
+    raw[~(raw <= 65535)] = 0  # beyond the PNG's range: no measurement, as files.depth_to_png writes it
     return _png(np.clip(raw, 0, 65535).astype(np.uint16))
 
 
@@ -58,10 +60,11 @@ def _with_K(entry: dict, clean_K: np.ndarray, K: np.ndarray) -> dict:
 
 
 def write_corrupted_copy(dataset: CorruptedDataset, out: str | Path,
-                         progress: Callable[[int, int], None] | None = None) -> Path:
+                         progress: Callable[[int, int], None] | None = None) -> tuple[Path, list[str]]:
     """Copy ``dataset``'s clean folder to ``out`` and rewrite what the corruption changes, sample by
-    sample. ``out``: new, empty, or a previous corrupted copy (its manifest). The copy is built
-    beside ``out`` and moved into place when complete: a failure leaves ``out`` as it was."""
+    sample; returns ``out`` and the samples that could not be read (copied as they were, listed in
+    corruption.json). ``out``: new, empty, or a previous corrupted copy (its manifest). The copy is
+    built beside ``out`` and moved into place when complete: a failure leaves ``out`` as it was."""
     import os
 
     from pvra_viz.datasets.files import staged_writes
@@ -74,25 +77,35 @@ def write_corrupted_copy(dataset: CorruptedDataset, out: str | Path,
     shutil.rmtree(building, ignore_errors=True)
     try:
         with staged_writes():
-            _build(dataset, src, building, progress)
+            skipped = _build(dataset, src, building, progress)
+        # Again: the build takes minutes, and a file put into out meanwhile is not ours to delete.
+        manifest.check_replaceable(out, MANIFEST_COMMAND, "pvra-viz corrupt")
         if out.exists():
             shutil.rmtree(out)  # empty, or a previous copy the manifest vouches for
         building.rename(out)
     finally:
         shutil.rmtree(building, ignore_errors=True)
     manifest.record_folder(out, MANIFEST_COMMAND)
-    return out
+    return out, skipped
 
 
-def _build(dataset: CorruptedDataset, src: Path, out: Path, progress) -> None:
+def _build(dataset: CorruptedDataset, src: Path, out: Path, progress) -> list[str]:
+    """Build the copy in ``out``; returns the samples that could not be read (left as they were)."""
     inner = dataset.inner
     shutil.copytree(src, out, ignore=shutil.ignore_patterns(".pvra-viz-*.json"))
     keys = list(inner.keys())
     cameras: dict[Path, dict[int, dict]] = {}  # scene_camera.json of a folder -> sample -> its changed entry
     infos: dict[Path, dict[int, np.ndarray]] = {}  # BOP scene folder -> image -> labels under an occluder
+    skipped = []
     for done, (step, index) in enumerate(keys, start=1):
-        clean = inner.sample(step, index)
-        sample = dataset.sample(step, index)
+        try:
+            clean = inner.sample(step, index)
+            sample = dataset.sample(step, index)
+        except SampleError as e:  # one bad sample: its files stay as they were (as unreadable), listed
+            skipped.append(str(e))
+            if progress is not None:
+                progress(done, len(keys))
+            continue
         name = inner.name(step, index)
         if inner.layout == "6dapose":
             folder = out / Path(inner._stages[step].path).relative_to(src)
@@ -109,7 +122,9 @@ def _build(dataset: CorruptedDataset, src: Path, out: Path, progress) -> None:
             entry = scene.camera.get(name)
             rgb_path = folder / "rgb" / scene.rgb_ext.get(name, f"{name:06d}.png")
             write_bytes(rgb_path, _image_bytes(sample.rgb, rgb_path))
-            scale = float(entry.get("depth_scale", inner._default_depth_scale(str(scene.camera.path))))
+            # The root camera.json only where the entry has no scale of its own (it may not exist).
+            scale = float(entry["depth_scale"]) if "depth_scale" in entry \
+                else float(inner._default_depth_scale(str(scene.camera.path)))
             write_bytes(folder / "depth" / f"{name:06d}.png", _depth_bytes(sample.depth_m, scale))
             if not np.array_equal(sample.labels, clean.labels):
                 for j, g in enumerate(scene.gt.get(name)):
@@ -129,7 +144,8 @@ def _build(dataset: CorruptedDataset, src: Path, out: Path, progress) -> None:
     c = dataset.corruption
     (out / "corruption.json").write_text(json.dumps(
         {"corruption": c.name, "family": c.family, "severity": dataset.severity, "seed": dataset.seed,
-         "source": str(src)}, indent=1) + "\n")
+         "source": str(src), "skipped": skipped}, indent=1) + "\n")
+    return skipped
 
 
 def _rewrite_camera(path: Path, changed: dict[int, dict], layout: str) -> None:

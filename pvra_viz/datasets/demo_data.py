@@ -27,12 +27,9 @@ COMPLETE_FILE = ".complete"
 
 
 def cache_root() -> Path:
-    env = os.environ.get("PVRA_VIZ_CACHE")
-    if env:
-        return Path(env).expanduser()
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    base = Path(xdg).expanduser() if xdg else Path.home() / ".cache"
-    return base / "pvra-viz"
+    from pvra_viz.io import user_cache_dir
+
+    return user_cache_dir()
 
 
 def demo_key(config: SynthConfig = DEMO_CONFIG) -> str:

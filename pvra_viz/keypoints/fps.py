@@ -25,6 +25,7 @@ import trimesh
 SOURCES = ("surface", "vertices")
 DEFAULT_K = 8
 DEFAULT_N_SAMPLES = 30_000
+MAX_N_SAMPLES = 1_000_000  # surface samples (24 MB of points): the Keypoints view's maximum too
 DEFAULT_SEED = 0
 
 
@@ -40,8 +41,8 @@ class FPSSettings:
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
             raise ValueError(f"FPS source must be one of {', '.join(SOURCES)}, got {self.source!r}")
-        if int(self.n_samples) < 1:
-            raise ValueError(f"FPS needs at least one surface sample, got n_samples={self.n_samples}")
+        if not 1 <= int(self.n_samples) <= MAX_N_SAMPLES:  # a file's 2e9 would allocate tens of GB
+            raise ValueError(f"FPS takes 1 to {MAX_N_SAMPLES:,} surface samples, got n_samples={self.n_samples}")
         if int(self.seed) < 0:
             raise ValueError(f"FPS seed must be a non-negative integer, got {self.seed}")
 
@@ -56,7 +57,7 @@ class FPSSettings:
             raise ValueError(f"expected an object {{source, n_samples, seed, init_center}}, got {d!r}"[:200])
         try:
             return cls._from_dict(d)
-        except TypeError as e:
+        except (TypeError, OverflowError) as e:  # OverflowError: int(1e999) of a JSON number
             raise ValueError(f"malformed FPS settings {d!r}: {e}"[:300]) from None
 
     @classmethod

@@ -61,3 +61,32 @@ def test_bad_input_is_one_line_and_writes_nothing(tiny_6dapose, tmp_path, capsys
     assert main(["corrupt", str(tiny_6dapose), "--corruption", "occlusion", "--severity", "1",
                  "--out", str(tiny_6dapose / "inside"), "--quiet"]) == 2
     assert "inside the dataset" in capsys.readouterr().err and not (tiny_6dapose / "inside").exists()
+
+
+def test_one_unreadable_sample_is_listed_and_a_bop_set_without_a_root_camera_file_is_copied(tiny_bop, tmp_path, capsys):
+    import json
+    import shutil
+
+    src = tmp_path / "bop"
+    shutil.copytree(tiny_bop, src)
+    (src / "camera.json").unlink(missing_ok=True)  # every scene_camera.json entry has its own depth_scale
+    broken = sorted((src / "train").rglob("rgb/*.png"))[1]
+    broken.write_bytes(b"not a png")
+    rc = main(["corrupt", str(src), "--corruption", "occlusion", "--severity", "2", "--out", str(tmp_path / "copy"),
+               "--quiet"])
+    captured = capsys.readouterr()
+    assert rc == 1 and "skipped:" in captured.err and broken.name in captured.err, captured.err
+    info = json.loads((tmp_path / "copy" / "corruption.json").read_text())
+    assert len(info["skipped"]) == 1
+    copy = open_dataset(tmp_path / "copy")
+    assert len(copy) == len(open_dataset(src))
+
+
+def test_depth_beyond_the_png_range_is_no_measurement():
+    import cv2
+
+    from pvra_viz.datasets.corrupt_copy import _depth_bytes
+
+    depth = np.array([[0.0, 1.0, 7.0]])  # metres; 7 m at 0.1 mm a unit is past 65535
+    raw = cv2.imdecode(np.frombuffer(_depth_bytes(depth, 0.1), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert raw.tolist() == [[0, 10000, 0]]

@@ -103,3 +103,14 @@ def test_bad_requests_say_what_is_wrong():
         fps_indices(pts, 6)
     with pytest.raises(ValueError, match="source must be one of surface, vertices"):
         FPSSettings(source="poisson")
+
+
+def test_settings_from_a_file_that_overflow_or_ask_for_billions_of_samples_are_value_errors():
+    """A keypoints.json or a draft from elsewhere: int(1e999) raised OverflowError past every
+    handler, and n_samples 2e9 would have allocated tens of GB at the next Add."""
+    for bad, message in (({"seed": 1e999}, "malformed FPS settings"),
+                         ({"n_samples": 2_000_000_000}, "FPS takes 1 to 1,000,000 surface samples"),
+                         ({"n_samples": 1e999}, "malformed FPS settings")):
+        with pytest.raises(ValueError, match=message):
+            FPSSettings.from_dict({"source": "surface", **bad})
+    assert FPSSettings.from_dict({"source": "surface", "n_samples": 1_000_000}).n_samples == 1_000_000

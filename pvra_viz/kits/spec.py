@@ -258,6 +258,33 @@ def _rotation(value, where: str) -> np.ndarray:
     return R
 
 
+def _symmetries(entry: dict, where: str) -> tuple[list[ContinuousSymmetry], list[np.ndarray]]:
+    """BOP's symmetry fields of a part (offsets and translations in mm), checked: KitError naming
+    the field for a missing axis, a zero one, or a discrete one that is not a rigid motion (a
+    scaling would enter MSSD silently)."""
+    cont, disc = [], []
+    for key in ("symmetries_continuous", "symmetries_discrete"):
+        if not isinstance(entry.get(key, []), list):
+            raise KitError(f"{where} field '{key}': expected a list, got {type(entry[key]).__name__}")
+    for j, s in enumerate(entry.get("symmetries_continuous", [])):
+        sw = f"{where} field 'symmetries_continuous[{j}]'"
+        if not isinstance(s, dict):
+            raise KitError(f"{sw}: expected an object with 'axis' and 'offset'")
+        axis = _floats(s.get("axis"), 3, f"{sw}.axis")
+        if np.linalg.norm(axis) < 1e-9:
+            raise KitError(f"{sw}.axis: must not be zero")
+        cont.append(ContinuousSymmetry(axis / np.linalg.norm(axis), _floats(s.get("offset", [0, 0, 0]), 3, f"{sw}.offset") / 1000.0))
+    for j, s in enumerate(entry.get("symmetries_discrete", [])):
+        sw = f"{where} field 'symmetries_discrete[{j}]'"
+        T = _floats(s, 16, sw).reshape(4, 4)
+        _rotation(T[:3, :3], sw)
+        if not np.allclose(T[3], [0, 0, 0, 1]):
+            raise KitError(f"{sw}: last row must be 0 0 0 1")
+        T[:3, 3] /= 1000.0
+        disc.append(T)
+    return cont, disc
+
+
 def load_spec(spec_path: str | Path) -> Kit:
     """Load and validate an assembly spec JSON file. Raises KitError naming file and field."""
     spec_path = Path(spec_path)
@@ -291,24 +318,7 @@ def load_spec(spec_path: str | Path) -> Kit:
         obj_id = p.get("obj_id")
         if obj_id is not None and (not isinstance(obj_id, int) or isinstance(obj_id, bool)):
             raise KitError(f"{where}: field 'obj_id' must be an integer, got {obj_id!r}")
-        cont = []
-        for j, s in enumerate(p.get("symmetries_continuous", [])):
-            sw = f"{where} field 'symmetries_continuous[{j}]'"
-            if not isinstance(s, dict):
-                raise KitError(f"{sw}: expected an object with 'axis' and 'offset'")
-            axis = _floats(s.get("axis"), 3, f"{sw}.axis")
-            if np.linalg.norm(axis) < 1e-9:
-                raise KitError(f"{sw}.axis: must not be zero")
-            cont.append(ContinuousSymmetry(axis / np.linalg.norm(axis), _floats(s.get("offset", [0, 0, 0]), 3, f"{sw}.offset") / 1000.0))
-        disc = []
-        for j, s in enumerate(p.get("symmetries_discrete", [])):
-            sw = f"{where} field 'symmetries_discrete[{j}]'"
-            T = _floats(s, 16, sw).reshape(4, 4)
-            _rotation(T[:3, :3], sw)
-            if not np.allclose(T[3], [0, 0, 0, 1]):
-                raise KitError(f"{sw}: last row must be 0 0 0 1")
-            T[:3, 3] /= 1000.0
-            disc.append(T)
+        cont, disc = _symmetries(p, where)
         insertion = None
         if "insertion_axis" in p:
             insertion = _floats(p["insertion_axis"], 3, f"{where} field 'insertion_axis' (a direction in the part's frame)")
@@ -390,19 +400,25 @@ def load_6dapose_kit(root: str | Path) -> Kit:
     poses_path = root / "gt_assembly_poses.json"
     try:
         poses = json.loads(poses_path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise KitError(f"{poses_path}: cannot read: {e}") from e
+    if not isinstance(poses, dict):
+        raise KitError(f"{poses_path}: expected an object keyed by part, got {type(poses).__name__}")
     info_path = root / "models_info.json"
     info = {}
     if info_path.is_file():
         try:
             info = json.loads(info_path.read_text())
-        except json.JSONDecodeError as e:
-            raise KitError(f"{info_path}: not valid JSON: {e}") from e
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise KitError(f"{info_path}: cannot read: {e}") from e
+        if not isinstance(info, dict):
+            raise KitError(f"{info_path}: expected an object keyed by obj id, got {type(info).__name__}")
     parts: dict[str, Part] = {}
     keyed = []
     for key, entry in poses.items():
         where = f"{poses_path}: entry '{key}'"
+        if not isinstance(entry, dict):
+            raise KitError(f"{where}: expected an object with 'obj_id', 'obj_name' and the assembled pose")
         try:
             obj_id = int(entry.get("obj_id", key))
         except (TypeError, ValueError):
@@ -417,15 +433,12 @@ def load_6dapose_kit(root: str | Path) -> Kit:
         mesh = load_mesh(mesh_path, 1.0, f"{where} field 'obj_name'")
         R = _rotation(entry.get("R_wrt_bottom_casing"), f"{where} field 'R_wrt_bottom_casing'")
         t = _floats(entry.get("t_wrt_bottom_casing"), 3, f"{where} field 't_wrt_bottom_casing'")
-        part = Part(pname, mesh, geometry.make_T(R, t / 1000.0), obj_id=obj_id, mesh_path=mesh_path)
         sym = info.get(str(obj_id), {})
-        for s in sym.get("symmetries_continuous", []):
-            part.symmetries_continuous.append(ContinuousSymmetry(np.asarray(s["axis"], float), np.asarray(s.get("offset", [0, 0, 0]), float) / 1000.0))
-        for s in sym.get("symmetries_discrete", []):
-            T = np.asarray(s, float).reshape(4, 4)
-            T[:3, 3] /= 1000.0
-            part.symmetries_discrete.append(T)
-        parts[pname] = part
+        if not isinstance(sym, dict):
+            raise KitError(f"{info_path}: entry '{obj_id}': expected an object, got {type(sym).__name__}")
+        cont, disc = _symmetries(sym, f"{info_path}: entry '{obj_id}'")
+        parts[pname] = Part(pname, mesh, geometry.make_T(R, t / 1000.0), obj_id=obj_id, mesh_path=mesh_path,
+                            symmetries_continuous=cont, symmetries_discrete=disc)
     return build_kit(root.name, parts, list(parts), {}, source=root, where=str(poses_path))
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -75,6 +76,34 @@ def test_6dapose_folder_is_a_kit(tmp_path):
     assert kit.order == NEMA17_ORDER
     np.testing.assert_allclose(kit.parts["carrier"].T_root_part[:3, 3], [0, 0, 0.0775])
     assert kit.parts["sun_gear"].obj_id == 1
+
+
+def test_a_malformed_6dapose_kit_is_a_kit_error_naming_the_file_and_field(tmp_path):
+    from pvra_viz.kits.spec import KitError
+
+    (tmp_path / "model_meshes").mkdir()
+    poses = {}
+    for i, name in enumerate(NEMA17_ORDER):
+        shutil.copy(NEMA17_DIR / f"{name}.ply", tmp_path / "model_meshes" / f"{name}.ply")
+        poses[str(i)] = {"obj_id": str(i), "obj_name": f"{name}.ply", "R_wrt_bottom_casing": [1, 0, 0, 0, 1, 0, 0, 0, 1],
+                         "t_wrt_bottom_casing": list(NEMA17_T_MM.get(name, (0, 0, 0)))}
+    poses_path, info_path = tmp_path / "gt_assembly_poses.json", tmp_path / "models_info.json"
+    for bad_poses, bad_info, expected in (
+            ([1, 2], None, "gt_assembly_poses.json: expected an object keyed by part, got list"),
+            ({**poses, "9": "housing.ply"}, None, "entry '9': expected an object"),
+            (poses, {"1": {"symmetries_continuous": [{"offset": [0, 0, 0]}]}},
+             "entry '1' field 'symmetries_continuous[0]'.axis: expected 3 finite numbers"),
+            (poses, {"1": {"symmetries_discrete": [[1, 2, 3]]}}, "field 'symmetries_discrete[0]': expected 16 finite"),
+            (poses, {"1": {"symmetries_discrete": [[2, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}},
+             "not a rotation matrix"),
+            (poses, [1], "models_info.json: expected an object keyed by obj id")):
+        poses_path.write_text(json.dumps(bad_poses))
+        if bad_info is None:
+            info_path.unlink(missing_ok=True)
+        else:
+            info_path.write_text(json.dumps(bad_info))
+        with pytest.raises(KitError, match=re.escape(expected)):
+            load_kit(tmp_path)
 
 
 def test_kit_round_trips_through_write_kit(tmp_path):

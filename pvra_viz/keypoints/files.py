@@ -149,13 +149,17 @@ def write_export(root: str | Path, kit_name: str, part: Part, state: KeypointSet
     The folder then holds one consistent set: a file the previous export wrote (keypoints.json
     records it with its sha256) that this one does not (``farthest.txt`` after K went from 8 to
     12) is removed first, unless it was changed since; any other file is the user's and stays.
-    What was left, and why, is appended to ``notes``.
+    A file this export rewrites that was edited by hand since (or that no export wrote) is kept
+    beside it as ``<name>.edited-<time>`` first: never overwritten silently. What was left or
+    kept, and why, is appended to ``notes``.
     """
     folder = annotation_dir(root, kit_name, part.name)
     files = export_files(kit_name, part, state, mesh_units, surface)
+    notes = notes if notes is not None else []
+    _keep_hand_edits(folder, files, notes)
     # Removed before the new files are written: a crash in between leaves the old keypoints.json,
     # which still holds every old keypoint, rather than a new one next to a file it does not list.
-    for path in _previous_export_files(folder, set(files), notes if notes is not None else []):
+    for path in _previous_export_files(folder, set(files), notes):
         path.unlink(missing_ok=True)
     paths = []
     for name, data in files.items():
@@ -165,14 +169,41 @@ def write_export(root: str | Path, kit_name: str, part: Part, state: KeypointSet
     return paths
 
 
+def _recorded_files(folder: Path) -> dict:
+    """``files`` of the folder's keypoints.json (name -> sha256 as the export wrote it), or {}."""
+    try:
+        recorded = json.loads((folder / JSON_NAME).read_text(encoding="utf-8")).get("files")
+    except (OSError, ValueError, AttributeError):
+        recorded = None  # no previous export (or not one this reader understands)
+    return recorded if isinstance(recorded, dict) else {}
+
+
+def _keep_hand_edits(folder: Path, files: dict[str, bytes], notes: list[str]) -> None:
+    """Rename aside each text file about to be rewritten whose bytes are neither what the previous
+    export recorded nor what this one writes: a hand edit (read_export lets it win), kept."""
+    from datetime import datetime
+
+    recorded = _recorded_files(folder)
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    for name, data in files.items():
+        if name == JSON_NAME:
+            continue
+        path = safe_join(folder, name)
+        try:
+            now = path.read_bytes()
+        except FileNotFoundError:
+            continue
+        if now == data or hashlib.sha256(now).hexdigest() == recorded.get(name):
+            continue
+        kept = path.with_name(f"{name}.edited-{stamp}")
+        path.replace(kept)
+        notes.append(f"{path}: changed by hand since the previous export (or not written by one); kept as "
+                     f"{kept.name}, and the export's keypoints written in its place")
+
+
 def _previous_export_files(folder: Path, keep: set[str], notes: list[str]) -> list[Path]:
     """Files of the previous export (recorded in its keypoints.json, unchanged since) not in ``keep``."""
-    json_path = folder / JSON_NAME
-    try:
-        recorded = json.loads(json_path.read_text(encoding="utf-8")).get("files")
-    except (OSError, ValueError, AttributeError):
-        recorded = None  # no previous export (or not one this reader understands): remove nothing
-    recorded = recorded if isinstance(recorded, dict) else {}
+    recorded = _recorded_files(folder)  # none: remove nothing
     out = []
     for name, sha in sorted(recorded.items()):
         if name in keep or not isinstance(name, str) or not (_FARTHEST.match(name) or name == "farthest.txt"

@@ -288,3 +288,23 @@ def test_zip_holds_the_same_files(demo):
         for n, data in exported.items():
             assert zf.read(f"demo/carrier/{n}") == data
     assert os.path.sep not in "".join(exported)
+
+
+def test_an_export_keeps_a_hand_edited_file_it_rewrites(demo, tmp_path):
+    """farthest.txt edited by hand, then exported again at the same K: the edit is kept beside it
+    and said, the export's keypoints written in its place; an untouched file is just rewritten."""
+    part = demo.parts["sun_gear"]
+    ann = initial_annotation("demo", part)
+    files.write_export(tmp_path, "demo", part, ann.state)
+    folder = tmp_path / "demo" / "sun_gear"
+    edited = (folder / "farthest.txt").read_text().replace("0.", "0.0", 1)
+    (folder / "farthest.txt").write_text(edited)
+    notes: list[str] = []
+    files.write_export(tmp_path, "demo", part, ann.state, notes=notes)
+    kept = list(folder.glob("farthest.txt.edited-*"))
+    assert len(kept) == 1 and kept[0].read_text() == edited
+    assert any("changed by hand" in n and kept[0].name in n for n in notes), notes
+    assert (folder / "farthest.txt").read_text() != edited
+    notes.clear()
+    files.write_export(tmp_path, "demo", part, ann.state, notes=notes)  # nothing edited: nothing kept
+    assert len(list(folder.glob("*.edited-*"))) == 1 and not notes

@@ -117,6 +117,12 @@ def _unreadable(dataset, methods, key, e) -> tuple[list[SampleScore], str, str]:
                          readable=False) for m in methods], sample_id, error)
 
 
+def _same_method(a, b) -> bool:
+    """Whether ``a`` and ``b`` are one method: the same object, or resolved from the same --pred
+    text. ``icp-X=FILE`` beside ``X=OTHER`` names its source X too, but predicts from FILE."""
+    return a is b or (a.spec is not None and a.spec == getattr(b, "spec", None))
+
+
 def score_keys(dataset, methods, keys: list[tuple[int, int]]) -> list[tuple[tuple[int, int], list[SampleScore],
                                                                            str | None, str | None]]:
     """(key, scores of every method, unreadable sample id, its error) for each of ``keys``, each
@@ -136,9 +142,10 @@ def score_keys(dataset, methods, keys: list[tuple[int, int]]) -> list[tuple[tupl
     samples = list(read.values())
     position = {key: i for i, key in enumerate(read)}
     done: dict = {}  # method name -> its predictions of ``samples``
+    listed = {m.name: m for m in methods}
     for m in methods:
         masks_from = getattr(m, "masks_from", None)
-        if masks_from in done and hasattr(m, "prediction_with_masks"):
+        if masks_from in done and hasattr(m, "prediction_with_masks") and _same_method(listed[masks_from], m.masks):
             # icp-X beside X: reuse X's roles instead of running X (a network) a second time.
             done[m.name] = [m.prediction_with_masks(s, p) for s, p in zip(samples, done[masks_from])]
         else:

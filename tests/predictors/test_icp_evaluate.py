@@ -63,3 +63,19 @@ def test_icp_methods_run_in_worker_processes(asym_dataset_path, tmp_path, capsys
     for a, b in zip(serial, parallel):
         for k in ("mssd_target_mm", "mssd_assembly_mm"):
             assert (a[k] == b[k] == "") or abs(float(a[k]) - float(b[k])) < 1e-9, (a, b)
+
+
+def test_icp_of_another_file_beside_its_namesake_is_scored_on_its_own_file(asym_dataset, asym_dataset_path, tmp_path,
+                                                                           capsys):
+    """``--pred seg=A --pred icp-seg=B``: icp-seg's source is named seg too, but predicts from B; it
+    was scored on A's roles (the reuse compared names only)."""
+    samples = [asym_dataset.sample(*k) for k in asym_dataset.keys()]
+    seg = write_records(tmp_path / "seg.jsonl", [PointSegmenter("seg", n_points=8000).predict(s) for s in samples])
+    empty_csv = tmp_path / "none.csv"
+    empty_csv.write_text(",".join(BOP_HEADER) + "\n")
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(asym_dataset_path), "--pred", f"seg={seg}", "--pred", f"icp-seg={empty_csv}",
+                 "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    rows = [r for r in _rows(out / "samples.csv") if r["method"] == "icp-seg"]
+    assert rows and all(r["failure"].startswith("no masks from 'seg'") for r in rows), rows[0]

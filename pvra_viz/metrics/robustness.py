@@ -164,9 +164,9 @@ def load_robustness(folder: str | Path) -> RobustnessResult:
         raise ValueError(f"{path}: field {e} is missing or malformed") from None
 
 
-def _finished(folder: Path, methods: list[str], n_samples: int, corruption: dict | None) -> object | None:
-    """The EvaluationResult of a cell folder a previous run finished (same methods, samples and
-    corruption), else None."""
+def _finished(folder: Path, dataset, methods: Sequence, n_samples: int, corruption: dict | None) -> object | None:
+    """The EvaluationResult of a cell folder a previous run finished on this dataset (its folder and
+    split) with these methods (names and --pred texts), samples and corruption, else None."""
     from pvra_viz.metrics.report import load_evaluation
 
     try:
@@ -175,9 +175,27 @@ def _finished(folder: Path, methods: list[str], n_samples: int, corruption: dict
         return None
     if result.stopped or result.n_samples != n_samples or result.n_done != n_samples:
         return None
-    if result.method_names != methods or result.corruption != corruption:
+    if result.method_names != [m.name for m in methods] or result.corruption != corruption:
+        return None
+    if Path(result.dataset).resolve() != Path(dataset.root).resolve() or result.split != getattr(dataset, "split", None):
+        return None
+    if [m.spec for m in result.methods] != [m.spec for m in methods]:  # another checkpoint under the same name
         return None
     return result
+
+
+def _check_resumable(out: Path, dataset, names: list[str], seed: int) -> None:
+    """A folder holding another sweep (another dataset, methods or seed) is refused, not mixed in."""
+    if not (out / "robustness.json").is_file():
+        return
+    try:
+        had = load_robustness(out)
+    except ValueError:
+        return  # unreadable: every cell is checked on its own, and robustness.json is rewritten
+    if Path(had.dataset).resolve() != Path(dataset.root).resolve() or had.methods != names or had.seed != seed:
+        raise ValueError(f"{out / 'robustness.json'}: {out} holds a sweep of {had.dataset} with {', '.join(had.methods)} "
+                         f"(seed {had.seed}), not of {dataset.root} with {', '.join(names)} (seed {seed}): choose "
+                         "another --out, or move that one aside")
 
 
 ProgressFn = Callable[[str, int, int], None]
@@ -223,6 +241,7 @@ def sweep(dataset, methods: Sequence, out: str | Path, corruptions: Sequence[str
         raise ValueError(f"--reference {reference!r} is not one of the methods ({', '.join(names)})")
     if not (out / "robustness.json").is_file():  # a folder with one is resumed, not replaced
         manifest.check_replaceable(out, MANIFEST_COMMAND, "pvra-viz robustness")
+    _check_resumable(out, dataset, names, seed)
     out.mkdir(parents=True, exist_ok=True)
     keys = select_keys(dataset, None, limit)
     check_inputs(dataset, keys, corruptions)
@@ -236,7 +255,7 @@ def sweep(dataset, methods: Sequence, out: str | Path, corruptions: Sequence[str
         folder = out / name
         read = dataset if corruption is None else CorruptedDataset(dataset, corruption, severity, seed)
         spec = None if corruption is None else {"name": corruption, "severity": severity, "seed": seed}
-        done = _finished(folder, names, len(keys), spec)
+        done = _finished(folder, dataset, methods, len(keys), spec)
         if done is None:
             check_output_dir(folder)
             done = evaluate(read, list(methods), limit=limit, jobs=jobs, stop=stop, allow_plugins=allow_plugins,

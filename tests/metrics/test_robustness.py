@@ -82,6 +82,30 @@ def test_a_stopped_sweep_keeps_its_cells_and_resumes_without_running_them_again(
     assert again.cells["holes_random-2"]["icp-gt"].acc == result.cells["holes_random-2"]["icp-gt"].acc
 
 
+def test_a_sweep_of_another_dataset_or_checkpoint_never_reuses_the_cells_in_its_folder(tiny_6dapose, tmp_path):
+    """Resuming read a cell back whenever its method names and sample count matched: a second
+    sweep into the same --out, of another dataset (or another checkpoint under the same name),
+    would have been given the first one's figures."""
+    import shutil
+
+    from pvra_viz.metrics.robustness import _finished
+
+    ds = open_dataset(tiny_6dapose)
+    methods = resolve_methods(["icp-gt"], ds)
+    out = tmp_path / "rob"
+    sweep(ds, methods, out, ["holes_random"], [2])
+    other = tmp_path / "other"
+    shutil.copytree(tiny_6dapose, other)
+    with pytest.raises(ValueError, match=r"holds a sweep of .* not of .*other"):
+        sweep(open_dataset(other), resolve_methods(["icp-gt"], open_dataset(other)), out, ["holes_random"], [2])
+    keys = len(ds)
+    assert _finished(out / "clean", ds, methods, keys, None) is not None  # the same sweep: resumed
+    assert _finished(out / "clean", open_dataset(other), methods, keys, None) is None
+    renamed = resolve_methods(["icp-gt"], ds)
+    renamed[0].spec = "icp-gt=elsewhere"  # the same name, another --pred
+    assert _finished(out / "clean", ds, renamed, keys, None) is None
+
+
 def test_bad_input_is_one_line_naming_it(tiny_6dapose, tmp_path, capsys):
     cases = [(["--corruptions", "fog"], "unknown corruption 'fog'"),
              (["--severities", "0-7"], "severities are 1 .. 5"),

@@ -20,6 +20,7 @@ metrics, and ``failure`` / ``roles_failure`` say why.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
@@ -90,6 +91,16 @@ class SampleScore:
     roles_background_as_target: int | None = None
     roles_background_as_base: int | None = None
     roles_background_as_background: int | None = None
+
+    def __post_init__(self) -> None:
+        # A method's time that is not a number of seconds (a plugin's NaN) is no time: one NaN would
+        # make the report's JSON unwritable for every method.
+        if self.time_s is not None:
+            try:
+                t = float(self.time_s)
+            except (TypeError, ValueError):
+                t = math.nan
+            self.time_s = t if math.isfinite(t) and t >= 0 else None
 
     def role_confusion(self) -> np.ndarray | None:
         """(3, 3) counts, rows = ground truth, columns = prediction, in ROLE_ORDER; None without roles."""

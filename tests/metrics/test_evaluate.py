@@ -215,6 +215,24 @@ def test_a_non_finite_pose_is_a_failure(tiny_6dapose):
     assert r.overall()["nan"]["evaluated"] == 0 and r.overall()["nan"]["step_acc"]["0.15"]["with_failures"] == 0.0
 
 
+class _NanTimePredictor:
+    name = "nantime"
+
+    def predict(self, sample):
+        from pvra_viz.predictors.oracle import GroundTruthPredictor
+
+        p = GroundTruthPredictor().predict(sample)
+        p.method, p.time_s = self.name, float("nan")  # a plugin's clock gone wrong
+        return p
+
+
+def test_a_method_time_that_is_no_number_is_no_time_and_the_report_is_written(tiny_6dapose, tmp_path):
+    r = evaluate(tiny_6dapose, [_NanTimePredictor()], limit=2)
+    assert [s.time_s for s in r.scores] == [None, None] and r.overall()["nantime"]["evaluated"] == 2
+    paths = write_report(r, tmp_path / "out")  # allow_nan=False: a NaN made it raise after samples.csv
+    assert json.loads(paths["report.json"].read_text())["overall"]["nantime"]["evaluated"] == 2
+
+
 def test_demo_dataset_by_name(tmp_path, capsys, monkeypatch):
     """``DATA = demo``: the demo dataset (generated into the test cache on first use)."""
     monkeypatch.chdir(tmp_path)

@@ -145,14 +145,21 @@ def _float(text: str, where, column: str) -> float | None:
 
 def read_samples_csv(path: str | Path) -> list[Row]:
     """Every row of an evaluation's samples.csv. Raises TriageError naming the file and line."""
-    from pvra_viz.metrics.accuracy import HEADLINE_THRESHOLD
-
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise TriageError(f"{path}: cannot read the evaluation table ({e})") from None
     reader = csv.reader(io.StringIO(text))
+    try:
+        return _rows_of(path, reader)
+    except csv.Error as e:  # a cell over the csv module's limit (128 KiB), a stray NUL
+        raise TriageError(f"{path}: line {reader.line_num}: not a readable table ({e})") from None
+
+
+def _rows_of(path: Path, reader) -> list[Row]:
+    from pvra_viz.metrics.accuracy import HEADLINE_THRESHOLD
+
     header = next(reader, [])
     column: dict[str, int] = {}
     for key, names in _COLUMNS.items():

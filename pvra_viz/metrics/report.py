@@ -148,25 +148,34 @@ def read_samples_csv(path: str | Path) -> list[SampleScore]:
     ints = set(ROLE_FIELDS)
     with open(path, newline="", encoding="utf-8") as f:
         reader = csv.DictReader(f)
-        missing = [c for c in ("sample_id", "method", "step", "e_step") if c not in (reader.fieldnames or [])]
-        if missing:
-            raise ValueError(f"{path}: line 1: missing columns {', '.join(missing)} (not an evaluate samples.csv)")
-        out = []
-        for lineno, row in enumerate(reader, start=2):
-            try:
-                d = {k: (float(v) if v else None) if k in floats else (int(v) if v else None) if k in ints else (v or None)
-                     for k, v in row.items() if k in SAMPLES_COLUMNS}
-                d["step"] = int(row["step"])
-                d["readable"] = row.get("readable", "1") != "0"
-                d.pop("pass", None)
-            except (TypeError, ValueError) as e:
-                raise ValueError(f"{path}: line {lineno}: {e}") from None
-            bad = next((k for k in floats if isinstance(d.get(k), float) and not math.isfinite(d[k])), None)
-            if bad is not None:
-                raise ValueError(f"{path}: line {lineno} (sample {row.get('sample_id')!r}, method {row.get('method')!r}): "
-                                 f"column {bad!r} is {row[bad]!r}; leave the cell empty where there is no figure "
-                                 "(a sample without a pose)")
-            out.append(SampleScore.from_dict(d))
+        try:
+            return _scores_of(path, reader, floats, ints)
+        except csv.Error as e:  # a cell over the csv module's limit (128 KiB), a stray NUL
+            # The DictReader's own line_num is set after a row is read: its csv.reader's says where it failed.
+            raise ValueError(f"{path}: line {reader.reader.line_num}: not a readable table ({e})") from None
+
+
+def _scores_of(path: Path, reader, floats: set, ints: set) -> list[SampleScore]:
+    """The rows of a samples.csv reader as scores (see read_samples_csv)."""
+    missing = [c for c in ("sample_id", "method", "step", "e_step") if c not in (reader.fieldnames or [])]
+    if missing:
+        raise ValueError(f"{path}: line 1: missing columns {', '.join(missing)} (not an evaluate samples.csv)")
+    out = []
+    for lineno, row in enumerate(reader, start=2):
+        try:
+            d = {k: (float(v) if v else None) if k in floats else (int(v) if v else None) if k in ints else (v or None)
+                 for k, v in row.items() if k in SAMPLES_COLUMNS}
+            d["step"] = int(row["step"])
+            d["readable"] = row.get("readable", "1") != "0"
+            d.pop("pass", None)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: line {lineno}: {e}") from None
+        bad = next((k for k in floats if isinstance(d.get(k), float) and not math.isfinite(d[k])), None)
+        if bad is not None:
+            raise ValueError(f"{path}: line {lineno} (sample {row.get('sample_id')!r}, method {row.get('method')!r}): "
+                             f"column {bad!r} is {row[bad]!r}; leave the cell empty where there is no figure "
+                             "(a sample without a pose)")
+        out.append(SampleScore.from_dict(d))
     return out
 
 
@@ -202,14 +211,17 @@ def load_evaluation(out_dir: str | Path) -> EvaluationResult:
     report = read_report_json(out, "report.json", REPORT_FORMAT, "pvra-viz evaluate")
     if report.get("version", 0) > REPORT_VERSION:
         raise ValueError(f"{path}: report version {report['version']} is newer than this pvra-viz reads ({REPORT_VERSION})")
-    return EvaluationResult(
-        dataset=report["dataset"], layout=report["layout"], split=report.get("split"), kit=report["kit"],
-        steps=list(report["steps"]), limit=report.get("limit"),
-        methods=[MethodInfo(**m) for m in report["methods"]], scores=read_samples_csv(out / "samples.csv"),
-        n_samples=report["n_samples"], unreadable=dict(report.get("unreadable", {})),
-        stopped=bool(report.get("stopped")), elapsed_s=float(report.get("elapsed_s", 0.0)),
-        accuracy_interval=_accuracy_interval(report, path),
-        corruption=report.get("corruption") if isinstance(report.get("corruption"), dict) else None)
+    try:
+        return EvaluationResult(
+            dataset=report["dataset"], layout=report["layout"], split=report.get("split"), kit=report["kit"],
+            steps=list(report["steps"]), limit=report.get("limit"),
+            methods=[MethodInfo(**m) for m in report["methods"]], scores=read_samples_csv(out / "samples.csv"),
+            n_samples=report["n_samples"], unreadable=dict(report.get("unreadable", {})),
+            stopped=bool(report.get("stopped")), elapsed_s=float(report.get("elapsed_s", 0.0)),
+            accuracy_interval=_accuracy_interval(report, path),
+            corruption=report.get("corruption") if isinstance(report.get("corruption"), dict) else None)
+    except (KeyError, TypeError) as e:  # a hand-edited or truncated report.json
+        raise ValueError(f"{path}: field {e} is missing or malformed") from None
 
 
 def _accuracy_interval(report: dict, path: Path) -> str:

@@ -344,3 +344,26 @@ def test_a_nan_or_inf_in_a_records_file_is_that_samples_failure_and_the_rest_is_
     md = (out / "report.md").read_text()
     # As markdown text: the brackets of the quoted row escaped, so that it renders as the file's text.
     assert "2 prediction row(s) held a NaN or inf and were not scored" in md and md_text(bad2["failure"], 1000) in md
+
+
+def test_a_damaged_evaluation_folder_is_a_value_error_naming_the_file(tiny_6dapose, tmp_path):
+    """A report.json that lacks a field, and a samples.csv with a cell over the csv module's limit
+    (a long quoted traceback), are one message naming the file, never a bare KeyError or csv.Error."""
+    from pvra_viz.triage import TriageError, read_samples_csv as triage_rows
+
+    paths = write_report(evaluate(tiny_6dapose, ["gt"], limit=2), tmp_path / "ev")
+    report = json.loads(paths["report.json"].read_text())
+    del report["layout"]
+    paths["report.json"].write_text(json.dumps(report))
+    with pytest.raises(ValueError, match=r"report.json: field 'layout' is missing or malformed"):
+        load_evaluation(tmp_path / "ev")
+    csv_path = paths["samples.csv"]
+    lines = csv_path.read_text().splitlines()
+    lines[1] = lines[1] + ',"' + "x" * 200_000 + '"'
+    csv_path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(TriageError, match=r"samples.csv: line 2: not a readable table"):  # the row that cannot be read
+        triage_rows(csv_path)
+    from pvra_viz.metrics.report import read_samples_csv
+
+    with pytest.raises(ValueError, match=r"samples.csv: line 2: not a readable table"):
+        read_samples_csv(csv_path)

@@ -362,7 +362,8 @@ class TriageNotes:
         self._stamp: tuple | None = None
         self._notes: dict[str, SampleNotes] = {}
         self.listeners: list = []  # called with the sample id after each saved edit (every tab redraws)
-        self.load()
+        self.error: str | None = None  # why the file could not be read last time (its notes as last read are kept)
+        self._refresh()
 
     def _file_stamp(self) -> tuple | None:
         try:
@@ -398,8 +399,18 @@ class TriageNotes:
             self._notes, self._stamp = notes, stamp
 
     def _refresh(self) -> None:
-        if self._file_stamp() != self._stamp:
+        """Read the file again if it changed. A file that cannot be read (a hand edit with a stray
+        comma) keeps the notes as last read, and says why in :attr:`error`: every view that shows
+        tags goes on working, and an edit is refused (:meth:`_edit` reads strictly) rather than
+        writing over the user's file."""
+        stamp = self._file_stamp()
+        if stamp == self._stamp:
+            return
+        try:
             self.load()
+            self.error = None
+        except TriageError as e:
+            self._stamp, self.error = stamp, str(e)
 
     def get(self, sample_id: str) -> SampleNotes:
         with self._lock:
@@ -442,7 +453,12 @@ class TriageNotes:
         from pvra_viz.io import atomic_write_text, file_lock
 
         with self._lock, file_lock(self.path):
-            self.load()
+            try:
+                self.load()
+            except TriageError as e:
+                self.error = str(e)
+                raise TriageError(f"{e}; nothing was saved: mend the file (or move it aside) and save again") from None
+            self.error = None
             entry = change(self._notes.get(sample_id, SampleNotes()))
             if entry.tags or entry.note:
                 self._notes[sample_id] = entry

@@ -116,9 +116,16 @@ def test_tags_and_notes_survive_a_new_process_and_keep_other_writers_edits(tmp_p
     assert "stage_2/0" not in triage.TriageNotes(tmp_path).tags()
     with pytest.raises(ValueError, match="no ';'"):
         notes.add_tag("stage_1/1", "a;b")
+    # A hand edit that broke the file: the notes as last read stay readable (every view showing
+    # tags goes on), the error is said, and an edit is refused rather than writing over it.
     (tmp_path / "triage.json").write_text("[1, 2]")
-    with pytest.raises(TriageError, match="triage.json: expected"):
-        triage.TriageNotes(tmp_path)
+    assert notes.get("stage_1/1").tags == ["occluded", "symmetry flip"] and "triage.json: expected" in notes.error
+    assert "expected" in triage.TriageNotes(tmp_path).error and triage.TriageNotes(tmp_path).tags() == {}
+    with pytest.raises(TriageError, match="nothing was saved: mend the file"):
+        notes.add_tag("stage_1/1", "late")
+    assert (tmp_path / "triage.json").read_text() == "[1, 2]"
+    (tmp_path / "triage.json").write_text(json.dumps({"version": 1, "samples": {"x": {"tags": ["ok"], "note": ""}}}))
+    assert notes.tags() == {"x": ["ok"]} and notes.error is None  # mended: read again
 
 
 _EDITOR = r"""

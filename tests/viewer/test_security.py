@@ -318,6 +318,32 @@ def test_tags_are_not_written_into_an_evaluation_folder_typed_in_a_browser(make_
         assert (foreign / "triage.json").is_file()
 
 
+def test_a_hand_edit_that_broke_triage_json_leaves_the_failures_view_working(make_app, tmp_path, monkeypatch):
+    """triage.json is meant for hand edits; a stray comma made every row click, filter and re-open
+    raise. The view now opens and walks the rows, says the file was not read, and refuses to save
+    over it."""
+    from pvra_viz.datasets import open_dataset
+    from pvra_viz.datasets.demo_data import demo_dataset_path
+    from pvra_viz.metrics.evaluate import evaluate
+    from pvra_viz.metrics.report import write_report
+
+    folder = tmp_path / "evaluations" / "mine"
+    write_report(evaluate(open_dataset(demo_dataset_path(), kit=demo_kit()), ["gt"], limit=2), folder)
+    (folder / "triage.json").write_text('{"version": 1, "samples": {"stage_1/0": {"tags": ["x"],}}}')
+    app = make_app()
+    with _tab(app) as session:
+        seen = _notifications(session, monkeypatch)
+        panel = session.panels["Failures"]
+        assert panel.open_folder(str(folder))
+        assert "Tags and notes not read" in panel.eval_info.content and "triage.json" in panel.eval_info.content
+        panel.click_row(0)
+        panel.click_row(1)
+        assert panel.selected is not None
+        assert panel.save_notes("occluded", "a note") is False
+        assert any(t == "Cannot save" and "mend the file" in b for t, b, e in seen), seen
+        assert (folder / "triage.json").read_text().endswith('["x"],}}}')
+
+
 def test_the_command_line_prints_the_url_with_its_token_beyond_loopback(tmp_path):
     """``python app.py --host 0.0.0.0``: the printed URL carries a token; without it, 403."""
     import re

@@ -228,7 +228,10 @@ class FailuresPanel:
             n_samples = len({r.sample_id for r in rows})
             self.eval_info.content = (f"**{len(rows)} rows**: {n_samples} samples x {len(methods)} method(s) "
                                       f"({md_text(', '.join(methods))})  \n{md_code(self.folder_path)}"
-                                      + (f"  \ndataset {md_code(dataset)}" if dataset else ""))
+                                      + (f"  \ndataset {md_code(dataset)}" if dataset else "")
+                                      + (f"  \n**Tags and notes not read**: {md_text(notes.error, MAX_MESSAGE_CHARS)}"
+                                         " (shown without them; saving is refused until the file is mended)"
+                                         if notes.error else ""))
             self._refresh_method_choices()
             self.refresh()
             self._show_selected(None)

@@ -155,7 +155,10 @@ class ViewerApp:
             self.kit = kit
             sessions = list(self.sessions.values())
         for session in sessions:
-            session.kit_changed()
+            try:
+                session.kit_changed()
+            except Exception as e:  # one tab's view (or a tab closing meanwhile) must not keep the others on the old kit
+                print(f"[pvra-viz] a tab could not switch to kit {kit.name}: {type(e).__name__}: {e}", flush=True)
         return kit
 
     # -- data shared by every tab -----------------------------------------------------------
@@ -329,8 +332,11 @@ class ClientSession:
         self.notify("Kit opened", f"{kit.name}: {len(kit.parts)} parts, {kit.n_steps} steps")
 
     def kit_changed(self) -> None:
-        for panel in self.panels.values():
-            panel.on_kit_changed()
+        for name, panel in self.panels.items():
+            try:
+                panel.on_kit_changed()
+            except Exception as e:  # one view's failure is that view's: the others take the new kit
+                print(f"[pvra-viz] the {name} view could not take the new kit: {type(e).__name__}: {e}", flush=True)
 
     def close(self) -> None:
         for callback in self.on_disconnect:

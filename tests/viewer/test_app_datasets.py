@@ -45,3 +45,22 @@ def test_a_bop_dataset_without_kit_json_uses_the_apps_kit(app, nema17_spec, tmp_
     dataset = app.dataset(str(data))
     assert dataset.layout == "bop" and dataset.kit.name == "nema17_reducer"
     assert dataset.sample(2, 0).target == "housing"
+
+
+def test_a_view_that_fails_on_a_new_kit_leaves_every_other_view_and_tab_on_it(app, nema17_spec, monkeypatch):
+    from tests.viewer.headless_tab import headless_tab
+
+    with headless_tab(app) as a, headless_tab(app) as b:
+        seen = []
+        first = next(iter(a.panels))
+
+        def broken() -> None:
+            raise RuntimeError("this view cannot draw the kit")
+
+        monkeypatch.setattr(a.panels[first], "on_kit_changed", broken)
+        for name, panel in list(a.panels.items())[1:] + list(b.panels.items()):
+            real = panel.on_kit_changed
+            monkeypatch.setattr(panel, "on_kit_changed", lambda real=real, name=name: seen.append(name) or real())
+        kit = app.open_kit(str(nema17_spec))
+        assert app.kit is kit and kit.name == "nema17_reducer"
+        assert len(seen) == len(a.panels) - 1 + len(b.panels)  # every other view of both tabs heard

@@ -53,7 +53,10 @@ class AutoEvaluation:
         """Call ``callback(self)`` on every progress step and at the end (and now)."""
         with self._lock:
             self._listeners.append(callback)
-        callback(self)
+        try:
+            callback(self)
+        except Exception as e:  # a view failing to show the status must not stop its tab from opening
+            print(f"[pvra-viz] the background evaluation's status could not be shown: {type(e).__name__}: {e}", flush=True)
 
     def forget(self, callback) -> None:
         with self._lock:

@@ -14,9 +14,9 @@ from pvra_viz.viewer.app import ViewerApp
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _synth(kit: str, out: Path, fmt: str) -> Path:
+def _synth(kit: str, out: Path, fmt: str, views: int = 1) -> Path:
     subprocess.run([sys.executable, "-m", "pvra_viz.cli", "synth", "--kit", kit, "--out", str(out), "--format", fmt,
-                    "--views-per-step", "1", "--width", "96", "--height", "72", "--quiet"],
+                    "--views-per-step", str(views), "--width", "96", "--height", "72", "--quiet"],
                    cwd=ROOT, check=True, capture_output=True, timeout=300)
     return out
 
@@ -64,3 +64,20 @@ def test_a_view_that_fails_on_a_new_kit_leaves_every_other_view_and_tab_on_it(ap
         kit = app.open_kit(str(nema17_spec))
         assert app.kit is kit and kit.name == "nema17_reducer"
         assert len(seen) == len(a.panels) - 1 + len(b.panels)  # every other view of both tabs heard
+
+
+def test_a_new_kit_reopens_the_bop_dataset_shown_at_its_sample_not_the_path_typed_since(app, nema17_spec, tmp_path):
+    from tests.viewer.headless_tab import headless_tab
+
+    data = _synth(str(nema17_spec), tmp_path / "nb", "bop", views=2)
+    (data / "kit.json").unlink()
+    with headless_tab(app) as tab:
+        panel = tab.panels["Dataset"]
+        tab.view.value = "Dataset"
+        assert panel.open(str(data))
+        panel.go(2, 1)
+        assert (panel.shown.step, panel.shown.index) == (2, 1)
+        panel.path.value = str(tmp_path / "typed_but_not_opened")
+        app.open_kit(str(nema17_spec))
+        assert panel.clean_dataset.kit.name == "nema17_reducer" and panel.clean_dataset.root == data
+        assert (panel.shown.step, panel.shown.index) == (2, 1)

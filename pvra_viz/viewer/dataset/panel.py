@@ -164,6 +164,7 @@ class DatasetPanel:
         self.app = session.app
         self.dataset = None  # what the view shows: the opened dataset, or it read through the corruption chosen
         self.clean_dataset = None  # the opened dataset itself
+        self.opened_path = ""  # the path it was opened from (the path box may hold another by now)
         self.shown = Shown()
         # Guards the shown state and the scene. Never held while waiting for a load or for other
         # threads (see show); results of background work come back through the applier.
@@ -266,13 +267,15 @@ class DatasetPanel:
             self.framer.frame(self.shown.sample)
 
     def on_kit_changed(self) -> None:
-        # A BOP dataset takes its kit from the app; re-open it with the new one.
+        # A BOP dataset takes its kit from the app; re-open the one open (not whatever the path box
+        # holds now) with the new kit, at the sample shown.
         if self.dataset is not None and self.dataset.layout == "bop":
-            self.open(self.path.value)
+            self.open(self.opened_path, index=self.shown.index)
 
     # -- opening -------------------------------------------------------------------------------
-    def open(self, path: str) -> bool:
-        """Open a dataset; on failure the panel says why and keeps what it showed."""
+    def open(self, path: str, index: int = 0) -> bool:
+        """Open a dataset (at sample ``index`` of the step shown, where it has one); on failure the
+        panel says why and keeps what it showed."""
         try:  # without the panel's lock: opening may wait for another tab opening the same folder
             dataset = self.app.dataset(path.strip() or "demo", progress=self._progress)
         except Exception as e:  # DatasetError, KitError, OSError: all reported the same way
@@ -280,7 +283,7 @@ class DatasetPanel:
             self.dataset_info.content = f"**Cannot open** {md_code(path)}: {md_text(e, MAX_MESSAGE_CHARS)}"
             return False
         with self._lock:
-            self.clean_dataset = dataset
+            self.clean_dataset, self.opened_path = dataset, path
             self.dataset = self._read_through(dataset)
             counts = ", ".join(f"step {s}: {dataset.count(s)}" for s in dataset.steps)
             self.dataset_info.content = (f"**{dataset.layout}** dataset, kit **{md_text(dataset.kit.name)}**, "
@@ -293,7 +296,8 @@ class DatasetPanel:
                 self._syncing = False
             self._refresh_recent()
             step = self.shown.step if self.shown.step in dataset.steps else dataset.steps[0]
-        self.go(step, 0, move_camera=True)  # without the lock: show waits for the load
+            index = index if 0 <= index < dataset.count(step) else 0
+        self.go(step, index, move_camera=True)  # without the lock: show waits for the load
         return True
 
     # -- corruption ----------------------------------------------------------------------------

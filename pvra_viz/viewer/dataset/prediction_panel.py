@@ -318,8 +318,8 @@ class PredictionPanel:
         methods = self.registry.methods()
         if not methods:
             note = getattr(self.registry, "default_note", None) or "No method loaded."
-            self.status.content = (f"{md_text(note, MAX_MESSAGE_CHARS)}  \nType a checkpoint file, `package.module:factory` or `NAME=FILE` "
-                                   "of predictions, then *Load method*.")
+            self.status.content = (f"{md_text(note, MAX_MESSAGE_CHARS)}  \nType a checkpoint file or `NAME=FILE` of predictions, then *Load method* "
+                                   "(a plugin, `package.module:factory`, only from the command line: `--model`).")
         elif self.running and self.sample is not None:
             self.status.content = f"Running {md_text(', '.join(sorted(self.running)))} on {md_code(self.sample.id)}..."
         else:

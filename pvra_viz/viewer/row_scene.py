@@ -11,6 +11,7 @@ app's method registry (cached, shared with the Dataset view) and is drawn when i
 from __future__ import annotations
 
 import threading
+import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable
 
@@ -30,6 +31,7 @@ POINT_SIZE_M = 0.0015
 # every frame, and the list beside it must stay quick.
 GRID_POINTS_SHOWN = 12288
 PREDICTION_WAIT_S = 120.0   # a CPU network on a busy machine; a hung predictor only leaves the boxes out
+PREDICTION_SLICE_S = 0.2    # ... waited for in slices this long, so that a later click overtakes it
 LABEL_OFFSET_M = 0.01
 
 
@@ -130,7 +132,9 @@ class RowScene:
             return
         self.on_drawn(f"{md_code(row.sample_id)}: running **{md_text(row.method)}**...")
         try:
-            scored = self.app.methods.prediction(dataset, sample, method).result(timeout=PREDICTION_WAIT_S)
+            scored = self._wait(self.app.methods.prediction(dataset, sample, method), row)
+            if scored is None:  # a later click: its row is drawn now, this one is dropped
+                return
         except Exception as e:  # a timeout or a failed run: the ground truth stays drawn
             self.on_drawn(f"{md_code(row.sample_id)}: **{md_text(row.method)}** gave no prediction "
                          f"({type(e).__name__}: {md_text(e, MAX_MESSAGE_CHARS)})")
@@ -143,6 +147,20 @@ class RowScene:
             if prediction.T_cam_target is not None:
                 self._set_label(row, box_corners_cam(target, prediction.T_cam_target))
         self.on_drawn(f"{md_code(row.sample_id)}: **{md_text(row.method)}** (solid boxes) beside the ground truth (dashed)")
+
+    def _wait(self, future: Future, row):
+        """The prediction of ``future``, None as soon as a later click makes ``row`` stale (waiting
+        in slices: this tab's one worker must not sit for minutes on a row nobody looks at any
+        more, while the row clicked since waits behind it)."""
+        deadline = time.monotonic() + PREDICTION_WAIT_S
+        while True:
+            try:
+                return future.result(timeout=PREDICTION_SLICE_S)
+            except TimeoutError:
+                if self._stale(row):
+                    return None
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"no prediction within {PREDICTION_WAIT_S:.0f} s") from None
 
     def _set_label(self, row, corners: np.ndarray | None) -> None:
         """The caption just above the box (image up is -y), at its centre."""

@@ -119,3 +119,38 @@ def test_a_closed_tab_leaves_nothing_queued_that_only_it_wanted():
     finally:
         slow.release.set()
         runner.stop()
+
+
+def test_a_row_clicked_while_the_last_ones_prediction_runs_is_drawn_at_once(tmp_path):
+    """The Failures/Evaluation 3D area has one worker per tab; it waited up to two minutes on a
+    row's prediction before seeing that a later row was clicked."""
+    import time
+    import types
+    from concurrent.futures import Future
+
+    from pvra_viz.kits.catalog import load_kit
+    from pvra_viz.viewer.app import ViewerApp
+    from tests.viewer.headless_tab import headless_tab
+
+    app = ViewerApp(load_kit("demo"), port=0, annotations_root=tmp_path / "ann", evaluations_root=tmp_path / "ev")
+    never = Future()  # a prediction that takes its time (a CPU network on a busy machine)
+    try:
+        with headless_tab(app) as session:
+            ds = app.dataset("demo")
+            app.methods.get = lambda name: object()
+            app.methods.prediction = lambda dataset, sample, method, **k: never
+            scene = session.panels["Failures"].scene
+
+            def row(sid):
+                return types.SimpleNamespace(sample_id=sid, method="m", e_step=0.3, passed=False, failure=None)
+
+            scene.show(row(ds.global_id(1, 0)), ds)
+            time.sleep(1.0)  # drawn, now waiting for its prediction
+            scene.show(row(ds.global_id(1, 1)), ds)  # it too waits for its prediction, once drawn
+            deadline = time.monotonic() + 30  # before: drawn only after the first row's 120 s wait
+            while (scene.sample is None or scene.sample.id != ds.global_id(1, 1)) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert scene.sample.id == ds.global_id(1, 1)
+    finally:
+        never.set_result(None)
+        app.stop()

@@ -157,9 +157,27 @@ def _comparisons_html(pairs: list[dict]) -> str:
     if not pairs:
         return "<p>One method: nothing to compare.</p>"
     lines = comparison_markdown(pairs)
-    rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:] if line.startswith("|")]
-    items = "".join(f"<li>{html.escape(line[2:]).replace('`', '')}</li>" for line in lines if line.startswith("- "))
-    return _table([c.strip() for c in lines[0].strip("|").split("|")], rows, "comparisons") + (f"<ul>{items}</ul>" if items else "")
+    # The markdown's cells as the text they render to (md_text's escapes undone), escaped once for HTML.
+    rows = [[_rendered(c.strip()) for c in _cells(line)] for line in lines[2:] if line.startswith("|")]
+    items = "".join(f"<li>{html.escape(_rendered(line[2:]))}</li>" for line in lines if line.startswith("- "))
+    return _table([_rendered(c.strip()) for c in _cells(lines[0])], rows, "comparisons") + (f"<ul>{items}</ul>" if items else "")
+
+
+def _cells(line: str) -> list[str]:
+    """A markdown table row's cells (a backslashed ``|`` is inside a cell, not between two)."""
+    return [c.replace("\x00", "\\|") for c in line.replace("\\|", "\x00").strip("|").split("|")]
+
+
+def _rendered(markdown: str) -> str:
+    """What a markdown snippet written by :mod:`pvra_viz.markup` renders as, as plain text: its
+    code spans, backslash escapes, entities and word joiners undone."""
+    import re
+
+    from pvra_viz.markup import WORD_JOINER
+
+    text = re.sub(r"</?code>", "", markdown).replace("`", "")
+    text = re.sub(r"\\([!-/:-@\[-`{-~])", r"\1", text)
+    return html.unescape(text).replace(WORD_JOINER, "")
 
 
 def _tiles_html(result, tiles: dict[str, list[ReportTile]] | None) -> str:

@@ -130,3 +130,20 @@ def test_evaluate_reports_intervals_whatif_and_comparison(tiny_6dapose, tmp_path
                      r"\d\.\d{3} \[\d\.\d{3}, \d\.\d{3}\] \(\d\.\d{3}\) \|", md)
     assert "| translation removed (both poses) | 1.000 / " in md and "## Paired comparisons" in md
     assert "| gt -> fp | 8 |" in md
+
+
+def test_report_html_shows_method_names_and_sample_ids_as_written(tiny_6dapose, tmp_path, capsys):
+    """The comparisons of report.html are built from the markdown table: its escapes (base\\_,
+    2\\.0, word joiners) showed as text in the page."""
+    ds = open_dataset(tiny_6dapose)
+    _perturbed_csv(ds, tmp_path / "fp.csv", "stage_2/1")
+    _perturbed_csv(ds, tmp_path / "gt.csv", "stage_1/0")
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(tiny_6dapose), "--pred", f"base_={tmp_path / 'gt.csv'}", "--pred", f"2.0={tmp_path / 'fp.csv'}",
+                 "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    page = (out / "report.html").read_text()
+    section = page[page.index('<table class="comparisons">'):]
+    section = section[:section.index("</ul>") if "</ul>" in section else len(section)]
+    assert "base_ -&gt; 2.0" in section and "\\" not in section and "\u2060" not in section
+    assert "stage_2/1" in section or "stage_1/0" in section

@@ -28,6 +28,9 @@ class VoteResult:
     iterations: int
 
 
+SETTLED_FRACTION = 0.02  # x bandwidth: a last step this small counts as converged once max_iter is reached
+
+
 def mean_shift(votes: np.ndarray, bandwidth_m: float = DEFAULT_BANDWIDTH_M, max_iter: int = 30,
                tol_m: float = 1e-6) -> VoteResult:
     """Modes of ``votes`` (M, K, 3), one per keypoint, by mean-shift with a Gaussian kernel.
@@ -58,6 +61,10 @@ def mean_shift(votes: np.ndarray, bandwidth_m: float = DEFAULT_BANDWIDTH_M, max_
         converged = ok & (step < tol_m)
         if converged.all():
             break
+    # A mode still creeping when the iterations ran out (votes spread over a few bandwidths, where
+    # mean-shift converges slowly) is already within a small fraction of h of where it would end:
+    # it is a keypoint, not a voting failure. (Where every mode met tol_m, nothing changes.)
+    converged = ok & (step < max(tol_m, SETTLED_FRACTION * bandwidth_m))
     d2 = np.sum((v - x[:, None, :]) ** 2, axis=2)
     inliers = d2 <= bandwidth_m ** 2
     # A mode with no vote near it is not a keypoint (every vote was an outlier to every other).

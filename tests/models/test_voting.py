@@ -104,6 +104,21 @@ def test_outlier_votes_do_not_move_a_mean_shift_mode():
     assert dirty.inliers[:, :300].mean() > 0.99 and not dirty.inliers[:, 300:].any()
 
 
+def test_votes_spread_over_a_few_bandwidths_still_give_their_keypoints():
+    """Mean-shift converges slowly where the votes spread over 2-3 bandwidths: after 30
+    iterations the modes still crept by microns, 0.05-0.6 mm from where 500 iterations end (h is
+    4 mm), and were dropped as unconverged, so the pose fit found too few keypoints ("voting
+    failed"). They are keypoints."""
+    h = 0.004
+    for seed in (0, 1, 2):
+        rng = np.random.default_rng(seed)
+        votes = rng.normal(size=(400, 8, 3)) * 2 * h
+        votes[:120] += [1.5 * h, 0.0, 0.0]  # a biased cluster beside the keypoints
+        quick, long = mean_shift(votes, h), mean_shift(votes, h, max_iter=500)
+        assert quick.converged.all(), (seed, quick.converged)
+        assert np.abs(quick.keypoints - long.keypoints).max() < 1e-3
+
+
 def test_a_disabled_keypoint_is_left_out_of_the_fit():
     rng = np.random.default_rng(2)
     model = rng.normal(0, 0.02, (8, 3))

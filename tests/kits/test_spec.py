@@ -64,14 +64,20 @@ def test_mm_units_and_relative_paths(tmp_path):
     assert kit.parts["housing"].diameter_mm < 0.1  # metre mesh read as mm: 1000x too small, as declared
 
 
-def test_6dapose_folder_is_a_kit(tmp_path):
-    (tmp_path / "model_meshes").mkdir()
+def _6dapose_kit_folder(folder) -> dict:
+    """model_meshes/ with the Nema17 parts and their gt_assembly_poses.json; returns the poses."""
+    (folder / "model_meshes").mkdir()
     poses = {}
     for i, name in enumerate(NEMA17_ORDER):
-        shutil.copy(NEMA17_DIR / f"{name}.ply", tmp_path / "model_meshes" / f"{name}.ply")
+        shutil.copy(NEMA17_DIR / f"{name}.ply", folder / "model_meshes" / f"{name}.ply")
         poses[str(i)] = {"obj_id": str(i), "obj_name": f"{name}.ply", "R_wrt_bottom_casing": [1, 0, 0, 0, 1, 0, 0, 0, 1],
                          "t_wrt_bottom_casing": list(NEMA17_T_MM.get(name, (0, 0, 0)))}
-    (tmp_path / "gt_assembly_poses.json").write_text(json.dumps(poses))
+    (folder / "gt_assembly_poses.json").write_text(json.dumps(poses))
+    return poses
+
+
+def test_6dapose_folder_is_a_kit(tmp_path):
+    _6dapose_kit_folder(tmp_path)
     kit = load_kit(tmp_path)
     assert kit.order == NEMA17_ORDER
     np.testing.assert_allclose(kit.parts["carrier"].T_root_part[:3, 3], [0, 0, 0.0775])
@@ -81,12 +87,7 @@ def test_6dapose_folder_is_a_kit(tmp_path):
 def test_a_malformed_6dapose_kit_is_a_kit_error_naming_the_file_and_field(tmp_path):
     from pvra_viz.kits.spec import KitError
 
-    (tmp_path / "model_meshes").mkdir()
-    poses = {}
-    for i, name in enumerate(NEMA17_ORDER):
-        shutil.copy(NEMA17_DIR / f"{name}.ply", tmp_path / "model_meshes" / f"{name}.ply")
-        poses[str(i)] = {"obj_id": str(i), "obj_name": f"{name}.ply", "R_wrt_bottom_casing": [1, 0, 0, 0, 1, 0, 0, 0, 1],
-                         "t_wrt_bottom_casing": list(NEMA17_T_MM.get(name, (0, 0, 0)))}
+    poses = _6dapose_kit_folder(tmp_path)
     poses_path, info_path = tmp_path / "gt_assembly_poses.json", tmp_path / "models_info.json"
     for bad_poses, bad_info, expected in (
             ([1, 2], None, "gt_assembly_poses.json: expected an object keyed by part, got list"),

@@ -119,22 +119,25 @@ class KeypointScene:
                 depth_test=False, opacity=0.8, position=kp.position)
             gizmo = self.gizmo
 
-            @gizmo.on_update
-            async def _(event) -> None:
-                # async: phases arrive in order on the event loop; the edit itself (a
-                # closest-point query and a draft write) runs on a worker thread.
-                with self._lock:
-                    drag_uid = self._gizmo_uid
-                    sphere = self.spheres.get(drag_uid) if drag_uid is not None else None
-                position = np.array(event.target.position, dtype=float)
-                if event.phase == "end" and drag_uid is not None:
-                    await asyncio.get_running_loop().run_in_executor(None, self._on_drag_end, drag_uid, position)
-                elif sphere is not None:
-                    sphere.position = position
+            gizmo.on_update(self._gizmo_update)
         self.gizmo.visible = True
         self._gizmo_uid = uid
         if not np.allclose(self.gizmo.position, kp.position, atol=1e-12):
             self.gizmo.position = kp.position
+
+    async def _gizmo_update(self, event) -> None:
+        """A gizmo drag's phase. async: the phases arrive in order on the event loop; the edit
+        itself (a closest-point query and a draft write) runs on a worker thread. No lock here: a
+        thread lock taken on the event loop stalls every tab while another thread holds it (a
+        refresh waiting for the store during a long FPS), and the two reads below are single
+        attribute and dict reads, whole under the GIL."""
+        drag_uid = self._gizmo_uid
+        sphere = self.spheres.get(drag_uid) if drag_uid is not None else None
+        position = np.array(event.target.position, dtype=float)
+        if event.phase == "end" and drag_uid is not None:
+            await asyncio.get_running_loop().run_in_executor(None, self._on_drag_end, drag_uid, position)
+        elif sphere is not None:
+            sphere.position = position
 
     def frame_camera(self, placer, part) -> None:
         """Point a tab's camera (its :class:`~pvra_viz.viewer.framing.CameraPlacer`) at the part

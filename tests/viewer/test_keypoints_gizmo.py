@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import types
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -28,17 +29,24 @@ def test_a_gizmo_drag_moves_its_sphere_while_another_thread_holds_the_panels_loc
             def hold() -> None:
                 with scene._lock:
                     held.set()
-                    release.wait(30)
+                    release.wait(120)
 
             holder = threading.Thread(target=hold, daemon=True)
             holder.start()
             assert held.wait(10)
             try:
                 event = types.SimpleNamespace(phase="update", target=types.SimpleNamespace(position=(0.01, 0.02, 0.03)))
-                asyncio.run(asyncio.wait_for(scene._gizmo_update(event), timeout=5))
+                # On a thread of its own, as viser's event loop is (this test's thread may hold a
+                # running loop already: a browser test's in the same worker).
+                pool = ThreadPoolExecutor(1)
+                done = pool.submit(asyncio.run, scene._gizmo_update(event))
+                # A liveness check, not a timing: it ends while the lock is still held, or never.
+                done.result(timeout=60)
+                assert not release.is_set() and holder.is_alive()
+                np.testing.assert_allclose(sphere.position, [0.01, 0.02, 0.03])
             finally:
                 release.set()
                 holder.join(10)
-            np.testing.assert_allclose(sphere.position, [0.01, 0.02, 0.03])
+                pool.shutdown(wait=True)
     finally:
         app.stop()

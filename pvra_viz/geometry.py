@@ -58,6 +58,12 @@ def T_to_bop(T: np.ndarray) -> tuple[list[float], list[float]]:
     return [float(x) for x in T[:3, :3].reshape(-1)], [float(x) for x in T[:3, 3] * 1000.0]
 
 
+def perpendicular(a: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to the unit vector ``a``."""
+    b = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    return b / np.linalg.norm(b)
+
+
 def rotation_about_axis(axis: np.ndarray, angle_rad: float, offset: np.ndarray | None = None) -> np.ndarray:
     """4x4 rotation by angle about an axis through ``offset`` (both in the same frame)."""
     from scipy.spatial.transform import Rotation

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from pvra_viz.datasets.sample import backproject
+from pvra_viz.geometry import perpendicular
 from pvra_viz.predictors.refine import CadRefiner, RefineSettings, axis_move_m
 
 SNAP_REFINE = RefineSettings(min_gain=0.0, max_move=10.0)  # the snap applies its own bound below
@@ -312,7 +313,7 @@ class Snapper:
         if T_rest is None or axis_move_m(T_rest, T0, axis, point, d / 2) > self.bound_m(d):
             return T, False
         n = plane[:3] / np.linalg.norm(plane[:3])
-        b = _perpendicular(n)
+        b = perpendicular(n)
         T_rest = self._polish(sample, part_name, T_rest, T0, [("shift", b), ("shift", np.cross(n, b)), ("turn", n)],
                               centre_part, axis, point, d)
         if self.cost(sample, part_name, T_rest) <= self.cost(sample, part_name, T) + s.rest_tolerance_mm:
@@ -485,15 +486,9 @@ def depth_template_starts(caster, K: np.ndarray, depth_m: np.ndarray, T0: np.nda
 def _free_moves(axis_cam: np.ndarray) -> list[tuple[str, np.ndarray]]:
     """The polish's moves of a free part: shifts along its axis and two directions across it, and
     turns about the same three."""
-    b = _perpendicular(axis_cam)
+    b = perpendicular(axis_cam)
     directions = (axis_cam, b, np.cross(axis_cam, b))
     return [(kind, direction) for kind in ("shift", "turn") for direction in directions]
-
-
-def _perpendicular(a: np.ndarray) -> np.ndarray:
-    """A unit vector perpendicular to the unit vector ``a``."""
-    b = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-    return b / np.linalg.norm(b)
 
 
 def set_down(T_cam_part: np.ndarray, facet_normals: np.ndarray, hull_vertices: np.ndarray, centre_part: np.ndarray,

@@ -251,3 +251,18 @@ def test_a_part_takes_its_role_colour_in_each_scene(app, moving_camera, tmp_path
         assert tuple(panel.meshes["housing"].color) == tuple(roles.TARGET_RGB)
         panel.show(3, 0)
         assert tuple(panel.meshes["housing"].color) == tuple(roles.BASE_RGB)
+
+
+def test_the_rotation_taking_a_direction_onto_another_also_for_opposite_ones():
+    """A drop turns the part's assembled up onto the table's normal; for opposite directions the
+    half turn was about x (or y) whatever the direction, which does not take it onto its opposite."""
+    from pvra_viz.viewer.annotate.panel import _rotation_between
+
+    rng = np.random.default_rng(3)
+    for a in [np.array([0.6, 0.0, 0.8]), np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), *rng.normal(size=(5, 3))]:
+        a = a / np.linalg.norm(a)
+        for b in (-a, a, rng.normal(size=3)):
+            R = _rotation_between(a, b)
+            np.testing.assert_allclose(R @ a, b / np.linalg.norm(b), atol=1e-12)
+            np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+            assert np.linalg.det(R) > 0

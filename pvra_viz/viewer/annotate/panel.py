@@ -582,6 +582,5 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if s < 1e-9:  # parallel, or opposite: half a turn about any direction across a
         if c > 0:
             return np.eye(3)
-        across = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-        return Rotation.from_rotvec(np.pi * across / np.linalg.norm(across)).as_matrix()
+        return Rotation.from_rotvec(np.pi * geometry.perpendicular(a)).as_matrix()
     return Rotation.from_rotvec(axis / s * np.arctan2(s, c)).as_matrix()

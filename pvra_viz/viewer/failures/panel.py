@@ -230,7 +230,7 @@ class FailuresPanel:
                                       f"({md_text(', '.join(methods))})  \n{md_code(self.folder_path)}"
                                       + (f"  \ndataset {md_code(dataset)}" if dataset else "")
                                       + (f"  \n**Tags and notes not read**: {md_text(notes.error, MAX_MESSAGE_CHARS)}"
-                                         " (shown without them; saving is refused until the file is mended)"
+                                         " (the rows are shown with the tags as last read, if any; saving is refused until the file is mended)"
                                          if notes.error else ""))
             self._refresh_method_choices()
             self.refresh()

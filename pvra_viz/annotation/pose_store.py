@@ -217,7 +217,8 @@ class PoseStore:
                  only_if_absent: bool = False) -> PoseEntry | None:
         """Put ``part`` of ``image`` at ``T_cam_part`` (one undoable edit, autosaved). With
         ``only_if_absent``, only where the image has no pose of the part yet, checked under the
-        draft's lock (a propagation never replaces a pose placed meanwhile); None where it had one."""
+        store's lock (a propagation never replaces a pose placed meanwhile in this app; one placed
+        by another app makes the edit stale, refused); None where it had one."""
         entry = _new_entry(image, part, T_cam_part, source, residual_mm, agreement, note)
         return entry if self._change(Path(scene), image, part, entry, only_if_absent) else None
 
@@ -281,8 +282,6 @@ class PoseStore:
                 return None  # nothing to take back: no new draft (it would make the other app's edit stale)
             with self._draft_guard(scene) as annotation:
                 source, target = (annotation.undo, annotation.redo) if back else (annotation.redo, annotation.undo)
-                if not source:
-                    return None
                 images: dict[int, str] = {}
                 while True:  # the whole group: popped last first, so undo and redo apply it in order
                     edit = source.pop()

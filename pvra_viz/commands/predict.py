@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--votes", action="store_true", help="also store per-point votes and inliers (large)")
     parser.add_argument("--out", required=True, help="records file to write (.jsonl; its .npz goes beside it)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing records file")
-    parser.add_argument("--batch", type=int, default=1, metavar="B",
+    parser.add_argument("--batch", type=positive_int, default=1, metavar="B",
                         help="samples the method runs on at once (a checkpoint's network: one batch; default 1)")
     parser.add_argument("--device", default="cpu", metavar="DEVICE",
                         help="where a checkpoint's network runs: cpu (default), cuda, cuda:N (untested on a GPU)")
@@ -68,9 +68,6 @@ def run(args: argparse.Namespace) -> int:
         spec = args.pred
     else:
         spec = f"{args.name or 'pvra'}={args.checkpoint}" if args.checkpoint else "pvra"
-    if args.batch < 1:
-        print(f"pvra-viz predict: --batch {args.batch}: expected 1 or more samples", file=sys.stderr)
-        return 2
     try:
         keys = select_keys(dataset, steps, args.limit)  # a step the dataset lacks: one line
         from pvra_viz.predictors.pvra import use_device

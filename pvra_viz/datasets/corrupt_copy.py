@@ -20,7 +20,7 @@ import numpy as np
 
 from pvra_viz import manifest
 from pvra_viz.datasets.corrupted import CorruptedDataset
-from pvra_viz.datasets.files import write_bytes
+from pvra_viz.datasets.files import depth_to_png, write_bytes
 from pvra_viz.datasets.sample import SampleError
 from pvra_viz.datasets.gt_info import bbox_2d
 
@@ -45,9 +45,7 @@ def _image_bytes(rgb: np.ndarray, path: Path) -> bytes:
 
 
 def _depth_bytes(depth_m: np.ndarray, depth_scale: float) -> bytes:
-    raw = np.rint(np.asarray(depth_m, np.float64) * 1000.0 / depth_scale)
-    raw[~(raw <= 65535)] = 0  # beyond the PNG's range: no measurement, as files.depth_to_png writes it
-    return _png(np.clip(raw, 0, 65535).astype(np.uint16))
+    return _png(depth_to_png(np.asarray(depth_m), depth_scale))  # beyond the PNG's range: no measurement
 
 
 def _with_K(entry: dict, clean_K: np.ndarray, K: np.ndarray) -> dict:

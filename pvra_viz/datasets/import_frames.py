@@ -134,11 +134,11 @@ def _read_pair(frame: Frame, width: int, height: int) -> np.ndarray:
     return depth
 
 
-def _split_name(split: str) -> str:
+def _check_split(split: str) -> None:
     from pvra_viz.io import UnsafePathError, check_name
 
     try:
-        return check_name(split, "--split")
+        check_name(split, "--split")
     except UnsafePathError as e:
         raise DatasetError(f"{e}. Nothing was changed.") from None
 
@@ -197,7 +197,7 @@ def import_frames(folder: Path, camera: Path, out: Path, kit, step: int, split: 
 
     if step not in range(1, kit.n_steps + 1):
         raise DatasetError(f"--step {step}: kit '{kit.name}' has assembly steps 1..{kit.n_steps}")
-    _split_name(split)
+    _check_split(split)
     frames = find_frames(folder)
     K, width, height, scale = read_camera(camera)
     if depth_scale is not None:

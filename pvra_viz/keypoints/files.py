@@ -156,10 +156,11 @@ def write_export(root: str | Path, kit_name: str, part: Part, state: KeypointSet
     folder = annotation_dir(root, kit_name, part.name)
     files = export_files(kit_name, part, state, mesh_units, surface)
     notes = notes if notes is not None else []
-    _keep_hand_edits(folder, files, notes)
+    recorded = _recorded_files(folder)  # what the previous export wrote, read once
+    _keep_hand_edits(folder, files, recorded, notes)
     # Removed before the new files are written: a crash in between leaves the old keypoints.json,
     # which still holds every old keypoint, rather than a new one next to a file it does not list.
-    for path in _previous_export_files(folder, set(files), notes):
+    for path in _previous_export_files(folder, set(files), recorded, notes):
         path.unlink(missing_ok=True)
     paths = []
     for name, data in files.items():
@@ -178,12 +179,11 @@ def _recorded_files(folder: Path) -> dict:
     return recorded if isinstance(recorded, dict) else {}
 
 
-def _keep_hand_edits(folder: Path, files: dict[str, bytes], notes: list[str]) -> None:
+def _keep_hand_edits(folder: Path, files: dict[str, bytes], recorded: dict, notes: list[str]) -> None:
     """Rename aside each text file about to be rewritten whose bytes are neither what the previous
     export recorded nor what this one writes: a hand edit (read_export lets it win), kept."""
     from datetime import datetime
 
-    recorded = _recorded_files(folder)
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     for name, data in files.items():
         if name == JSON_NAME:
@@ -201,10 +201,9 @@ def _keep_hand_edits(folder: Path, files: dict[str, bytes], notes: list[str]) ->
                      f"{kept.name}, and the export's keypoints written in its place")
 
 
-def _previous_export_files(folder: Path, keep: set[str], notes: list[str]) -> list[Path]:
+def _previous_export_files(folder: Path, keep: set[str], recorded: dict, notes: list[str]) -> list[Path]:
     """Files of the previous export (recorded in its keypoints.json, unchanged since) not in ``keep``."""
-    recorded = _recorded_files(folder)  # none: remove nothing
-    out = []
+    out = []  # nothing recorded: nothing removed
     for name, sha in sorted(recorded.items()):
         if name in keep or not isinstance(name, str) or not (_FARTHEST.match(name) or name == "farthest.txt"
                                                               or name in ("corners.txt", "center.txt", "radius.txt")):

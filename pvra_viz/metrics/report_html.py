@@ -175,9 +175,13 @@ def _rendered(markdown: str) -> str:
 
     from pvra_viz.markup import WORD_JOINER
 
-    text = re.sub(r"</?code>", "", markdown).replace("`", "")
-    text = re.sub(r"\\([!-/:-@\[-`{-~])", r"\1", text)
-    return html.unescape(text).replace(WORD_JOINER, "")
+    out = []
+    for k, piece in enumerate(re.split(r"((?<!\\)`[^`]*`)", re.sub(r"</?code>", "", markdown))):
+        if k % 2:  # a code span: its text is literal
+            out.append(piece[1:-1])
+        else:
+            out.append(html.unescape(re.sub(r"\\([!-/:-@\[-`{-~])", r"\1", piece)))
+    return "".join(out).replace(WORD_JOINER, "")
 
 
 def _tiles_html(result, tiles: dict[str, list[ReportTile]] | None) -> str:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from typing import Callable
 
 import numpy as np
@@ -156,7 +157,7 @@ class RowScene:
         while True:
             try:
                 return future.result(timeout=PREDICTION_SLICE_S)
-            except TimeoutError:
+            except FutureTimeout:  # not the builtin TimeoutError before Python 3.11
                 if self._stale(row):
                     return None
                 if time.monotonic() > deadline:

@@ -147,3 +147,11 @@ def test_report_html_shows_method_names_and_sample_ids_as_written(tiny_6dapose, 
     section = section[:section.index("</ul>") if "</ul>" in section else len(section)]
     assert "base_ -&gt; 2.0" in section and "\\" not in section and "\u2060" not in section
     assert "stage_2/1" in section or "stage_1/0" in section
+
+
+def test_the_html_shows_what_the_markdown_renders_for_awkward_names():
+    from pvra_viz.markup import md_code, md_text
+    from pvra_viz.metrics.report_html import _rendered
+
+    for text in ("base_", "2.0", "a`b`c", "a\\*b", "<x>&y", "x|y", "stage_2/1", "http://x.org"):
+        assert _rendered(md_text(text)) == text and _rendered(md_code(text)) == text, text

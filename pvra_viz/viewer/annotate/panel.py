@@ -515,16 +515,19 @@ class AnnotatePanel:
         try:
             # One edit (one Undo takes the propagation back); a pose placed meanwhile, in another
             # tab during the run, stays: never touched.
-            self.app.poses.set_poses(frame.scene, carried, "propagated", only_if_absent=True)
+            n_set = self.app.poses.set_poses(frame.scene, carried, "propagated", only_if_absent=True)
         except PoseEditError as e:  # another app's draft took over: nothing was set, said
             self.session.notify("Propagation not applied", str(e), error=True)
+            return 0
         with self._lock:
             self.flagged = [(frame.step, im) for im in sorted(done.flagged)]
             self.flagged_button.disabled = not self.flagged
         how = "through the camera poses" if frame.T_world_cam is not None else "image by image"
         errors = f"; {len(done.errors)} could not be read ({md_text(next(iter(done.errors.values())), 200)})" \
             if done.errors else ""
+        kept = len(carried) - n_set
         self.session.notify("Propagated", f"{len(done.poses)} images {how}, {len(self.flagged)} flagged for a look"
+                            + (f"; {kept} pose(s) placed meanwhile kept" if kept else "")
                             + (f" (images {', '.join(str(im) for _, im in self.flagged[:8])})" if self.flagged else "")
                             + errors, error=bool(self.flagged or done.errors))
         return len(done.poses)

@@ -117,9 +117,7 @@ class KeypointScene:
             self.gizmo = self.scene.add_transform_controls(
                 f"{self.root}/gizmo", scale=float(0.3 * part.diameter_m), disable_rotations=True,
                 depth_test=False, opacity=0.8, position=kp.position)
-            gizmo = self.gizmo
-
-            gizmo.on_update(self._gizmo_update)
+            self.gizmo.on_update(self._gizmo_update)
         self.gizmo.visible = True
         self._gizmo_uid = uid
         if not np.allclose(self.gizmo.position, kp.position, atol=1e-12):

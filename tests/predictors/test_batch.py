@@ -7,6 +7,7 @@ import csv
 import shutil
 
 import numpy as np
+import pytest
 
 from tests.models.conftest import demo_small  # noqa: F401  (a fixture)
 
@@ -83,5 +84,6 @@ def test_a_device_this_torch_lacks_and_a_bad_batch_are_one_line(demo_small, tmp_
                    "--quiet"])
         err = capsys.readouterr().err
         assert rc == 2 and "--device cuda" in err and "no CUDA device" in err and "Traceback" not in err
-    rc = main(["predict", "--data", str(demo_small), "--batch", "0", "--out", str(tmp_path / "p.jsonl"), "--quiet"])
-    assert rc == 2 and "--batch 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # argparse's one line, as evaluate's --batch
+        main(["predict", "--data", str(demo_small), "--batch", "0", "--out", str(tmp_path / "p.jsonl"), "--quiet"])
+    assert e.value.code == 2 and "argument --batch: expected a positive integer, got '0'" in capsys.readouterr().err
